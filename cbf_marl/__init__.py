@@ -1,0 +1,35 @@
+"""cbf-marl: decentralized control barrier function safety filters for multi-robot rendezvous.
+
+Implements the symmetric, speed-ratio and asymmetric decentralized CBFs of Etchu, Origane and
+Kurabayashi, "Asymmetric Design of Control Barrier Function for Multiagent Autonomous Robotic
+Systems", with a batched exact QP solver, a PettingZoo rendezvous environment and a
+``SafetyFilter`` wrapper.
+"""
+
+from __future__ import annotations
+
+from cbf_marl import cbf, qp
+from cbf_marl.errors import (
+    CBFError,
+    InfeasibleQPError,
+    InvalidArgumentError,
+    SolverError,
+    UnknownNameError,
+    UnsafeStateError,
+)
+from cbf_marl.params import CBFParams
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CBFError",
+    "CBFParams",
+    "InfeasibleQPError",
+    "InvalidArgumentError",
+    "SolverError",
+    "UnknownNameError",
+    "UnsafeStateError",
+    "__version__",
+    "cbf",
+    "qp",
+]

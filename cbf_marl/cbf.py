@@ -1,0 +1,321 @@
+"""Pairwise ECBF terms and each robot's decentralized constraint rows.
+
+Everything here is a pure function on arrays with any leading batch axes. Conventions:
+
+* ``positions``, ``velocities``: ``(..., N, 2)`` float arrays, m and m/s.
+* Relative quantities of robot ``i`` with respect to neighbour ``j`` are ``p_ij = p_j - p_i``
+  and ``v_ij = v_j - v_i``; pairwise arrays are ``(..., N, M, 2)`` with row ``i`` for robot ``i``
+  and column for its ``M`` candidate neighbours (``M = N`` when every robot is a candidate).
+* Robot ``i``'s row from neighbour ``j`` is ``a_ij . u_i <= b_ij`` with ``a_ij = 2 (T_c/m) n``,
+  the decentralized form (17)/(37) of the pair condition (10).
+
+Equation numbers are those of Etchu, Origane and Kurabayashi, "Asymmetric Design of Control
+Barrier Function for Multiagent Autonomous Robotic Systems".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cbf_marl._validation import as_float_array, check_choice
+from cbf_marl.errors import InvalidArgumentError, UnsafeStateError
+from cbf_marl.params import CBFParams
+
+SCHEMES: tuple[str, ...] = ("symmetric", "speed_ratio", "asymmetric")
+"""The decentralization schemes: (17), (44)-(45) and the paper's (42)."""
+
+_COINCIDENT = 1e-12  # distances below this (m) are coincident robots: no direction n exists
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """Every robot's CBF rows ``a[..., i, k, :] . u_i <= b[..., i, k]`` where ``mask`` is True.
+
+    Attributes:
+        a: ``(..., N, M, 2)`` row normals, ``2 (T_c / m) n_ij``; zero where ``mask`` is False.
+        b: ``(..., N, M)`` right-hand sides; zero where ``mask`` is False.
+        mask: ``(..., N, M)`` bool, True for a row that applies.
+        brake: ``(..., N, 2)`` Theorem 2's input ``-m (gamma + 1/T_c) v_i``, or None when the
+            rows were not built from velocities.
+        neighbor_index: ``(..., N, M)`` int index of the neighbour each row comes from, or None
+            for the dense layout where column ``j`` is robot ``j``.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    mask: np.ndarray
+    brake: np.ndarray | None = None
+    neighbor_index: np.ndarray | None = None
+
+    @property
+    def n_rows(self) -> np.ndarray:
+        """``(..., N)`` number of rows that apply to each robot."""
+        return self.mask.sum(axis=-1)
+
+    def append(self, a: np.ndarray, b: np.ndarray) -> Constraints:
+        """Return these constraints with extra rows ``a (..., N, K, 2)``, ``b (..., N, K)`` that apply
+        to every robot (used for input limits)."""
+        shape = self.b.shape[:-1]
+        a = np.broadcast_to(a, (*shape, a.shape[-2], 2))
+        b = np.broadcast_to(b, (*shape, b.shape[-1]))
+        index = None
+        if self.neighbor_index is not None:
+            index = np.concatenate([self.neighbor_index, np.full(b.shape, -1)], axis=-1)
+        return Constraints(
+            a=np.concatenate([self.a, a], axis=-2),
+            b=np.concatenate([self.b, b], axis=-1),
+            mask=np.concatenate([self.mask, np.ones(b.shape, dtype=bool)], axis=-1),
+            brake=self.brake,
+            neighbor_index=index,
+        )
+
+
+# ----------------------------------------------------------------------------- pair terms
+
+
+def relative_states(positions: np.ndarray, velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs' relative positions and velocities.
+
+    Args:
+        positions: ``(..., N, 2)`` positions, m.
+        velocities: ``(..., N, 2)`` velocities, m/s.
+
+    Returns:
+        ``p_rel, v_rel``, each ``(..., N, N, 2)`` with ``p_rel[..., i, j] = p_j - p_i``.
+    """
+    p_rel = positions[..., None, :, :] - positions[..., :, None, :]
+    v_rel = velocities[..., None, :, :] - velocities[..., :, None, :]
+    return p_rel, v_rel
+
+
+def _distance(p_rel: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("...k,...k->...", p_rel, p_rel))
+
+
+def h0(p_rel: np.ndarray, r_s: float) -> np.ndarray:
+    """Distance barrier (7): ``h0 = |p_ij| - r_s``. ``p_rel``: ``(..., 2)``; returns ``(...)``."""
+    return _distance(p_rel) - r_s
+
+
+def h(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.ndarray:
+    """ECBF (8): ``h = d + T_c (v_ij . n) - r_s``. Inputs ``(..., 2)``, ``d > 0``; returns ``(...)``."""
+    d = _distance(p_rel)
+    return d + params.t_c * np.einsum("...k,...k->...", v_rel, p_rel) / d - params.r_s
+
+
+def cross_term(p_rel: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
+    """``p_ij.y v_ij.x - p_ij.x v_ij.y`` of (13). Inputs ``(..., 2)``; returns ``(...)``."""
+    return p_rel[..., 1] * v_rel[..., 0] - p_rel[..., 0] * v_rel[..., 1]
+
+
+def lf_h(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.ndarray:
+    """Drift term (13): ``Lf_h = v_ij . n + T_c cross^2 / d^3``. Inputs ``(..., 2)``; returns ``(...)``."""
+    d = _distance(p_rel)
+    return np.einsum("...k,...k->...", v_rel, p_rel) / d + params.t_c * cross_term(p_rel, v_rel) ** 2 / d**3
+
+
+def lg_h(p_rel: np.ndarray, params: CBFParams) -> np.ndarray:
+    """Input term (12): ``Lg_h = (T_c / m) n``. ``p_rel``: ``(..., 2)``; returns ``(..., 2)``."""
+    return (params.t_c / params.mass) * p_rel / _distance(p_rel)[..., None]
+
+
+def brake_input(velocities: np.ndarray, params: CBFParams) -> np.ndarray:
+    """Theorem 2's input ``u_i = -m (gamma + 1/T_c) v_i``, which satisfies every asymmetric row
+    (42) whenever all distances are at least ``r_s``. ``velocities``: ``(..., N, 2)``."""
+    return -params.brake_gain * np.asarray(velocities, dtype=np.float64)
+
+
+def centralized_condition(
+    positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams
+) -> np.ndarray:
+    """Left side of the centralized pair condition (10) with the applied inputs of both robots.
+
+    ``Lf_h + Lg_h . (u_j - u_i) + gamma h``; negative means the pair's safety condition is
+    broken. Arguments are ``(..., N, 2)``; returns ``(..., N, N)``, symmetric, with ``+inf`` on
+    the diagonal (and for coincident robots, where (10) is undefined, ``-inf``).
+    """
+    p_rel, v_rel = relative_states(positions, velocities)
+    u_rel = inputs[..., None, :, :] - inputs[..., :, None, :]
+    n_agents = positions.shape[-2]
+    eye = np.eye(n_agents, dtype=bool)
+    d = _distance(p_rel)
+    coincident = (d < _COINCIDENT) & ~eye
+    safe = np.where((eye | coincident)[..., None], 1.0, p_rel)
+    value = (
+        lf_h(safe, v_rel, params)
+        + np.einsum("...k,...k->...", lg_h(safe, params), u_rel)
+        + params.gamma * h(safe, v_rel, params)
+    )
+    value = np.where(coincident, -np.inf, value)
+    return np.where(eye, np.inf, value)
+
+
+def centralized_margin(
+    positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams
+) -> np.ndarray:
+    """Minimum over pairs ``i != j`` of (10) with the applied inputs: what Figs. 5-7 plot.
+
+    Arguments are ``(..., N, 2)``; returns ``(...)``.
+    """
+    return centralized_condition(positions, velocities, inputs, params).min(axis=(-2, -1))
+
+
+# ----------------------------------------------------------------------------- rows
+
+
+def rows(
+    p_rel: np.ndarray,
+    v_rel: np.ndarray,
+    v_self: np.ndarray,
+    mask: np.ndarray,
+    *,
+    scheme: str,
+    params: CBFParams,
+) -> Constraints:
+    """Each robot's rows from what it senses: the core of every scheme.
+
+    Args:
+        p_rel: ``(..., N, M, 2)`` relative positions ``p_j - p_i`` of robot i's candidates, m.
+        v_rel: ``(..., N, M, 2)`` relative velocities ``v_j - v_i``, m/s.
+        v_self: ``(..., N, 2)`` each robot's own velocity ``v_i``, m/s.
+        mask: ``(..., N, M)`` bool, True where the row applies.
+        scheme: ``"symmetric"`` (17), ``"speed_ratio"`` (44)-(45) or ``"asymmetric"`` (42).
+        params: the CBF parameters.
+
+    Returns:
+        :class:`Constraints` with ``a = 2 (T_c/m) n`` and
+
+        * symmetric (17): ``b = Lf_h + gamma h``;
+        * speed_ratio (44)-(45): ``b = Lf_h + w2 gamma h`` with ``w2 = |v_j| / (|v_i| + |v_j|)``,
+          exactly as printed, so ``w2_ij + w2_ji = 1`` (not the 2 that (41) needs), and
+          ``w2 = 1/2`` when both robots are at rest;
+        * asymmetric (42): ``b = -2 v_i.n + T_c cross^2/d^3 + gamma (d - 2 T_c v_i.n - r_s)``,
+          computed directly, never through the weights (38)-(39), which divide by ``Lf_h`` and ``h``.
+
+    Raises:
+        UnsafeStateError: two robots coincide where a row applies (no direction exists).
+    """
+    check_choice("scheme", scheme, SCHEMES)
+    d = _distance(p_rel)
+    coincident = mask & (d < _COINCIDENT)
+    if np.any(coincident):
+        where = tuple(int(i) for i in np.argwhere(coincident)[0])
+        raise UnsafeStateError(
+            f"positions: robots coincide (distance {d[where]:.3g} m < {_COINCIDENT} m) at pair "
+            f"index {where}; the CBF direction n is undefined"
+        )
+    d = np.where(mask, d, 1.0)
+    n = np.where(mask[..., None], p_rel, 0.0) / d[..., None]
+    v_rel = np.where(mask[..., None], v_rel, 0.0)
+    t_c, gamma = params.t_c, params.gamma
+    curvature = t_c * cross_term(n, v_rel) ** 2 / d  # T_c cross^2 / d^3, with cross from p = d n
+    if scheme == "asymmetric":
+        v_self_n = np.einsum("...mk,...k->...m", n, v_self)
+        b = -2.0 * v_self_n + curvature + gamma * (d - 2.0 * t_c * v_self_n - params.r_s)
+    else:
+        v_rel_n = np.einsum("...k,...k->...", v_rel, n)
+        drift = v_rel_n + curvature  # Lf_h (13)
+        barrier = d + t_c * v_rel_n - params.r_s  # h (8)
+        if scheme == "symmetric":
+            b = drift + gamma * barrier
+        else:
+            speed_i = np.linalg.norm(v_self, axis=-1)[..., None]
+            speed_j = np.linalg.norm(v_self[..., None, :] + v_rel, axis=-1)
+            total = speed_i + speed_j
+            w2 = np.divide(speed_j, total, out=np.full_like(total, 0.5), where=total > 0)
+            b = drift + w2 * gamma * barrier
+    a = (2.0 * t_c / params.mass) * n
+    return Constraints(
+        a=a,
+        b=np.where(mask, b, 0.0),
+        mask=mask,
+        brake=brake_input(v_self, params),
+    )
+
+
+def neighbor_mask(positions: np.ndarray, neighbors: float | np.ndarray | None) -> np.ndarray:
+    """``(..., N, N)`` bool: which robots each robot builds rows for (never itself).
+
+    Args:
+        positions: ``(..., N, 2)``.
+        neighbors: None (every other robot, as in the paper), a sensing radius in m (robots
+            within it, inclusive), or a bool array broadcastable to ``(..., N, N)``.
+    """
+    n_agents = positions.shape[-2]
+    eye = np.eye(n_agents, dtype=bool)
+    shape = (*positions.shape[:-2], n_agents, n_agents)
+    if neighbors is None:
+        return np.broadcast_to(~eye, shape)
+    if isinstance(neighbors, np.ndarray) and neighbors.dtype == bool:
+        try:
+            given = np.broadcast_to(neighbors, shape)
+        except ValueError:
+            raise InvalidArgumentError(
+                f"neighbors: a bool mask must broadcast to {shape}, got shape {neighbors.shape}"
+            ) from None
+        return given & ~eye
+    if isinstance(neighbors, (int, float, np.floating, np.integer)) and not isinstance(neighbors, bool):
+        radius = float(neighbors)
+        if not np.isfinite(radius) or radius <= 0:
+            raise InvalidArgumentError(f"neighbors: a sensing radius must be finite and > 0, got {neighbors!r}")
+        p_rel = positions[..., None, :, :] - positions[..., :, None, :]
+        return (_distance(p_rel) <= radius) & ~eye
+    raise InvalidArgumentError(
+        f"neighbors must be None, a sensing radius (float) or a bool mask array, got {type(neighbors).__name__}"
+    )
+
+
+def constraints(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    *,
+    scheme: str,
+    params: CBFParams,
+    neighbors: float | np.ndarray | None = None,
+) -> Constraints:
+    """Every robot's decentralized CBF rows from the true state (dense layout, ``M = N``).
+
+    Args:
+        positions: ``(..., N, 2)`` positions, m; at least 2 robots.
+        velocities: ``(..., N, 2)`` velocities, m/s.
+        scheme: one of :data:`SCHEMES`.
+        params: CBF parameters.
+        neighbors: see :func:`neighbor_mask`.
+
+    Returns:
+        :class:`Constraints` with ``a (..., N, N, 2)``, ``b (..., N, N)``, ``mask (..., N, N)``;
+        row ``(i, j)`` is robot i's constraint from robot j, and the diagonal is masked out.
+    """
+    positions = as_float_array("positions", positions, last_dims=(2,), min_ndim=2)
+    velocities = as_float_array("velocities", velocities, last_dims=(2,), min_ndim=2)
+    if positions.shape != velocities.shape:
+        raise InvalidArgumentError(
+            f"velocities must have the shape of positions {positions.shape}, got {velocities.shape}"
+        )
+    if positions.shape[-2] < 2:
+        raise InvalidArgumentError(f"positions: need at least 2 robots, got {positions.shape[-2]}")
+    if not isinstance(params, CBFParams):
+        raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
+    check_choice("scheme", scheme, SCHEMES)
+    mask = neighbor_mask(positions, neighbors)
+    p_rel, v_rel = relative_states(positions, velocities)
+    return rows(p_rel, v_rel, velocities, mask, scheme=scheme, params=params)
+
+
+def input_bounds_1d(cons: Constraints, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds on ``u[axis]`` implied by rows whose normals lie along ``axis``.
+
+    For robots on a line (``paper_1d``, ``robot_experiment``) every row reads
+    ``a_x u_x <= b``, an upper bound ``b / a_x`` when ``a_x > 0`` and a lower bound when
+    ``a_x < 0``: the red and blue curves of Figs. 2, 3, 10 and 11.
+
+    Returns:
+        ``(lower, upper)``, each ``(..., N)``; ``-inf`` / ``+inf`` where no row bounds that side.
+    """
+    a_axis = cons.a[..., axis]
+    ratio = np.divide(cons.b, a_axis, out=np.zeros_like(cons.b), where=a_axis != 0)
+    upper = np.where(cons.mask & (a_axis > 0), ratio, np.inf).min(axis=-1)
+    lower = np.where(cons.mask & (a_axis < 0), ratio, -np.inf).max(axis=-1)
+    return lower, upper

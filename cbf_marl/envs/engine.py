@@ -1,0 +1,260 @@
+"""The batched rendezvous engine: B copies of the N-robot task stepped at once in numpy.
+
+Every array has the leading axis B (envs). The PettingZoo environment is the batch-of-one
+view of this engine, so dynamics, observations, rewards and infos have one implementation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from cbf_marl import dynamics
+from cbf_marl._validation import as_float_array
+from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.scenarios import Scenario, check_initial_state
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the dense rendezvous reward of robot i at each step:
+
+    ``progress * (|g - p_i|_before - |g - p_i|_after) - effort * |u_i|^2 dt - collision * c_i``
+
+    where ``c_i`` is 1 while another robot is closer than r_s to robot i.
+    """
+
+    progress: float = 1.0
+    effort: float = 0.01
+    collision: float = 1.0
+
+
+class Sensed(NamedTuple):
+    """What each robot senses at the current step (with the scenario's noise).
+
+    Attributes:
+        p_rel: ``(B, N, N, 2)`` ``p_j - p_i`` as robot i measures it (exact 0 on the diagonal).
+        v_rel: ``(B, N, N, 2)`` ``v_j - v_i`` as robot i measures it.
+        v_self: ``(B, N, 2)`` each robot's own velocity (from its encoders, exact).
+        goal_offset: ``(B, N, 2)`` ``goal - p_i``.
+    """
+
+    p_rel: np.ndarray
+    v_rel: np.ndarray
+    v_self: np.ndarray
+    goal_offset: np.ndarray
+
+
+class StepResult(NamedTuple):
+    """Per-step outputs, ``(B, N)`` unless noted."""
+
+    rewards: np.ndarray
+    goal_distance: np.ndarray
+    nearest_distance: np.ndarray
+    collision: np.ndarray
+    success: np.ndarray  #: (B,) every robot within the success radius of the goal and slow
+    truncated: np.ndarray  #: (B,) the episode reached max_cycles
+
+
+def pairwise_distance(positions: np.ndarray) -> np.ndarray:
+    """``(..., N, N)`` distances, ``+inf`` on the diagonal."""
+    diff = positions[..., None, :, :] - positions[..., :, None, :]
+    dist = np.sqrt(np.einsum("...k,...k->...", diff, diff))
+    n_agents = positions.shape[-2]
+    dist[..., np.arange(n_agents), np.arange(n_agents)] = np.inf
+    return dist
+
+
+class RendezvousEngine:
+    """B rendezvous episodes of one scenario.
+
+    Args:
+        scenario: the scenario (robots, dynamics, initial states, noise).
+        n_envs: batch size B.
+        k_neighbors: neighbours K in each observation.
+        reward_weights: weights of the dense reward.
+
+    Observation of robot i (float32, ``4 + 5 K`` values): ``goal - p_i`` (2), ``v_i`` (2), then
+    for each of its K nearest sensed neighbours ``p_j - p_i`` (2), ``v_j - v_i`` (2) and a presence
+    flag (1); rows past the ``N - 1`` neighbours that exist are zeros.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        n_envs: int = 1,
+        *,
+        k_neighbors: int = 6,
+        reward_weights: RewardWeights | None = None,
+    ):
+        if not isinstance(scenario, Scenario):
+            raise InvalidArgumentError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+        if not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+            raise InvalidArgumentError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+        if not isinstance(k_neighbors, (int, np.integer)) or k_neighbors < 0:
+            raise InvalidArgumentError(f"k_neighbors must be an integer >= 0, got {k_neighbors!r}")
+        self.scenario = scenario
+        self.n_envs = int(n_envs)
+        self.n_agents = scenario.n_agents
+        self.k_neighbors = int(k_neighbors)
+        self.reward_weights = reward_weights or RewardWeights()
+        self.max_cycles = scenario.max_cycles
+        self.goal = np.asarray(scenario.goal, dtype=np.float64)
+        shape = (self.n_envs, self.n_agents, 2)
+        self.positions = np.zeros(shape)
+        self.velocities = np.zeros(shape)
+        self.steps = np.zeros(self.n_envs, dtype=np.int64)
+        self._rngs = [np.random.default_rng() for _ in range(self.n_envs)]
+        self._sensed: Sensed | None = None
+
+    # ------------------------------------------------------------------ sizes
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of one robot's observation."""
+        return 4 + 5 * self.k_neighbors
+
+    @property
+    def state_dim(self) -> int:
+        """Length of :meth:`state`: positions (N x 2), velocities (N x 2), then the step count."""
+        return 4 * self.n_agents + 1
+
+    # ------------------------------------------------------------------ reset
+
+    def reset(
+        self,
+        seeds: list[int | None] | None = None,
+        env_ids: np.ndarray | list[int] | None = None,
+        *,
+        positions: np.ndarray | None = None,
+        velocities: np.ndarray | None = None,
+    ) -> None:
+        """Reset some envs (all by default) to seeded initial states or to a given state.
+
+        Args:
+            seeds: one seed per reset env (None keeps that env's generator going).
+            env_ids: which envs to reset.
+            positions, velocities: ``(N, 2)`` explicit initial state for every reset env
+                (validated: finite, every distance >= r_s, else :class:`UnsafeStateError`).
+        """
+        ids = np.arange(self.n_envs) if env_ids is None else np.asarray(env_ids, dtype=np.intp)
+        if seeds is not None and len(seeds) != len(ids):
+            raise InvalidArgumentError(f"seeds must have one entry per reset env ({len(ids)}), got {len(seeds)}")
+        explicit = None
+        if positions is not None or velocities is not None:
+            if positions is None:
+                raise InvalidArgumentError("positions must be given with velocities")
+            if velocities is None:
+                velocities = np.zeros_like(np.asarray(positions, dtype=float))
+            explicit = check_initial_state(positions, velocities, self.scenario.cbf.r_s, self.n_agents)
+        for slot, env in enumerate(ids):  # resets are rare; each env keeps its own generator
+            if seeds is not None and seeds[slot] is not None:
+                self._rngs[env] = np.random.default_rng(seeds[slot])
+            if explicit is None:
+                self.positions[env], self.velocities[env] = self.scenario.initial_state(self._rngs[env])
+            else:
+                self.positions[env], self.velocities[env] = explicit
+        self.steps[ids] = 0
+        self._sensed = None
+        self._goal_distance = np.linalg.norm(self.goal - self.positions, axis=-1)
+
+    # ------------------------------------------------------------------ sensing
+
+    def sense(self) -> Sensed:
+        """What every robot senses now (one noise draw per step, shared by the observation and
+        the safety filter)."""
+        if self._sensed is None:
+            p_rel = self.positions[:, None, :, :] - self.positions[:, :, None, :]
+            v_rel = self.velocities[:, None, :, :] - self.velocities[:, :, None, :]
+            sc = self.scenario
+            if sc.position_noise or sc.velocity_noise:
+                p_rel, v_rel = p_rel + self._noise(sc.position_noise), v_rel + self._noise(sc.velocity_noise)
+            self._sensed = Sensed(p_rel, v_rel, self.velocities.copy(), self.goal - self.positions)
+        return self._sensed
+
+    def _noise(self, std: float) -> np.ndarray:
+        n = self.n_agents
+        shape = (n, n, 1 if self.scenario.rail else 2)
+        noise = np.zeros((self.n_envs, n, n, 2))
+        if std:
+            # one generator per env keeps a batched run equal to B separate envs
+            noise[..., : shape[-1]] = np.stack([rng.normal(0.0, std, size=shape) for rng in self._rngs])
+            noise[:, np.arange(n), np.arange(n)] = 0.0
+        return noise
+
+    def observations(self) -> np.ndarray:
+        """``(B, N, 4 + 5K)`` float32 observations (see the class docstring)."""
+        sensed = self.sense()
+        parts = [sensed.goal_offset, sensed.v_self]
+        k = self.k_neighbors
+        if k:
+            dist = np.einsum("benk,benk->ben", sensed.p_rel, sensed.p_rel)
+            n = self.n_agents
+            dist[:, np.arange(n), np.arange(n)] = np.inf
+            present = min(k, n - 1)
+            order = np.argsort(dist, axis=-1, kind="stable")[..., :present]
+            near_p = np.take_along_axis(sensed.p_rel, order[..., None], axis=2)
+            near_v = np.take_along_axis(sensed.v_rel, order[..., None], axis=2)
+            block = np.zeros((self.n_envs, n, k, 5))
+            block[:, :, :present, 0:2] = near_p
+            block[:, :, :present, 2:4] = near_v
+            block[:, :, :present, 4] = 1.0
+            parts.append(block.reshape(self.n_envs, n, 5 * k))
+        return np.concatenate(parts, axis=-1).astype(np.float32)
+
+    def state(self) -> np.ndarray:
+        """``(B, 4N + 1)`` float64 global state: positions (N x 2, row-major), velocities, step."""
+        return np.concatenate(
+            [self.positions.reshape(self.n_envs, -1), self.velocities.reshape(self.n_envs, -1),
+             self.steps[:, None].astype(np.float64)], axis=-1
+        )
+
+    # ------------------------------------------------------------------ stepping
+
+    def check_inputs(self, inputs: np.ndarray) -> np.ndarray:
+        """Validate ``(B, N, 2)`` finite inputs; returns a float64 array."""
+        inputs = as_float_array("actions", inputs, last_dims=(2,), min_ndim=3)
+        if inputs.shape != self.positions.shape:
+            raise InvalidArgumentError(f"actions must have shape {self.positions.shape}, got {inputs.shape}")
+        return inputs
+
+    def step(self, inputs: np.ndarray) -> StepResult:
+        """Apply ``inputs (B, N, 2)`` for one step ``dt`` (exactly as given, no clipping)."""
+        inputs = self.check_inputs(inputs)
+        sc = self.scenario
+        if sc.rail:
+            inputs = inputs.copy()
+            inputs[..., 1] = 0.0
+        self.positions, self.velocities = dynamics.step(
+            self.positions, self.velocities, inputs, mass=sc.cbf.mass, dt=sc.dt
+        )
+        self.steps += 1
+        self._sensed = None
+        goal_distance = np.linalg.norm(self.goal - self.positions, axis=-1)
+        nearest = pairwise_distance(self.positions).min(axis=-1)
+        collision = nearest < sc.cbf.r_s
+        w = self.reward_weights
+        rewards = (
+            w.progress * (self._goal_distance - goal_distance)
+            - w.effort * np.einsum("bnk,bnk->bn", inputs, inputs) * sc.dt
+            - w.collision * collision
+        )
+        self._goal_distance = goal_distance
+        return StepResult(
+            rewards=rewards,
+            goal_distance=goal_distance,
+            nearest_distance=nearest,
+            collision=collision,
+            success=self.success(goal_distance),
+            truncated=self.steps >= self.max_cycles,
+        )
+
+    def success(self, goal_distance: np.ndarray | None = None) -> np.ndarray:
+        """``(B,)`` rendezvous reached: every robot within the success radius and slow."""
+        if goal_distance is None:
+            goal_distance = np.linalg.norm(self.goal - self.positions, axis=-1)
+        speed = np.linalg.norm(self.velocities, axis=-1)
+        sc = self.scenario
+        return np.all((goal_distance <= sc.goal_radius) & (speed <= sc.success_speed), axis=-1)

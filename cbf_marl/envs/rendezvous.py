@@ -1,0 +1,286 @@
+"""The rendezvous task as a PettingZoo ``ParallelEnv``: the batch-of-one view of the engine."""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import EzPickle
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
+
+from cbf_marl._validation import check_choice
+from cbf_marl.envs.engine import RendezvousEngine, RewardWeights, StepResult
+from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.scenarios import Scenario, make_scenario
+
+
+class RendezvousEnv(ParallelEnv, EzPickle):
+    """## Description
+
+    N second-order robots (1) in the plane gather at one goal, as in Etchu et al. Robots are
+    double integrators ``m p'' = u`` under a zero-order hold of length ``dt``. Each robot sees
+    only what a real robot can sense: relative positions and velocities of its neighbours and
+    its own velocity. Wrap the env in :class:`cbf_marl.wrappers.SafetyFilter` to project every
+    action through the robot's decentralized CBF QP.
+
+    Agents are ``robot_0 ... robot_{N-1}``; in ``paper_1d`` and ``robot_experiment`` they are
+    ordered left to right (``robot_1`` is the centre robot).
+
+    ## Action Space
+
+    ``Box(-action_bound, action_bound, (2,), float32)`` per agent: the input ``u`` (force, an
+    acceleration when m = 1). The env applies the action it is given, without clipping (a
+    filter may send inputs outside the policy's range, such as Theorem 2's brake); non-finite
+    actions and wrong shapes raise an error.
+
+    | Num | Action | Min | Max |
+    |-----|--------|-----|-----|
+    | 0 | u_x | -action_bound | action_bound |
+    | 1 | u_y | -action_bound | action_bound |
+
+    ## Observation Space
+
+    ``Box(-inf, inf, (4 + 5 K,), float32)`` per agent, K = ``k_neighbors`` nearest sensed robots:
+
+    | Index | Observation | Unit |
+    |-------|-------------|------|
+    | 0-1 | goal - p_i | m |
+    | 2-3 | v_i (own velocity) | m/s |
+    | 4 + 5k + (0-1) | p_j - p_i of the k-th nearest neighbour (sensed) | m |
+    | 4 + 5k + (2-3) | v_j - v_i of the k-th nearest neighbour (sensed) | m/s |
+    | 4 + 5k + 4 | 1 if that neighbour exists, else 0 (then the row is zeros) | - |
+
+    ``state()`` is ``(4N + 1,)`` float64: every position (N x 2, row-major), every velocity
+    (N x 2), then the step count.
+
+    ## Rewards
+
+    Per robot per step: ``progress * (decrease of |goal - p_i|) - effort * |u_i|^2 dt
+    - collision * [another robot closer than r_s]``, weights from ``reward_weights``
+    (defaults 1, 0.01, 1).
+
+    ## Starting State
+
+    The scenario's initial state with seeded Gaussian perturbations (perturbed states with two
+    robots closer than r_s are resampled). ``reset(options={"positions": (N, 2),
+    "velocities": (N, 2)})`` sets an explicit state; one with robots closer than r_s raises
+    :class:`cbf_marl.UnsafeStateError`.
+
+    ## Episode End
+
+    Truncation after ``max_cycles`` steps; there are no terminations (no robot drops out, so
+    parameter sharing works). ``infos[agent]["success"]`` says whether every robot is within
+    the scenario's success radius of the goal and slower than its success speed.
+
+    ## Arguments
+
+    - ``scenario``: ``"paper_2d"`` (default), ``"paper_1d"``, ``"robot_experiment"`` or a
+      :class:`cbf_marl.scenarios.Scenario`.
+    - ``n_agents``, ``max_cycles``: override the scenario's.
+    - ``k_neighbors``: K, default 6.
+    - ``action_bound``: bound of the action space, default inf.
+    - ``reward_weights``: :class:`cbf_marl.envs.RewardWeights`.
+    - ``render_mode``: None, ``"rgb_array"`` or ``"human"`` (pygame window).
+    - any scenario field by keyword, e.g. ``radius=2.0``, ``gamma=5.0``, ``position_noise=0.02``.
+
+    ## Infos
+
+    ``goal_distance``, ``nearest_distance`` (m), ``collision`` (bool), ``success`` (bool) and
+    ``step`` (int): plain Python types, no wall-clock values.
+
+    ## Version History
+
+    - v0: initial release.
+    """
+
+    metadata = {"name": "rendezvous_v0", "render_modes": ["human", "rgb_array"], "render_fps": 20,
+                "is_parallelizable": True}
+
+    def __init__(
+        self,
+        scenario: str | Scenario = "paper_2d",
+        *,
+        n_agents: int | None = None,
+        max_cycles: int | None = None,
+        k_neighbors: int = 6,
+        action_bound: float = np.inf,
+        reward_weights: RewardWeights | None = None,
+        render_mode: str | None = None,
+        **scenario_params,
+    ):
+        EzPickle.__init__(self, scenario, n_agents=n_agents, max_cycles=max_cycles, k_neighbors=k_neighbors,
+                          action_bound=action_bound, reward_weights=reward_weights, render_mode=render_mode,
+                          **scenario_params)
+        if n_agents is not None:
+            scenario_params["n_agents"] = n_agents
+        if max_cycles is not None:
+            scenario_params["max_cycles"] = max_cycles
+        self.scenario = make_scenario(scenario, **scenario_params)
+        if render_mode is not None:
+            check_choice("render_mode", render_mode, self.metadata["render_modes"])
+        if not (isinstance(action_bound, (int, float)) and action_bound > 0):
+            raise InvalidArgumentError(f"action_bound must be a number > 0, got {action_bound!r}")
+        self.render_mode = render_mode
+        self.engine = RendezvousEngine(self.scenario, 1, k_neighbors=k_neighbors, reward_weights=reward_weights)
+        self.possible_agents = [f"robot_{i}" for i in range(self.scenario.n_agents)]
+        self.agents: list[str] = []
+        self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
+        obs_space = spaces.Box(-np.inf, np.inf, (self.engine.obs_dim,), np.float32)
+        act_space = spaces.Box(-action_bound, action_bound, (2,), np.float32)
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        self.action_spaces = {a: act_space for a in self.possible_agents}
+        self.state_space = spaces.Box(-np.inf, np.inf, (self.engine.state_dim,), np.float64)
+        self.flagged = np.zeros(self.scenario.n_agents, dtype=bool)
+        self._trail: list[np.ndarray] = []
+        self._window = None
+        self._seeded = False
+
+    # max_cycles lives on the engine (parallel_api_test sets it on the env)
+    @property
+    def max_cycles(self) -> int:
+        return self.engine.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self.engine.max_cycles = int(value)
+
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self.action_spaces[agent]
+
+    # ------------------------------------------------------------------ reset / step
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        options = options or {}
+        if seed is None and not self._seeded:
+            seed = int(np.random.SeedSequence().generate_state(1)[0])
+        self._seeded = True
+        self.engine.reset([seed], positions=options.get("positions"), velocities=options.get("velocities"))
+        self.agents = list(self.possible_agents)
+        self.flagged[:] = False
+        self._trail = [self.engine.positions[0].copy()]
+        observations = self._observations()
+        infos = self._infos(None)
+        return observations, infos
+
+    def actions_to_array(self, actions: dict) -> np.ndarray:
+        """``(1, N, 2)`` inputs from an actions dict; every live agent must have one."""
+        if not isinstance(actions, dict):
+            raise InvalidArgumentError(f"actions must be a dict agent -> (2,) array, got {type(actions).__name__}")
+        unknown = sorted(set(actions) - set(self.possible_agents))
+        if unknown:
+            raise InvalidArgumentError(f"actions: unknown agent(s) {unknown}; agents are {self.agents}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise InvalidArgumentError(f"actions: missing for agent(s) {missing}")
+        inputs = np.zeros((1, self.scenario.n_agents, 2))
+        for agent in self.agents:
+            value = np.asarray(actions[agent], dtype=np.float64)
+            if value.shape != (2,):
+                raise InvalidArgumentError(f"actions[{agent!r}] must have shape (2,), got {value.shape}")
+            inputs[0, self._index[agent]] = value
+        return inputs
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise InvalidArgumentError("step() called on a finished episode; call reset() first")
+        return self.step_inputs(self.actions_to_array(actions))
+
+    def step_inputs(self, inputs: np.ndarray, extra_infos: list[dict] | None = None):
+        """Step with ``(1, N, 2)`` inputs and return the PettingZoo 5-tuple (used by wrappers)."""
+        result = self.engine.step(inputs)
+        self._trail.append(self.engine.positions[0].copy())
+        self._trail = self._trail[-200:]
+        observations = self._observations()
+        rewards = {a: float(result.rewards[0, i]) for a, i in self._index.items()}
+        terminations = dict.fromkeys(self.agents, False)
+        truncated = bool(result.truncated[0])
+        truncations = dict.fromkeys(self.agents, truncated)
+        infos = self._infos(result)
+        if extra_infos is not None:
+            for agent, extra in zip(self.possible_agents, extra_infos):
+                infos[agent].update(extra)
+        if truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return observations, rewards, terminations, truncations, infos
+
+    def _observations(self) -> dict:
+        obs = self.engine.observations()[0]
+        return {a: obs[i] for a, i in self._index.items()}
+
+    def _infos(self, result: StepResult | None) -> dict:
+        engine = self.engine
+        if result is None:
+            goal = np.linalg.norm(engine.goal - engine.positions[0], axis=-1)
+            from cbf_marl.envs.engine import pairwise_distance
+
+            nearest = pairwise_distance(engine.positions[0]).min(axis=-1)
+            success = bool(engine.success()[0])
+        else:
+            goal, nearest, success = result.goal_distance[0], result.nearest_distance[0], bool(result.success[0])
+        r_s = self.scenario.cbf.r_s
+        step = int(engine.steps[0])
+        return {
+            a: {"goal_distance": float(goal[i]), "nearest_distance": float(nearest[i]),
+                "collision": bool(nearest[i] < r_s), "success": success, "step": step}
+            for a, i in self._index.items()
+        }
+
+    def state(self) -> np.ndarray:
+        return self.engine.state()[0]
+
+    # ------------------------------------------------------------------ rendering
+
+    def render(self):
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        from cbf_marl.render import draw_frame
+
+        frame = draw_frame(
+            self.engine.positions[0], self.engine.velocities[0], goal=self.scenario.goal,
+            r_s=self.scenario.cbf.r_s, extent=self.scenario.extent, flagged=self.flagged, trails=self._trail,
+        )
+        if self.render_mode == "rgb_array":
+            return frame
+        try:
+            import pygame
+        except ImportError as error:
+            raise ImportError("render_mode='human' needs pygame: pip install pygame") from error
+        if self._window is None:
+            pygame.init()
+            self._window = pygame.display.set_mode(frame.shape[:2][::-1])
+            pygame.display.set_caption("rendezvous_v0")
+        surface = pygame.surfarray.make_surface(frame.swapaxes(0, 1))
+        self._window.blit(surface, (0, 0))
+        pygame.event.pump()
+        pygame.display.flip()
+        return None
+
+    def close(self) -> None:
+        if self._window is not None:
+            import pygame
+
+            pygame.display.quit()
+            self._window = None
+
+
+def parallel_env(**kwargs) -> RendezvousEnv:
+    """The rendezvous task as a PettingZoo ``ParallelEnv`` (see :class:`RendezvousEnv`)."""
+    return RendezvousEnv(**kwargs)
+
+
+def raw_env(**kwargs):
+    """The AEC version, without PettingZoo's order-enforcing wrapper."""
+    return parallel_to_aec_wrapper(RendezvousEnv(**kwargs))
+
+
+def env(**kwargs):
+    """The AEC version (PettingZoo's conversion of :func:`parallel_env`)."""
+    return parallel_to_aec(RendezvousEnv(**kwargs))

@@ -1,0 +1,54 @@
+"""Parameters of the control barrier function."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from cbf_marl.errors import InvalidArgumentError
+
+
+def check_positive(name: str, value: float) -> float:
+    """Return ``value`` as a float, or raise if it is not finite and > 0."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(
+            f"{name} must be a finite number > 0, got {value!r} of type {type(value).__name__}"
+        ) from None
+    if not math.isfinite(number) or number <= 0:
+        raise InvalidArgumentError(f"{name} must be a finite number > 0, got {value!r}")
+    return number
+
+
+@dataclass(frozen=True)
+class CBFParams:
+    """Parameters of the pairwise ECBF (8) and its condition (10).
+
+    Attributes:
+        gamma: class-K gain gamma in (10), 1/s. Small: robots slow down early; large: late
+            and hard.
+        t_c: time constant T_c of the ECBF (8), s.
+        r_s: safe distance r_s between robot centres (7), m.
+        mass: robot mass m (1), kg. With m = 1 an input is an acceleration.
+    """
+
+    gamma: float
+    t_c: float
+    r_s: float
+    mass: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("gamma", "t_c", "r_s", "mass"):
+            object.__setattr__(self, name, check_positive(f"CBFParams.{name}", getattr(self, name)))
+
+    def replace(self, **changes: float) -> CBFParams:
+        """Return a copy with some fields changed (validated again)."""
+        fields = {"gamma": self.gamma, "t_c": self.t_c, "r_s": self.r_s, "mass": self.mass}
+        fields.update(changes)
+        return CBFParams(**fields)
+
+    @property
+    def brake_gain(self) -> float:
+        """Theorem 2's damping gain ``m (gamma + 1 / T_c)``: ``u = -brake_gain * v``."""
+        return self.mass * (self.gamma + 1.0 / self.t_c)

@@ -1,0 +1,367 @@
+"""Each robot's CBF quadratic program (5)/(18), solved for every robot of every env at once.
+
+Robot ``i`` solves ``minimize 1/2 |u - u_nom|^2  subject to  a_ik . u <= b_ik`` over its rows
+``k``. The default solver ``"exact"`` works on the rows scaled to unit ``|a|`` and is exact:
+
+1. if ``u_nom`` satisfies every row it is the solution;
+2. otherwise the solution lies on the line of a row that ``u_nom`` violates; for every such
+   row, project ``u_nom`` onto its line and clip to the interval the other rows leave on that
+   line; the nearest clipped point is the projection onto the polygon (2 variables: at most
+   two rows are active at the optimum, so this enumeration is exhaustive);
+3. if no line has a non-empty interval the polygon is empty, and the least achievable worst
+   violation ``min_u max_k (a_k . u - b_k)`` is computed exactly from the dual LP, whose
+   optimum has a support of two antiparallel rows or three rows that surround the origin.
+
+**No-solution** means that least worst violation exceeds ``tol``. Robots whose polygon is empty
+but within ``tol`` are feasible and get the projection onto the rows relaxed by ``tol``.
+
+Any solver name that qpsolvers knows solves robot by robot through qpsolvers instead (for
+cross-checks, and for users who want a particular back end).
+"""
+
+from __future__ import annotations
+
+import enum
+import itertools
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from cbf_marl._validation import as_float_array, check_choice
+from cbf_marl.cbf import Constraints
+from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
+
+FALLBACKS: tuple[str, ...] = ("relax", "brake", "nominal", "raise")
+"""What a robot whose QP has no solution gets (``on_infeasible``)."""
+
+RELAX_WEIGHT = 1e6
+"""Penalty weight on squared (unit-scaled) row violations of the ``"relax"`` fallback."""
+
+_SLACK = 1e-12  # relative round-off allowance of the exact geometry (far below any tol)
+_ACTIVE = 1e-9  # a scaled row within this of equality counts as active
+_CHUNK = 4096  # robots per chunk in the O(M^2) and O(M^3) stages, bounding memory
+
+
+class Status(enum.IntEnum):
+    """Per-robot solver status."""
+
+    OPTIMAL = 0  #: the QP had a solution, and ``u`` is it
+    INFEASIBLE = 1  #: no solution: ``u`` comes from ``on_infeasible``
+    SOLVER_ERROR = 2  #: a qpsolvers back end raised; ``u`` comes from ``on_infeasible``
+    NOT_FOUND = 3  #: a qpsolvers back end returned no solution; ``u`` from ``on_infeasible``
+
+
+@dataclass(frozen=True)
+class QPResult:
+    """Solutions of every robot's QP.
+
+    Attributes:
+        u: ``(..., N, 2)`` the inputs: the QP solution where ``feasible``, else the fallback's.
+        feasible: ``(..., N)`` bool, False for no-solution (and for back-end failures).
+        max_violation: ``(..., N)`` ``max(0, min_u max_k (a_k . u - b_k) / |a_k|)``, the least
+            achievable worst violation of the unit-scaled rows; ``<= tol`` means feasible.
+        n_rows: ``(..., N)`` number of rows of each robot.
+        n_active: ``(..., N)`` rows active (within 1e-9, scaled) at the returned ``u``.
+        status: ``(..., N)`` int8 codes of :class:`Status`.
+        fallback: name of the ``on_infeasible`` fallback used, or None if no robot needed it.
+        n_fallback: how many robots got the fallback's input.
+    """
+
+    u: np.ndarray
+    feasible: np.ndarray
+    max_violation: np.ndarray
+    n_rows: np.ndarray
+    n_active: np.ndarray
+    status: np.ndarray
+    fallback: str | None
+    n_fallback: int
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _unit_rows(cons: Constraints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows scaled to unit ``|a|``; raises on an applying row with ``a = 0``."""
+    norm = np.linalg.norm(cons.a, axis=-1)
+    zero = cons.mask & ~(norm > 0)
+    if np.any(zero):
+        where = tuple(int(i) for i in np.argwhere(zero)[0])
+        raise InvalidArgumentError(f"constraints.a: an applying row has a = 0 (at index {where})")
+    safe = np.where(cons.mask, norm, 1.0)
+    a_hat = np.where(cons.mask[..., None], cons.a / safe[..., None], 0.0)
+    b_hat = np.where(cons.mask, cons.b / safe, 0.0)
+    return a_hat, b_hat, cons.mask
+
+
+def _violation(u: np.ndarray, a_hat: np.ndarray, b_hat: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``(R, M)`` scaled violation ``a . u - b`` of each row at ``u (R, 2)``, -inf where masked."""
+    return np.where(mask, np.einsum("rmk,rk->rm", a_hat, u) - b_hat, -np.inf)
+
+
+def _project_chunk(u0, a_hat, b_hat, mask):
+    """Exact projection of ``u0 (R, 2)`` onto each polygon ``{a_hat . u <= b_hat}``.
+
+    Every robot here has ``u0`` outside its polygon. Returns ``(u (R, 2), found (R,))``;
+    ``found`` is False where the polygon is empty (to round-off).
+    """
+    scale = 1.0 + np.abs(u0).sum(axis=-1) + np.where(mask, np.abs(b_hat), 0.0).max(axis=-1)
+    slack = _SLACK * scale[:, None, None]
+    excess = np.einsum("rmk,rk->rm", a_hat, u0) - b_hat  # (R, M) how far u0 is past each line
+    lines = mask & (excess > 0)  # only violated rows' lines can hold the solution
+    foot = u0[:, None, :] - excess[..., None] * a_hat  # (R, K, 2) projection onto line k
+    tangent = np.stack([-a_hat[..., 1], a_hat[..., 0]], axis=-1)  # (R, K, 2)
+    alpha = np.einsum("rlj,rkj->rkl", a_hat, tangent)  # (R, K, L): a_l . t_k
+    beta = b_hat[:, None, :] - np.einsum("rlj,rkj->rkl", a_hat, foot)  # b_l - a_l . foot_k
+    rows_l = mask[:, None, :]
+    parallel = np.abs(alpha) <= 1e-14
+    ratio = np.divide(beta, alpha, out=np.zeros_like(beta), where=~parallel)
+    t_hi = np.where(rows_l & (alpha > 1e-14), ratio, np.inf).min(axis=-1)
+    t_lo = np.where(rows_l & (alpha < -1e-14), ratio, -np.inf).max(axis=-1)
+    blocked = (rows_l & parallel & (beta < -slack)).any(axis=-1)
+    ok = lines & ~blocked & (t_lo <= t_hi + slack[..., 0])
+    t = np.clip(0.0, t_lo, np.maximum(t_lo, t_hi))
+    t = np.where(ok, t, 0.0)
+    candidate = foot + t[..., None] * tangent
+    dist = np.where(ok, np.einsum("rkj,rkj->rk", candidate - u0[:, None], candidate - u0[:, None]), np.inf)
+    best = np.argmin(dist, axis=-1)
+    u = np.take_along_axis(candidate, best[:, None, None], axis=1)[:, 0]
+    return u, np.isfinite(dist.min(axis=-1))
+
+
+@cache
+def _supports(n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    pairs = np.array(list(itertools.combinations(range(n_rows), 2)), dtype=np.intp).reshape(-1, 2)
+    triples = np.array(list(itertools.combinations(range(n_rows), 3)), dtype=np.intp).reshape(-1, 3)
+    return pairs, triples
+
+
+def _least_violation_chunk(a_hat, b_hat, mask):
+    """Exact ``min_u max_k (a_hat_k . u - b_hat_k)`` for each robot, via the dual LP.
+
+    ``max -lambda . b  s.t.  sum lambda a = 0, sum lambda = 1, lambda >= 0``: its vertices
+    are two antiparallel rows (lambda = 1/2, 1/2) or three rows whose normals surround the
+    origin (barycentric lambda). Returns ``(R,)``; ``-inf`` where the polygon is unbounded.
+    """
+    n_rows = a_hat.shape[1]
+    best = np.full(a_hat.shape[0], -np.inf)
+    pairs, triples = _supports(n_rows)
+    if len(pairs):
+        ak, al = a_hat[:, pairs[:, 0]], a_hat[:, pairs[:, 1]]
+        both = mask[:, pairs[:, 0]] & mask[:, pairs[:, 1]]
+        opposite = both & (np.linalg.norm(ak + al, axis=-1) <= 1e-9)
+        value = -0.5 * (b_hat[:, pairs[:, 0]] + b_hat[:, pairs[:, 1]])
+        best = np.maximum(best, np.where(opposite, value, -np.inf).max(axis=-1))
+    if len(triples):
+        a0, a1, a2 = (a_hat[:, triples[:, c]] for c in range(3))
+
+        def cross(p, q):
+            return p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+
+        lam = np.stack([cross(a1, a2), cross(a2, a0), cross(a0, a1)], axis=-1)  # (R, T, 3)
+        total = lam.sum(axis=-1)
+        valid = mask[:, triples].all(axis=-1) & (np.abs(total) > 1e-14)
+        lam = lam / np.where(valid, total, 1.0)[..., None]
+        valid &= (lam >= -1e-15).all(axis=-1)
+        value = -np.einsum("rtc,rtc->rt", lam, b_hat[:, triples])
+        best = np.maximum(best, np.where(valid, value, -np.inf).max(axis=-1))
+    return best
+
+
+def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
+    """Minimise ``|u - u0|^2 + weight * sum_k max(0, a_k . u - b_k)^2`` (scaled rows).
+
+    Semismooth Newton on a piecewise quadratic: each step solves the 2x2 system of the
+    currently violated rows; it stops when that set no longer changes (finite, deterministic).
+    """
+    u = u0.copy()
+    active = np.zeros(mask.shape, dtype=bool)
+    for iteration in range(100):
+        new_active = _violation(u, a_hat, b_hat, mask) > 0
+        if iteration > 0 and np.array_equal(new_active, active):
+            break
+        active = new_active
+        w = weight * active
+        hess = np.eye(2) + np.einsum("rm,rmi,rmj->rij", w, a_hat, a_hat)
+        rhs = u0 + np.einsum("rm,rm,rmi->ri", w, b_hat, a_hat)
+        u = np.linalg.solve(hess, rhs[..., None])[..., 0]
+    return u
+
+
+def _chunks(n: int):
+    for start in range(0, n, _CHUNK):
+        yield slice(start, min(n, start + _CHUNK))
+
+
+def _solve_exact(u0, a_hat, b_hat, mask, tol):
+    """Flat ``(R, ...)`` exact solve. Returns ``u, feasible, max_violation``."""
+    n_robots = u0.shape[0]
+    u = u0.copy()
+    feasible = np.ones(n_robots, dtype=bool)
+    least = np.zeros(n_robots)
+    outside = np.flatnonzero((_violation(u0, a_hat, b_hat, mask) > 0).any(axis=-1))
+    if outside.size == 0:
+        return u, feasible, least
+    empty = []
+    for part in _chunks(outside.size):
+        idx = outside[part]
+        u_part, found = _project_chunk(u0[idx], a_hat[idx], b_hat[idx], mask[idx])
+        u[idx] = u_part
+        empty.append(idx[~found])
+    empty_idx = np.concatenate(empty)
+    for part in _chunks(empty_idx.size):
+        idx = empty_idx[part]
+        least[idx] = np.maximum(_least_violation_chunk(a_hat[idx], b_hat[idx], mask[idx]), 0.0)
+    within = empty_idx[least[empty_idx] <= tol]
+    if within.size:  # empty by at most tol: feasible, projected onto the tol-relaxed polygon
+        b_relaxed = b_hat[within] + tol
+        u_within, _found = _project_chunk(u0[within], a_hat[within], b_relaxed, mask[within])
+        u[within] = u_within
+    feasible[empty_idx] = least[empty_idx] <= tol
+    return u, feasible, least
+
+
+# ----------------------------------------------------------------------------- qpsolvers
+
+
+@cache
+def _qpsolvers_names() -> tuple[str, ...]:
+    import qpsolvers
+
+    return tuple(sorted(qpsolvers.available_solvers))
+
+
+def solver_names() -> tuple[str, ...]:
+    """Every solver name :func:`solve` accepts here: ``"exact"`` and the installed qpsolvers back ends."""
+    return ("exact", *_qpsolvers_names())
+
+
+def _solve_qpsolvers(u0, a, b, mask, solver: str, options: dict):
+    """Robot by robot through qpsolvers. Returns ``u, found, status``."""
+    import warnings
+
+    import qpsolvers
+
+    n_robots = u0.shape[0]
+    u = u0.copy()
+    status = np.full(n_robots, Status.OPTIMAL, dtype=np.int8)
+    eye = np.eye(2)
+    for r in range(n_robots):  # a reference path for cross-checks: one robot at a time by design
+        rows_r = mask[r]
+        if not rows_r.any():
+            continue
+        try:
+            with warnings.catch_warnings():  # back ends warn on every infeasible problem
+                warnings.simplefilter("ignore")
+                x = qpsolvers.solve_qp(eye, -u0[r], a[r][rows_r], b[r][rows_r], solver=solver, **options)
+        except Exception:  # a failing back end is a status, never a crash or a silent None
+            status[r] = Status.SOLVER_ERROR
+            continue
+        if x is None or not np.all(np.isfinite(x)):
+            status[r] = Status.NOT_FOUND
+        else:
+            u[r] = x
+    return u, status == Status.OPTIMAL, status
+
+
+# ----------------------------------------------------------------------------- public
+
+
+def solve(
+    u_nominal: np.ndarray,
+    constraints: Constraints,
+    *,
+    solver: str = "exact",
+    tol: float = 1e-6,
+    on_infeasible: str = "relax",
+    relax_weight: float = RELAX_WEIGHT,
+    solver_options: dict | None = None,
+) -> QPResult:
+    """Solve every robot's CBF QP ``min 1/2 |u - u_nom|^2 s.t. a . u <= b``.
+
+    Args:
+        u_nominal: ``(..., N, 2)`` nominal inputs (the policy's actions).
+        constraints: rows with ``a (..., N, M, 2)``, ``b (..., N, M)``, ``mask (..., N, M)``.
+        solver: ``"exact"`` (batched, exact; default) or a qpsolvers back end such as
+            ``"clarabel"``, ``"daqp"``, ``"quadprog"``, ``"osqp"`` (robot by robot).
+        tol: no-solution threshold on the least worst violation of the unit-scaled rows.
+        on_infeasible: input of a robot without a solution: ``"relax"`` (least violation:
+            ``|u - u_nom|^2`` plus ``relax_weight`` times the squared scaled violations),
+            ``"brake"`` (Theorem 2's ``-m (gamma + 1/T_c) v_i``, needs ``constraints.brake``),
+            ``"nominal"`` (``u_nom`` unchanged) or ``"raise"`` (:class:`InfeasibleQPError`).
+        relax_weight: penalty weight of ``"relax"``.
+        solver_options: keyword arguments for a qpsolvers back end (e.g. tolerances).
+
+    Returns:
+        :class:`QPResult`.
+    """
+    if not isinstance(constraints, Constraints):
+        raise InvalidArgumentError(f"constraints must be a cbf_marl.cbf.Constraints, got {type(constraints).__name__}")
+    u_nominal = as_float_array("u_nominal", u_nominal, last_dims=(2,), min_ndim=2)
+    batch_shape = constraints.b.shape[:-1]
+    if u_nominal.shape[:-1] != batch_shape:
+        raise InvalidArgumentError(
+            f"u_nominal must have shape {(*batch_shape, 2)} to match the constraints, got {u_nominal.shape}"
+        )
+    names = solver_names()
+    if solver not in names:
+        raise UnknownNameError(f"solver must be one of {', '.join(map(repr, names))}; got {solver!r}")
+    check_choice("on_infeasible", on_infeasible, FALLBACKS)
+    if not (np.isfinite(tol) and tol >= 0):
+        raise InvalidArgumentError(f"tol must be finite and >= 0, got {tol!r}")
+    if on_infeasible == "brake" and constraints.brake is None:
+        raise InvalidArgumentError("on_infeasible='brake' needs constraints.brake (rows built from velocities)")
+
+    n_rows_total = constraints.b.shape[-1]
+    u0 = u_nominal.reshape(-1, 2)
+    a = np.asarray(constraints.a, dtype=np.float64).reshape(-1, n_rows_total, 2)
+    b = np.asarray(constraints.b, dtype=np.float64).reshape(-1, n_rows_total)
+    mask = np.asarray(constraints.mask, dtype=bool).reshape(-1, n_rows_total)
+    a_hat, b_hat, mask = _unit_rows(Constraints(a, b, mask))
+
+    if solver == "exact":
+        u, feasible, least = _solve_exact(u0, a_hat, b_hat, mask, tol)
+        status = np.where(feasible, Status.OPTIMAL, Status.INFEASIBLE).astype(np.int8)
+    else:
+        u, feasible, status = _solve_qpsolvers(u0, a, b, mask, solver, dict(solver_options or {}))
+        least = np.maximum(_violation(u, a_hat, b_hat, mask).max(axis=-1, initial=-np.inf), 0.0)
+        missing = np.flatnonzero(~feasible)
+        for part in _chunks(missing.size):
+            idx = missing[part]
+            least[idx] = np.maximum(_least_violation_chunk(a_hat[idx], b_hat[idx], mask[idx]), 0.0)
+        least = np.where(np.isfinite(least), least, 0.0)
+
+    failed = np.flatnonzero(~feasible)
+    fallback = None
+    if failed.size:
+        fallback = on_infeasible
+        if on_infeasible == "raise":
+            robots = [tuple(int(i) for i in np.unravel_index(r, batch_shape)) for r in failed]
+            raise InfeasibleQPError(
+                f"no input satisfies the CBF rows of {len(robots)} robot(s) (index (..., robot)): "
+                f"{robots[:10]}{' ...' if len(robots) > 10 else ''}; least worst violation "
+                f"{least[failed].max():.3g} > tol {tol:g}",
+                robots,
+            )
+        if on_infeasible == "relax":
+            for part in _chunks(failed.size):
+                idx = failed[part]
+                u[idx] = _relax_chunk(u0[idx], a_hat[idx], b_hat[idx], mask[idx], relax_weight)
+        elif on_infeasible == "brake":
+            assert constraints.brake is not None
+            u[failed] = np.broadcast_to(constraints.brake, u_nominal.shape).reshape(-1, 2)[failed]
+        else:
+            u[failed] = u0[failed]
+
+    gap = np.abs(np.where(mask, np.einsum("rmk,rk->rm", a_hat, u) - b_hat, np.inf))
+    n_active = (gap <= _ACTIVE * (1.0 + np.abs(b_hat))).sum(axis=-1)
+    return QPResult(
+        u=u.reshape(u_nominal.shape),
+        feasible=feasible.reshape(batch_shape),
+        max_violation=least.reshape(batch_shape),
+        n_rows=mask.sum(axis=-1).reshape(batch_shape),
+        n_active=n_active.reshape(batch_shape),
+        status=status.reshape(batch_shape),
+        fallback=fallback,
+        n_fallback=int(failed.size),
+    )

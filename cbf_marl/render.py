@@ -1,0 +1,106 @@
+"""Drawing the rendezvous: frames as uint8 RGB arrays (Pillow), episodes to GIF or MP4."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from cbf_marl.errors import InvalidArgumentError
+
+COLOURS = {
+    "background": (250, 250, 250),
+    "robot": (40, 90, 200),
+    "flagged": (220, 30, 30),
+    "goal": (30, 160, 60),
+    "trail": (170, 190, 230),
+    "arrow": (60, 60, 60),
+}
+
+
+def draw_frame(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    *,
+    goal: Sequence[float],
+    r_s: float,
+    extent: float,
+    flagged: np.ndarray | None = None,
+    trails: Sequence[np.ndarray] = (),
+    size: int = 400,
+    arrow_scale: float = 0.2,
+) -> np.ndarray:
+    """One frame as a ``(size, size, 3)`` uint8 array.
+
+    Robots are discs of radius ``r_s / 2`` (two discs touch at distance r_s), with velocity
+    arrows (``arrow_scale`` s of motion) and trails; ``flagged`` robots (for example those
+    whose QP had no solution) are red; the goal is a green cross.
+
+    Args:
+        positions, velocities: ``(N, 2)``.
+        goal: the rendezvous point.
+        r_s: safe distance, m.
+        extent: half-width of the square shown around the goal, m.
+        flagged: ``(N,)`` bool or None.
+        trails: earlier ``(N, 2)`` positions, oldest first.
+        size: image side in pixels.
+    """
+    from PIL import Image, ImageDraw
+
+    centre = np.asarray(goal, dtype=float)
+    scale = size / (2.0 * extent)
+
+    def pixel(p: np.ndarray) -> tuple[float, float]:
+        return (float((p[0] - centre[0]) * scale + size / 2), float(size / 2 - (p[1] - centre[1]) * scale))
+
+    image = Image.new("RGB", (size, size), COLOURS["background"])
+    draw = ImageDraw.Draw(image)
+    if len(trails) > 1:
+        history = np.stack(list(trails))
+        for robot in range(positions.shape[0]):
+            draw.line([pixel(p) for p in history[:, robot]], fill=COLOURS["trail"], width=1)
+    gx, gy = pixel(centre)
+    draw.line([(gx - 6, gy - 6), (gx + 6, gy + 6)], fill=COLOURS["goal"], width=2)
+    draw.line([(gx - 6, gy + 6), (gx + 6, gy - 6)], fill=COLOURS["goal"], width=2)
+    radius = max(1.5, 0.5 * r_s * scale)
+    flags = np.zeros(positions.shape[0], dtype=bool) if flagged is None else np.asarray(flagged, dtype=bool)
+    for p, v, flag in zip(positions, velocities, flags):
+        x, y = pixel(p)
+        colour = COLOURS["flagged"] if flag else COLOURS["robot"]
+        draw.ellipse([x - radius, y - radius, x + radius, y + radius], fill=colour)
+        tx, ty = pixel(p + arrow_scale * v)
+        draw.line([(x, y), (tx, ty)], fill=COLOURS["arrow"], width=1)
+    return np.asarray(image, dtype=np.uint8)
+
+
+def save_animation(frames: Sequence[np.ndarray], path: str | Path, *, fps: int = 20) -> Path:
+    """Write frames (``(H, W, 3)`` uint8) to ``.gif`` (Pillow) or ``.mp4`` (imageio with ffmpeg)."""
+    path = Path(path)
+    if not frames:
+        raise InvalidArgumentError("frames: need at least one frame, got none")
+    if path.suffix.lower() == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    elif path.suffix.lower() == ".mp4":
+        try:
+            import imageio.v2 as imageio
+        except ImportError as error:
+            raise ImportError("writing MP4 needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg") from error
+        imageio.mimsave(path, list(frames), fps=fps)
+    else:
+        raise InvalidArgumentError(f"path must end in .gif or .mp4, got {path.name!r}")
+    return path
+
+
+def record_episode(env, policy, path: str | Path, *, seed: int | None = None, fps: int = 20) -> Path:
+    """Run one episode of a PettingZoo parallel env made with ``render_mode="rgb_array"`` and
+    write it to ``path`` (GIF or MP4). ``policy(observations) -> actions`` (dicts by agent)."""
+    observations, _ = env.reset(seed=seed)
+    frames = [env.render()]
+    while env.agents:
+        observations, *_ = env.step(policy(observations))
+        frames.append(env.render())
+    return save_animation(frames, path, fps=fps)

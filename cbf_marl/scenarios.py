@@ -1,0 +1,314 @@
+"""The paper's scenarios as dataclasses, and user-defined ones.
+
+A scenario fixes the robots, their initial state (with seeded perturbations), the nominal
+PD controller, the CBF parameters, the step length and the episode length. Fields that the
+paper leaves open (circle radius, perturbation sizes, rail gap, sensing noise) have the
+defaults stated in their docstrings; the reproduction sweeps the ones the result depends on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cbf_marl._validation import as_float_array
+from cbf_marl.errors import InvalidArgumentError, UnknownNameError, UnsafeStateError
+from cbf_marl.params import CBFParams, check_positive
+
+_RESAMPLE_TRIES = 1000
+
+
+def min_pair_distance(positions: np.ndarray) -> np.ndarray:
+    """``(...)`` the smallest distance between two robots of ``positions (..., N, 2)``."""
+    diff = positions[..., None, :, :] - positions[..., :, None, :]
+    dist = np.sqrt(np.einsum("...k,...k->...", diff, diff))
+    n_agents = positions.shape[-2]
+    dist[..., np.arange(n_agents), np.arange(n_agents)] = np.inf
+    return dist.min(axis=(-2, -1))
+
+
+def check_initial_state(positions: np.ndarray, velocities: np.ndarray, r_s: float, n_agents: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validate an explicit initial state: shapes ``(N, 2)``, finite, every distance >= r_s."""
+    positions = as_float_array("positions", positions, last_dims=(2,), min_ndim=2)
+    velocities = as_float_array("velocities", velocities, last_dims=(2,), min_ndim=2)
+    for name, array in (("positions", positions), ("velocities", velocities)):
+        if array.shape != (n_agents, 2):
+            raise InvalidArgumentError(f"{name} must have shape ({n_agents}, 2), got {array.shape}")
+    closest = float(min_pair_distance(positions))
+    if closest < r_s:
+        raise UnsafeStateError(
+            f"positions: two robots start {closest:.6g} m apart, closer than r_s = {r_s:g} m"
+        )
+    return positions, velocities
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Base of every scenario. Subclasses define :meth:`nominal_state`.
+
+    Attributes:
+        n_agents: number of robots N (>= 2).
+        dt: control period, s (the zero-order hold of the inputs).
+        max_cycles: steps per episode (truncation).
+        cbf: CBF parameters (gamma, T_c, r_s, m) the safety filter takes by default.
+        k: PD position gain of the nominal input (1).
+        c: PD damping of the nominal input (1).
+        push: constant nominal input toward the goal, farther than ``push_deadband``.
+        push_deadband: m.
+        goal: the rendezvous point, m.
+        position_perturbation: std of Gaussian noise added to initial positions, m.
+        velocity_perturbation: std of Gaussian noise added to initial velocities, m/s.
+        position_noise: std of Gaussian sensing noise on relative positions, m.
+        velocity_noise: std of Gaussian sensing noise on relative velocities, m/s.
+        rail: robots move only along x (noise and inputs have no y component).
+        success_radius: rendezvous success needs every robot this close to the goal, m;
+            None means ``r_s (1 + sqrt(N))``, room for N discs of diameter r_s.
+        success_speed: ... and every robot slower than this, m/s.
+    """
+
+    name = "custom"
+
+    n_agents: int = 3
+    dt: float = 0.025
+    max_cycles: int = 400
+    cbf: CBFParams = field(default_factory=lambda: CBFParams(gamma=1.0, t_c=0.025, r_s=0.08))
+    k: float = 1.0
+    c: float = 0.3
+    push: float = 0.0
+    push_deadband: float = 0.0
+    goal: tuple[float, float] = (0.0, 0.0)
+    position_perturbation: float = 0.0
+    velocity_perturbation: float = 0.0
+    position_noise: float = 0.0
+    velocity_noise: float = 0.0
+    rail: bool = False
+    success_radius: float | None = None
+    success_speed: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_agents, (int, np.integer)) or isinstance(self.n_agents, bool) or self.n_agents < 2:
+            raise InvalidArgumentError(f"n_agents must be an integer >= 2, got {self.n_agents!r}")
+        if not isinstance(self.max_cycles, (int, np.integer)) or self.max_cycles < 1:
+            raise InvalidArgumentError(f"max_cycles must be an integer >= 1, got {self.max_cycles!r}")
+        if not isinstance(self.cbf, CBFParams):
+            raise InvalidArgumentError(f"cbf must be a CBFParams, got {type(self.cbf).__name__}")
+        check_positive("dt", self.dt)
+        check_positive("success_speed", self.success_speed)
+        if self.success_radius is not None:
+            check_positive("success_radius", self.success_radius)
+        for name in ("k", "c", "push", "push_deadband", "position_perturbation", "velocity_perturbation",
+                     "position_noise", "velocity_noise"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value >= 0):
+                raise InvalidArgumentError(f"{name} must be a finite number >= 0, got {value!r}")
+        goal = tuple(float(x) for x in np.asarray(self.goal, dtype=float).reshape(-1))
+        if len(goal) != 2 or not all(map(math.isfinite, goal)):
+            raise InvalidArgumentError(f"goal must be 2 finite numbers, got {self.goal!r}")
+        object.__setattr__(self, "goal", goal)
+
+    def replace(self, **changes) -> Scenario:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def goal_radius(self) -> float:
+        """The rendezvous-success radius actually used, m."""
+        if self.success_radius is not None:
+            return self.success_radius
+        return self.cbf.r_s * (1.0 + math.sqrt(self.n_agents))
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unperturbed initial ``(positions, velocities)``, each ``(N, 2)``."""
+        raise NotImplementedError
+
+    @property
+    def extent(self) -> float:
+        """Half-width of the square the robots live in, for rendering, m."""
+        positions, _ = self.nominal_state()
+        span = np.abs(positions - np.asarray(self.goal)).max()
+        return float(max(span, self.cbf.r_s) * 1.25 + 3 * self.position_perturbation)
+
+    def initial_state(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """A seeded initial state: :meth:`nominal_state` plus the perturbations.
+
+        Perturbed states with two robots closer than r_s are resampled (up to 1000 times);
+        an unperturbed one that is unsafe raises :class:`UnsafeStateError`.
+        """
+        positions, velocities = self.nominal_state()
+        if not (self.position_perturbation or self.velocity_perturbation):
+            return check_initial_state(positions, velocities, self.cbf.r_s, self.n_agents)
+        axes = 1 if self.rail else 2
+        for _ in range(_RESAMPLE_TRIES):
+            dp = np.zeros((self.n_agents, 2))
+            dv = np.zeros((self.n_agents, 2))
+            dp[:, :axes] = rng.normal(0.0, self.position_perturbation, size=(self.n_agents, axes))
+            dv[:, :axes] = rng.normal(0.0, self.velocity_perturbation, size=(self.n_agents, axes))
+            if min_pair_distance(positions + dp) >= self.cbf.r_s:
+                return positions + dp, velocities + dv
+        raise UnsafeStateError(
+            f"could not draw an initial state with every distance >= r_s = {self.cbf.r_s} in "
+            f"{_RESAMPLE_TRIES} tries; reduce position_perturbation ({self.position_perturbation})"
+        )
+
+    def nominal_input(self, positions: np.ndarray, velocities: np.ndarray) -> np.ndarray:
+        """The nominal (PD) input of every robot from the true state, ``(..., N, 2)``."""
+        from cbf_marl.dynamics import pd_input
+
+        return pd_input(np.asarray(self.goal) - positions, velocities, k=self.k, c=self.c,
+                        push=self.push, deadband=self.push_deadband)
+
+
+@dataclass(frozen=True)
+class Paper1D(Scenario):
+    """Section 3's 1D squeeze: robots at x = -10, 0, 10 with v = 5, 0, -5 and ``u_nom = 0``.
+
+    The paper's Table 1 with k = c = 0 (19)-(20): r_s = 0.5, gamma = 2, T_c = 0.025, m = 1,
+    dt = 0.025, 320 steps. Under the symmetric scheme the centre robot (``robot_1``) loses its
+    feasible inputs between t = 1.5 and 3 s (Fig. 2); under the asymmetric one never (Fig. 3).
+
+    Attributes:
+        spacing: distance of the outer robots from the centre, m (paper: 10).
+        speed: speed of the outer robots toward the centre, m/s (paper: 5).
+    """
+
+    name = "paper_1d"
+
+    n_agents: int = 3
+    dt: float = 0.025
+    max_cycles: int = 320
+    cbf: CBFParams = field(default_factory=lambda: CBFParams(gamma=2.0, t_c=0.025, r_s=0.5))
+    k: float = 0.0
+    c: float = 0.0
+    rail: bool = True
+    spacing: float = 10.0
+    speed: float = 5.0
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        x = np.linspace(-self.spacing, self.spacing, self.n_agents)
+        positions = np.stack([x, np.zeros_like(x)], axis=-1) + np.asarray(self.goal)
+        vx = -np.sign(x) * self.speed
+        return positions, np.stack([vx, np.zeros_like(vx)], axis=-1)
+
+
+@dataclass(frozen=True)
+class Paper2D(Scenario):
+    """Section 5's 2D rendezvous: N robots on a circle driven by PD to its centre.
+
+    Table 2: k = 1, c = 0.3, r_s = 0.08, m = 1, T_c = 0.025, dt = 0.025, 400 steps; the paper
+    runs gamma in {0.5, 1, 5} with 100 trials each (Table 3).
+
+    Attributes:
+        radius: circle radius, m. The paper does not give it; default 1.0.
+        position_perturbation: default 0.01 m ("microrandomness"; the paper gives no size).
+        velocity_perturbation: default 0.01 m/s (initial velocities are this noise about 0).
+    """
+
+    name = "paper_2d"
+
+    n_agents: int = 20
+    dt: float = 0.025
+    max_cycles: int = 400
+    cbf: CBFParams = field(default_factory=lambda: CBFParams(gamma=1.0, t_c=0.025, r_s=0.08))
+    k: float = 1.0
+    c: float = 0.3
+    position_perturbation: float = 0.01
+    velocity_perturbation: float = 0.01
+    radius: float = 1.0
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        angle = 2.0 * np.pi * np.arange(self.n_agents) / self.n_agents
+        positions = self.radius * np.stack([np.cos(angle), np.sin(angle)], axis=-1) + np.asarray(self.goal)
+        return positions, np.zeros((self.n_agents, 2))
+
+
+@dataclass(frozen=True)
+class RobotExperiment(Scenario):
+    """Section 6's rail experiment: 3 robots on a line, the outer ones driven toward the centre.
+
+    r_s = 0.4 m, T_c = 0.1, gamma = 0.3, 10 Hz control. The outer robots start at 0.3 m/s
+    toward the centre with a constant nominal 0.05 m/s^2 toward it; the centre robot starts at
+    rest with nominal 0. Robots sense relative positions and velocities with Gaussian noise
+    (the LiDAR's). ``push_deadband`` keeps the centre robot's nominal input 0 near its start.
+
+    Attributes:
+        gap: starting distance of the outer robots from the centre robot, m (paper: not
+            given; default 1.5).
+        speed: initial speed of the outer robots, m/s (paper: 0.3).
+        position_noise: default 0.01 m. velocity_noise: default 0.02 m/s (the paper gives none).
+    """
+
+    name = "robot_experiment"
+
+    n_agents: int = 3
+    dt: float = 0.1
+    max_cycles: int = 200
+    cbf: CBFParams = field(default_factory=lambda: CBFParams(gamma=0.3, t_c=0.1, r_s=0.4))
+    k: float = 0.0
+    c: float = 0.0
+    push: float = 0.05
+    push_deadband: float = 0.2
+    position_noise: float = 0.01
+    velocity_noise: float = 0.02
+    rail: bool = True
+    gap: float = 1.5
+    speed: float = 0.3
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        x = np.linspace(-self.gap, self.gap, self.n_agents)
+        positions = np.stack([x, np.zeros_like(x)], axis=-1) + np.asarray(self.goal)
+        vx = -np.sign(x) * self.speed
+        return positions, np.stack([vx, np.zeros_like(vx)], axis=-1)
+
+
+@dataclass(frozen=True)
+class CustomScenario(Scenario):
+    """A user-defined scenario from explicit initial positions and velocities ``(N, 2)``."""
+
+    name = "custom"
+
+    positions: tuple = ()
+    velocities: tuple = ()
+
+    def __post_init__(self) -> None:
+        positions = np.asarray(self.positions, dtype=float)
+        velocities = np.asarray(self.velocities, dtype=float) if len(self.velocities) else np.zeros_like(positions)
+        object.__setattr__(self, "n_agents", int(positions.shape[0]) if positions.ndim == 2 else 0)
+        super().__post_init__()
+        positions, velocities = check_initial_state(positions, velocities, self.cbf.r_s, self.n_agents)
+        object.__setattr__(self, "positions", tuple(map(tuple, positions)))
+        object.__setattr__(self, "velocities", tuple(map(tuple, velocities)))
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.array(self.positions, dtype=float), np.array(self.velocities, dtype=float)
+
+
+SCENARIOS: dict[str, type[Scenario]] = {
+    "paper_1d": Paper1D,
+    "paper_2d": Paper2D,
+    "robot_experiment": RobotExperiment,
+}
+
+
+def make_scenario(scenario: str | Scenario = "paper_2d", **changes) -> Scenario:
+    """A scenario by name (``"paper_1d"``, ``"paper_2d"``, ``"robot_experiment"``) or object,
+    with fields changed by keyword (for example ``radius=2.0`` or ``gamma=5.0``; ``gamma``,
+    ``t_c``, ``r_s`` and ``mass`` change the scenario's :class:`CBFParams`)."""
+    if isinstance(scenario, str):
+        if scenario not in SCENARIOS:
+            raise UnknownNameError(f"scenario must be one of {', '.join(map(repr, SCENARIOS))} or a Scenario; got {scenario!r}")
+        scenario = SCENARIOS[scenario]()
+    elif not isinstance(scenario, Scenario):
+        raise InvalidArgumentError(f"scenario must be a name or a Scenario, got {type(scenario).__name__}")
+    cbf_changes = {key: changes.pop(key) for key in ("gamma", "t_c", "r_s", "mass") if key in changes}
+    if cbf_changes:
+        changes["cbf"] = changes.get("cbf", scenario.cbf).replace(**cbf_changes)
+    known = {f.name for f in dataclasses.fields(scenario)}
+    unknown = sorted(set(changes) - known)
+    if unknown:
+        raise InvalidArgumentError(
+            f"unknown parameter(s) {unknown} for scenario {scenario.name!r}; known: {sorted(known)}"
+        )
+    return dataclasses.replace(scenario, **changes) if changes else scenario
