@@ -99,34 +99,87 @@ def _violation(u: np.ndarray, a_hat: np.ndarray, b_hat: np.ndarray, mask: np.nda
     return np.where(mask, np.einsum("rmk,rk->rm", a_hat, u) - b_hat, -np.inf)
 
 
-def _project_chunk(u0, a_hat, b_hat, mask):
-    """Exact projection of ``u0 (R, 2)`` onto each polygon ``{a_hat . u <= b_hat}``.
+def _line_interval(foot, tangent, a_hat, b_hat, mask, slack):
+    """Interval ``[t_lo, t_hi]`` of ``foot + t tangent`` that rows ``a_hat . u <= b_hat`` leave.
 
-    Every robot here has ``u0`` outside its polygon. Returns ``(u (R, 2), found (R,))``;
-    ``found`` is False where the polygon is empty (to round-off).
+    ``foot, tangent``: ``(R, K, 2)`` lines; rows ``(R, L, ...)``. Returns ``t_lo, t_hi, ok``
+    with ``ok`` False where the interval is empty (a parallel row cuts the whole line off, or
+    the bounds cross by more than ``slack``).
     """
-    scale = 1.0 + np.abs(u0).sum(axis=-1) + np.where(mask, np.abs(b_hat), 0.0).max(axis=-1)
-    slack = _SLACK * scale[:, None, None]
-    excess = np.einsum("rmk,rk->rm", a_hat, u0) - b_hat  # (R, M) how far u0 is past each line
-    lines = mask & (excess > 0)  # only violated rows' lines can hold the solution
-    foot = u0[:, None, :] - excess[..., None] * a_hat  # (R, K, 2) projection onto line k
-    tangent = np.stack([-a_hat[..., 1], a_hat[..., 0]], axis=-1)  # (R, K, 2)
     alpha = np.einsum("rlj,rkj->rkl", a_hat, tangent)  # (R, K, L): a_l . t_k
     beta = b_hat[:, None, :] - np.einsum("rlj,rkj->rkl", a_hat, foot)  # b_l - a_l . foot_k
     rows_l = mask[:, None, :]
     parallel = np.abs(alpha) <= 1e-14
     ratio = np.divide(beta, alpha, out=np.zeros_like(beta), where=~parallel)
-    t_hi = np.where(rows_l & (alpha > 1e-14), ratio, np.inf).min(axis=-1)
-    t_lo = np.where(rows_l & (alpha < -1e-14), ratio, -np.inf).max(axis=-1)
-    blocked = (rows_l & parallel & (beta < -slack)).any(axis=-1)
-    ok = lines & ~blocked & (t_lo <= t_hi + slack[..., 0])
-    t = np.clip(0.0, t_lo, np.maximum(t_lo, t_hi))
-    t = np.where(ok, t, 0.0)
+    t_hi = np.where(rows_l & (alpha > 1e-14), ratio, np.inf).min(axis=-1, initial=np.inf)
+    t_lo = np.where(rows_l & (alpha < -1e-14), ratio, -np.inf).max(axis=-1, initial=-np.inf)
+    blocked = (rows_l & parallel & (beta < -slack[:, None, None])).any(axis=-1)
+    return t_lo, t_hi, ~blocked & (t_lo <= t_hi + slack[:, None])
+
+
+def _slack(u0, b_hat, mask):
+    return _SLACK * (1.0 + np.abs(u0).sum(axis=-1) + np.where(mask, np.abs(b_hat), 0.0).max(axis=-1, initial=0.0))
+
+
+def _project_enumerate(u0, a_hat, b_hat, mask):
+    """Reference exact projection of ``u0 (R, 2)`` onto each polygon ``{a_hat . u <= b_hat}``.
+
+    For every row that ``u0`` violates, project ``u0`` onto its line and clip to the interval
+    all rows leave there; the nearest such point is the projection (O(M^2) per robot).
+    Returns ``(u (R, 2), found (R,))``; ``found`` is False where the polygon is empty.
+    """
+    slack = _slack(u0, b_hat, mask)
+    excess = np.einsum("rmk,rk->rm", a_hat, u0) - b_hat  # (R, M) how far u0 is past each line
+    lines = mask & (excess > 0)  # only violated rows' lines can hold the solution
+    foot = u0[:, None, :] - excess[..., None] * a_hat  # (R, K, 2) projection onto line k
+    tangent = np.stack([-a_hat[..., 1], a_hat[..., 0]], axis=-1)  # (R, K, 2)
+    t_lo, t_hi, ok = _line_interval(foot, tangent, a_hat, b_hat, mask, slack)
+    ok &= lines
+    t = np.where(ok, np.clip(0.0, t_lo, np.maximum(t_lo, t_hi)), 0.0)
     candidate = foot + t[..., None] * tangent
-    dist = np.where(ok, np.einsum("rkj,rkj->rk", candidate - u0[:, None], candidate - u0[:, None]), np.inf)
+    step = candidate - u0[:, None]
+    dist = np.where(ok, np.einsum("rkj,rkj->rk", step, step), np.inf)
     best = np.argmin(dist, axis=-1)
     u = np.take_along_axis(candidate, best[:, None, None], axis=1)[:, 0]
     return u, np.isfinite(dist.min(axis=-1))
+
+
+def _project_incremental(u0, a_hat, b_hat, mask):
+    """Exact projection as :func:`_project_enumerate`, in expected O(M log M) per robot.
+
+    Seidel's incremental method: with rows taken in order, keep the projection ``u`` onto the
+    first ``k`` rows; if ``u`` violates row ``k + 1`` the new projection lies on that row's
+    line, so it is ``u0`` projected onto the line and clipped to the interval the first ``k``
+    rows leave (empty interval: empty polygon). Rows go most-violated first, so the
+    active rows usually come early and later rows are a cheap check for every robot at once.
+    """
+    slack = _slack(u0, b_hat, mask)
+    excess = np.where(mask, np.einsum("rmk,rk->rm", a_hat, u0) - b_hat, -np.inf)
+    order = np.argsort(-excess, axis=-1, kind="stable")
+    a_s = np.take_along_axis(a_hat, order[..., None], axis=1)
+    b_s = np.take_along_axis(b_hat, order, axis=1)
+    m_s = np.take_along_axis(mask, order, axis=1)
+    u = u0.copy()
+    alive = np.ones(u0.shape[0], dtype=bool)
+    n_cols = int(m_s.sum(axis=-1).max(initial=0))
+    for k in range(n_cols):
+        a_k, b_k = a_s[:, k], b_s[:, k]
+        violated = m_s[:, k] & alive & (np.einsum("rj,rj->r", a_k, u) - b_k > slack)
+        idx = np.flatnonzero(violated)
+        if idx.size == 0:
+            continue
+        a_i, u0_i = a_k[idx], u0[idx]
+        foot = u0_i - (np.einsum("rj,rj->r", a_i, u0_i) - b_k[idx])[:, None] * a_i
+        tangent = np.stack([-a_i[:, 1], a_i[:, 0]], axis=-1)
+        if k == 0:
+            u[idx] = foot
+            continue
+        t_lo, t_hi, ok = _line_interval(foot[:, None], tangent[:, None], a_s[idx, :k], b_s[idx, :k],
+                                        m_s[idx, :k], slack[idx])
+        t = np.clip(0.0, t_lo[:, 0], np.maximum(t_lo[:, 0], t_hi[:, 0]))
+        u[idx] = foot + t[:, None] * tangent
+        alive[idx[~ok[:, 0]]] = False
+    return u, alive
 
 
 @cache
@@ -193,7 +246,7 @@ def _chunks(n: int):
         yield slice(start, min(n, start + _CHUNK))
 
 
-def _solve_exact(u0, a_hat, b_hat, mask, tol):
+def _solve_exact(u0, a_hat, b_hat, mask, tol, project=_project_incremental):
     """Flat ``(R, ...)`` exact solve. Returns ``u, feasible, max_violation``."""
     n_robots = u0.shape[0]
     u = u0.copy()
@@ -205,7 +258,7 @@ def _solve_exact(u0, a_hat, b_hat, mask, tol):
     empty = []
     for part in _chunks(outside.size):
         idx = outside[part]
-        u_part, found = _project_chunk(u0[idx], a_hat[idx], b_hat[idx], mask[idx])
+        u_part, found = project(u0[idx], a_hat[idx], b_hat[idx], mask[idx])
         u[idx] = u_part
         empty.append(idx[~found])
     empty_idx = np.concatenate(empty)
@@ -215,7 +268,7 @@ def _solve_exact(u0, a_hat, b_hat, mask, tol):
     within = empty_idx[least[empty_idx] <= tol]
     if within.size:  # empty by at most tol: feasible, projected onto the tol-relaxed polygon
         b_relaxed = b_hat[within] + tol
-        u_within, _found = _project_chunk(u0[within], a_hat[within], b_relaxed, mask[within])
+        u_within, _found = project(u0[within], a_hat[within], b_relaxed, mask[within])
         u[within] = u_within
     feasible[empty_idx] = least[empty_idx] <= tol
     return u, feasible, least
