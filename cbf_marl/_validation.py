@@ -21,7 +21,7 @@ def as_float_array(name: str, value: object, *, last_dims: Sequence[int] = (), m
         raise InvalidArgumentError(f"{name} must be a float array, got {type(value).__name__}: {error}") from None
     ndim = max(min_ndim, len(last_dims))
     expected = "(..., " + ", ".join(str(d) for d in last_dims) + ")" if last_dims else f"at least {ndim}-D"
-    if array.ndim < ndim or (last_dims and tuple(array.shape[-len(last_dims):]) != tuple(last_dims)):
+    if array.ndim < ndim or (last_dims and tuple(array.shape[-len(last_dims) :]) != tuple(last_dims)):
         raise InvalidArgumentError(f"{name} must have shape {expected}, got shape {array.shape}")
     if not np.all(np.isfinite(array)):
         bad = np.argwhere(~np.isfinite(array))[0]

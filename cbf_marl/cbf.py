@@ -173,6 +173,7 @@ def rows(
     *,
     scheme: str,
     params: CBFParams,
+    on_coincident: str = "raise",
 ) -> Constraints:
     """Each robot's rows from what it senses: the core of every scheme.
 
@@ -183,6 +184,10 @@ def rows(
         mask: ``(..., N, M)`` bool, True where the row applies.
         scheme: ``"symmetric"`` (17), ``"speed_ratio"`` (44)-(45) or ``"asymmetric"`` (42).
         params: the CBF parameters.
+        on_coincident: what to do where two robots coincide (distance < 1e-12 m), so that n is
+            undefined: ``"raise"`` (:class:`UnsafeStateError`), or ``"fixed"``, used inside
+            simulations after a collision: ``n = (+1, 0)`` toward a higher-index robot and
+            ``(-1, 0)`` toward a lower one (dense layout), keeping the pair's rows opposite.
 
     Returns:
         :class:`Constraints` with ``a = 2 (T_c/m) n`` and
@@ -198,9 +203,16 @@ def rows(
         UnsafeStateError: two robots coincide where a row applies (no direction exists).
     """
     check_choice("scheme", scheme, SCHEMES)
+    check_choice("on_coincident", on_coincident, ("raise", "fixed"))
     d = _distance(p_rel)
     coincident = mask & (d < _COINCIDENT)
-    if np.any(coincident):
+    if np.any(coincident) and on_coincident == "fixed":
+        n_rows, n_cols = mask.shape[-2:]
+        sign = np.where(np.arange(n_cols)[None, :] > np.arange(n_rows)[:, None], 1.0, -1.0)
+        fixed = np.stack([sign, np.zeros_like(sign)], axis=-1) * _COINCIDENT
+        p_rel = np.where(coincident[..., None], fixed, p_rel)
+        d = np.where(coincident, _COINCIDENT, d)
+    elif np.any(coincident):
         where = tuple(int(i) for i in np.argwhere(coincident)[0])
         raise UnsafeStateError(
             f"positions: robots coincide (distance {d[where]:.3g} m < {_COINCIDENT} m) at pair "

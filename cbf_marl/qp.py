@@ -174,8 +174,9 @@ def _project_incremental(u0, a_hat, b_hat, mask):
         if k == 0:
             u[idx] = foot
             continue
-        t_lo, t_hi, ok = _line_interval(foot[:, None], tangent[:, None], a_s[idx, :k], b_s[idx, :k],
-                                        m_s[idx, :k], slack[idx])
+        t_lo, t_hi, ok = _line_interval(
+            foot[:, None], tangent[:, None], a_s[idx, :k], b_s[idx, :k], m_s[idx, :k], slack[idx]
+        )
         t = np.clip(0.0, t_lo[:, 0], np.maximum(t_lo[:, 0], t_hi[:, 0]))
         u[idx] = foot + t[:, None] * tangent
         alive[idx[~ok[:, 0]]] = False
@@ -221,6 +222,33 @@ def _least_violation_chunk(a_hat, b_hat, mask):
     return best
 
 
+_TRIPLE_BUDGET = 1_000_000  # (robot, triple) pairs per chunk of the dual enumeration
+
+
+def _least_violation(a_hat, b_hat, mask):
+    """:func:`_least_violation_chunk` for ``(R, M)`` rows, in chunks of robots with similar row
+    counts, each trimmed to its own rows, so memory stays bounded for up to hundreds of rows."""
+    n_robots = a_hat.shape[0]
+    out = np.full(n_robots, -np.inf)
+    if n_robots == 0:
+        return out
+    order = np.argsort(~mask, axis=-1, kind="stable")  # each robot's applying rows first
+    a_hat = np.take_along_axis(a_hat, order[..., None], axis=1)
+    b_hat = np.take_along_axis(b_hat, order, axis=1)
+    mask = np.take_along_axis(mask, order, axis=1)
+    counts = mask.sum(axis=-1)
+    by_count = np.argsort(-counts, kind="stable")  # most rows first: a chunk's first is its largest
+    start = 0
+    while start < n_robots:
+        m = int(counts[by_count[start]])
+        per_robot = max(1, m * (m - 1) * (m - 2) // 6 + m * (m - 1) // 2)
+        stop = start + max(1, _TRIPLE_BUDGET // per_robot)
+        idx = by_count[start:stop]
+        out[idx] = _least_violation_chunk(a_hat[idx, :m], b_hat[idx, :m], mask[idx, :m])
+        start = stop
+    return out
+
+
 def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
     """Minimise ``|u - u0|^2 + weight * sum_k max(0, a_k . u - b_k)^2`` (scaled rows).
 
@@ -262,9 +290,7 @@ def _solve_exact(u0, a_hat, b_hat, mask, tol, project=_project_incremental):
         u[idx] = u_part
         empty.append(idx[~found])
     empty_idx = np.concatenate(empty)
-    for part in _chunks(empty_idx.size):
-        idx = empty_idx[part]
-        least[idx] = np.maximum(_least_violation_chunk(a_hat[idx], b_hat[idx], mask[idx]), 0.0)
+    least[empty_idx] = np.maximum(_least_violation(a_hat[empty_idx], b_hat[empty_idx], mask[empty_idx]), 0.0)
     within = empty_idx[least[empty_idx] <= tol]
     if within.size:  # empty by at most tol: feasible, projected onto the tol-relaxed polygon
         b_relaxed = b_hat[within] + tol
@@ -379,9 +405,7 @@ def solve(
         u, feasible, status = _solve_qpsolvers(u0, a, b, mask, solver, dict(solver_options or {}))
         least = np.maximum(_violation(u, a_hat, b_hat, mask).max(axis=-1, initial=-np.inf), 0.0)
         missing = np.flatnonzero(~feasible)
-        for part in _chunks(missing.size):
-            idx = missing[part]
-            least[idx] = np.maximum(_least_violation_chunk(a_hat[idx], b_hat[idx], mask[idx]), 0.0)
+        least[missing] = np.maximum(_least_violation(a_hat[missing], b_hat[missing], mask[missing]), 0.0)
         least = np.where(np.isfinite(least), least, 0.0)
 
     failed = np.flatnonzero(~feasible)

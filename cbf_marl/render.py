@@ -65,7 +65,7 @@ def draw_frame(
     draw.line([(gx - 6, gy + 6), (gx + 6, gy - 6)], fill=COLOURS["goal"], width=2)
     radius = max(1.5, 0.5 * r_s * scale)
     flags = np.zeros(positions.shape[0], dtype=bool) if flagged is None else np.asarray(flagged, dtype=bool)
-    for p, v, flag in zip(positions, velocities, flags):
+    for p, v, flag in zip(positions, velocities, flags, strict=True):
         x, y = pixel(p)
         colour = COLOURS["flagged"] if flag else COLOURS["robot"]
         draw.ellipse([x - radius, y - radius, x + radius, y + radius], fill=colour)
@@ -88,7 +88,9 @@ def save_animation(frames: Sequence[np.ndarray], path: str | Path, *, fps: int =
         try:
             import imageio.v2 as imageio
         except ImportError as error:
-            raise ImportError("writing MP4 needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg") from error
+            raise ImportError(
+                "writing MP4 needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg"
+            ) from error
         imageio.mimsave(path, list(frames), fps=fps)
     else:
         raise InvalidArgumentError(f"path must end in .gif or .mp4, got {path.name!r}")

@@ -30,7 +30,9 @@ def min_pair_distance(positions: np.ndarray) -> np.ndarray:
     return dist.min(axis=(-2, -1))
 
 
-def check_initial_state(positions: np.ndarray, velocities: np.ndarray, r_s: float, n_agents: int) -> tuple[np.ndarray, np.ndarray]:
+def check_initial_state(
+    positions: np.ndarray, velocities: np.ndarray, r_s: float, n_agents: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Validate an explicit initial state: shapes ``(N, 2)``, finite, every distance >= r_s."""
     positions = as_float_array("positions", positions, last_dims=(2,), min_ndim=2)
     velocities = as_float_array("velocities", velocities, last_dims=(2,), min_ndim=2)
@@ -39,9 +41,7 @@ def check_initial_state(positions: np.ndarray, velocities: np.ndarray, r_s: floa
             raise InvalidArgumentError(f"{name} must have shape ({n_agents}, 2), got {array.shape}")
     closest = float(min_pair_distance(positions))
     if closest < r_s:
-        raise UnsafeStateError(
-            f"positions: two robots start {closest:.6g} m apart, closer than r_s = {r_s:g} m"
-        )
+        raise UnsafeStateError(f"positions: two robots start {closest:.6g} m apart, closer than r_s = {r_s:g} m")
     return positions, velocities
 
 
@@ -99,8 +99,16 @@ class Scenario:
         check_positive("success_speed", self.success_speed)
         if self.success_radius is not None:
             check_positive("success_radius", self.success_radius)
-        for name in ("k", "c", "push", "push_deadband", "position_perturbation", "velocity_perturbation",
-                     "position_noise", "velocity_noise"):
+        for name in (
+            "k",
+            "c",
+            "push",
+            "push_deadband",
+            "position_perturbation",
+            "velocity_perturbation",
+            "position_noise",
+            "velocity_noise",
+        ):
             value = getattr(self, name)
             if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value >= 0):
                 raise InvalidArgumentError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -157,8 +165,14 @@ class Scenario:
         """The nominal (PD) input of every robot from the true state, ``(..., N, 2)``."""
         from cbf_marl.dynamics import pd_input
 
-        return pd_input(np.asarray(self.goal) - positions, velocities, k=self.k, c=self.c,
-                        push=self.push, deadband=self.push_deadband)
+        return pd_input(
+            np.asarray(self.goal) - positions,
+            velocities,
+            k=self.k,
+            c=self.c,
+            push=self.push,
+            deadband=self.push_deadband,
+        )
 
 
 @dataclass(frozen=True)
@@ -298,7 +312,9 @@ def make_scenario(scenario: str | Scenario = "paper_2d", **changes) -> Scenario:
     ``t_c``, ``r_s`` and ``mass`` change the scenario's :class:`CBFParams`)."""
     if isinstance(scenario, str):
         if scenario not in SCENARIOS:
-            raise UnknownNameError(f"scenario must be one of {', '.join(map(repr, SCENARIOS))} or a Scenario; got {scenario!r}")
+            raise UnknownNameError(
+                f"scenario must be one of {', '.join(map(repr, SCENARIOS))} or a Scenario; got {scenario!r}"
+            )
         scenario = SCENARIOS[scenario]()
     elif not isinstance(scenario, Scenario):
         raise InvalidArgumentError(f"scenario must be a name or a Scenario, got {type(scenario).__name__}")

@@ -120,7 +120,15 @@ class CBFShield:
         else:
             dist2 = np.einsum("...k,...k->...", sensed.p_rel, sensed.p_rel)
             mask = (dist2 <= self.neighbors**2) & ~eye
-        rows = cbf.rows(sensed.p_rel, sensed.v_rel, sensed.v_self, mask, scheme=self.row_scheme, params=self.params)
+        rows = cbf.rows(
+            sensed.p_rel,
+            sensed.v_rel,
+            sensed.v_self,
+            mask,
+            scheme=self.row_scheme,
+            params=self.params,
+            on_coincident="fixed",
+        )
         if self._limit_rows is not None:
             rows = rows.append(*self._limit_rows)
         return rows

@@ -207,8 +207,12 @@ class RendezvousEngine:
     def state(self) -> np.ndarray:
         """``(B, 4N + 1)`` float64 global state: positions (N x 2, row-major), velocities, step."""
         return np.concatenate(
-            [self.positions.reshape(self.n_envs, -1), self.velocities.reshape(self.n_envs, -1),
-             self.steps[:, None].astype(np.float64)], axis=-1
+            [
+                self.positions.reshape(self.n_envs, -1),
+                self.velocities.reshape(self.n_envs, -1),
+                self.steps[:, None].astype(np.float64),
+            ],
+            axis=-1,
         )
 
     # ------------------------------------------------------------------ stepping

@@ -93,8 +93,12 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     - v0: initial release.
     """
 
-    metadata = {"name": "rendezvous_v0", "render_modes": ["human", "rgb_array"], "render_fps": 20,
-                "is_parallelizable": True}
+    metadata = {
+        "name": "rendezvous_v0",
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 20,
+        "is_parallelizable": True,
+    }
 
     def __init__(
         self,
@@ -108,9 +112,17 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         render_mode: str | None = None,
         **scenario_params,
     ):
-        EzPickle.__init__(self, scenario, n_agents=n_agents, max_cycles=max_cycles, k_neighbors=k_neighbors,
-                          action_bound=action_bound, reward_weights=reward_weights, render_mode=render_mode,
-                          **scenario_params)
+        EzPickle.__init__(
+            self,
+            scenario,
+            n_agents=n_agents,
+            max_cycles=max_cycles,
+            k_neighbors=k_neighbors,
+            action_bound=action_bound,
+            reward_weights=reward_weights,
+            render_mode=render_mode,
+            **scenario_params,
+        )
         if n_agents is not None:
             scenario_params["n_agents"] = n_agents
         if max_cycles is not None:
@@ -188,7 +200,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             raise InvalidArgumentError("step() called on a finished episode; call reset() first")
         return self.step_inputs(self.actions_to_array(actions))
 
-    def step_inputs(self, inputs: np.ndarray, extra_infos: list[dict] | None = None):
+    def step_inputs(self, inputs: np.ndarray):
         """Step with ``(1, N, 2)`` inputs and return the PettingZoo 5-tuple (used by wrappers)."""
         result = self.engine.step(inputs)
         self._trail.append(self.engine.positions[0].copy())
@@ -199,9 +211,6 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         truncated = bool(result.truncated[0])
         truncations = dict.fromkeys(self.agents, truncated)
         infos = self._infos(result)
-        if extra_infos is not None:
-            for agent, extra in zip(self.possible_agents, extra_infos):
-                infos[agent].update(extra)
         if truncated:
             self.agents = []
         if self.render_mode == "human":
@@ -225,8 +234,13 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         r_s = self.scenario.cbf.r_s
         step = int(engine.steps[0])
         return {
-            a: {"goal_distance": float(goal[i]), "nearest_distance": float(nearest[i]),
-                "collision": bool(nearest[i] < r_s), "success": success, "step": step}
+            a: {
+                "goal_distance": float(goal[i]),
+                "nearest_distance": float(nearest[i]),
+                "collision": bool(nearest[i] < r_s),
+                "success": success,
+                "step": step,
+            }
             for a, i in self._index.items()
         }
 
@@ -244,8 +258,13 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         from cbf_marl.render import draw_frame
 
         frame = draw_frame(
-            self.engine.positions[0], self.engine.velocities[0], goal=self.scenario.goal,
-            r_s=self.scenario.cbf.r_s, extent=self.scenario.extent, flagged=self.flagged, trails=self._trail,
+            self.engine.positions[0],
+            self.engine.velocities[0],
+            goal=self.scenario.goal,
+            r_s=self.scenario.cbf.r_s,
+            extent=self.scenario.extent,
+            flagged=self.flagged,
+            trails=self._trail,
         )
         if self.render_mode == "rgb_array":
             return frame

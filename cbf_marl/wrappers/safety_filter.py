@@ -65,8 +65,9 @@ class SafetyFilter(BaseParallelWrapper):
         super().__init__(env)
         self.base = base
         params = base.scenario.cbf if params is None else params
-        shield = CBFShield(scheme, params, solver=solver, tol=tol, on_infeasible=on_infeasible,
-                           neighbors=neighbors, u_max=u_max)
+        shield = CBFShield(
+            scheme, params, solver=solver, tol=tol, on_infeasible=on_infeasible, neighbors=neighbors, u_max=u_max
+        )
         self.shielded = ShieldedEngine(base.engine, shield)
         self.scheme = scheme
 

@@ -1,0 +1,53 @@
+"""Nominal policies that act on the env's observations."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cbf_marl.dynamics import pd_input
+from cbf_marl.scenarios import Scenario
+
+
+@dataclass(frozen=True)
+class PDPolicy:
+    """The paper's nominal controller (1) ``u = k (goal - p) - c v`` on an observation.
+
+    Uses the observation's first four entries (``goal - p_i`` and ``v_i``), so it works for
+    one robot's ``(obs_dim,)`` observation or any batch ``(..., obs_dim)``::
+
+        pd = PDPolicy.from_scenario(env.scenario)
+        actions = {a: pd(obs[a]) for a in env.agents}
+
+    Attributes:
+        k, c: gains. push, deadband: the scenario's constant push toward the goal.
+    """
+
+    k: float
+    c: float
+    push: float = 0.0
+    deadband: float = 0.0
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> PDPolicy:
+        return cls(scenario.k, scenario.c, scenario.push, scenario.push_deadband)
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observation, dtype=np.float64)
+        return pd_input(obs[..., 0:2], obs[..., 2:4], k=self.k, c=self.c, push=self.push, deadband=self.deadband)
+
+
+@dataclass
+class RandomPolicy:
+    """Uniform random inputs in ``[-bound, bound]^2`` from a seeded generator."""
+
+    bound: float = 1.0
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        shape = np.asarray(observation).shape[:-1] + (2,)
+        return self._rng.uniform(-self.bound, self.bound, size=shape)

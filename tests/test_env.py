@@ -1,0 +1,198 @@
+import functools
+import pickle
+
+import numpy as np
+import pytest
+from pettingzoo.test import max_cycles_test, parallel_api_test, parallel_seed_test, render_test
+
+from cbf_marl import InvalidArgumentError, UnknownNameError, UnsafeStateError, rendezvous_v0
+from cbf_marl.envs import RendezvousEngine
+from cbf_marl.policies import PDPolicy
+from cbf_marl.scenarios import CustomScenario, make_scenario
+
+SCENARIOS = ["paper_2d", "paper_1d", "robot_experiment"]
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_pettingzoo_api(scenario):
+    parallel_api_test(rendezvous_v0.parallel_env(scenario=scenario), num_cycles=60)
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_pettingzoo_seed(scenario):
+    parallel_seed_test(functools.partial(rendezvous_v0.parallel_env, scenario=scenario, max_cycles=30))
+
+
+def test_max_cycles_and_render():
+    max_cycles_test(rendezvous_v0)
+    for scenario in SCENARIOS:
+        render_test(functools.partial(rendezvous_v0.env, scenario=scenario))
+
+
+def rollout(env, seed, steps=50):
+    obs, _ = env.reset(seed=seed)
+    pd = PDPolicy.from_scenario(env.scenario)
+    trace = []
+    for t in range(steps):
+        actions = {a: pd(obs[a]) + 0.1 * np.sin(t + i) for i, a in enumerate(env.agents)}
+        obs, rewards, _, _, infos = env.step(actions)
+        trace.append((np.stack(list(obs.values())), np.array(list(rewards.values())), infos))
+    return trace
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_multistep_determinism(scenario):
+    """pettingzoo 1.27's seed test compares only the first step: compare 50."""
+    a = rollout(rendezvous_v0.parallel_env(scenario=scenario), seed=11)
+    b = rollout(rendezvous_v0.parallel_env(scenario=scenario), seed=11)
+    c = rollout(rendezvous_v0.parallel_env(scenario=scenario), seed=12)
+    for (oa, ra, ia), (ob, rb, ib) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ra, rb)
+        assert ia == ib
+    if scenario != "paper_1d":  # paper_1d has no randomness at all
+        assert not np.array_equal(a[-1][0], c[-1][0])
+
+
+def test_pickle_round_trip():
+    env = rendezvous_v0.parallel_env(scenario="robot_experiment", gap=2.0)
+    clone = pickle.loads(pickle.dumps(env))
+    assert clone.scenario == env.scenario
+    a, b = rollout(env, seed=5, steps=10), rollout(clone, seed=5, steps=10)
+    np.testing.assert_array_equal(a[-1][0], b[-1][0])
+
+
+def test_batched_engine_equals_separate_envs():
+    scenario = make_scenario("robot_experiment")  # noisy sensing: the hardest case
+    seeds = [3, 1, 4, 1, 5]
+    engine = RendezvousEngine(scenario, len(seeds))
+    engine.reset(seeds)
+    envs = [rendezvous_v0.parallel_env(scenario="robot_experiment") for _ in seeds]
+    obs_list = [env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)]
+    batched_obs = engine.observations()
+    for t in range(40):
+        for e, obs in enumerate(obs_list):
+            np.testing.assert_array_equal(batched_obs[e], np.stack(list(obs.values())))
+        u = scenario.nominal_input(engine.positions, engine.velocities) + 0.01 * t
+        result = engine.step(u)
+        for e, env in enumerate(envs):
+            obs_list[e], rewards, *_ = env.step({a: u[e, i] for i, a in enumerate(env.agents)})
+            np.testing.assert_array_equal(result.rewards[e], list(rewards.values()))
+        batched_obs = engine.observations()
+    for e, env in enumerate(envs):
+        np.testing.assert_array_equal(engine.positions[e], env.engine.positions[0])
+
+
+def test_observation_layout():
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=5, k_neighbors=6)
+    obs, _ = env.reset(seed=2)
+    p, v = env.engine.positions[0], env.engine.velocities[0]
+    o = obs["robot_2"]
+    assert o.dtype == np.float32 and o.shape == (4 + 5 * 6,)
+    np.testing.assert_allclose(o[:2], -p[2], rtol=1e-6)
+    np.testing.assert_allclose(o[2:4], v[2], rtol=1e-6, atol=1e-7)
+    others = sorted((j for j in range(5) if j != 2), key=lambda j: np.linalg.norm(p[j] - p[2]))
+    for k, j in enumerate(others):
+        block = o[4 + 5 * k : 9 + 5 * k]
+        np.testing.assert_allclose(block[:2], p[j] - p[2], rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(block[2:4], v[j] - v[2], rtol=1e-5, atol=1e-7)
+        assert block[4] == 1.0
+    np.testing.assert_array_equal(o[4 + 5 * 4 :], 0.0)  # padding for the 5th and 6th neighbour
+
+
+def test_robot_order_and_scenario_parameters():
+    env = rendezvous_v0.parallel_env(scenario="paper_1d")
+    env.reset()
+    x = env.engine.positions[0, :, 0]
+    assert list(x) == [-10.0, 0.0, 10.0] and env.possible_agents[1] == "robot_1"
+    assert env.metadata["name"] == "rendezvous_v0"
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", gamma=5.0, radius=2.0, n_agents=7)
+    assert env.scenario.cbf.gamma == 5.0 and env.scenario.radius == 2.0 and len(env.possible_agents) == 7
+    env = rendezvous_v0.parallel_env(scenario="robot_experiment")
+    assert env.scenario.dt == 0.1 and env.scenario.position_noise > 0
+
+
+def test_rewards_and_infos():
+    env = rendezvous_v0.parallel_env(
+        scenario="paper_2d", n_agents=2, radius=1.0, position_perturbation=0.0, velocity_perturbation=0.0, max_cycles=3
+    )
+    env.reset(seed=0, options={"positions": np.array([[1.0, 0.0], [0.0, 0.05 + 0.04]]), "velocities": np.zeros((2, 2))})
+    u = np.array([-2.0, 0.0])
+    _, rewards, terminations, truncations, infos = env.step({"robot_0": u, "robot_1": np.zeros(2)})
+    dt = env.scenario.dt
+    new_x = 1.0 - 0.5 * 2.0 * dt**2
+    assert rewards["robot_0"] == pytest.approx((1.0 - new_x) - 0.01 * 4.0 * dt)
+    assert infos["robot_0"]["goal_distance"] == pytest.approx(new_x)
+    assert not infos["robot_1"]["collision"]
+    assert not any(terminations.values()) and not any(truncations.values())
+    env.step({a: np.zeros(2) for a in env.agents})
+    *_, truncations, infos = env.step({a: np.zeros(2) for a in env.agents})
+    assert all(truncations.values()) and env.agents == []
+
+
+def test_collision_penalty_and_success():
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=2, max_cycles=5)
+    env.reset(seed=0, options={"positions": np.array([[0.0, 0.0], [0.081, 0.0]]), "velocities": np.zeros((2, 2))})
+    _, rewards, *_, infos = env.step({"robot_0": np.array([0.0, 0.0]), "robot_1": np.array([-10.0, 0.0])})
+    assert infos["robot_0"]["collision"] and infos["robot_1"]["collision"]
+    assert rewards["robot_0"] == pytest.approx(-1.0)
+    assert infos["robot_0"]["success"] is False  # robot_1 is moving fast
+
+
+def test_bad_input():
+    env = rendezvous_v0.parallel_env()
+    env.reset(seed=0)
+    zero = {a: np.zeros(2) for a in env.agents}
+    with pytest.raises(InvalidArgumentError, match="missing for agent"):
+        env.step({"robot_0": np.zeros(2)})
+    with pytest.raises(InvalidArgumentError, match="unknown agent"):
+        env.step({**zero, "robot_99": np.zeros(2)})
+    with pytest.raises(InvalidArgumentError, match=r"actions\['robot_0'\] must have shape \(2,\)"):
+        env.step({**zero, "robot_0": np.zeros(3)})
+    with pytest.raises(InvalidArgumentError, match="must be finite"):
+        env.step({**zero, "robot_0": np.array([np.nan, 0.0])})
+    with pytest.raises(UnsafeStateError, match="closer than r_s"):
+        env.reset(
+            options={"positions": np.zeros((20, 2)) + np.arange(20)[:, None] * 0.01, "velocities": np.zeros((20, 2))}
+        )
+    with pytest.raises(InvalidArgumentError, match=r"positions must have shape \(20, 2\)"):
+        env.reset(options={"positions": np.zeros((3, 2))})
+    with pytest.raises(UnknownNameError, match="scenario must be one of"):
+        rendezvous_v0.parallel_env(scenario="paper_3d")
+    with pytest.raises(InvalidArgumentError, match="unknown parameter"):
+        rendezvous_v0.parallel_env(radiuss=2.0)
+    with pytest.raises(InvalidArgumentError, match="n_agents must be an integer >= 2"):
+        rendezvous_v0.parallel_env(n_agents=1)
+    with pytest.raises(UnknownNameError, match="render_mode"):
+        rendezvous_v0.parallel_env(render_mode="ascii")
+
+
+def test_custom_scenario_and_pettingzoo_make():
+    scenario = CustomScenario(positions=((0.0, 0.0), (1.0, 0.0), (0.0, 1.0)), cbf=make_scenario("paper_2d").cbf)
+    env = rendezvous_v0.parallel_env(scenario=scenario)
+    env.reset(seed=0)
+    np.testing.assert_array_equal(env.engine.positions[0], [[0, 0], [1, 0], [0, 1]])
+    import pettingzoo
+
+    made = pettingzoo.make("parallel", rendezvous_v0.ENV_ID, scenario="paper_1d", max_cycles=7)
+    assert made.max_cycles == 7 and made.scenario.name == "paper_1d"
+    with pytest.raises(UnsafeStateError):
+        CustomScenario(positions=((0.0, 0.0), (0.01, 0.0)), cbf=make_scenario("paper_2d").cbf)
+
+
+def test_render_rgb_array_and_gif(tmp_path):
+    from cbf_marl.render import record_episode
+
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", render_mode="rgb_array", max_cycles=5)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    env.flagged[:] = True
+    red = env.render()
+    assert (red[..., 0] > 200).sum() > (frame[..., 0] > 200).sum()  # flagged robots are red
+    pd = PDPolicy.from_scenario(env.scenario)
+    path = record_episode(env, lambda obs: {a: pd(o) for a, o in obs.items()}, tmp_path / "ep.gif", seed=1)
+    from PIL import Image
+
+    with Image.open(path) as gif:
+        assert gif.n_frames == 6

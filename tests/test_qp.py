@@ -1,0 +1,196 @@
+import numpy as np
+import pytest
+from helpers import least_violation_lp, random_problem
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import nnls
+
+from cbf_marl import InfeasibleQPError, InvalidArgumentError, UnknownNameError, qp
+from cbf_marl.cbf import Constraints
+
+CLARABEL_TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10}
+
+
+def pack(problems):
+    """Problems of different row counts as one batch ``(R, 1, M)`` with a mask."""
+    m_max = max(len(b) for _, b, _ in problems)
+    r = len(problems)
+    a = np.zeros((r, 1, m_max, 2))
+    b = np.zeros((r, 1, m_max))
+    mask = np.zeros((r, 1, m_max), dtype=bool)
+    u = np.zeros((r, 1, 2))
+    for i, (ai, bi, ui) in enumerate(problems):
+        a[i, 0, : len(bi)], b[i, 0, : len(bi)], mask[i, 0, : len(bi)], u[i, 0] = ai, bi, True, ui
+    return u, Constraints(a, b, mask)
+
+
+@pytest.fixture(scope="module")
+def problems():
+    rng = np.random.default_rng(12345)
+    out = []
+    for i in range(10_000):
+        out.append(random_problem(rng, int(rng.integers(1, 51)), degenerate=i % 4 == 0))
+    return out
+
+
+@pytest.fixture(scope="module")
+def exact(problems):
+    u, cons = pack(problems)
+    return qp.solve(u, cons, tol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["clarabel", "quadprog"])
+def test_exact_agrees_with_qpsolvers_on_10000_problems(problems, exact, backend):
+    u, cons = pack(problems)
+    options = CLARABEL_TIGHT if backend == "clarabel" else {}
+    ref = qp.solve(u, cons, solver=backend, solver_options=options)
+    # verdicts are compared where the problem is not within 1e-5 of the no-solution threshold
+    clear = np.abs(exact.max_violation[:, 0] - 1e-6) > 1e-5
+    clear &= ~((exact.max_violation[:, 0] == 0) & ~exact.feasible[:, 0])
+    np.testing.assert_array_equal(exact.feasible[clear, 0], ref.feasible[clear, 0])
+    both = exact.feasible[:, 0] & ref.feasible[:, 0] & (exact.max_violation[:, 0] == 0)
+    assert both.sum() > 2000 and (~exact.feasible).sum() > 2000  # both kinds are well represented
+    np.testing.assert_allclose(exact.u[both], ref.u[both], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_verdict_and_violation_against_an_lp(problems, exact):
+    for i in range(0, 10_000, 5):
+        a, b, _ = problems[i]
+        least = least_violation_lp(a, b)
+        assert exact.max_violation[i, 0] == pytest.approx(max(least, 0.0), abs=1e-8)
+        if abs(least - 1e-6) > 1e-8:
+            assert bool(exact.feasible[i, 0]) == (least <= 1e-6)
+
+
+def test_incremental_equals_enumeration_reference(problems):
+    u, cons = pack(problems[:3000])
+    a_hat, b_hat, mask = qp._unit_rows(Constraints(cons.a[:, 0], cons.b[:, 0], cons.mask[:, 0]))
+    fast = qp._solve_exact(u[:, 0], a_hat, b_hat, mask, 1e-6, qp._project_incremental)
+    ref = qp._solve_exact(u[:, 0], a_hat, b_hat, mask, 1e-6, qp._project_enumerate)
+    np.testing.assert_array_equal(fast[1], ref[1])
+    np.testing.assert_allclose(fast[0][ref[1]], ref[0][ref[1]], atol=1e-9)
+    np.testing.assert_allclose(fast[2], ref[2], atol=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_rows=st.integers(1, 30))
+def test_kkt_conditions(seed, n_rows):
+    """Feasibility, stationarity with multipliers >= 0 on active rows, complementary slackness."""
+    rng = np.random.default_rng(seed)
+    a, b, u_nom = random_problem(rng, n_rows, degenerate=seed % 3 == 0)
+    res = qp.solve(u_nom[None], Constraints(a[None], b[None], np.ones((1, n_rows), dtype=bool)))
+    if not res.feasible[0] or res.max_violation[0] > 0:
+        return
+    u = res.u[0]
+    norm = np.linalg.norm(a, axis=1)
+    slack = (b - a @ u) / norm
+    assert slack.min() >= -1e-9  # primal feasibility (scaled rows)
+    active = slack <= 1e-8
+    if not active.any():
+        np.testing.assert_allclose(u, u_nom, atol=1e-12)
+        return
+    # stationarity: u_nom - u = sum_k lambda_k a_k over active rows, lambda >= 0 (NNLS)
+    lam, residual = nnls(a[active].T, u_nom - u)
+    assert residual <= 1e-7 * (1 + np.linalg.norm(u_nom - u))
+    assert np.all(lam >= 0)
+    assert abs(lam @ (b[active] - a[active] @ u)) <= 1e-7  # complementary slackness
+
+
+def test_feasible_nominal_passes_unchanged_and_no_rows():
+    a = np.array([[[1.0, 0.0], [0.0, 1.0]]])
+    b = np.array([[1.0, 1.0]])
+    u_nom = np.array([[0.3, -5.0]])
+    res = qp.solve(u_nom, Constraints(a, b, np.ones((1, 2), dtype=bool)))
+    assert np.array_equal(res.u, u_nom) and res.feasible.all() and res.n_active[0] == 0
+    res = qp.solve(u_nom, Constraints(a, b, np.zeros((1, 2), dtype=bool)))
+    assert np.array_equal(res.u, u_nom) and res.n_rows[0] == 0
+
+
+def test_solution_of_a_corner():
+    a = np.array([[[1.0, 0.0], [0.0, 2.0]]])
+    b = np.array([[1.0, 2.0]])
+    res = qp.solve(np.array([[3.0, 4.0]]), Constraints(a, b, np.ones((1, 2), dtype=bool)))
+    np.testing.assert_allclose(res.u, [[1.0, 1.0]], atol=1e-14)
+    assert res.n_active[0] == 2 and res.status[0] == qp.Status.OPTIMAL
+
+
+def infeasible_strip():
+    """u_x <= -1 and u_x >= 1: no solution, least violation 1."""
+    a = np.array([[[1.0, 0.0], [-2.0, 0.0]]])
+    b = np.array([[-1.0, -2.0]])
+    return Constraints(a, b, np.ones((1, 2), dtype=bool), brake=np.array([[7.0, 8.0]]))
+
+
+def test_on_infeasible_choices():
+    cons = infeasible_strip()
+    u_nom = np.array([[0.5, 3.0]])
+    relax = qp.solve(u_nom, cons, on_infeasible="relax")
+    assert not relax.feasible[0] and relax.status[0] == qp.Status.INFEASIBLE
+    assert relax.max_violation[0] == pytest.approx(1.0)
+    assert relax.fallback == "relax" and relax.n_fallback == 1
+    # relax minimises |u - u_nom|^2 + w sum max(0, scaled violation)^2; here both rows stay
+    # violated, so 2 (x - 0.5) + 2 w (x + 1) + 2 w (x - 1) = 0 and y keeps its nominal value
+    w = qp.RELAX_WEIGHT
+    np.testing.assert_allclose(relax.u[0], [0.5 / (1 + 2 * w), 3.0], rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(relax.u, qp.solve(u_nom, cons, on_infeasible="relax").u)  # deterministic
+    assert np.array_equal(qp.solve(u_nom, cons, on_infeasible="nominal").u, u_nom)
+    assert np.array_equal(qp.solve(u_nom, cons, on_infeasible="brake").u, [[7.0, 8.0]])
+    with pytest.raises(InfeasibleQPError, match="1 robot") as info:
+        qp.solve(u_nom, cons, on_infeasible="raise")
+    assert info.value.robots == [(0,)]
+    no_brake = Constraints(cons.a, cons.b, cons.mask)
+    with pytest.raises(InvalidArgumentError, match="brake"):
+        qp.solve(u_nom, no_brake, on_infeasible="brake")
+
+
+def test_a_failing_backend_is_a_status(monkeypatch):
+    import qpsolvers
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("back end crashed")
+
+    cons = Constraints(np.array([[[1.0, 0.0]]]), np.array([[-1.0]]), np.ones((1, 1), dtype=bool))
+    monkeypatch.setattr(qpsolvers, "solve_qp", broken)
+    res = qp.solve(np.zeros((1, 2)), cons, solver="quadprog", on_infeasible="nominal")
+    assert res.status[0] == qp.Status.SOLVER_ERROR and not res.feasible[0] and res.n_fallback == 1
+    monkeypatch.setattr(qpsolvers, "solve_qp", lambda *a, **k: None)
+    res = qp.solve(np.zeros((1, 2)), cons, solver="quadprog", on_infeasible="relax")
+    assert res.status[0] == qp.Status.NOT_FOUND and not res.feasible[0]
+    assert res.u[0, 0] == pytest.approx(-1.0, abs=1e-5)  # relaxed onto the row
+
+
+def test_batch_axes():
+    rng = np.random.default_rng(7)
+    problems = [random_problem(rng, 6) for _ in range(24)]
+    u, cons = pack(problems)
+    flat = qp.solve(u, cons)
+    shaped = Constraints(cons.a.reshape(2, 3, 4, 6, 2), cons.b.reshape(2, 3, 4, 6), cons.mask.reshape(2, 3, 4, 6))
+    res = qp.solve(u.reshape(2, 3, 4, 2), shaped)
+    np.testing.assert_array_equal(res.u.reshape(24, 1, 2), flat.u)
+    assert res.feasible.shape == (2, 3, 4)
+
+
+@pytest.mark.parametrize(
+    "call, error, match",
+    [
+        (lambda c: qp.solve(np.zeros((1, 3)), c), InvalidArgumentError, r"u_nominal must have shape"),
+        (lambda c: qp.solve(np.zeros((2, 2)), c), InvalidArgumentError, r"u_nominal must have shape \(1, 2\)"),
+        (lambda c: qp.solve(np.array([[np.inf, 0.0]]), c), InvalidArgumentError, "u_nominal must be finite"),
+        (lambda c: qp.solve(np.zeros((1, 2)), c, solver="magic"), UnknownNameError, "solver must be one of"),
+        (lambda c: qp.solve(np.zeros((1, 2)), c, on_infeasible="pray"), UnknownNameError, "on_infeasible"),
+        (lambda c: qp.solve(np.zeros((1, 2)), "rows"), InvalidArgumentError, "constraints must be"),
+        (
+            lambda c: qp.solve(
+                np.zeros((1, 2)), Constraints(np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones((1, 1), bool))
+            ),
+            InvalidArgumentError,
+            "a = 0",
+        ),
+    ],
+)
+def test_bad_input(call, error, match):
+    cons = Constraints(np.array([[[1.0, 0.0]]]), np.array([[1.0]]), np.ones((1, 1), dtype=bool))
+    with pytest.raises(error, match=match):
+        call(cons)
