@@ -249,23 +249,47 @@ def _least_violation(a_hat, b_hat, mask):
     return out
 
 
-def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
-    """Minimise ``|u - u0|^2 + weight * sum_k max(0, a_k . u - b_k)^2`` (scaled rows).
+_STEP_SIZES = 0.5 ** np.arange(30)
 
-    Semismooth Newton on a piecewise quadratic: each step solves the 2x2 system of the
-    currently violated rows; it stops when that set no longer changes (finite, deterministic).
+
+def _relax_objective(u, u0, a_hat, b_hat, mask, weight):
+    """``|u - u0|^2 + weight * sum max(0, a.u - b)^2`` for ``u (R, S, 2)`` candidates."""
+    viol = np.einsum("rmk,rsk->rsm", a_hat, u) - b_hat[:, None, :]
+    viol = np.where(mask[:, None, :] & (viol > 0), viol, 0.0)
+    step = u - u0[:, None, :]
+    return np.einsum("rsk,rsk->rs", step, step) + weight * np.einsum("rsm,rsm->rs", viol, viol)
+
+
+def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
+    """Minimise ``F(u) = |u - u0|^2 + weight * sum_k max(0, a_k . u - b_k)^2`` (scaled rows).
+
+    ``F`` is strictly convex and piecewise quadratic. Damped Newton: the Newton step of the
+    currently violated rows, halved until ``F`` decreases (Armijo); a robot is done when a
+    full step keeps its set of violated rows, which makes the step exact. Deterministic.
     """
     u = u0.copy()
-    active = np.zeros(mask.shape, dtype=bool)
-    for iteration in range(100):
-        new_active = _violation(u, a_hat, b_hat, mask) > 0
-        if iteration > 0 and np.array_equal(new_active, active):
+    todo = np.arange(u0.shape[0])
+    eye = np.eye(2)
+    for _ in range(100):
+        a_t, b_t, m_t, u0_t, u_t = a_hat[todo], b_hat[todo], mask[todo], u0[todo], u[todo]
+        viol = np.where(m_t, np.einsum("rmk,rk->rm", a_t, u_t) - b_t, 0.0)
+        w = weight * (viol > 0)
+        grad = 2.0 * (u_t - u0_t) + 2.0 * np.einsum("rm,rm,rmi->ri", w, viol, a_t)
+        hess = 2.0 * (eye + np.einsum("rm,rmi,rmj->rij", w, a_t, a_t))
+        direction = -np.linalg.solve(hess, grad[..., None])[..., 0]
+        trial = u_t[:, None, :] + _STEP_SIZES[None, :, None] * direction[:, None, :]
+        f_trial = _relax_objective(trial, u0_t, a_t, b_t, m_t, weight)
+        f_now = _relax_objective(u_t[:, None, :], u0_t, a_t, b_t, m_t, weight)[:, 0]
+        slope = np.einsum("rk,rk->r", grad, direction)
+        accept = f_trial <= f_now[:, None] + 1e-4 * _STEP_SIZES[None, :] * slope[:, None]
+        first = np.where(accept.any(axis=-1), accept.argmax(axis=-1), len(_STEP_SIZES) - 1)
+        u[todo] = trial[np.arange(todo.size), first]
+        new_viol = np.where(m_t, np.einsum("rmk,rk->rm", a_t, u[todo]) - b_t, 0.0)
+        same = ((new_viol > 0) == (viol > 0)).all(axis=-1) & (first == 0)
+        tiny = np.abs(direction).max(axis=-1) <= 1e-15 * (1.0 + np.abs(u_t).max(axis=-1))
+        todo = todo[~(same | tiny)]
+        if todo.size == 0:
             break
-        active = new_active
-        w = weight * active
-        hess = np.eye(2) + np.einsum("rm,rmi,rmj->rij", w, a_hat, a_hat)
-        rhs = u0 + np.einsum("rm,rm,rmi->ri", w, b_hat, a_hat)
-        u = np.linalg.solve(hess, rhs[..., None])[..., 0]
     return u
 
 

@@ -194,3 +194,23 @@ def test_bad_input(call, error, match):
     cons = Constraints(np.array([[[1.0, 0.0]]]), np.array([[1.0]]), np.ones((1, 1), dtype=bool))
     with pytest.raises(error, match=match):
         call(cons)
+
+
+def test_relax_fallback_is_the_minimiser_of_its_objective(problems):
+    """F(u) = |u - u_nom|^2 + w sum max(0, scaled violation)^2 is C1 and strictly convex: its
+    gradient vanishes only at the minimiser. Check it on every infeasible random problem."""
+    subset = problems[:3000]
+    u_nom, cons = pack(subset)
+    res = qp.solve(u_nom, cons, on_infeasible="relax")
+    w = qp.RELAX_WEIGHT
+    checked = 0
+    for i in np.flatnonzero(~res.feasible[:, 0]):
+        a, b, _ = subset[i]
+        norm = np.linalg.norm(a, axis=1)
+        a_hat, b_hat = a / norm[:, None], b / norm
+        u = res.u[i, 0]
+        viol = np.maximum(a_hat @ u - b_hat, 0.0)
+        grad = 2 * (u - u_nom[i, 0]) + 2 * w * viol @ a_hat
+        assert np.linalg.norm(grad) <= 1e-6 * (1 + np.linalg.norm(u - u_nom[i, 0])), i
+        checked += 1
+    assert checked > 500

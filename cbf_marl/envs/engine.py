@@ -136,8 +136,9 @@ class RendezvousEngine:
         Args:
             seeds: one seed per reset env (None keeps that env's generator going).
             env_ids: which envs to reset.
-            positions, velocities: ``(N, 2)`` explicit initial state for every reset env
-                (validated: finite, every distance >= r_s, else :class:`UnsafeStateError`).
+            positions, velocities: explicit initial state, ``(N, 2)`` for every reset env or
+                ``(len(env_ids), N, 2)`` one per env (validated: finite, every distance >= r_s,
+                else :class:`UnsafeStateError`).
         """
         ids = np.arange(self.n_envs) if env_ids is None else np.asarray(env_ids, dtype=np.intp)
         if seeds is not None and len(seeds) != len(ids):
@@ -146,16 +147,27 @@ class RendezvousEngine:
         if positions is not None or velocities is not None:
             if positions is None:
                 raise InvalidArgumentError("positions must be given with velocities")
+            positions = np.asarray(positions, dtype=float)
             if velocities is None:
-                velocities = np.zeros_like(np.asarray(positions, dtype=float))
-            explicit = check_initial_state(positions, velocities, self.scenario.cbf.r_s, self.n_agents)
+                velocities = np.zeros_like(positions)
+            velocities = np.asarray(velocities, dtype=float)
+            if positions.ndim == 3:  # one state per reset env
+                if positions.shape[0] != len(ids) or velocities.shape != positions.shape:
+                    raise InvalidArgumentError(
+                        f"positions and velocities must have shape ({len(ids)}, {self.n_agents}, 2) for "
+                        f"{len(ids)} reset envs, got {positions.shape} and {velocities.shape}"
+                    )
+                r_s = self.scenario.cbf.r_s
+                explicit = [check_initial_state(p, v, r_s, self.n_agents) for p, v in zip(positions, velocities, strict=True)]
+            else:
+                explicit = [check_initial_state(positions, velocities, self.scenario.cbf.r_s, self.n_agents)] * len(ids)
         for slot, env in enumerate(ids):  # resets are rare; each env keeps its own generator
             if seeds is not None and seeds[slot] is not None:
                 self._rngs[env] = np.random.default_rng(seeds[slot])
             if explicit is None:
                 self.positions[env], self.velocities[env] = self.scenario.initial_state(self._rngs[env])
             else:
-                self.positions[env], self.velocities[env] = explicit
+                self.positions[env], self.velocities[env] = explicit[slot]
         self.steps[ids] = 0
         self._sensed = None
         self._goal_distance = np.linalg.norm(self.goal - self.positions, axis=-1)

@@ -92,7 +92,6 @@ class SafetyFilter(BaseParallelWrapper):
         u_nominal = base.actions_to_array(actions)
         out, centralized = self.shielded.filter(u_nominal)
         stats = self.shielded.stats
-        pending_nearest = None  # the step's nearest distances come back from the env below
         filtered = {agent: out.u[0, i].copy() for agent, i in base._index.items() if agent in actions}
         observations, rewards, terminations, truncations, infos = self.env.step(filtered)
         pending_nearest = np.array([[infos[a]["nearest_distance"] for a in base.possible_agents]])

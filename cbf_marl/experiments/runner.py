@@ -1,0 +1,158 @@
+"""Run many seeded episodes at once on the batched engine and collect what the paper reports."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from cbf_marl.envs.engine import RendezvousEngine, pairwise_distance
+from cbf_marl.policies import PDPolicy
+from cbf_marl.scenarios import Scenario
+from cbf_marl.shield import CBFShield, ShieldedEngine
+
+COLLISION_TOL = 1e-6
+"""A pair counts as a collision when closer than ``r_s - COLLISION_TOL`` m. The zero-order hold
+lets a shielded pair dip below r_s by a discrete-time amount (measured about 6e-8 m in
+``paper_2d``); this keeps that round-off-sized dip apart from a real breach."""
+
+
+@dataclass(frozen=True)
+class EpisodeBatch:
+    """B episodes of one configuration (``T`` steps, ``N`` robots).
+
+    Attributes:
+        scheme, gamma: the configuration.
+        seeds: ``(B,)`` seeds of the initial states.
+        no_solution_steps: ``(B, N)`` steps each robot's QP had no solution.
+        first_no_solution_step: ``(B, N)``, -1 if never.
+        infeasible_per_step: ``(B, T)`` robots without a solution at each step.
+        centralized_margin: ``(B, T)`` min over pairs of (10) with the applied inputs.
+        min_distance_per_step: ``(B, T)`` closest pair after each step, m.
+        collisions: ``(B,)`` pairs that came closer than ``r_s - COLLISION_TOL``.
+        success: ``(B,)`` rendezvous reached at the end.
+        time_to_rendezvous: ``(B,)`` first time (s) the success condition held, NaN if never.
+        returns: ``(B, N)`` summed rewards.
+        mean_correction: ``(B,)`` mean ``|u - u_nom|`` over robots and steps.
+        fallback_count: ``(B,)`` robot-steps whose input came from ``on_infeasible``.
+        dt: step length, s.
+        r_s: safe distance, m.
+    """
+
+    scheme: str
+    gamma: float
+    seeds: np.ndarray
+    no_solution_steps: np.ndarray
+    first_no_solution_step: np.ndarray
+    infeasible_per_step: np.ndarray
+    centralized_margin: np.ndarray
+    min_distance_per_step: np.ndarray
+    collisions: np.ndarray
+    success: np.ndarray
+    time_to_rendezvous: np.ndarray
+    returns: np.ndarray
+    mean_correction: np.ndarray
+    fallback_count: np.ndarray
+    dt: float
+    r_s: float
+
+    @property
+    def episodes(self) -> int:
+        return int(self.seeds.shape[0])
+
+    @property
+    def no_solution_episodes(self) -> int:
+        """Episodes with at least one no-solution robot-step (Table 3's count)."""
+        return int((self.no_solution_steps.sum(axis=-1) > 0).sum())
+
+    @property
+    def infeasible_step_fraction(self) -> float:
+        """Fraction of robot-steps whose QP had no solution."""
+        return float(self.no_solution_steps.sum() / self.no_solution_steps.size / self.infeasible_per_step.shape[1])
+
+    @property
+    def min_distance(self) -> float:
+        return float(self.min_distance_per_step.min())
+
+
+def run_episodes(
+    scenario: Scenario,
+    scheme: str,
+    *,
+    seeds: list[int] | np.ndarray,
+    policy: Callable[[np.ndarray], np.ndarray] | None = None,
+    initial_states: tuple[np.ndarray, np.ndarray] | None = None,
+    solver: str = "exact",
+    on_infeasible: str = "relax",
+    neighbors: float | None = None,
+    u_max: float | None = None,
+    tol: float = 1e-6,
+    steps: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> EpisodeBatch:
+    """Run ``len(seeds)`` episodes of ``scenario`` at once, every action through the shield.
+
+    Args:
+        scenario: the scenario (its ``cbf`` gives the CBF parameters).
+        scheme: filter scheme (``"none"`` for unfiltered baselines).
+        seeds: one seed per episode (initial-state perturbation and sensing noise).
+        policy: batched policy ``(B, N, obs_dim) -> (B, N, 2)``; default the scenario's PD.
+        initial_states: optional ``(B, N, 2)`` positions and velocities instead of the
+            scenario's (for sweeps that batch several scenarios' states).
+        solver, on_infeasible, neighbors, u_max, tol: see :class:`CBFShield`.
+        steps: episode length (default the scenario's ``max_cycles``).
+        progress: called with 1 after every step (for progress bars).
+    """
+    seeds = np.asarray(seeds, dtype=np.int64)
+    n_envs = int(seeds.shape[0])
+    steps = scenario.max_cycles if steps is None else int(steps)
+    engine = RendezvousEngine(scenario, n_envs)
+    shield = CBFShield(scheme, scenario.cbf, solver=solver, tol=tol, on_infeasible=on_infeasible,
+                       neighbors=neighbors, u_max=u_max)
+    shielded = ShieldedEngine(engine, shield)
+    if initial_states is None:
+        shielded.reset([int(s) for s in seeds])
+    else:
+        shielded.reset([int(s) for s in seeds], positions=initial_states[0], velocities=initial_states[1])
+    policy = PDPolicy.from_scenario(scenario) if policy is None else policy
+    n = scenario.n_agents
+    infeasible = np.zeros((n_envs, steps), dtype=np.int64)
+    centralized = np.zeros((n_envs, steps))
+    closest = np.zeros((n_envs, steps))
+    pair_min = np.full((n_envs, n, n), np.inf)
+    returns = np.zeros((n_envs, n))
+    correction = np.zeros(n_envs)
+    reached = np.full(n_envs, -1, dtype=np.int64)
+    for t in range(steps):
+        result, out = shielded.step(policy(engine.observations()))
+        infeasible[:, t] = (~out.result.feasible).sum(axis=-1)
+        centralized[:, t] = shielded.last_centralized
+        closest[:, t] = result.nearest_distance.min(axis=-1)
+        np.minimum(pair_min, pairwise_distance(engine.positions), out=pair_min)
+        returns += result.rewards
+        correction += out.correction.mean(axis=-1)
+        reached[(reached < 0) & result.success] = t + 1
+        if progress is not None:
+            progress(1)
+    upper = np.triu(np.ones((n, n), dtype=bool), 1)
+    collisions = ((pair_min < scenario.cbf.r_s - COLLISION_TOL) & upper).sum(axis=(-2, -1))
+    stats = shielded.stats
+    return EpisodeBatch(
+        scheme=scheme,
+        gamma=scenario.cbf.gamma,
+        seeds=seeds,
+        no_solution_steps=stats.no_solution_steps.copy(),
+        first_no_solution_step=stats.first_no_solution_step.copy(),
+        infeasible_per_step=infeasible,
+        centralized_margin=centralized,
+        min_distance_per_step=closest,
+        collisions=collisions,
+        success=engine.success(),
+        time_to_rendezvous=np.where(reached >= 0, reached * scenario.dt, np.nan),
+        returns=returns,
+        mean_correction=correction / steps,
+        fallback_count=stats.fallback_count.copy(),
+        dt=scenario.dt,
+        r_s=scenario.cbf.r_s,
+    )
