@@ -1,0 +1,501 @@
+"""The paper's reproduction: Figs. 2-3, 5-7, 10-13, Table 3, and the sensitivity it leaves out.
+
+Every number comes from running the library with recorded seeds. :func:`reproduce` writes
+CSV, PNG and Markdown files and a ``report.md`` into one folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import platform
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from cbf_marl import cbf
+from cbf_marl.envs import RendezvousEngine
+from cbf_marl.experiments.runner import COLLISION_TOL, EpisodeBatch, run_episodes
+from cbf_marl.scenarios import Scenario, make_scenario
+from cbf_marl.shield import CBFShield, ShieldedEngine
+
+PAPER_TABLE3 = {
+    ("asymmetric", 0.5): 0, ("asymmetric", 1.0): 0, ("asymmetric", 5.0): 0,
+    ("speed_ratio", 0.5): 100, ("speed_ratio", 1.0): 100, ("speed_ratio", 5.0): 100,
+    ("symmetric", 0.5): 74, ("symmetric", 1.0): 85, ("symmetric", 5.0): 100,
+}  # fmt: skip
+"""Table 3 of the paper: episodes with any no-solution out of 100."""
+
+SCHEMES = ("asymmetric", "speed_ratio", "symmetric")
+NOISE_LEVELS = (0.0, 0.01, 0.03, 0.1)
+"""Sensing-noise std on relative positions (m) swept in ``robot_experiment`` (velocity: twice it, m/s)."""
+GAMMAS = (0.5, 1.0, 5.0)
+TABLE3_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
+                  "infeasible_step_fraction", "min_distance", "collisions", "min_centralized_margin",
+                  "success_rate", "seeds"]  # fmt: skip
+
+
+@dataclass
+class ReproduceConfig:
+    """What :func:`reproduce` runs.
+
+    Attributes:
+        out: output folder.
+        trials: Table 3 episodes per configuration (the paper: 100).
+        seed: first seed; Table 3 uses seeds ``seed .. seed + trials - 1`` for every
+            configuration, so schemes are compared on the same initial states.
+        gammas, schemes: Table 3's grid.
+        sweep: run the sensitivity sweep.
+        sweep_trials: episodes per sweep cell.
+        radii, perturbations: the sweep's circle radii (m) and initial perturbation sizes (std
+            of positions in m and of velocities in m/s).
+        progress: show progress bars.
+    """
+
+    out: Path = Path("results")
+    trials: int = 100
+    seed: int = 0
+    gammas: Sequence[float] = GAMMAS
+    schemes: Sequence[str] = SCHEMES
+    sweep: bool = True
+    sweep_trials: int = 20
+    radii: Sequence[float] = (0.5, 1.0, 2.0)
+    perturbations: Sequence[float] = (0.001, 0.01, 0.05)
+    progress: bool = True
+
+    @classmethod
+    def quick(cls, **changes) -> ReproduceConfig:
+        """The README's quick setting: 10 trials, 3 per sweep cell (under 2 minutes on 2 cores)."""
+        return cls(**{"trials": 10, "sweep_trials": 3, **changes})
+
+
+@dataclass
+class _Progress:
+    total: int
+    enabled: bool
+    bar: object = field(default=None, init=False)
+
+    def __enter__(self):
+        if self.enabled:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=self.total, unit="step", desc="reproduce", mininterval=1.0)
+        return self
+
+    def __call__(self, n: int) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _write_csv(path: Path, rows: list[dict], columns: Sequence[str]) -> None:
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(columns))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({c: row[c] for c in columns})
+
+
+def _markdown_table(rows: list[dict], columns: Sequence[str]) -> str:
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for row in rows:
+        cells = []
+        for c in columns:
+            value = row[c]
+            cells.append(f"{value:.4g}" if isinstance(value, float) else str(value))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- 1D (Figs. 2-3)
+
+
+def bounds_run(scenario: Scenario, scheme: str, *, seed: int = 0, robot: int = 1) -> dict[str, np.ndarray]:
+    """One episode with ``u_nom`` from the scenario, recording ``robot``'s input bounds along x.
+
+    Returns arrays over steps: ``time``, ``lower``, ``upper`` (Figs. 2, 3, 10, 11), ``feasible``,
+    ``u`` (applied input of ``robot``), ``x`` (every robot's x), and ``gap`` (distance from
+    ``robot`` to its nearest neighbour).
+    """
+    engine = RendezvousEngine(scenario, 1)
+    shielded = ShieldedEngine(engine, CBFShield(scheme, scenario.cbf))
+    shielded.reset([seed])
+    record: dict[str, list] = {k: [] for k in ("time", "lower", "upper", "feasible", "u", "x", "gap")}
+    for t in range(scenario.max_cycles):
+        u_nom = scenario.nominal_input(engine.positions, engine.velocities)
+        record["time"].append(t * scenario.dt)
+        record["x"].append(engine.positions[0, :, 0].copy())
+        _, out = shielded.step(u_nom)
+        lower, upper = cbf.input_bounds_1d(out.constraints)
+        record["lower"].append(lower[0, robot])
+        record["upper"].append(upper[0, robot])
+        record["feasible"].append(bool(out.result.feasible[0, robot]))
+        record["u"].append(out.u[0, robot, 0])
+        dist = np.linalg.norm(engine.positions[0] - engine.positions[0, robot], axis=-1)
+        dist[robot] = np.inf
+        record["gap"].append(dist.min())
+    return {k: np.asarray(v) for k, v in record.items()}
+
+
+def _crossing(run: dict[str, np.ndarray]) -> tuple[float | None, float | None, int]:
+    bad = np.flatnonzero(~run["feasible"])
+    if bad.size == 0:
+        return None, None, 0
+    return float(run["time"][bad[0]]), float(run["time"][bad[-1]]), int(bad.size)
+
+
+def _plot_bounds(runs: dict[str, dict], path: Path, title: str, ylim: float | None = None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(runs), figsize=(5.5 * len(runs), 3.8), sharey=True)
+    for ax, (scheme, run) in zip(np.atleast_1d(axes), runs.items(), strict=True):
+        ax.plot(run["time"], run["upper"], color="tab:red", label="upper bound")
+        ax.plot(run["time"], run["lower"], color="tab:blue", label="lower bound")
+        crossed = ~run["feasible"]
+        if crossed.any():
+            ax.fill_between(run["time"], run["lower"], run["upper"], where=crossed, color="orange", alpha=0.4,
+                            label="no solution")
+        ax.set_title(f"{scheme}")
+        ax.set_xlabel("time (s)")
+        ax.grid(alpha=0.3)
+        if ylim is not None:
+            ax.set_ylim(-ylim, ylim)
+    np.atleast_1d(axes)[0].set_ylabel("input bound of the centre robot")
+    np.atleast_1d(axes)[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _bounds_csv(path: Path, runs: dict[str, dict]) -> None:
+    rows = []
+    for scheme, run in runs.items():
+        for k in range(run["time"].size):
+            row = {"scheme": scheme, "time": run["time"][k], "lower": run["lower"][k], "upper": run["upper"][k],
+                   "feasible": int(run["feasible"][k]), "u": run["u"][k], "gap": run["gap"][k]}
+            row.update({f"x{i}": v for i, v in enumerate(run["x"][k])})
+            rows.append(row)
+    _write_csv(path, rows, list(rows[0]))
+
+
+def figures_1d(out: Path, seed: int = 0) -> dict:
+    """Figs. 2-3: the centre robot's bounds in ``paper_1d``, symmetric beside asymmetric."""
+    scenario = make_scenario("paper_1d")
+    runs = {s: bounds_run(scenario, s, seed=seed) for s in ("symmetric", "asymmetric")}
+    _plot_bounds(runs, out / "fig2_3_bounds_1d.png", "paper_1d: robot 2's input bounds (Figs. 2 and 3)", ylim=60)
+    _bounds_csv(out / "fig2_3_bounds_1d.csv", runs)
+    summary = {}
+    for scheme, run in runs.items():
+        first, last, steps = _crossing(run)
+        summary[scheme] = {"first_no_solution_time": first, "last_no_solution_time": last,
+                           "no_solution_steps": steps, "min_gap": float(run["gap"].min())}
+    return summary
+
+
+def figures_robot_experiment(out: Path, seed: int = 0) -> dict:
+    """Figs. 10-13: the rail experiment with sensing noise, symmetric and asymmetric."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenario = make_scenario("robot_experiment")
+    runs = {s: bounds_run(scenario, s, seed=seed) for s in ("symmetric", "asymmetric")}
+    _plot_bounds(runs, out / "fig10_11_bounds_robot_experiment.png",
+                 f"robot_experiment: centre robot's bounds, sensing noise {scenario.position_noise} m, "
+                 f"{scenario.velocity_noise} m/s (Figs. 10, 11)", ylim=1.0)
+    _bounds_csv(out / "fig10_11_bounds_robot_experiment.csv", runs)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), sharey=True)
+    summary = {}
+    for ax, (scheme, run) in zip(axes, runs.items(), strict=True):
+        ax.plot(run["time"], run["gap"], color="black")
+        ax.axhline(scenario.cbf.r_s, color="tab:red", ls="--", label="r_s")
+        k = int(np.argmin(run["gap"]))
+        ax.plot(run["time"][k], run["gap"][k], "o", color="tab:orange", label=f"closest {run['gap'][k]:.3f} m")
+        ax.set_title(scheme)
+        ax.set_xlabel("time (s)")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        first, last, steps = _crossing(run)
+        summary[scheme] = {"closest_approach": float(run["gap"].min()), "no_solution_steps": steps,
+                           "first_no_solution_time": first, "positions_at_closest": run["x"][k].tolist()}
+    axes[0].set_ylabel("centre robot to nearest robot (m)")
+    fig.suptitle("robot_experiment: closest approach (Figs. 12, 13)")
+    fig.tight_layout()
+    fig.savefig(out / "fig12_13_closest_approach.png", dpi=120)
+    plt.close(fig)
+    noise_rows = []
+    for noise in NOISE_LEVELS:  # the paper does not give the LiDAR's noise: sweep it
+        noisy = scenario.replace(position_noise=noise, velocity_noise=2 * noise)
+        for scheme in ("symmetric", "asymmetric"):
+            run = bounds_run(noisy, scheme, seed=seed)
+            noise_rows.append({"scheme": scheme, "position_noise": noise, "velocity_noise": 2 * noise,
+                               "no_solution_steps": int((~run["feasible"]).sum()),
+                               "closest_approach": float(run["gap"].min())})
+    _write_csv(out / "robot_experiment_noise.csv", noise_rows, list(noise_rows[0]))
+    summary["noise_sweep"] = noise_rows
+    return summary
+
+
+# ----------------------------------------------------------------------------- Table 3, Figs. 5-7
+
+
+def _table_row(batch: EpisodeBatch, seeds: str) -> dict:
+    return {
+        "scheme": batch.scheme,
+        "gamma": batch.gamma,
+        "trials": batch.episodes,
+        "no_solution_episodes": batch.no_solution_episodes,
+        "paper_no_solution_episodes": PAPER_TABLE3.get((batch.scheme, batch.gamma), ""),
+        "infeasible_step_fraction": batch.infeasible_step_fraction,
+        "min_distance": batch.min_distance,
+        "collisions": int(batch.collisions.sum()),
+        "min_centralized_margin": float(batch.centralized_margin.min()),
+        "success_rate": float(batch.success.mean()),
+        "seeds": seeds,
+    }
+
+
+def table3(config: ReproduceConfig, progress) -> tuple[list[dict], dict]:
+    """Table 3 and the per-step centralized margins of Figs. 5-7."""
+    seeds = np.arange(config.seed, config.seed + config.trials)
+    rows, margins = [], {}
+    for gamma in config.gammas:
+        scenario = make_scenario("paper_2d", gamma=float(gamma))
+        for scheme in config.schemes:
+            batch = run_episodes(scenario, scheme, seeds=seeds, progress=progress)
+            rows.append(_table_row(batch, f"{seeds[0]}..{seeds[-1]}"))
+            margins[(scheme, float(gamma))] = batch.centralized_margin
+    return rows, margins
+
+
+def _plot_margins(margins: dict, path: Path, dt: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    schemes = sorted({s for s, _ in margins}, key=SCHEMES.index)
+    gammas = sorted({g for _, g in margins})
+    fig, axes = plt.subplots(len(schemes), len(gammas), figsize=(4 * len(gammas), 2.8 * len(schemes)),
+                             sharex=True, squeeze=False)
+    for r, scheme in enumerate(schemes):
+        for c, gamma in enumerate(gammas):
+            ax = axes[r, c]
+            values = margins[(scheme, gamma)]
+            t = np.arange(values.shape[1]) * dt
+            ax.plot(t, values.T, lw=0.6, alpha=0.5)
+            ax.axhline(0.0, color="black", lw=0.8)
+            ax.set_yscale("symlog", linthresh=1e-3)
+            ax.set_title(f"{scheme}, gamma = {gamma:g}", fontsize=9)
+            ax.grid(alpha=0.3)
+            if c == 0:
+                ax.set_ylabel("min over pairs of (10)")
+            if r == len(schemes) - 1:
+                ax.set_xlabel("time (s)")
+    fig.suptitle("Centralized condition (10) with applied inputs, every trial overlaid (Figs. 5-7)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- sensitivity
+
+
+def sensitivity(config: ReproduceConfig, progress) -> list[dict]:
+    """Table 3's counts as the circle radius and the initial perturbation vary.
+
+    For each scheme and gamma, every (radius, perturbation) cell's seeded initial states run
+    in one batch (the dynamics and CBF are the same; only the initial states differ).
+    """
+    base = make_scenario("paper_2d")
+    cells = [(float(r), float(p)) for r in config.radii for p in config.perturbations]
+    seeds = np.arange(config.seed, config.seed + config.sweep_trials)
+    positions, velocities, all_seeds = [], [], []
+    for radius, pert in cells:
+        cell = base.replace(radius=radius, position_perturbation=pert, velocity_perturbation=pert)
+        for s in seeds:
+            p, v = cell.initial_state(np.random.default_rng(int(s)))
+            positions.append(p)
+            velocities.append(v)
+            all_seeds.append(int(s))
+    positions, velocities = np.stack(positions), np.stack(velocities)
+    rows = []
+    for gamma in config.gammas:
+        scenario = base.replace(cbf=base.cbf.replace(gamma=float(gamma)))
+        for scheme in config.schemes:
+            batch = run_episodes(scenario, scheme, seeds=all_seeds, initial_states=(positions, velocities),
+                                 progress=progress)
+            per_episode = batch.no_solution_steps.sum(axis=-1)
+            for c, (radius, pert) in enumerate(cells):
+                part = slice(c * seeds.size, (c + 1) * seeds.size)
+                rows.append({
+                    "scheme": scheme, "gamma": float(gamma), "radius": radius, "perturbation": pert,
+                    "trials": int(seeds.size), "no_solution_episodes": int((per_episode[part] > 0).sum()),
+                    "infeasible_step_fraction": float(per_episode[part].sum() / (seeds.size * base.n_agents
+                                                                                   * base.max_cycles)),
+                    "min_distance": float(batch.min_distance_per_step[part].min()),
+                })  # fmt: skip
+    return rows
+
+
+def _sweep_markdown(rows: list[dict], config: ReproduceConfig) -> str:
+    parts = []
+    for scheme in config.schemes:
+        header = ["gamma \\ (radius, perturbation)"] + [f"({r:g}, {p:g})" for r in config.radii
+                                                       for p in config.perturbations]
+        lines = [f"**{scheme}**: episodes with any no-solution out of {config.sweep_trials}", "",
+                 "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for gamma in config.gammas:
+            cells = [str(r["no_solution_episodes"]) for r in rows if r["scheme"] == scheme and r["gamma"] == gamma]
+            lines.append(f"| {gamma:g} | " + " | ".join(cells) + " |")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts)
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _versions() -> dict[str, str]:
+    versions = {"python": platform.python_version(), "platform": platform.platform()}
+    for name in ("cbf-marl", "numpy", "scipy", "qpsolvers", "clarabel", "pettingzoo", "gymnasium", "matplotlib"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def reproduce(config: ReproduceConfig) -> dict:
+    """Run everything and write it into ``config.out``. Returns the summary (also ``summary.json``)."""
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    scenario_2d = make_scenario("paper_2d")
+    n_runs = len(config.gammas) * len(config.schemes)
+    total = n_runs * scenario_2d.max_cycles * (1 + int(config.sweep))
+    with _Progress(total, config.progress) as progress:
+        summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()}}
+        summary["paper_1d"] = figures_1d(out, seed=config.seed)
+        summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed)
+        rows, margins = table3(config, progress)
+        _write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
+        md_columns = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
+                      "infeasible_step_fraction", "min_distance", "collisions", "success_rate"]
+        (out / "table3.md").write_text(_markdown_table(rows, md_columns) + "\n")
+        _plot_margins(margins, out / "fig5_7_centralized_margin.png", scenario_2d.dt)
+        summary["table3"] = rows
+        if config.sweep:
+            sweep_rows = sensitivity(config, progress)
+            _write_csv(out / "sensitivity.csv", sweep_rows, list(sweep_rows[0]))
+            (out / "sensitivity.md").write_text(_sweep_markdown(sweep_rows, config) + "\n")
+            summary["sensitivity"] = sweep_rows
+    summary["run_time_s"] = time.perf_counter() - started
+    summary["versions"] = _versions()
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    (out / "report.md").write_text(_report(summary, config, rows))
+    return summary
+
+
+def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
+    one_d = summary["paper_1d"]
+    rail = summary["robot_experiment"]
+    sc2 = make_scenario("paper_2d")
+    sc1 = make_scenario("paper_1d")
+    rex = make_scenario("robot_experiment")
+
+    def when(entry):
+        if entry["first_no_solution_time"] is None:
+            return "never"
+        return f"from t = {entry['first_no_solution_time']:.3f} s to {entry['last_no_solution_time']:.3f} s " \
+               f"({entry['no_solution_steps']} steps)"
+
+    md_columns = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
+                  "infeasible_step_fraction", "min_distance", "collisions", "success_rate"]
+    lines = [
+        "# cbf-marl: reproduction of Etchu, Origane and Kurabayashi",
+        "",
+        f"Run time {summary['run_time_s']:.1f} s. Command: `cbf-marl reproduce --out {config.out}"
+        f"{' --quick' if config.trials == 10 and config.sweep_trials == 3 else ''} --seed {config.seed}`"
+        f" (trials {config.trials}, sweep trials {config.sweep_trials}).",
+        "",
+        "## paper_1d: the symmetric squeeze (Figs. 2, 3)",
+        "",
+        f"Parameters: r_s = {sc1.cbf.r_s}, gamma = {sc1.cbf.gamma}, T_c = {sc1.cbf.t_c}, dt = {sc1.dt}, "
+        f"{sc1.max_cycles} steps, u_nom = 0; robots at x = -10, 0, 10 with v = 5, 0, -5.",
+        "",
+        f"- symmetric: robot 2 (`robot_1`) has no solution {when(one_d['symmetric'])}.",
+        f"- asymmetric: {when(one_d['asymmetric'])}; closest gap {one_d['asymmetric']['min_gap']:.6f} m "
+        f"(r_s = {sc1.cbf.r_s}).",
+        "",
+        "The paper's Fig. 2 shows the bounds crossing between t = 1.5 and 3 s. Here they cross at the same "
+        "time, and the crossing then shrinks exponentially as the outer robots brake, staying above the "
+        "1e-6 tolerance longer than it is visible at the paper's plot scale.",
+        "",
+        "![bounds](fig2_3_bounds_1d.png)",
+        "",
+        "## paper_2d: Table 3",
+        "",
+        f"{sc2.n_agents} robots on a circle of radius {sc2.radius} m (not given in the paper), PD k = {sc2.k}, "
+        f"c = {sc2.c}, r_s = {sc2.cbf.r_s}, T_c = {sc2.cbf.t_c}, dt = {sc2.dt}, {sc2.max_cycles} steps; initial "
+        f"positions and velocities perturbed by Gaussian noise of std {sc2.position_perturbation} m and "
+        f"{sc2.velocity_perturbation} m/s (not given in the paper). Seeds {config.seed} .. "
+        f"{config.seed + config.trials - 1}, the same initial states for every scheme and gamma. "
+        f"Collisions: robot pairs that came closer than r_s - {COLLISION_TOL:g} m.",
+        "",
+        _markdown_table(rows, md_columns),
+        "",
+        "The asymmetric column is the paper's: no no-solution at any gamma, and no pair closer than r_s beyond "
+        "the zero-order hold's round-off. The symmetric and speed-ratio counts depend on what the paper leaves "
+        "open (circle radius, perturbation size); see the sensitivity sweep. Speed-ratio is implemented as "
+        "printed in (44)-(45), whose weights add to 1, not 2: its rows are then stricter than (10), which changes "
+        "how often it fails; the paper reports 100/100/100.",
+        "",
+        "![margins](fig5_7_centralized_margin.png)",
+        "",
+        "## robot_experiment (Figs. 10-13)",
+        "",
+        f"r_s = {rex.cbf.r_s} m, T_c = {rex.cbf.t_c}, gamma = {rex.cbf.gamma}, dt = {rex.dt} s, outer robots "
+        f"start {rex.gap} m from the centre at {rex.speed} m/s with u_nom = {rex.push} m/s^2; sensing noise "
+        f"std {rex.position_noise} m and {rex.velocity_noise} m/s (seed {config.seed}).",
+        "",
+        f"- symmetric: closest approach {rail['symmetric']['closest_approach']:.4f} m, "
+        f"{rail['symmetric']['no_solution_steps']} no-solution steps.",
+        f"- asymmetric: closest approach {rail['asymmetric']['closest_approach']:.4f} m, "
+        f"{rail['asymmetric']['no_solution_steps']} no-solution steps.",
+        "",
+        "![rail bounds](fig10_11_bounds_robot_experiment.png)",
+        "",
+        "![closest](fig12_13_closest_approach.png)",
+        "",
+        f"The paper gives neither the sensing noise nor the rail gap or duration; closest approach and "
+        f"no-solution steps of the centre robot over {rex.max_cycles} steps as the noise grows (velocity noise "
+        f"twice the position noise, in m/s):",
+        "",
+        _markdown_table(rail["noise_sweep"], ["scheme", "position_noise", "no_solution_steps", "closest_approach"]),
+        "",
+    ]
+    if "sensitivity" in summary:
+        lines += [
+            "## Sensitivity: what the paper leaves open",
+            "",
+            f"Episodes with any no-solution out of {config.sweep_trials} per cell, seeds {config.seed} .. "
+            f"{config.seed + config.sweep_trials - 1}; perturbation = std of initial positions (m) and velocities "
+            "(m/s). Full numbers in `sensitivity.csv`.",
+            "",
+            _sweep_markdown(summary["sensitivity"], config),
+            "",
+        ]
+    lines += ["## Versions", "", "```", json.dumps(summary["versions"], indent=2), "```", ""]
+    return "\n".join(lines)

@@ -1,0 +1,74 @@
+import csv
+import subprocess
+import sys
+
+import pytest
+
+from cbf_marl.experiments.paper import PAPER_TABLE3, ReproduceConfig, reproduce
+
+EXPECTED_FILES = [
+    "fig2_3_bounds_1d.png", "fig2_3_bounds_1d.csv", "fig10_11_bounds_robot_experiment.png",
+    "fig10_11_bounds_robot_experiment.csv", "fig12_13_closest_approach.png", "robot_experiment_noise.csv",
+    "table3.csv", "table3.md", "fig5_7_centralized_margin.png", "sensitivity.csv", "sensitivity.md",
+    "report.md", "summary.json",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    config = ReproduceConfig(out=out, trials=3, sweep_trials=1, radii=(0.5, 1.0), perturbations=(0.01,),
+                             progress=False)
+    return out, reproduce(config)
+
+
+def test_a_tiny_run_writes_every_file(tiny_run):
+    out, _ = tiny_run
+    for name in EXPECTED_FILES:
+        assert (out / name).stat().st_size > 0, name
+    report = (out / "report.md").read_text()
+    assert "Seeds 0 .. 2" in report and "numpy" in report and "Run time" in report
+
+
+def test_table3_columns_and_invariants(tiny_run):
+    out, _ = tiny_run
+    with (out / "table3.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    for column in ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
+                   "infeasible_step_fraction", "min_distance", "collisions"]:
+        assert column in rows[0]
+    assert len(rows) == 9
+    for row in rows:
+        key = (row["scheme"], float(row["gamma"]))
+        assert int(row["paper_no_solution_episodes"]) == PAPER_TABLE3[key]
+        if row["scheme"] == "asymmetric":
+            assert int(row["no_solution_episodes"]) == 0
+            assert float(row["infeasible_step_fraction"]) == 0.0
+            assert int(row["collisions"]) == 0
+    sym5 = next(r for r in rows if r["scheme"] == "symmetric" and float(r["gamma"]) == 5.0)
+    assert int(sym5["no_solution_episodes"]) > 0
+
+
+def test_1d_bounds_cross_under_symmetric_only(tiny_run):
+    _, summary = tiny_run
+    assert summary["paper_1d"]["asymmetric"]["no_solution_steps"] == 0
+    assert 1.35 <= summary["paper_1d"]["symmetric"]["first_no_solution_time"] <= 1.5
+    with (tiny_run[0] / "fig2_3_bounds_1d.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    crossed = {s: any(float(r["lower"]) > float(r["upper"]) + 1e-9 for r in rows if r["scheme"] == s)
+               for s in ("symmetric", "asymmetric")}
+    assert crossed == {"symmetric": True, "asymmetric": False}
+
+
+def test_sensitivity_cells(tiny_run):
+    out, _ = tiny_run
+    with (out / "sensitivity.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 9 * 2
+    assert all(int(r["no_solution_episodes"]) == 0 for r in rows if r["scheme"] == "asymmetric")
+
+
+def test_cli_help_runs_in_a_subprocess():
+    result = subprocess.run([sys.executable, "-m", "cbf_marl.cli", "reproduce", "--help"], capture_output=True,
+                            text=True, check=True)
+    assert "--quick" in result.stdout and "--trials" in result.stdout
