@@ -41,6 +41,8 @@ class Constraints:
             rows were not built from velocities.
         neighbor_index: ``(..., N, M)`` int index of the neighbour each row comes from, or None
             for the dense layout where column ``j`` is robot ``j``.
+        row_norm: ``|a|`` of every applying row when they all share it (CBF rows:
+            ``2 T_c / m``), which spares the solver a normalisation; None if unknown.
     """
 
     a: np.ndarray
@@ -48,6 +50,7 @@ class Constraints:
     mask: np.ndarray
     brake: np.ndarray | None = None
     neighbor_index: np.ndarray | None = None
+    row_norm: float | None = None
 
     @property
     def n_rows(self) -> np.ndarray:
@@ -238,12 +241,13 @@ def rows(
             total = speed_i + speed_j
             w2 = np.divide(speed_j, total, out=np.full_like(total, 0.5), where=total > 0)
             b = drift + w2 * gamma * barrier
-    a = (2.0 * t_c / params.mass) * n
+    norm = 2.0 * t_c / params.mass
     return Constraints(
-        a=a,
+        a=norm * n,
         b=np.where(mask, b, 0.0),
         mask=mask,
         brake=brake_input(v_self, params),
+        row_norm=norm,
     )
 
 

@@ -4,10 +4,10 @@ Robot ``i`` solves ``minimize 1/2 |u - u_nom|^2  subject to  a_ik . u <= b_ik`` 
 ``k``. The default solver ``"exact"`` works on the rows scaled to unit ``|a|`` and is exact:
 
 1. if ``u_nom`` satisfies every row it is the solution;
-2. otherwise the solution lies on the line of a row that ``u_nom`` violates; for every such
-   row, project ``u_nom`` onto its line and clip to the interval the other rows leave on that
-   line; the nearest clipped point is the projection onto the polygon (2 variables: at most
-   two rows are active at the optimum, so this enumeration is exhaustive);
+2. otherwise the solution lies on the line of a violated row: Seidel's incremental method
+   takes the most violated row, projects ``u_nom`` onto its line and clips to the interval the
+   rows taken so far leave there, until no row is violated (:func:`_project_incremental`);
+   the reference :func:`_project_enumerate` tries every violated row's line instead;
 3. if no line has a non-empty interval the polygon is empty, and the least achievable worst
    violation ``min_u max_k (a_k . u - b_k)`` is computed exactly from the dual LP, whose
    optimum has a support of two antiparallel rows or three rows that surround the origin.
@@ -83,6 +83,8 @@ class QPResult:
 
 def _unit_rows(cons: Constraints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows scaled to unit ``|a|``; raises on an applying row with ``a = 0``."""
+    if cons.row_norm is not None:  # every applying row has this norm; the others are zero
+        return cons.a / cons.row_norm, cons.b / cons.row_norm, cons.mask
     norm = np.linalg.norm(cons.a, axis=-1)
     zero = cons.mask & ~(norm > 0)
     if np.any(zero):
@@ -145,41 +147,42 @@ def _project_enumerate(u0, a_hat, b_hat, mask):
 
 
 def _project_incremental(u0, a_hat, b_hat, mask):
-    """Exact projection as :func:`_project_enumerate`, in expected O(M log M) per robot.
+    """Exact projection as :func:`_project_enumerate`, usually in a few O(M) passes per robot.
 
-    Seidel's incremental method: with rows taken in order, keep the projection ``u`` onto the
-    first ``k`` rows; if ``u`` violates row ``k + 1`` the new projection lies on that row's
-    line, so it is ``u0`` projected onto the line and clipped to the interval the first ``k``
-    rows leave (empty interval: empty polygon). Rows go most-violated first, so the
-    active rows usually come early and later rows are a cheap check for every robot at once.
+    Seidel's incremental method with a greedy order: keep the projection ``u`` of ``u0`` onto
+    the polygon of the rows taken so far; while some row is violated at ``u``, take the most
+    violated one. The new projection lies on that row's line (``u`` was optimal for the rows
+    taken, and violates the new one), so it is ``u0`` projected onto the line and clipped to
+    the interval the rows taken leave there; an empty interval means an empty polygon. When
+    no row is violated, ``u`` is feasible and optimal for a superset of the polygon, hence
+    optimal. Each pass takes a new row, so at most M passes; robots that are done drop out.
     """
     slack = _slack(u0, b_hat, mask)
-    excess = np.where(mask, np.einsum("rmk,rk->rm", a_hat, u0) - b_hat, -np.inf)
-    order = np.argsort(-excess, axis=-1, kind="stable")
-    a_s = np.take_along_axis(a_hat, order[..., None], axis=1)
-    b_s = np.take_along_axis(b_hat, order, axis=1)
-    m_s = np.take_along_axis(mask, order, axis=1)
     u = u0.copy()
     alive = np.ones(u0.shape[0], dtype=bool)
-    n_cols = int(m_s.sum(axis=-1).max(initial=0))
-    for k in range(n_cols):
-        a_k, b_k = a_s[:, k], b_s[:, k]
-        violated = m_s[:, k] & alive & (np.einsum("rj,rj->r", a_k, u) - b_k > slack)
-        idx = np.flatnonzero(violated)
-        if idx.size == 0:
-            continue
-        a_i, u0_i = a_k[idx], u0[idx]
-        foot = u0_i - (np.einsum("rj,rj->r", a_i, u0_i) - b_k[idx])[:, None] * a_i
-        tangent = np.stack([-a_i[:, 1], a_i[:, 0]], axis=-1)
-        if k == 0:
-            u[idx] = foot
-            continue
-        t_lo, t_hi, ok = _line_interval(
-            foot[:, None], tangent[:, None], a_s[idx, :k], b_s[idx, :k], m_s[idx, :k], slack[idx]
-        )
+    taken = np.zeros(mask.shape, dtype=bool)
+    todo = np.arange(u0.shape[0])
+    for _ in range(mask.shape[1]):
+        if todo.size == u0.shape[0]:  # first pass: no gathering
+            viol = np.where(mask, np.einsum("rmk,rk->rm", a_hat, u) - b_hat, -np.inf)
+        else:
+            viol = np.where(mask[todo], np.einsum("rmk,rk->rm", a_hat[todo], u[todo]) - b_hat[todo], -np.inf)
+        k = np.argmax(viol, axis=-1)
+        going = viol[np.arange(todo.size), k] > slack[todo]
+        todo, k = todo[going], k[going]
+        if todo.size == 0:
+            break
+        a_k, b_k, u0_t = a_hat[todo, k], b_hat[todo, k], u0[todo]
+        foot = u0_t - (np.einsum("rj,rj->r", a_k, u0_t) - b_k)[:, None] * a_k
+        tangent = np.stack([-a_k[:, 1], a_k[:, 0]], axis=-1)
+        t_lo, t_hi, ok = _line_interval(foot[:, None], tangent[:, None], a_hat[todo], b_hat[todo], taken[todo],
+                                        slack[todo])
         t = np.clip(0.0, t_lo[:, 0], np.maximum(t_lo[:, 0], t_hi[:, 0]))
-        u[idx] = foot + t[:, None] * tangent
-        alive[idx[~ok[:, 0]]] = False
+        u[todo] = foot + t[:, None] * tangent
+        taken[todo, k] = True
+        dead = ~ok[:, 0]
+        alive[todo[dead]] = False
+        todo = todo[~dead]
     return u, alive
 
 
@@ -420,7 +423,7 @@ def solve(
     a = np.asarray(constraints.a, dtype=np.float64).reshape(-1, n_rows_total, 2)
     b = np.asarray(constraints.b, dtype=np.float64).reshape(-1, n_rows_total)
     mask = np.asarray(constraints.mask, dtype=bool).reshape(-1, n_rows_total)
-    a_hat, b_hat, mask = _unit_rows(Constraints(a, b, mask))
+    a_hat, b_hat, mask = _unit_rows(Constraints(a, b, mask, row_norm=constraints.row_norm))
 
     if solver == "exact":
         u, feasible, least = _solve_exact(u0, a_hat, b_hat, mask, tol)
