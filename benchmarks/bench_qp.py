@@ -48,7 +48,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     available = set(qp.solver_names())
-    print(f"| N | solver | batch | ms per env-step | robot-steps/s | daqp / this |")
+    print("| N | solver | batch | ms per env-step | robot-steps/s | daqp / this |")
     print("|---|---|---|---|---|---|")
     for n in args.n:
         scenario, p, v, u_nom = congested_states(n, args.batch)
@@ -57,21 +57,23 @@ def main() -> None:
         results = {}
         for label, batch in (("exact", 1), ("exact", args.batch)):
             sub = cbf.constraints(p[:batch], v[:batch], scheme="asymmetric", params=scenario.cbf)
-            seconds = best_of(lambda sub=sub, batch=batch: qp.solve(u_nom[:batch], sub), args.repeats)
+            seconds = best_of(lambda sub=sub, u=u_nom[:batch]: qp.solve(u, sub), args.repeats)
             results[(label, batch)] = seconds / batch
         one = cbf.constraints(p[:1], v[:1], scheme="asymmetric", params=scenario.cbf)
         for backend in args.backends:
             if backend not in available:
                 print(f"| {n} | {backend} | - | not installed | | |")
                 continue
-            seconds = best_of(lambda backend=backend: qp.solve(u_nom[:1], one, solver=backend), max(1, args.repeats // 2))
+            solve_one = lambda backend=backend, u=u_nom[:1], one=one: qp.solve(u, one, solver=backend)  # noqa: E731
+            seconds = best_of(solve_one, max(1, args.repeats // 2))
             results[(backend, 1)] = seconds
         ref = results.get(("daqp", 1))
         for (label, batch), per_step in results.items():
             ratio = f"{ref / per_step:.1f}x" if ref else "-"
             print(f"| {n} | {label} | {batch} | {1e3 * per_step:.3f} | {n / per_step:,.0f} | {ratio} |")
         corrected = float((np.linalg.norm(active.u - u_nom, axis=-1) > 1e-9).mean())
-        print(f"|   | (state: {100 * corrected:.0f}% of robots corrected, {int(active.n_active.sum())} active rows) | | | | |")
+        active_rows = int(active.n_active.sum())
+        print(f"|   | (state: {100 * corrected:.0f}% of robots corrected, {active_rows} active rows) | | | | |")
 
 
 if __name__ == "__main__":

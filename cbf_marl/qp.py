@@ -175,8 +175,9 @@ def _project_incremental(u0, a_hat, b_hat, mask):
         a_k, b_k, u0_t = a_hat[todo, k], b_hat[todo, k], u0[todo]
         foot = u0_t - (np.einsum("rj,rj->r", a_k, u0_t) - b_k)[:, None] * a_k
         tangent = np.stack([-a_k[:, 1], a_k[:, 0]], axis=-1)
-        t_lo, t_hi, ok = _line_interval(foot[:, None], tangent[:, None], a_hat[todo], b_hat[todo], taken[todo],
-                                        slack[todo])
+        t_lo, t_hi, ok = _line_interval(
+            foot[:, None], tangent[:, None], a_hat[todo], b_hat[todo], taken[todo], slack[todo]
+        )
         t = np.clip(0.0, t_lo[:, 0], np.maximum(t_lo[:, 0], t_hi[:, 0]))
         u[todo] = foot + t[:, None] * tangent
         taken[todo, k] = True

@@ -17,8 +17,7 @@ EXPECTED_FILES = [
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
-    config = ReproduceConfig(out=out, trials=3, sweep_trials=1, radii=(0.5, 1.0), perturbations=(0.01,),
-                             progress=False)
+    config = ReproduceConfig(out=out, trials=3, sweep_trials=1, radii=(0.5, 1.0), perturbations=(0.01,), progress=False)
     return out, reproduce(config)
 
 
@@ -34,8 +33,16 @@ def test_table3_columns_and_invariants(tiny_run):
     out, _ = tiny_run
     with (out / "table3.csv").open() as handle:
         rows = list(csv.DictReader(handle))
-    for column in ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
-                   "infeasible_step_fraction", "min_distance", "collisions"]:
+    for column in [
+        "scheme",
+        "gamma",
+        "trials",
+        "no_solution_episodes",
+        "paper_no_solution_episodes",
+        "infeasible_step_fraction",
+        "min_distance",
+        "collisions",
+    ]:
         assert column in rows[0]
     assert len(rows) == 9
     for row in rows:
@@ -55,8 +62,10 @@ def test_1d_bounds_cross_under_symmetric_only(tiny_run):
     assert 1.35 <= summary["paper_1d"]["symmetric"]["first_no_solution_time"] <= 1.5
     with (tiny_run[0] / "fig2_3_bounds_1d.csv").open() as handle:
         rows = list(csv.DictReader(handle))
-    crossed = {s: any(float(r["lower"]) > float(r["upper"]) + 1e-9 for r in rows if r["scheme"] == s)
-               for s in ("symmetric", "asymmetric")}
+    crossed = {
+        s: any(float(r["lower"]) > float(r["upper"]) + 1e-9 for r in rows if r["scheme"] == s)
+        for s in ("symmetric", "asymmetric")
+    }
     assert crossed == {"symmetric": True, "asymmetric": False}
 
 
@@ -69,6 +78,7 @@ def test_sensitivity_cells(tiny_run):
 
 
 def test_cli_help_runs_in_a_subprocess():
-    result = subprocess.run([sys.executable, "-m", "cbf_marl.cli", "reproduce", "--help"], capture_output=True,
-                            text=True, check=True)
+    result = subprocess.run(
+        [sys.executable, "-m", "cbf_marl.cli", "reproduce", "--help"], capture_output=True, text=True, check=True
+    )
     assert "--quick" in result.stdout and "--trials" in result.stdout

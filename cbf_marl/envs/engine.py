@@ -158,7 +158,8 @@ class RendezvousEngine:
                         f"{len(ids)} reset envs, got {positions.shape} and {velocities.shape}"
                     )
                 r_s = self.scenario.cbf.r_s
-                explicit = [check_initial_state(p, v, r_s, self.n_agents) for p, v in zip(positions, velocities, strict=True)]
+                pairs = zip(positions, velocities, strict=True)
+                explicit = [check_initial_state(p, v, r_s, self.n_agents) for p, v in pairs]
             else:
                 explicit = [check_initial_state(positions, velocities, self.scenario.cbf.r_s, self.n_agents)] * len(ids)
         for slot, env in enumerate(ids):  # resets are rare; each env keeps its own generator

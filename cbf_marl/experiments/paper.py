@@ -163,8 +163,9 @@ def _plot_bounds(runs: dict[str, dict], path: Path, title: str, ylim: float | No
         ax.plot(run["time"], run["lower"], color="tab:blue", label="lower bound")
         crossed = ~run["feasible"]
         if crossed.any():
-            ax.fill_between(run["time"], run["lower"], run["upper"], where=crossed, color="orange", alpha=0.4,
-                            label="no solution")
+            ax.fill_between(
+                run["time"], run["lower"], run["upper"], where=crossed, color="orange", alpha=0.4, label="no solution"
+            )
         ax.set_title(f"{scheme}")
         ax.set_xlabel("time (s)")
         ax.grid(alpha=0.3)
@@ -182,8 +183,15 @@ def _bounds_csv(path: Path, runs: dict[str, dict]) -> None:
     rows = []
     for scheme, run in runs.items():
         for k in range(run["time"].size):
-            row = {"scheme": scheme, "time": run["time"][k], "lower": run["lower"][k], "upper": run["upper"][k],
-                   "feasible": int(run["feasible"][k]), "u": run["u"][k], "gap": run["gap"][k]}
+            row = {
+                "scheme": scheme,
+                "time": run["time"][k],
+                "lower": run["lower"][k],
+                "upper": run["upper"][k],
+                "feasible": int(run["feasible"][k]),
+                "u": run["u"][k],
+                "gap": run["gap"][k],
+            }
             row.update({f"x{i}": v for i, v in enumerate(run["x"][k])})
             rows.append(row)
     _write_csv(path, rows, list(rows[0]))
@@ -198,8 +206,12 @@ def figures_1d(out: Path, seed: int = 0) -> dict:
     summary = {}
     for scheme, run in runs.items():
         first, last, steps = _crossing(run)
-        summary[scheme] = {"first_no_solution_time": first, "last_no_solution_time": last,
-                           "no_solution_steps": steps, "min_gap": float(run["gap"].min())}
+        summary[scheme] = {
+            "first_no_solution_time": first,
+            "last_no_solution_time": last,
+            "no_solution_steps": steps,
+            "min_gap": float(run["gap"].min()),
+        }
     return summary
 
 
@@ -212,9 +224,13 @@ def figures_robot_experiment(out: Path, seed: int = 0) -> dict:
 
     scenario = make_scenario("robot_experiment")
     runs = {s: bounds_run(scenario, s, seed=seed) for s in ("symmetric", "asymmetric")}
-    _plot_bounds(runs, out / "fig10_11_bounds_robot_experiment.png",
-                 f"robot_experiment: centre robot's bounds, sensing noise {scenario.position_noise} m, "
-                 f"{scenario.velocity_noise} m/s (Figs. 10, 11)", ylim=1.0)
+    _plot_bounds(
+        runs,
+        out / "fig10_11_bounds_robot_experiment.png",
+        f"robot_experiment: centre robot's bounds, sensing noise {scenario.position_noise} m, "
+        f"{scenario.velocity_noise} m/s (Figs. 10, 11)",
+        ylim=1.0,
+    )
     _bounds_csv(out / "fig10_11_bounds_robot_experiment.csv", runs)
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), sharey=True)
     summary = {}
@@ -228,8 +244,12 @@ def figures_robot_experiment(out: Path, seed: int = 0) -> dict:
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         first, last, steps = _crossing(run)
-        summary[scheme] = {"closest_approach": float(run["gap"].min()), "no_solution_steps": steps,
-                           "first_no_solution_time": first, "positions_at_closest": run["x"][k].tolist()}
+        summary[scheme] = {
+            "closest_approach": float(run["gap"].min()),
+            "no_solution_steps": steps,
+            "first_no_solution_time": first,
+            "positions_at_closest": run["x"][k].tolist(),
+        }
     axes[0].set_ylabel("centre robot to nearest robot (m)")
     fig.suptitle("robot_experiment: closest approach (Figs. 12, 13)")
     fig.tight_layout()
@@ -240,9 +260,15 @@ def figures_robot_experiment(out: Path, seed: int = 0) -> dict:
         noisy = scenario.replace(position_noise=noise, velocity_noise=2 * noise)
         for scheme in ("symmetric", "asymmetric"):
             run = bounds_run(noisy, scheme, seed=seed)
-            noise_rows.append({"scheme": scheme, "position_noise": noise, "velocity_noise": 2 * noise,
-                               "no_solution_steps": int((~run["feasible"]).sum()),
-                               "closest_approach": float(run["gap"].min())})
+            noise_rows.append(
+                {
+                    "scheme": scheme,
+                    "position_noise": noise,
+                    "velocity_noise": 2 * noise,
+                    "no_solution_steps": int((~run["feasible"]).sum()),
+                    "closest_approach": float(run["gap"].min()),
+                }
+            )
     _write_csv(out / "robot_experiment_noise.csv", noise_rows, list(noise_rows[0]))
     summary["noise_sweep"] = noise_rows
     return summary
@@ -288,8 +314,9 @@ def _plot_margins(margins: dict, path: Path, dt: float) -> None:
 
     schemes = sorted({s for s, _ in margins}, key=SCHEMES.index)
     gammas = sorted({g for _, g in margins})
-    fig, axes = plt.subplots(len(schemes), len(gammas), figsize=(4 * len(gammas), 2.8 * len(schemes)),
-                             sharex=True, squeeze=False)
+    fig, axes = plt.subplots(
+        len(schemes), len(gammas), figsize=(4 * len(gammas), 2.8 * len(schemes)), sharex=True, squeeze=False
+    )
     for r, scheme in enumerate(schemes):
         for c, gamma in enumerate(gammas):
             ax = axes[r, c]
@@ -335,8 +362,9 @@ def sensitivity(config: ReproduceConfig, progress) -> list[dict]:
     for gamma in config.gammas:
         scenario = base.replace(cbf=base.cbf.replace(gamma=float(gamma)))
         for scheme in config.schemes:
-            batch = run_episodes(scenario, scheme, seeds=all_seeds, initial_states=(positions, velocities),
-                                 progress=progress)
+            batch = run_episodes(
+                scenario, scheme, seeds=all_seeds, initial_states=(positions, velocities), progress=progress
+            )
             per_episode = batch.no_solution_steps.sum(axis=-1)
             for c, (radius, pert) in enumerate(cells):
                 part = slice(c * seeds.size, (c + 1) * seeds.size)
@@ -353,10 +381,15 @@ def sensitivity(config: ReproduceConfig, progress) -> list[dict]:
 def _sweep_markdown(rows: list[dict], config: ReproduceConfig) -> str:
     parts = []
     for scheme in config.schemes:
-        header = ["gamma \\ (radius, perturbation)"] + [f"({r:g}, {p:g})" for r in config.radii
-                                                       for p in config.perturbations]
-        lines = [f"**{scheme}**: episodes with any no-solution out of {config.sweep_trials}", "",
-                 "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        header = ["gamma \\ (radius, perturbation)"] + [
+            f"({r:g}, {p:g})" for r in config.radii for p in config.perturbations
+        ]
+        lines = [
+            f"**{scheme}**: episodes with any no-solution out of {config.sweep_trials}",
+            "",
+            "| " + " | ".join(header) + " |",
+            "|" + "---|" * len(header),
+        ]
         for gamma in config.gammas:
             cells = [str(r["no_solution_episodes"]) for r in rows if r["scheme"] == scheme and r["gamma"] == gamma]
             lines.append(f"| {gamma:g} | " + " | ".join(cells) + " |")
@@ -391,8 +424,17 @@ def reproduce(config: ReproduceConfig) -> dict:
         summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed)
         rows, margins = table3(config, progress)
         _write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
-        md_columns = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
-                      "infeasible_step_fraction", "min_distance", "collisions", "success_rate"]
+        md_columns = [
+            "scheme",
+            "gamma",
+            "trials",
+            "no_solution_episodes",
+            "paper_no_solution_episodes",
+            "infeasible_step_fraction",
+            "min_distance",
+            "collisions",
+            "success_rate",
+        ]
         (out / "table3.md").write_text(_markdown_table(rows, md_columns) + "\n")
         _plot_margins(margins, out / "fig5_7_centralized_margin.png", scenario_2d.dt)
         summary["table3"] = rows
@@ -418,11 +460,22 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
     def when(entry):
         if entry["first_no_solution_time"] is None:
             return "never"
-        return f"from t = {entry['first_no_solution_time']:.3f} s to {entry['last_no_solution_time']:.3f} s " \
-               f"({entry['no_solution_steps']} steps)"
+        return (
+            f"from t = {entry['first_no_solution_time']:.3f} s to {entry['last_no_solution_time']:.3f} s "
+            f"({entry['no_solution_steps']} steps)"
+        )
 
-    md_columns = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
-                  "infeasible_step_fraction", "min_distance", "collisions", "success_rate"]
+    md_columns = [
+        "scheme",
+        "gamma",
+        "trials",
+        "no_solution_episodes",
+        "paper_no_solution_episodes",
+        "infeasible_step_fraction",
+        "min_distance",
+        "collisions",
+        "success_rate",
+    ]
     lines = [
         "# cbf-marl: reproduction of Etchu, Origane and Kurabayashi",
         "",

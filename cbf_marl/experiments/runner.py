@@ -108,8 +108,9 @@ def run_episodes(
     n_envs = int(seeds.shape[0])
     steps = scenario.max_cycles if steps is None else int(steps)
     engine = RendezvousEngine(scenario, n_envs)
-    shield = CBFShield(scheme, scenario.cbf, solver=solver, tol=tol, on_infeasible=on_infeasible,
-                       neighbors=neighbors, u_max=u_max)
+    shield = CBFShield(
+        scheme, scenario.cbf, solver=solver, tol=tol, on_infeasible=on_infeasible, neighbors=neighbors, u_max=u_max
+    )
     shielded = ShieldedEngine(engine, shield)
     if initial_states is None:
         shielded.reset([int(s) for s in seeds])
