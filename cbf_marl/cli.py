@@ -24,6 +24,45 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from cbf_marl.train import TrainConfig, train
+
+    config = TrainConfig(
+        algo=args.algo,
+        scheme=args.scheme,
+        scenario=args.scenario,
+        gamma=args.gamma,
+        n_agents=args.n_agents,
+        timesteps=args.timesteps,
+        seed=args.seed,
+        n_envs=args.n_envs,
+        out=args.out,
+        progress_bar=not args.no_progress,
+    )
+    path = train(config)
+    print(f"wrote {path} and {path.parent / 'config.json'}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from cbf_marl.experiments.paper import _markdown_table
+    from cbf_marl.train import EVAL_COLUMNS, evaluate
+
+    rows = evaluate(
+        args.policy,
+        args.scheme,
+        args.gamma or [None],
+        episodes=args.episodes,
+        seed=args.seed,
+        scenario=args.scenario,
+        out=args.out,
+    )
+    print(_markdown_table(rows, EVAL_COLUMNS))
+    if args.out:
+        print(f"wrote {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cbf-marl", description="Decentralized CBF safety filters for robot swarms")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -36,6 +75,30 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--no-sweep", action="store_true", help="skip the sensitivity sweep")
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(func=_reproduce)
+
+    schemes = ["none", "symmetric", "speed_ratio", "asymmetric"]
+    tr = sub.add_parser("train", help="train an SB3 policy (shared by every robot) behind the CBF shield")
+    tr.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
+    tr.add_argument("--scheme", choices=schemes, default="asymmetric", help="shield during training")
+    tr.add_argument("--scenario", default="paper_2d")
+    tr.add_argument("--gamma", type=float, default=None, help="CBF gamma (default: the scenario's)")
+    tr.add_argument("--n-agents", type=int, default=None)
+    tr.add_argument("--timesteps", type=int, default=200_000, help="robot-steps of experience")
+    tr.add_argument("--n-envs", type=int, default=4, help="rendezvous envs stepped together")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--out", default="runs/ppo", help="folder for model.zip, config.json, tb/")
+    tr.add_argument("--no-progress", action="store_true")
+    tr.set_defaults(func=_train)
+
+    ev = sub.add_parser("evaluate", help="no-solution rates, collisions and success of policies under schemes")
+    ev.add_argument("--policy", nargs="+", default=["pd"], help="pd, random, or paths of model.zip files")
+    ev.add_argument("--scheme", nargs="+", default=["asymmetric"], choices=schemes)
+    ev.add_argument("--gamma", nargs="+", type=float, default=None, help="CBF gammas (default: the scenario's)")
+    ev.add_argument("--episodes", type=int, default=20)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--scenario", default="paper_2d")
+    ev.add_argument("--out", default=None, help="CSV file for the table")
+    ev.set_defaults(func=_evaluate)
     return parser
 
 

@@ -1,0 +1,129 @@
+"""``cbf_marl.train.train``: PPO (or SAC) with parameter sharing behind the CBF shield."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import random
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cbf_marl._validation import check_choice
+from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.scenarios import make_scenario
+from cbf_marl.shield import FILTER_SCHEMES
+
+ALGOS = ("ppo", "sac")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (written to ``config.json`` beside the model).
+
+    Attributes:
+        algo: ``"ppo"`` or ``"sac"``.
+        scheme: shield scheme during training; ``"none"`` trains without the shield.
+        scenario: scenario name.
+        gamma: the CBF's gamma (None: the scenario's).
+        n_agents: robots (None: the scenario's).
+        timesteps: total robot-steps of experience (SB3 ``total_timesteps``).
+        seed: seeds Python, numpy, torch and the envs.
+        n_envs: rendezvous envs stepped together (slots = n_envs x n_agents).
+        action_bound: bound of the policy's actions (nominal inputs).
+        learning_rate: optimizer step size.
+        n_steps: PPO rollout length per slot.
+        batch_size: minibatch size.
+        out: output folder (``model.zip``, ``config.json``, ``tb/``).
+        progress_bar: show SB3's progress bar.
+    """
+
+    algo: str = "ppo"
+    scheme: str = "asymmetric"
+    scenario: str = "paper_2d"
+    gamma: float | None = None
+    n_agents: int | None = None
+    timesteps: int = 200_000
+    seed: int = 0
+    n_envs: int = 4
+    action_bound: float = 2.0
+    learning_rate: float = 3e-4
+    n_steps: int = 128
+    batch_size: int = 1024
+    out: str = "runs/ppo"
+    progress_bar: bool = False
+
+    def __post_init__(self) -> None:
+        check_choice("algo", self.algo, ALGOS)
+        check_choice("scheme", self.scheme, FILTER_SCHEMES)
+        if self.timesteps < 1:
+            raise InvalidArgumentError(f"timesteps must be >= 1, got {self.timesteps}")
+
+    def make_scenario(self):
+        changes = {}
+        if self.gamma is not None:
+            changes["gamma"] = self.gamma
+        if self.n_agents is not None:
+            changes["n_agents"] = self.n_agents
+        return make_scenario(self.scenario, **changes)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's ``random``, numpy's global generator and torch in one place."""
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 (seeds libraries that still use the global generator)
+    torch.manual_seed(seed)
+
+
+def make_vec_env(config: TrainConfig):
+    """The monitored, seeded training VecEnv of ``config``."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from cbf_marl.train.vec_env import RendezvousVecEnv
+
+    venv = RendezvousVecEnv(
+        config.make_scenario(), config.n_envs, scheme=config.scheme, action_bound=config.action_bound
+    )
+    venv.seed(config.seed)
+    return VecMonitor(venv)
+
+
+def train(config: TrainConfig | None = None, **overrides) -> Path:
+    """Train a shared policy for every robot; returns the path of ``model.zip``.
+
+    ``train(timesteps=50_000, scheme="none", out="runs/unshielded")`` and
+    ``train(TrainConfig(...))`` both work. Writes ``model.zip``, ``config.json`` and
+    TensorBoard logs under ``tb/`` in ``config.out``.
+    """
+    config = dataclasses.replace(config or TrainConfig(), **overrides)
+    from stable_baselines3 import PPO, SAC
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seed_everything(config.seed)
+    venv = make_vec_env(config)
+    common = {
+        "seed": config.seed,
+        "verbose": 0,
+        "tensorboard_log": str(out / "tb"),
+        "device": "cpu",
+        "learning_rate": config.learning_rate,
+    }
+    if config.algo == "ppo":
+        model = PPO("MlpPolicy", venv, n_steps=config.n_steps, batch_size=config.batch_size, **common)
+    else:
+        model = SAC("MlpPolicy", venv, batch_size=config.batch_size, **common)
+    model.learn(
+        total_timesteps=config.timesteps,
+        progress_bar=config.progress_bar,
+        tb_log_name=f"rendezvous_v0__{config.algo}__{config.scheme}__{config.seed}",
+    )
+    path = out / "model.zip"
+    model.save(path)
+    record = dataclasses.asdict(config)
+    record["scenario_params"] = {k: str(v) for k, v in dataclasses.asdict(config.make_scenario()).items()}
+    (out / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+    return path

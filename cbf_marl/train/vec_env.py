@@ -1,0 +1,133 @@
+"""An SB3 ``VecEnv`` over the batched, shielded engine: every robot of every env is one slot.
+
+Parameter sharing: ``num_envs = B x N`` slots with the same observation and action spaces;
+slot ``e * N + i`` is robot ``i`` of env ``e``. Actions are the nominal inputs ``u_nom``; the
+shield filters them before the engine steps. Episodes end by truncation at ``max_cycles`` for
+all robots of an env together; the env then resets automatically, and each of its slots'
+``infos`` carries ``terminal_observation`` and ``TimeLimit.truncated = True`` as SB3 expects.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from cbf_marl.envs import RendezvousEngine, RewardWeights
+from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.scenarios import Scenario
+from cbf_marl.shield import CBFShield, ShieldedEngine
+
+
+class RendezvousVecEnv(VecEnv):
+    """SB3 vectorized rendezvous with the CBF shield.
+
+    Args:
+        scenario: the scenario.
+        n_envs: B, the number of rendezvous envs (``num_envs = B x N`` slots).
+        scheme: shield scheme (``"none"`` trains without the shield).
+        action_bound: actions are ``Box(-action_bound, action_bound, (2,))`` (SB3 clips to it).
+        k_neighbors: neighbours in each observation.
+        reward_weights: the dense reward's weights.
+        shield_kwargs: more :class:`~cbf_marl.shield.CBFShield` arguments (solver,
+            on_infeasible, neighbors, u_max, tol).
+
+    Seeding: ``seed(s)`` makes the next reset draw env ``e``'s initial state from seed
+    ``s + e``; later automatic resets continue each env's own generator, so a run is
+    reproducible from its seed.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        n_envs: int = 8,
+        *,
+        scheme: str = "asymmetric",
+        action_bound: float = 2.0,
+        k_neighbors: int = 6,
+        reward_weights: RewardWeights | None = None,
+        **shield_kwargs: Any,
+    ):
+        if not (np.isfinite(action_bound) and action_bound > 0):
+            raise InvalidArgumentError(f"action_bound must be finite and > 0, got {action_bound!r}")
+        self.engine = RendezvousEngine(scenario, n_envs, k_neighbors=k_neighbors, reward_weights=reward_weights)
+        self.shielded = ShieldedEngine(self.engine, CBFShield(scheme, scenario.cbf, **shield_kwargs))
+        self.n_agents = scenario.n_agents
+        self.n_envs_inner = n_envs
+        self.render_mode = None
+        obs_space = spaces.Box(-np.inf, np.inf, (self.engine.obs_dim,), np.float32)
+        act_space = spaces.Box(-action_bound, action_bound, (2,), np.float32)
+        super().__init__(n_envs * scenario.n_agents, obs_space, act_space)
+        self._actions: np.ndarray | None = None
+        self._returns = np.zeros((n_envs, self.n_agents))
+        self._needs_reset = True
+
+    def _env_seeds(self) -> list[int | None]:
+        return [self._seeds[e * self.n_agents] for e in range(self.n_envs_inner)]
+
+    def reset(self) -> np.ndarray:
+        self.shielded.reset(self._env_seeds())
+        self._reset_seeds()
+        self._returns[:] = 0.0
+        self._needs_reset = False
+        return self.engine.observations().reshape(self.num_envs, -1)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.shape != (self.num_envs, 2):
+            raise InvalidArgumentError(f"actions must have shape ({self.num_envs}, 2), got {actions.shape}")
+        self._actions = actions
+
+    def step_wait(self):
+        if self._needs_reset:
+            raise InvalidArgumentError("call reset() before step()")
+        assert self._actions is not None
+        u_nom = self._actions.reshape(self.n_envs_inner, self.n_agents, 2)
+        result, out = self.shielded.step(u_nom)
+        rewards = result.rewards.astype(np.float32)
+        self._returns += result.rewards
+        obs = self.engine.observations()
+        done_envs = np.flatnonzero(result.truncated)
+        infos: list[dict[str, Any]] = []
+        feasible = out.result.feasible
+        for e in range(self.n_envs_inner):  # one info dict per slot, as SB3's API requires
+            for i in range(self.n_agents):
+                infos.append(
+                    {
+                        "cbf_feasible": bool(feasible[e, i]),
+                        "correction": float(out.correction[e, i]),
+                        "collision": bool(result.collision[e, i]),
+                    }
+                )
+        if done_envs.size:
+            stats = self.shielded.stats
+            for e in done_envs:
+                for i in range(self.n_agents):
+                    slot = infos[e * self.n_agents + i]
+                    slot["terminal_observation"] = obs[e, i].copy()
+                    slot["TimeLimit.truncated"] = True
+                    slot["success"] = bool(result.success[e])
+                    slot["no_solution_steps"] = int(stats.no_solution_steps[e, i])
+            self.shielded.reset(None, done_envs)
+            self._returns[done_envs] = 0.0
+            obs = self.engine.observations()
+        dones = np.repeat(result.truncated, self.n_agents)
+        return obs.reshape(self.num_envs, -1), rewards.reshape(-1), dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        method = getattr(self, method_name)
+        return [method(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
