@@ -10,7 +10,8 @@ Robot ``i`` solves ``minimize 1/2 |u - u_nom|^2  subject to  a_ik . u <= b_ik`` 
    the reference :func:`_project_enumerate` tries every violated row's line instead;
 3. if no line has a non-empty interval the polygon is empty, and the least achievable worst
    violation ``min_u max_k (a_k . u - b_k)`` is computed exactly from the dual LP, whose
-   optimum has a support of two antiparallel rows or three rows that surround the origin.
+   optimum has a support of two antiparallel rows or three rows that surround the origin
+   (for robots with more than 40 rows, by scipy's HiGHS LP instead).
 
 **No-solution** means that least worst violation exceeds ``tol``. Robots whose polygon is empty
 but within ``tol`` are feasible and get the projection onto the rows relaxed by ``tol``.
@@ -227,6 +228,22 @@ def _least_violation_chunk(a_hat, b_hat, mask):
 
 
 _TRIPLE_BUDGET = 1_000_000  # (robot, triple) pairs per chunk of the dual enumeration
+_ENUMERATE_MAX_ROWS = 40  # above this many rows the least violation comes from HiGHS instead
+
+
+def _least_violation_lp(a_hat, b_hat, mask):
+    """``min_u max_k (a_k . u - b_k)`` by an LP (scipy's HiGHS), robot by robot: for robots with
+    more rows than the O(M^3) enumeration should take. Exact to HiGHS's 1e-9 tolerances."""
+    from scipy.optimize import linprog
+
+    out = np.full(a_hat.shape[0], -np.inf)
+    for r in range(a_hat.shape[0]):
+        rows = mask[r]
+        a_ub = np.concatenate([a_hat[r][rows], -np.ones((int(rows.sum()), 1))], axis=1)
+        lp = linprog([0.0, 0.0, 1.0], A_ub=a_ub, b_ub=b_hat[r][rows], bounds=[(None, None)] * 3, method="highs")
+        if lp.status == 0:
+            out[r] = lp.fun
+    return out
 
 
 def _least_violation(a_hat, b_hat, mask):
@@ -241,9 +258,13 @@ def _least_violation(a_hat, b_hat, mask):
     b_hat = np.take_along_axis(b_hat, order, axis=1)
     mask = np.take_along_axis(mask, order, axis=1)
     counts = mask.sum(axis=-1)
+    many = np.flatnonzero(counts > _ENUMERATE_MAX_ROWS)
+    if many.size:
+        out[many] = _least_violation_lp(a_hat[many], b_hat[many], mask[many])
     by_count = np.argsort(-counts, kind="stable")  # most rows first: a chunk's first is its largest
+    by_count = by_count[counts[by_count] <= _ENUMERATE_MAX_ROWS]
     start = 0
-    while start < n_robots:
+    while start < by_count.size:
         m = int(counts[by_count[start]])
         per_robot = max(1, m * (m - 1) * (m - 2) // 6 + m * (m - 1) // 2)
         stop = start + max(1, _TRIPLE_BUDGET // per_robot)

@@ -196,3 +196,12 @@ def test_render_rgb_array_and_gif(tmp_path):
 
     with Image.open(path) as gif:
         assert gif.n_frames == 6
+
+
+def test_actions_outside_a_finite_space_are_refused():
+    env = rendezvous_v0.parallel_env(n_agents=3, action_bound=1.0)
+    env.reset(seed=0)
+    zero = {a: np.zeros(2) for a in env.agents}
+    with pytest.raises(InvalidArgumentError, match=r"must lie in the action space \[-1, 1\]\^2"):
+        env.step({**zero, "robot_2": np.array([1.5, 0.0])})
+    env.step({**zero, "robot_2": np.array([1.0, -1.0])})  # the boundary is inside

@@ -29,9 +29,10 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     ## Action Space
 
     ``Box(-action_bound, action_bound, (2,), float32)`` per agent: the input ``u`` (force, an
-    acceleration when m = 1). The env applies the action it is given, without clipping (a
-    filter may send inputs outside the policy's range, such as Theorem 2's brake); non-finite
-    actions and wrong shapes raise an error.
+    acceleration when m = 1), applied as given, never clipped. Actions outside the space,
+    non-finite actions and wrong shapes raise :class:`cbf_marl.InvalidArgumentError`. The
+    :class:`~cbf_marl.wrappers.SafetyFilter` checks the policy's actions against the space and
+    may then apply filtered inputs outside it (Theorem 2's brake can be large).
 
     | Num | Action | Min | Max |
     |-----|--------|-----|-----|
@@ -133,6 +134,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         if not (isinstance(action_bound, (int, float)) and action_bound > 0):
             raise InvalidArgumentError(f"action_bound must be a number > 0, got {action_bound!r}")
         self.render_mode = render_mode
+        self.action_bound = float(action_bound)
         self.engine = RendezvousEngine(self.scenario, 1, k_neighbors=k_neighbors, reward_weights=reward_weights)
         self.possible_agents = [f"robot_{i}" for i in range(self.scenario.n_agents)]
         self.agents: list[str] = []
@@ -192,13 +194,23 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             value = np.asarray(actions[agent], dtype=np.float64)
             if value.shape != (2,):
                 raise InvalidArgumentError(f"actions[{agent!r}] must have shape (2,), got {value.shape}")
+            if not np.all(np.isfinite(value)):
+                raise InvalidArgumentError(f"actions[{agent!r}] must be finite, got {value.tolist()}")
+            if np.any(np.abs(value) > self.action_bound):
+                raise InvalidArgumentError(
+                    f"actions[{agent!r}] must lie in the action space [-{self.action_bound:g}, "
+                    f"{self.action_bound:g}]^2, got {value.tolist()}"
+                )
             inputs[0, self._index[agent]] = value
         return inputs
 
     def step(self, actions: dict):
         if not self.agents:
             raise InvalidArgumentError("step() called on a finished episode; call reset() first")
-        return self.step_inputs(self.actions_to_array(actions))
+        step = self.step_inputs(self.actions_to_array(actions))
+        if self.render_mode == "human":
+            self.render()
+        return step
 
     def step_inputs(self, inputs: np.ndarray):
         """Step with ``(1, N, 2)`` inputs and return the PettingZoo 5-tuple (used by wrappers)."""
@@ -213,8 +225,6 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         infos = self._infos(result)
         if truncated:
             self.agents = []
-        if self.render_mode == "human":
-            self.render()
         return observations, rewards, terminations, truncations, infos
 
     def _observations(self) -> dict:

@@ -92,8 +92,11 @@ class SafetyFilter(BaseParallelWrapper):
         u_nominal = base.actions_to_array(actions)
         out, centralized = self.shielded.filter(u_nominal)
         stats = self.shielded.stats
-        filtered = {agent: out.u[0, i].copy() for agent, i in base._index.items() if agent in actions}
-        observations, rewards, terminations, truncations, infos = self.env.step(filtered)
+        if self.env is base:  # filtered inputs may leave the policy's action space: step the engine
+            observations, rewards, terminations, truncations, infos = base.step_inputs(out.u)
+        else:
+            filtered = {agent: out.u[0, i].copy() for agent, i in base._index.items() if agent in actions}
+            observations, rewards, terminations, truncations, infos = self.env.step(filtered)
         pending_nearest = np.array([[infos[a]["nearest_distance"] for a in base.possible_agents]])
         stats.update(out, centralized, pending_nearest)
         self.shielded.last, self.shielded.last_centralized = out, centralized

@@ -1,0 +1,149 @@
+"""Stress, numerical edge cases and faults of the safety guarantee."""
+
+import warnings
+
+import numpy as np
+import pytest
+from helpers import least_violation_lp, random_problem
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cbf_marl import CBFParams, cbf, qp
+from cbf_marl.cbf import Constraints
+from cbf_marl.experiments import run_episodes
+from cbf_marl.scenarios import make_scenario
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_rows=st.integers(1, 45))
+def test_verdict_matches_an_lp(seed, n_rows):
+    rng = np.random.default_rng(seed)
+    a, b, u_nom = random_problem(rng, n_rows, degenerate=seed % 2 == 0)
+    res = qp.solve(u_nom[None], Constraints(a[None], b[None], np.ones((1, n_rows), dtype=bool)))
+    least = least_violation_lp(a, b)
+    assert res.max_violation[0] == pytest.approx(max(least, 0.0), abs=1e-7)
+    if abs(least - 1e-6) > 1e-7:
+        assert bool(res.feasible[0]) == (least <= 1e-6)
+
+
+STRESS_TOLERANCE = 1e-4  # m below r_s allowed in the stress test (discrete time; measured 2.2e-5)
+
+
+def in_safe_set(p, v, params):
+    """Every pair has h >= 0 (8): the set C that Theorem 2's invariance starts from."""
+    p_rel, v_rel = cbf.relative_states(p, v)
+    off = ~np.eye(p.shape[0], dtype=bool)
+    return bool(np.all(cbf.h(p_rel[off], v_rel[off], params) >= 0))
+
+
+def stress_states(rng, n_agents, count, scenario):
+    """Initial states in the safe set C over random circle radius and perturbation size."""
+    positions, velocities = [], []
+    while len(positions) < count:
+        cell = scenario.replace(
+            radius=float(rng.uniform(0.5, 3.0)) * max(1.0, n_agents / 20),
+            position_perturbation=float(rng.uniform(0.0, 0.03)),
+            velocity_perturbation=float(rng.uniform(0.0, 0.3)),
+        )
+        p, v = cell.initial_state(rng)
+        if in_safe_set(p, v, scenario.cbf):
+            positions.append(p)
+            velocities.append(v)
+    return np.stack(positions), np.stack(velocities)
+
+
+@pytest.mark.slow
+def test_stress_1000_episodes_asymmetric_never_fails():
+    """1,008 seeded paper_2d episodes over N, gamma, radius and perturbation."""
+    rng = np.random.default_rng(2024)
+    episodes, closest = 0, np.inf
+    for n_agents in (3, 8, 20, 50):
+        for gamma in (0.3, 1.0, 5.0, 20.0):
+            scenario = make_scenario("paper_2d", n_agents=n_agents, gamma=gamma)
+            states = stress_states(rng, n_agents, 63, scenario)
+            batch = run_episodes(scenario, "asymmetric", seeds=np.arange(63), initial_states=states)
+            assert batch.no_solution_steps.sum() == 0, (n_agents, gamma)
+            assert batch.fallback_count.sum() == 0
+            # (10) holds at every step; between steps the zero-order hold lets pairs dip below r_s
+            # by a discrete-time amount (worst measured here: 2.2e-5 m at gamma = 20)
+            assert batch.centralized_margin.min() >= -1e-9
+            assert batch.min_distance >= scenario.cbf.r_s - STRESS_TOLERANCE
+            closest = min(closest, batch.min_distance - scenario.cbf.r_s)
+            episodes += batch.episodes
+    assert episodes >= 1000
+    print(f"stress: {episodes} asymmetric episodes, closest approach r_s {closest:+.3e} m")
+
+
+@pytest.mark.slow
+def test_stress_symmetric_failures_are_counted_not_crashes():
+    rng = np.random.default_rng(7)
+    failures = 0
+    for n_agents in (8, 30):
+        scenario = make_scenario("paper_2d", n_agents=n_agents, gamma=5.0)
+        states = stress_states(rng, n_agents, 20, scenario)
+        for fallback in ("relax", "brake", "nominal"):
+            batch = run_episodes(
+                scenario, "symmetric", seeds=np.arange(20), initial_states=states, on_infeasible=fallback, steps=200
+            )
+            assert batch.fallback_count.sum() == batch.no_solution_steps.sum()
+            assert np.isfinite(batch.min_distance_per_step).all()
+            failures += batch.no_solution_episodes
+    assert failures > 0
+
+
+def _no_warnings(fn):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with np.errstate(all="raise"):
+            return fn()
+
+
+@pytest.mark.parametrize("scheme", ["symmetric", "speed_ratio", "asymmetric"])
+def test_numerical_edge_cases(scheme):
+    params = CBFParams(gamma=1.0, t_c=0.025, r_s=0.5)
+    cases = {
+        "exactly at r_s": (np.array([[0.0, 0.0], [0.5, 0.0], [0.25, 0.25 * np.sqrt(3)]]), np.zeros((3, 2))),
+        "equal velocities": (np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]), np.ones((3, 2))),
+        "speeds of 1e6": (np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]),
+                          np.array([[1e6, 0.0], [-1e6, 0.0], [0.0, -1e6]])),
+        "at rest": (np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), np.zeros((3, 2))),
+    }  # fmt: skip
+    for name, (p, v) in cases.items():
+        rows = _no_warnings(lambda p=p, v=v: cbf.constraints(p, v, scheme=scheme, params=params))
+        res = _no_warnings(lambda rows=rows: qp.solve(np.zeros((3, 2)), rows))
+        assert np.isfinite(res.u).all() and np.isfinite(res.max_violation).all(), name
+        if scheme == "asymmetric":
+            assert res.feasible.all(), name
+    tiny = CBFParams(gamma=1.0, t_c=1e-9, r_s=0.5)
+    p, v = cases["speeds of 1e6"]
+    rows = _no_warnings(lambda: cbf.constraints(p, v, scheme=scheme, params=tiny))
+    res = _no_warnings(lambda: qp.solve(np.zeros((3, 2)), rows))
+    assert np.isfinite(res.u).all()
+
+
+def test_a_1000_robot_swarm_step():
+    """A dense 1,000-robot grid (spacing 1.25 r_s) all heading for its centre, sensing radius."""
+    from cbf_marl.scenarios import CustomScenario
+
+    xs = (np.arange(1000) % 40) * 0.1
+    ys = (np.arange(1000) // 40) * 0.1
+    p = np.stack([xs - xs.mean(), ys - ys.mean()], axis=-1)
+    scenario = CustomScenario(
+        positions=tuple(map(tuple, p)),
+        velocities=tuple(map(tuple, -0.5 * p)),
+        cbf=CBFParams(gamma=5.0, t_c=0.025, r_s=0.08),
+    )
+    batch = _no_warnings(lambda: run_episodes(scenario, "asymmetric", seeds=[0], steps=3, neighbors=0.3))
+    assert batch.no_solution_steps.sum() == 0 and np.isfinite(batch.min_distance_per_step).all()
+    assert batch.mean_correction[0] > 0  # the filter was active
+
+
+def test_many_rows_use_the_lp_path_and_agree():
+    rng = np.random.default_rng(3)
+    problems = [random_problem(rng, 60) for _ in range(20)]
+    a = np.stack([p[0] for p in problems])[:, None]
+    b = np.stack([p[1] for p in problems])[:, None]
+    u = np.stack([p[2] for p in problems])[:, None]
+    res = qp.solve(u, Constraints(a, b, np.ones(b.shape, dtype=bool)))
+    for i, (ai, bi, _) in enumerate(problems):
+        assert res.max_violation[i, 0] == pytest.approx(max(least_violation_lp(ai, bi), 0.0), abs=1e-8)
