@@ -177,6 +177,7 @@ def rows(
     scheme: str,
     params: CBFParams,
     on_coincident: str = "raise",
+    self_index: np.ndarray | None = None,
 ) -> Constraints:
     """Each robot's rows from what it senses: the core of every scheme.
 
@@ -190,7 +191,9 @@ def rows(
         on_coincident: what to do where two robots coincide (distance < 1e-12 m), so that n is
             undefined: ``"raise"`` (:class:`UnsafeStateError`), or ``"fixed"``, used inside
             simulations after a collision: ``n = (+1, 0)`` toward a higher-index robot and
-            ``(-1, 0)`` toward a lower one (dense layout), keeping the pair's rows opposite.
+            ``(-1, 0)`` toward a lower one, keeping the pair's rows opposite.
+        self_index: ``(N,)`` index of each row's robot among the ``M`` candidates, for
+            ``"fixed"`` (default: the dense layout, robot i is candidate i).
 
     Returns:
         :class:`Constraints` with ``a = 2 (T_c/m) n`` and
@@ -211,7 +214,8 @@ def rows(
     coincident = mask & (d < _COINCIDENT)
     if np.any(coincident) and on_coincident == "fixed":
         n_rows, n_cols = mask.shape[-2:]
-        sign = np.where(np.arange(n_cols)[None, :] > np.arange(n_rows)[:, None], 1.0, -1.0)
+        own = np.arange(n_rows) if self_index is None else np.asarray(self_index)
+        sign = np.where(np.arange(n_cols)[None, :] > own[:, None], 1.0, -1.0)
         fixed = np.stack([sign, np.zeros_like(sign)], axis=-1) * _COINCIDENT
         p_rel = np.where(coincident[..., None], fixed, p_rel)
         d = np.where(coincident, _COINCIDENT, d)

@@ -8,15 +8,13 @@ inputs for every robot of every env at once. :class:`ShieldedEngine` couples it 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from cbf_marl import cbf, qp
+from cbf_marl import _kernels, cbf, qp
 from cbf_marl._validation import check_choice
 from cbf_marl.cbf import SCHEMES, Constraints
 from cbf_marl.envs.engine import RendezvousEngine, Sensed, StepResult
-from cbf_marl.errors import InvalidArgumentError, UnknownNameError
+from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams, check_positive
 
 FILTER_SCHEMES: tuple[str, ...] = ("none", *SCHEMES)
@@ -34,7 +32,6 @@ def input_limit_rows(u_max: float, sides: int = 16) -> tuple[np.ndarray, np.ndar
     return a, np.full(sides, u_max * np.cos(np.pi / sides))
 
 
-@dataclass(frozen=True)
 class ShieldOutput:
     """One filtered step for every robot of every env.
 
@@ -42,20 +39,29 @@ class ShieldOutput:
         u: ``(B, N, 2)`` inputs to apply.
         u_nominal: ``(B, N, 2)`` the policy's actions.
         result: the :class:`~cbf_marl.qp.QPResult` (feasibility, violation, status, ...).
-        constraints: the rows the robots used (including input-limit rows).
         margin: ``(B, N)`` decentralized margin ``min_j (b_ij - a_ij . u_i)`` with the applied
             input (``+inf`` for a robot with no rows).
         correction: ``(B, N)`` ``|u - u_nom|``.
         fallback_used: ``(B, N)`` bool, robots whose input came from ``on_infeasible``.
+        constraints: the rows the robots used (including input-limit rows); built on first
+            use when the compiled path did not need them.
     """
 
-    u: np.ndarray
-    u_nominal: np.ndarray
-    result: qp.QPResult
-    constraints: Constraints
-    margin: np.ndarray
-    correction: np.ndarray
-    fallback_used: np.ndarray
+    def __init__(self, u, u_nominal, result, margin, fallback_used, constraints=None, build=None):
+        self.u = u
+        self.u_nominal = u_nominal
+        self.result = result
+        self.margin = margin
+        self.correction = np.linalg.norm(u - u_nominal, axis=-1)
+        self.fallback_used = fallback_used
+        self._constraints = constraints
+        self._build = build
+
+    @property
+    def constraints(self) -> Constraints:
+        if self._constraints is None:
+            self._constraints = self._build()
+        return self._constraints
 
 
 class CBFShield:
@@ -74,6 +80,9 @@ class CBFShield:
         u_max: input limit ``|u_i| <= u_max`` as extra rows (a 16-gon inscribed in the disc,
             see :func:`input_limit_rows`); with it no scheme is guaranteed feasible.
         measure_scheme: the rows reported under ``scheme="none"``.
+        backend: ``"auto"`` (compiled kernels when numba is installed and the configuration
+            allows: solver ``"exact"``, ``neighbors`` None or a radius, scheme not ``"none"``),
+            ``"numpy"`` (the reference implementation) or ``"numba"``.
     """
 
     def __init__(
@@ -87,6 +96,7 @@ class CBFShield:
         neighbors: float | np.ndarray | None = None,
         u_max: float | None = None,
         measure_scheme: str = "asymmetric",
+        backend: str = "auto",
     ):
         self.scheme = check_choice("scheme", scheme, FILTER_SCHEMES)
         self.measure_scheme = check_choice("measure_scheme", measure_scheme, SCHEMES)
@@ -103,6 +113,15 @@ class CBFShield:
         self.neighbors = neighbors
         self.u_max = None if u_max is None else check_positive("u_max", u_max)
         self._limit_rows = None if self.u_max is None else input_limit_rows(self.u_max)
+        self.backend = check_choice("backend", backend, ("auto", "numpy", "numba"))
+        compiled_ok = solver == "exact" and self.scheme != "none" and not isinstance(neighbors, np.ndarray)
+        if backend == "numba" and not (_kernels.HAVE_NUMBA and compiled_ok):
+            raise InvalidArgumentError(
+                "backend='numba' needs numba installed (pip install cbf-marl[fast]), solver='exact', a scheme "
+                f"other than 'none' and neighbors None or a radius; got numba={_kernels.HAVE_NUMBA}, "
+                f"solver={solver!r}, scheme={scheme!r}, neighbors={type(neighbors).__name__}"
+            )
+        self.compiled = backend != "numpy" and _kernels.HAVE_NUMBA and compiled_ok
 
     @property
     def row_scheme(self) -> str:
@@ -135,20 +154,117 @@ class CBFShield:
 
     def __call__(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
         """Filter ``u_nominal (B, N, 2)`` given ``sensed``."""
+        if self.compiled:
+            return self._call_compiled(sensed, u_nominal)
         rows = self.constraints(sensed)
         result = qp.solve(u_nominal, rows, solver=self.solver, tol=self.tol, on_infeasible=self.on_infeasible)
         u = u_nominal if self.scheme == "none" else result.u
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
-        slack = np.where(rows.mask, rows.b - np.einsum("...mk,...k->...m", rows.a, u), np.inf)
-        return ShieldOutput(
+        return ShieldOutput(u, u_nominal, result, _margin(rows, u), fallback_used, constraints=rows)
+
+    def _call_compiled(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
+        """The fused kernel for every robot; robots with an empty polygon go through numpy."""
+        n_envs, n_agents = u_nominal.shape[:2]
+        p = self.params
+        none = np.zeros((0, 0, 0, 2))
+        lim_a, lim_b = self._limit_rows if self._limit_rows is not None else (np.zeros((0, 2)), np.zeros(0))
+        u = np.empty((n_envs, n_agents, 2))
+        empty = np.empty((n_envs, n_agents), dtype=np.bool_)
+        n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
+        n_active = np.empty((n_envs, n_agents), dtype=np.int64)
+        margin = np.empty((n_envs, n_agents))
+        radius = np.inf if self.neighbors is None else float(self.neighbors)
+        _kernels.shield_kernel(
+            np.ascontiguousarray(sensed.positions), np.ascontiguousarray(sensed.velocities),
+            none if sensed.p_noise is None else sensed.p_noise, none if sensed.v_noise is None else sensed.v_noise,
+            np.ascontiguousarray(u_nominal, dtype=np.float64), _kernels.SCHEME_CODES[self.scheme], p.t_c, p.gamma,
+            p.r_s, p.mass, radius, lim_a, lim_b, u, empty, n_rows, n_active, margin,
+        )  # fmt: skip
+        feasible = np.ones((n_envs, n_agents), dtype=bool)
+        max_violation = np.zeros((n_envs, n_agents))
+        status = np.zeros((n_envs, n_agents), dtype=np.int8)
+        fallback, n_fallback = None, 0
+        env_idx, robot_idx = np.nonzero(empty)
+        if env_idx.size:  # empty polygons: exact least violation and fallback in numpy
+            rows = self._subset_rows(sensed, env_idx, robot_idx)
+            try:
+                sub = qp.solve(
+                    u_nominal[env_idx, robot_idx], rows, solver="exact", tol=self.tol, on_infeasible=self.on_infeasible
+                )
+            except InfeasibleQPError as error:
+                robots = [(int(env_idx[r]), int(robot_idx[r])) for (r,) in error.robots]
+                raise InfeasibleQPError(
+                    f"no input satisfies the CBF rows of {len(robots)} robot(s) (env, robot): {robots[:10]}", robots
+                ) from error
+            u[env_idx, robot_idx] = sub.u
+            feasible[env_idx, robot_idx] = sub.feasible
+            max_violation[env_idx, robot_idx] = sub.max_violation
+            n_active[env_idx, robot_idx] = sub.n_active
+            status[env_idx, robot_idx] = sub.status
+            margin[env_idx, robot_idx] = _margin(rows, sub.u)
+            fallback, n_fallback = sub.fallback, sub.n_fallback
+        result = qp.QPResult(
             u=u,
-            u_nominal=u_nominal,
-            result=result,
-            constraints=rows,
-            margin=slack.min(axis=-1, initial=np.inf),
-            correction=np.linalg.norm(u - u_nominal, axis=-1),
-            fallback_used=fallback_used,
+            feasible=feasible,
+            max_violation=max_violation,
+            n_rows=n_rows,
+            n_active=n_active,
+            status=status,
+            fallback=fallback,
+            n_fallback=n_fallback,
         )
+        return ShieldOutput(u, u_nominal, result, margin, ~feasible, build=lambda: self.constraints(sensed))
+
+    def _subset_rows(self, sensed: Sensed, env_idx: np.ndarray, robot_idx: np.ndarray) -> Constraints:
+        """Rows of the robots ``(env_idx[r], robot_idx[r])`` only, ``(R, N)`` candidates each."""
+        positions, velocities = sensed.positions[env_idx], sensed.velocities[env_idx]
+        p_rel = positions - positions[np.arange(env_idx.size), robot_idx][:, None]
+        v_self = velocities[np.arange(env_idx.size), robot_idx]
+        v_rel = velocities - v_self[:, None]
+        if sensed.p_noise is not None:
+            p_rel = p_rel + sensed.p_noise[env_idx, robot_idx]
+            v_rel = v_rel + sensed.v_noise[env_idx, robot_idx]
+        mask = np.ones(p_rel.shape[:-1], dtype=bool)
+        mask[np.arange(env_idx.size), robot_idx] = False
+        if self.neighbors is not None:
+            mask &= np.einsum("rmk,rmk->rm", p_rel, p_rel) <= float(self.neighbors) ** 2
+        rows = cbf.rows(
+            p_rel,
+            v_rel,
+            v_self,
+            mask,
+            scheme=self.row_scheme,
+            params=self.params,
+            on_coincident="fixed",
+            self_index=robot_idx,
+        )
+        if self._limit_rows is not None:
+            rows = rows.append(*self._limit_rows)
+        return rows
+
+
+def _margin(rows: Constraints, u: np.ndarray) -> np.ndarray:
+    """``min_j (b_j - a_j . u)`` over each robot's rows (``+inf`` with none)."""
+    slack = np.where(rows.mask, rows.b - np.einsum("...mk,...k->...m", rows.a, u), np.inf)
+    return slack.min(axis=-1, initial=np.inf)
+
+
+def centralized_margin(positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams):
+    """``(B,)`` :func:`cbf_marl.cbf.centralized_margin`, compiled when numba is installed."""
+    if not _kernels.HAVE_NUMBA:
+        return cbf.centralized_margin(positions, velocities, inputs, params)
+    out = np.empty(positions.shape[0])
+    _kernels.centralized_margin_kernel(
+        np.ascontiguousarray(positions),
+        np.ascontiguousarray(velocities),
+        np.ascontiguousarray(inputs),
+        params.t_c,
+        params.gamma,
+        params.r_s,
+        params.mass,
+        out,
+    )
+    return out
 
 
 class ShieldStats:
@@ -214,8 +330,7 @@ class ShieldedEngine:
         """Filter without stepping: ``(output, centralized margin (B,))``."""
         u_nominal = self.engine.check_inputs(u_nominal)
         out = self.shield(self.engine.sense(), u_nominal)
-        centralized = cbf.centralized_margin(self.engine.positions, self.engine.velocities, out.u, self.shield.params)
-        return out, centralized
+        return out, centralized_margin(self.engine.positions, self.engine.velocities, out.u, self.shield.params)
 
     def step(self, u_nominal: np.ndarray) -> tuple[StepResult, ShieldOutput]:
         out, centralized = self.filter(u_nominal)

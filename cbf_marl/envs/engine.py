@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cbf_marl import dynamics
+from cbf_marl import _kernels, dynamics
 from cbf_marl._validation import as_float_array
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.scenarios import Scenario, check_initial_state
@@ -31,20 +31,43 @@ class RewardWeights:
     collision: float = 1.0
 
 
-class Sensed(NamedTuple):
+class Sensed:
     """What each robot senses at the current step (with the scenario's noise).
 
     Attributes:
-        p_rel: ``(B, N, N, 2)`` ``p_j - p_i`` as robot i measures it (exact 0 on the diagonal).
-        v_rel: ``(B, N, N, 2)`` ``v_j - v_i`` as robot i measures it.
+        positions, velocities: ``(B, N, 2)`` the true state the measurement was taken from.
+        p_noise, v_noise: ``(B, N, N, 2)`` sensing noise on robot i's measurement of robot j,
+            or None without noise.
         v_self: ``(B, N, 2)`` each robot's own velocity (from its encoders, exact).
         goal_offset: ``(B, N, 2)`` ``goal - p_i``.
+        p_rel: ``(B, N, N, 2)`` ``p_j - p_i`` as robot i measures it (exact 0 on the diagonal),
+            computed on first use.
+        v_rel: ``(B, N, N, 2)`` ``v_j - v_i`` as robot i measures it, computed on first use.
     """
 
-    p_rel: np.ndarray
-    v_rel: np.ndarray
-    v_self: np.ndarray
-    goal_offset: np.ndarray
+    def __init__(self, positions, velocities, p_noise, v_noise, goal_offset):
+        self.positions = positions
+        self.velocities = velocities
+        self.p_noise = p_noise
+        self.v_noise = v_noise
+        self.v_self = velocities
+        self.goal_offset = goal_offset
+        self._p_rel = None
+        self._v_rel = None
+
+    @property
+    def p_rel(self) -> np.ndarray:
+        if self._p_rel is None:
+            p_rel = self.positions[:, None, :, :] - self.positions[:, :, None, :]
+            self._p_rel = p_rel if self.p_noise is None else p_rel + self.p_noise
+        return self._p_rel
+
+    @property
+    def v_rel(self) -> np.ndarray:
+        if self._v_rel is None:
+            v_rel = self.velocities[:, None, :, :] - self.velocities[:, :, None, :]
+            self._v_rel = v_rel if self.v_noise is None else v_rel + self.v_noise
+        return self._v_rel
 
 
 class StepResult(NamedTuple):
@@ -65,6 +88,15 @@ def pairwise_distance(positions: np.ndarray) -> np.ndarray:
     n_agents = positions.shape[-2]
     dist[..., np.arange(n_agents), np.arange(n_agents)] = np.inf
     return dist
+
+
+def nearest_distance(positions: np.ndarray) -> np.ndarray:
+    """``(B, N)`` distance from each robot to its nearest other robot (compiled when numba is there)."""
+    if _kernels.HAVE_NUMBA:
+        out = np.empty(positions.shape[:2])
+        _kernels.nearest_kernel(np.ascontiguousarray(positions), out)
+        return out
+    return pairwise_distance(positions).min(axis=-1)
 
 
 class RendezvousEngine:
@@ -179,12 +211,13 @@ class RendezvousEngine:
         """What every robot senses now (one noise draw per step, shared by the observation and
         the safety filter)."""
         if self._sensed is None:
-            p_rel = self.positions[:, None, :, :] - self.positions[:, :, None, :]
-            v_rel = self.velocities[:, None, :, :] - self.velocities[:, :, None, :]
             sc = self.scenario
+            p_noise = v_noise = None
             if sc.position_noise or sc.velocity_noise:
-                p_rel, v_rel = p_rel + self._noise(sc.position_noise), v_rel + self._noise(sc.velocity_noise)
-            self._sensed = Sensed(p_rel, v_rel, self.velocities.copy(), self.goal - self.positions)
+                p_noise, v_noise = self._noise(sc.position_noise), self._noise(sc.velocity_noise)
+            self._sensed = Sensed(
+                self.positions.copy(), self.velocities.copy(), p_noise, v_noise, self.goal - self.positions
+            )
         return self._sensed
 
     def _noise(self, std: float) -> np.ndarray:
@@ -250,7 +283,7 @@ class RendezvousEngine:
         self.steps += 1
         self._sensed = None
         goal_distance = np.linalg.norm(self.goal - self.positions, axis=-1)
-        nearest = pairwise_distance(self.positions).min(axis=-1)
+        nearest = nearest_distance(self.positions)
         collision = nearest < sc.cbf.r_s
         w = self.reward_weights
         rewards = (

@@ -402,7 +402,20 @@ def _sweep_markdown(rows: list[dict], config: ReproduceConfig) -> str:
 
 def _versions() -> dict[str, str]:
     versions = {"python": platform.python_version(), "platform": platform.platform()}
-    for name in ("cbf-marl", "numpy", "scipy", "qpsolvers", "clarabel", "pettingzoo", "gymnasium", "matplotlib"):
+    from cbf_marl import _kernels
+
+    versions["backend"] = "numba kernels" if _kernels.HAVE_NUMBA else "numpy"
+    for name in (
+        "cbf-marl",
+        "numpy",
+        "numba",
+        "scipy",
+        "qpsolvers",
+        "clarabel",
+        "pettingzoo",
+        "gymnasium",
+        "matplotlib",
+    ):
         try:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:

@@ -1,0 +1,72 @@
+"""The compiled kernels against the numpy reference implementation."""
+
+import numpy as np
+import pytest
+
+from cbf_marl import _kernels, cbf
+from cbf_marl.envs import RendezvousEngine
+from cbf_marl.envs.engine import nearest_distance, pairwise_distance
+from cbf_marl.scenarios import make_scenario
+from cbf_marl.shield import CBFShield, centralized_margin
+
+pytestmark = pytest.mark.skipif(not _kernels.HAVE_NUMBA, reason="numba is not installed")
+
+
+@pytest.mark.parametrize("scheme", ["symmetric", "speed_ratio", "asymmetric"])
+@pytest.mark.parametrize(
+    "scenario, extra",
+    [("paper_2d", {}), ("paper_2d", {"u_max": 1.0}), ("paper_2d", {"neighbors": 0.3}),
+     ("robot_experiment", {}), ("paper_1d", {"on_infeasible": "brake"})],
+)  # fmt: skip
+def test_compiled_shield_equals_numpy(scheme, scenario, extra):
+    sc = make_scenario(scenario, gamma=5.0) if scenario == "paper_2d" else make_scenario(scenario)
+    engines = [RendezvousEngine(sc, 6) for _ in range(2)]
+    shields = [CBFShield(scheme, sc.cbf, backend=b, **extra) for b in ("numpy", "numba")]
+    for engine in engines:
+        engine.reset(list(range(6)))
+    compared = infeasible = 0
+    for _ in range(120):
+        outs = []
+        for engine, shield in zip(engines, shields, strict=True):
+            u_nom = sc.nominal_input(engine.positions, engine.velocities)
+            outs.append(shield(engine.sense(), u_nom))
+        ref, fast = outs
+        np.testing.assert_array_equal(ref.result.feasible, fast.result.feasible)
+        np.testing.assert_allclose(fast.u, ref.u, atol=1e-9, rtol=1e-9)
+        np.testing.assert_allclose(fast.result.max_violation, ref.result.max_violation, atol=1e-9)
+        np.testing.assert_array_equal(fast.result.n_rows, ref.result.n_rows)
+        np.testing.assert_allclose(fast.margin, ref.margin, atol=1e-7, rtol=1e-7)
+        assert np.abs(fast.result.n_active - ref.result.n_active).max() <= 1
+        infeasible += int((~ref.result.feasible).sum())
+        compared += 1
+        for engine in engines:
+            engine.step(ref.u)  # same trajectory for both
+    assert compared == 120
+    if scheme == "symmetric" and scenario != "robot_experiment":
+        assert infeasible > 0  # the fallback path was exercised
+
+
+def test_centralized_margin_and_nearest_kernels():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-2, 2, (5, 12, 2))
+    v = rng.normal(size=(5, 12, 2))
+    u = rng.normal(size=(5, 12, 2))
+    params = make_scenario("paper_2d").cbf
+    np.testing.assert_allclose(
+        centralized_margin(p, v, u, params), cbf.centralized_margin(p, v, u, params), rtol=1e-12, atol=1e-12
+    )
+    np.testing.assert_allclose(nearest_distance(p), pairwise_distance(p).min(axis=-1), rtol=1e-14)
+
+
+def test_compiled_constraints_are_built_on_demand():
+    sc = make_scenario("paper_2d")
+    engine = RendezvousEngine(sc, 2)
+    engine.reset([0, 1])
+    out = CBFShield("asymmetric", sc.cbf, backend="numba")(engine.sense(), np.zeros((2, 20, 2)))
+    rows = out.constraints
+    assert rows.a.shape == (2, 20, 20, 2)
+    np.testing.assert_allclose(
+        out.margin,
+        np.where(rows.mask, rows.b - np.einsum("benk,bek->ben", rows.a, out.u), np.inf).min(axis=-1),
+        rtol=1e-9,
+    )
