@@ -1,5 +1,8 @@
 """QP solve time per env-step: "exact" (batched) against qpsolvers back ends robot by robot.
 
+"exact" is the numpy implementation (rows given); "exact+rows (numba)" is the compiled kernel,
+which builds the rows and solves the QPs in one pass, so its time includes the rows.
+
 States are congested rendezvous states: ``paper_2d`` (N robots, gamma = 1) run under the
 asymmetric filter until the robots crowd the goal. Prints a table; asserts nothing about time.
 
@@ -13,7 +16,7 @@ import time
 
 import numpy as np
 
-from cbf_marl import cbf, qp
+from cbf_marl import _kernels, cbf, qp
 from cbf_marl.envs import RendezvousEngine
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
@@ -59,6 +62,14 @@ def main() -> None:
             sub = cbf.constraints(p[:batch], v[:batch], scheme="asymmetric", params=scenario.cbf)
             seconds = best_of(lambda sub=sub, u=u_nom[:batch]: qp.solve(u, sub), args.repeats)
             results[(label, batch)] = seconds / batch
+        if _kernels.HAVE_NUMBA:
+            from cbf_marl.envs.engine import Sensed
+
+            shield = CBFShield("asymmetric", scenario.cbf, backend="numba")
+            for batch in (1, args.batch):
+                sensed = Sensed(p[:batch], v[:batch], None, None, -p[:batch])
+                seconds = best_of(lambda sensed=sensed, u=u_nom[:batch], f=shield: f(sensed, u), args.repeats)
+                results[("exact+rows (numba)", batch)] = seconds / batch
         one = cbf.constraints(p[:1], v[:1], scheme="asymmetric", params=scenario.cbf)
         for backend in args.backends:
             if backend not in available:

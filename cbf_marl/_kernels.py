@@ -217,3 +217,36 @@ if HAVE_NUMBA:
                     dy = positions[e, j, 1] - positions[e, i, 1]
                     best = min(best, math.sqrt(dx * dx + dy * dy))
             out[e, i] = best
+
+    @numba.njit(parallel=True, cache=True, fastmath=False)
+    def least_violation_kernel(a_hat, b_hat, mask, out):  # pragma: no cover - compiled
+        """:func:`cbf_marl.qp._least_violation_chunk` robot by robot: the dual LP's vertices."""
+        n_robots, n_rows = mask.shape
+        for r in numba.prange(n_robots):
+            best = -np.inf
+            for k in range(n_rows):
+                if not mask[r, k]:
+                    continue
+                for q in range(k + 1, n_rows):
+                    if not mask[r, q]:
+                        continue
+                    sx = a_hat[r, k, 0] + a_hat[r, q, 0]
+                    sy = a_hat[r, k, 1] + a_hat[r, q, 1]
+                    if math.sqrt(sx * sx + sy * sy) <= 1e-9:
+                        best = max(best, -0.5 * (b_hat[r, k] + b_hat[r, q]))
+                    for w in range(q + 1, n_rows):
+                        if not mask[r, w]:
+                            continue
+                        l0 = a_hat[r, q, 0] * a_hat[r, w, 1] - a_hat[r, q, 1] * a_hat[r, w, 0]
+                        l1 = a_hat[r, w, 0] * a_hat[r, k, 1] - a_hat[r, w, 1] * a_hat[r, k, 0]
+                        l2 = a_hat[r, k, 0] * a_hat[r, q, 1] - a_hat[r, k, 1] * a_hat[r, q, 0]
+                        total = l0 + l1 + l2
+                        if abs(total) <= 1e-14:
+                            continue
+                        l0 /= total
+                        l1 /= total
+                        l2 /= total
+                        if l0 < -1e-15 or l1 < -1e-15 or l2 < -1e-15:
+                            continue
+                        best = max(best, -(l0 * b_hat[r, k] + l1 * b_hat[r, q] + l2 * b_hat[r, w]))
+            out[r] = best

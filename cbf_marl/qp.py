@@ -247,6 +247,26 @@ def _least_violation_lp(a_hat, b_hat, mask):
 
 
 def _least_violation(a_hat, b_hat, mask):
+    """Exact least worst violation per robot: compiled when numba is installed, else numpy."""
+    from cbf_marl import _kernels
+
+    if not _kernels.HAVE_NUMBA or a_hat.shape[0] == 0:
+        return _least_violation_numpy(a_hat, b_hat, mask)
+    out = np.full(a_hat.shape[0], -np.inf)
+    many = mask.sum(axis=-1) > _ENUMERATE_MAX_ROWS
+    if many.any():
+        out[many] = _least_violation_lp(a_hat[many], b_hat[many], mask[many])
+    few = ~many
+    if few.any():
+        result = np.empty(int(few.sum()))
+        _kernels.least_violation_kernel(
+            np.ascontiguousarray(a_hat[few]), np.ascontiguousarray(b_hat[few]), np.ascontiguousarray(mask[few]), result
+        )
+        out[few] = result
+    return out
+
+
+def _least_violation_numpy(a_hat, b_hat, mask):
     """:func:`_least_violation_chunk` for ``(R, M)`` rows, in chunks of robots with similar row
     counts, each trimmed to its own rows, so memory stays bounded for up to hundreds of rows."""
     n_robots = a_hat.shape[0]

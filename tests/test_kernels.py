@@ -70,3 +70,23 @@ def test_compiled_constraints_are_built_on_demand():
         np.where(rows.mask, rows.b - np.einsum("benk,bek->ben", rows.a, out.u), np.inf).min(axis=-1),
         rtol=1e-9,
     )
+
+
+def test_least_violation_kernel_equals_numpy():
+    from helpers import random_problem
+
+    from cbf_marl import qp
+
+    rng = np.random.default_rng(5)
+    problems = [random_problem(rng, int(rng.integers(2, 30)), degenerate=i % 3 == 0) for i in range(2000)]
+    m = max(len(p[1]) for p in problems)
+    a = np.zeros((2000, m, 2))
+    b = np.zeros((2000, m))
+    mask = np.zeros((2000, m), dtype=bool)
+    for i, (ai, bi, _) in enumerate(problems):
+        norm = np.linalg.norm(ai, axis=1)
+        a[i, : len(bi)], b[i, : len(bi)], mask[i, : len(bi)] = ai / norm[:, None], bi / norm, True
+    fast = qp._least_violation(a, b, mask)
+    ref = qp._least_violation_numpy(a, b, mask)
+    np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
+    assert np.isfinite(ref).sum() > 500

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbf_marl.envs.engine import RendezvousEngine, pairwise_distance
-from cbf_marl.policies import PDPolicy
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
@@ -88,6 +87,7 @@ def run_episodes(
     neighbors: float | None = None,
     u_max: float | None = None,
     tol: float = 1e-6,
+    backend: str = "auto",
     steps: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> EpisodeBatch:
@@ -97,10 +97,12 @@ def run_episodes(
         scenario: the scenario (its ``cbf`` gives the CBF parameters).
         scheme: filter scheme (``"none"`` for unfiltered baselines).
         seeds: one seed per episode (initial-state perturbation and sensing noise).
-        policy: batched policy ``(B, N, obs_dim) -> (B, N, 2)``; default the scenario's PD.
+        policy: batched policy ``(B, N, obs_dim) -> (B, N, 2)`` on the observations; None (default)
+            applies the scenario's nominal PD input (1) to the true state in float64, as the paper
+            does, without building observations.
         initial_states: optional ``(B, N, 2)`` positions and velocities instead of the
             scenario's (for sweeps that batch several scenarios' states).
-        solver, on_infeasible, neighbors, u_max, tol: see :class:`CBFShield`.
+        solver, on_infeasible, neighbors, u_max, tol, backend: see :class:`CBFShield`.
         steps: episode length (default the scenario's ``max_cycles``).
         progress: called with 1 after every step (for progress bars).
     """
@@ -116,7 +118,6 @@ def run_episodes(
         shielded.reset([int(s) for s in seeds])
     else:
         shielded.reset([int(s) for s in seeds], positions=initial_states[0], velocities=initial_states[1])
-    policy = PDPolicy.from_scenario(scenario) if policy is None else policy
     n = scenario.n_agents
     infeasible = np.zeros((n_envs, steps), dtype=np.int64)
     centralized = np.zeros((n_envs, steps))
@@ -126,7 +127,11 @@ def run_episodes(
     correction = np.zeros(n_envs)
     reached = np.full(n_envs, -1, dtype=np.int64)
     for t in range(steps):
-        result, out = shielded.step(policy(engine.observations()))
+        if policy is None:
+            u_nominal = scenario.nominal_input(engine.positions, engine.velocities)
+        else:
+            u_nominal = policy(engine.observations())
+        result, out = shielded.step(u_nominal)
         infeasible[:, t] = (~out.result.feasible).sum(axis=-1)
         centralized[:, t] = shielded.last_centralized
         closest[:, t] = result.nearest_distance.min(axis=-1)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from cbf_marl.experiments.runner import run_episodes
-from cbf_marl.policies import PDPolicy, RandomPolicy
+from cbf_marl.policies import RandomPolicy
 from cbf_marl.scenarios import make_scenario
 
 EVAL_COLUMNS = ["policy", "scheme", "gamma", "episodes", "no_solution_episodes", "infeasible_step_fraction",
@@ -35,9 +35,9 @@ def load_policy(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
     return policy
 
 
-def _policy(name: str, scenario, seed: int) -> Callable[[np.ndarray], np.ndarray]:
+def _policy(name: str, scenario, seed: int) -> Callable[[np.ndarray], np.ndarray] | None:
     if name == "pd":
-        return PDPolicy.from_scenario(scenario)
+        return None  # the scenario's PD on the true state (run_episodes' default)
     if name == "random":
         return RandomPolicy(bound=2.0, seed=seed)
     return load_policy(name)
