@@ -11,7 +11,15 @@ def _reproduce(args: argparse.Namespace) -> int:
     from cbf_marl.experiments.paper import ReproduceConfig, reproduce
 
     base = ReproduceConfig.quick() if args.quick else ReproduceConfig()
-    changes = {"out": Path(args.out), "seed": args.seed, "sweep": not args.no_sweep, "progress": not args.no_progress}
+    changes = {
+        "out": Path(args.out),
+        "seed": args.seed,
+        "sweep": not args.no_sweep,
+        "progress": not args.no_progress,
+        "backend": args.backend,
+        "ray_address": args.ray_address,
+        "resume": args.resume,
+    }
     if args.trials is not None:
         changes["trials"] = args.trials
     if args.sweep_trials is not None:
@@ -63,6 +71,18 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_backend(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help="where chunks of episodes run (ray: pip install 'cbf-marl[ray]')",
+    )
+    parser.add_argument(
+        "--ray-address", default=None, help="address of a running Ray cluster (default: start a local Ray instance)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cbf-marl", description="Decentralized CBF safety filters for robot swarms")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -74,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     rep.add_argument("--no-sweep", action="store_true", help="skip the sensitivity sweep")
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_backend(rep)
+    rep.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run in OUT/chunks")
     rep.set_defaults(func=_reproduce)
 
     schemes = ["none", "symmetric", "speed_ratio", "asymmetric"]
@@ -98,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--scenario", default="paper_2d")
     ev.add_argument("--out", default=None, help="CSV file for the table")
+    _add_backend(ev)
     ev.set_defaults(func=_evaluate)
     return parser
 

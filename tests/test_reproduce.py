@@ -26,7 +26,7 @@ def test_a_tiny_run_writes_every_file(tiny_run):
     for name in EXPECTED_FILES:
         assert (out / name).stat().st_size > 0, name
     report = (out / "report.md").read_text()
-    assert "Seeds 0 .. 2" in report and "numpy" in report and "Run time" in report
+    assert "SeedSequence(0)" in report and "numpy" in report and "Run time" in report
 
 
 def test_table3_columns_and_invariants(tiny_run):

@@ -87,8 +87,10 @@ def test_same_seed_same_actions(tmp_path):
 
 def test_evaluate_counts_like_a_hand_count(tmp_path):
     """paper_1d, u_nom = 0, symmetric: count through the PettingZoo SafetyFilter by hand."""
+    from cbf_marl.experiments.backends import chunk_seeds
+
     env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_1d"), scheme="symmetric")
-    env.reset(seed=0)
+    env.reset(seed=chunk_seeds(0, 1, 1)[0][0])  # the seed evaluate gives its one episode
     infeasible, steps, closest, corrections = 0, 0, np.inf, []
     while env.agents:
         _, _, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})

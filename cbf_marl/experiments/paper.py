@@ -19,7 +19,8 @@ import numpy as np
 
 from cbf_marl import cbf
 from cbf_marl.envs import RendezvousEngine
-from cbf_marl.experiments.runner import COLLISION_TOL, EpisodeBatch, run_episodes
+from cbf_marl.experiments.backends import Chunk, chunk_seeds, concatenate, make_backend, run_chunks
+from cbf_marl.experiments.runner import COLLISION_TOL, EpisodeBatch
 from cbf_marl.scenarios import Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
@@ -54,6 +55,12 @@ class ReproduceConfig:
         radii, perturbations: the sweep's circle radii (m) and initial perturbation sizes (std
             of positions in m and of velocities in m/s).
         progress: show progress bars.
+        chunk_size: episodes per chunk (a unit of work and of checkpointing); chunk ``c`` takes
+            its seeds from the ``c``-th child of ``SeedSequence(seed)``, the same for every
+            configuration, so schemes and gammas see the same initial states.
+        backend: ``"local"`` or ``"ray"``. ray_address: a Ray cluster (None: start one locally).
+        resume: keep the chunks already in ``out/chunks`` from an interrupted run of the same
+            configuration and run only the rest.
     """
 
     out: Path = Path("results")
@@ -66,6 +73,10 @@ class ReproduceConfig:
     radii: Sequence[float] = (0.5, 1.0, 2.0)
     perturbations: Sequence[float] = (0.001, 0.01, 0.05)
     progress: bool = True
+    chunk_size: int = 25
+    backend: str = "local"
+    ray_address: str | None = None
+    resume: bool = False
 
     @classmethod
     def quick(cls, **changes) -> ReproduceConfig:
@@ -83,7 +94,7 @@ class _Progress:
         if self.enabled:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=self.total, unit="step", desc="reproduce", mininterval=1.0)
+            self.bar = tqdm(total=self.total, unit="chunk", desc="reproduce", mininterval=1.0)
         return self
 
     def __call__(self, n: int) -> None:
@@ -293,15 +304,30 @@ def _table_row(batch: EpisodeBatch, seeds: str) -> dict:
     }
 
 
-def table3(config: ReproduceConfig, progress) -> tuple[list[dict], dict]:
-    """Table 3 and the per-step centralized margins of Figs. 5-7."""
-    seeds = np.arange(config.seed, config.seed + config.trials)
+def table3_chunks(config: ReproduceConfig) -> list[Chunk]:
+    """Table 3's work: every (gamma, scheme) in chunks of ``chunk_size`` episodes."""
+    size = min(config.chunk_size, config.trials)
+    n_chunks = -(-config.trials // size)
+    seeds = chunk_seeds(config.seed, n_chunks, size)
+    seeds[-1] = seeds[-1][: config.trials - size * (n_chunks - 1)]
+    return [
+        Chunk(key=f"table3__{scheme}__gamma{float(gamma):g}__{c:03d}", scenario="paper_2d", scheme=scheme,
+              seeds=tuple(seeds[c]), changes={"gamma": float(gamma)})
+        for gamma in config.gammas for scheme in config.schemes for c in range(n_chunks)
+    ]  # fmt: skip
+
+
+def table3(config: ReproduceConfig, results: dict) -> tuple[list[dict], dict]:
+    """Table 3 and the per-step centralized margins of Figs. 5-7, from the chunks' results."""
     rows, margins = [], {}
+    chunks = table3_chunks(config)
     for gamma in config.gammas:
-        scenario = make_scenario("paper_2d", gamma=float(gamma))
         for scheme in config.schemes:
-            batch = run_episodes(scenario, scheme, seeds=seeds, progress=progress)
-            rows.append(_table_row(batch, f"{seeds[0]}..{seeds[-1]}"))
+            parts = [c for c in chunks if c.scheme == scheme and c.changes["gamma"] == float(gamma)]
+            batch = concatenate([results[c.key] for c in parts])
+            rows.append(
+                _table_row(batch, f"SeedSequence({config.seed}), {len(parts)} chunk(s) of {len(parts[0].seeds)}")
+            )
             margins[(scheme, float(gamma))] = batch.centralized_margin
     return rows, margins
 
@@ -340,41 +366,30 @@ def _plot_margins(margins: dict, path: Path, dt: float) -> None:
 # ----------------------------------------------------------------------------- sensitivity
 
 
-def sensitivity(config: ReproduceConfig, progress) -> list[dict]:
-    """Table 3's counts as the circle radius and the initial perturbation vary.
+def sensitivity_chunks(config: ReproduceConfig) -> list[Chunk]:
+    """The sweep's work: one chunk per (gamma, scheme, radius, perturbation) cell, all cells on
+    the same seeds (the first child of ``SeedSequence(seed + 1)``)."""
+    seeds = tuple(chunk_seeds(config.seed + 1, 1, config.sweep_trials)[0])
+    return [
+        Chunk(key=f"sweep__{scheme}__gamma{float(g):g}__r{float(r):g}__p{float(p):g}", scenario="paper_2d",
+              scheme=scheme, seeds=seeds, changes={"gamma": float(g), "radius": float(r),
+                                                    "position_perturbation": float(p),
+                                                    "velocity_perturbation": float(p)})
+        for g in config.gammas for scheme in config.schemes for r in config.radii for p in config.perturbations
+    ]  # fmt: skip
 
-    For each scheme and gamma, every (radius, perturbation) cell's seeded initial states run
-    in one batch (the dynamics and CBF are the same; only the initial states differ).
-    """
-    base = make_scenario("paper_2d")
-    cells = [(float(r), float(p)) for r in config.radii for p in config.perturbations]
-    seeds = np.arange(config.seed, config.seed + config.sweep_trials)
-    positions, velocities, all_seeds = [], [], []
-    for radius, pert in cells:
-        cell = base.replace(radius=radius, position_perturbation=pert, velocity_perturbation=pert)
-        for s in seeds:
-            p, v = cell.initial_state(np.random.default_rng(int(s)))
-            positions.append(p)
-            velocities.append(v)
-            all_seeds.append(int(s))
-    positions, velocities = np.stack(positions), np.stack(velocities)
+
+def sensitivity(config: ReproduceConfig, results: dict) -> list[dict]:
+    """Table 3's counts as the circle radius and the initial perturbation vary."""
     rows = []
-    for gamma in config.gammas:
-        scenario = base.replace(cbf=base.cbf.replace(gamma=float(gamma)))
-        for scheme in config.schemes:
-            batch = run_episodes(
-                scenario, scheme, seeds=all_seeds, initial_states=(positions, velocities), progress=progress
-            )
-            per_episode = batch.no_solution_steps.sum(axis=-1)
-            for c, (radius, pert) in enumerate(cells):
-                part = slice(c * seeds.size, (c + 1) * seeds.size)
-                rows.append({
-                    "scheme": scheme, "gamma": float(gamma), "radius": radius, "perturbation": pert,
-                    "trials": int(seeds.size), "no_solution_episodes": int((per_episode[part] > 0).sum()),
-                    "infeasible_step_fraction": float(per_episode[part].sum() / (seeds.size * base.n_agents
-                                                                                   * base.max_cycles)),
-                    "min_distance": float(batch.min_distance_per_step[part].min()),
-                })  # fmt: skip
+    for chunk in sensitivity_chunks(config):
+        batch = results[chunk.key]
+        rows.append({
+            "scheme": chunk.scheme, "gamma": chunk.changes["gamma"], "radius": chunk.changes["radius"],
+            "perturbation": chunk.changes["position_perturbation"], "trials": batch.episodes,
+            "no_solution_episodes": batch.no_solution_episodes,
+            "infeasible_step_fraction": batch.infeasible_step_fraction, "min_distance": batch.min_distance,
+        })  # fmt: skip
     return rows
 
 
@@ -429,33 +444,27 @@ def reproduce(config: ReproduceConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     scenario_2d = make_scenario("paper_2d")
-    n_runs = len(config.gammas) * len(config.schemes)
-    total = n_runs * scenario_2d.max_cycles * (1 + int(config.sweep))
-    with _Progress(total, config.progress) as progress:
-        summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()}}
-        summary["paper_1d"] = figures_1d(out, seed=config.seed)
-        summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed)
-        rows, margins = table3(config, progress)
-        _write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
-        md_columns = [
-            "scheme",
-            "gamma",
-            "trials",
-            "no_solution_episodes",
-            "paper_no_solution_episodes",
-            "infeasible_step_fraction",
-            "min_distance",
-            "collisions",
-            "success_rate",
-        ]
-        (out / "table3.md").write_text(_markdown_table(rows, md_columns) + "\n")
-        _plot_margins(margins, out / "fig5_7_centralized_margin.png", scenario_2d.dt)
-        summary["table3"] = rows
-        if config.sweep:
-            sweep_rows = sensitivity(config, progress)
-            _write_csv(out / "sensitivity.csv", sweep_rows, list(sweep_rows[0]))
-            (out / "sensitivity.md").write_text(_sweep_markdown(sweep_rows, config) + "\n")
-            summary["sensitivity"] = sweep_rows
+    chunks = table3_chunks(config) + (sensitivity_chunks(config) if config.sweep else [])
+    backend = make_backend(config.backend, config.ray_address)
+    summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()}}
+    summary["paper_1d"] = figures_1d(out, seed=config.seed)
+    summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed)
+    with _Progress(len(chunks), config.progress) as progress:
+        results = run_chunks(
+            chunks, backend, checkpoint_dir=out / "chunks", resume=config.resume, on_result=lambda chunk: progress(1)
+        )
+    rows, margins = table3(config, results)
+    _write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
+    md_columns = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
+                  "infeasible_step_fraction", "min_distance", "collisions", "success_rate"]  # fmt: skip
+    (out / "table3.md").write_text(_markdown_table(rows, md_columns) + "\n")
+    _plot_margins(margins, out / "fig5_7_centralized_margin.png", scenario_2d.dt)
+    summary["table3"] = rows
+    if config.sweep:
+        sweep_rows = sensitivity(config, results)
+        _write_csv(out / "sensitivity.csv", sweep_rows, list(sweep_rows[0]))
+        (out / "sensitivity.md").write_text(_sweep_markdown(sweep_rows, config) + "\n")
+        summary["sensitivity"] = sweep_rows
     summary["run_time_s"] = time.perf_counter() - started
     summary["versions"] = _versions()
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
@@ -494,7 +503,7 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         "",
         f"Run time {summary['run_time_s']:.1f} s. Command: `cbf-marl reproduce --out {config.out}"
         f"{' --quick' if config.trials == 10 and config.sweep_trials == 3 else ''} --seed {config.seed}`"
-        f" (trials {config.trials}, sweep trials {config.sweep_trials}).",
+        f" (trials {config.trials}, sweep trials {config.sweep_trials}, backend {config.backend}).",
         "",
         "## paper_1d: the symmetric squeeze (Figs. 2, 3)",
         "",
@@ -516,8 +525,9 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         f"{sc2.n_agents} robots on a circle of radius {sc2.radius} m (not given in the paper), PD k = {sc2.k}, "
         f"c = {sc2.c}, r_s = {sc2.cbf.r_s}, T_c = {sc2.cbf.t_c}, dt = {sc2.dt}, {sc2.max_cycles} steps; initial "
         f"positions and velocities perturbed by Gaussian noise of std {sc2.position_perturbation} m and "
-        f"{sc2.velocity_perturbation} m/s (not given in the paper). Seeds {config.seed} .. "
-        f"{config.seed + config.trials - 1}, the same initial states for every scheme and gamma. "
+        f"{sc2.velocity_perturbation} m/s (not given in the paper). Seeds from SeedSequence({config.seed}), "
+        f"chunks of {min(config.chunk_size, config.trials)} episodes, the same initial states for every scheme "
+        "and gamma. "
         f"Collisions: robot pairs that came closer than r_s - {COLLISION_TOL:g} m.",
         "",
         _markdown_table(rows, md_columns),
@@ -556,9 +566,9 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         lines += [
             "## Sensitivity: what the paper leaves open",
             "",
-            f"Episodes with any no-solution out of {config.sweep_trials} per cell, seeds {config.seed} .. "
-            f"{config.seed + config.sweep_trials - 1}; perturbation = std of initial positions (m) and velocities "
-            "(m/s). Full numbers in `sensitivity.csv`.",
+            f"Episodes with any no-solution out of {config.sweep_trials} per cell, the same seeds (from "
+            f"SeedSequence({config.seed + 1})) in every cell; perturbation = std of initial positions (m) and "
+            "velocities (m/s). Full numbers in `sensitivity.csv`.",
             "",
             _sweep_markdown(summary["sensitivity"], config),
             "",

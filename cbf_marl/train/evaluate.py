@@ -9,8 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cbf_marl.experiments.runner import run_episodes
-from cbf_marl.policies import RandomPolicy
+from cbf_marl.experiments.backends import Chunk, chunk_seeds, concatenate, make_backend, run_chunks
 from cbf_marl.scenarios import make_scenario
 
 EVAL_COLUMNS = ["policy", "scheme", "gamma", "episodes", "no_solution_episodes", "infeasible_step_fraction",
@@ -35,14 +34,6 @@ def load_policy(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
     return policy
 
 
-def _policy(name: str, scenario, seed: int) -> Callable[[np.ndarray], np.ndarray] | None:
-    if name == "pd":
-        return None  # the scenario's PD on the true state (run_episodes' default)
-    if name == "random":
-        return RandomPolicy(bound=2.0, seed=seed)
-    return load_policy(name)
-
-
 def evaluate(
     policies: Sequence[str] = ("pd",),
     schemes: Sequence[str] = ("asymmetric",),
@@ -52,6 +43,11 @@ def evaluate(
     seed: int = 0,
     scenario: str = "paper_2d",
     out: str | Path | None = None,
+    backend: str = "local",
+    ray_address: str | None = None,
+    chunk_size: int = 25,
+    checkpoint_dir: str | Path | None = None,
+    resume: bool = False,
     **run_kwargs,
 ) -> list[dict]:
     """One row per policy x scheme x gamma, each over ``episodes`` seeded episodes.
@@ -60,9 +56,12 @@ def evaluate(
         policies: ``"pd"``, ``"random"`` (uniform in [-2, 2]^2) or paths of saved SB3 models.
         schemes: filter schemes, ``"none"`` included.
         gammas: CBF gammas (None: the scenario's).
-        episodes: episodes per row; seeds ``seed .. seed + episodes - 1`` for every row.
+        episodes: episodes per row, in chunks of ``chunk_size``; chunk ``c`` takes its seeds from
+            the ``c``-th child of ``SeedSequence(seed)``, the same for every row.
         scenario: scenario name.
         out: optional CSV path.
+        backend, ray_address: ``"local"`` or ``"ray"`` (see :mod:`cbf_marl.experiments.backends`).
+        checkpoint_dir, resume: write chunks there as they finish; skip those already there.
         run_kwargs: more :func:`~cbf_marl.experiments.run_episodes` arguments.
 
     Returns:
@@ -71,24 +70,35 @@ def evaluate(
         distance, the rendezvous success rate, the mean time to rendezvous of successful
         episodes (NaN if none), the mean correction ``|u - u_nom|`` and the mean return per robot.
     """
-    seeds = np.arange(seed, seed + episodes)
-    rows = []
+    size = min(chunk_size, episodes)
+    n_chunks = -(-episodes // size)
+    seeds = chunk_seeds(seed, n_chunks, size)
+    seeds[-1] = seeds[-1][: episodes - size * (n_chunks - 1)]
+    configs, chunks = [], []
     for name in policies:
         for gamma in gammas:
-            sc = make_scenario(scenario) if gamma is None else make_scenario(scenario, gamma=float(gamma))
+            changes = {} if gamma is None else {"gamma": float(gamma)}
             for scheme in schemes:
-                batch = run_episodes(sc, scheme, seeds=seeds, policy=_policy(name, sc, seed), **run_kwargs)
-                reached = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]
-                rows.append({
-                    "policy": name, "scheme": scheme, "gamma": sc.cbf.gamma, "episodes": batch.episodes,
-                    "no_solution_episodes": batch.no_solution_episodes,
-                    "infeasible_step_fraction": batch.infeasible_step_fraction,
-                    "collisions": int(batch.collisions.sum()), "min_distance": batch.min_distance,
-                    "success_rate": float(batch.success.mean()),
-                    "time_to_rendezvous": float(reached.mean()) if reached.size else float("nan"),
-                    "mean_correction": float(batch.mean_correction.mean()),
-                    "mean_return": float(batch.returns.mean()),
-                })  # fmt: skip
+                tag = f"{len(configs):03d}"
+                configs.append((name, scheme, make_scenario(scenario, **changes).cbf.gamma, tag))
+                chunks += [Chunk(key=f"eval__{tag}__{c:03d}", scenario=scenario, scheme=scheme, seeds=tuple(seeds[c]),
+                                 changes=changes, policy=str(name), run_kwargs=dict(run_kwargs))
+                           for c in range(n_chunks)]  # fmt: skip
+    results = run_chunks(chunks, make_backend(backend, ray_address), checkpoint_dir=checkpoint_dir, resume=resume)
+    rows = []
+    for name, scheme, gamma, tag in configs:
+        batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])
+        reached = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]
+        rows.append({
+            "policy": str(name), "scheme": scheme, "gamma": gamma, "episodes": batch.episodes,
+            "no_solution_episodes": batch.no_solution_episodes,
+            "infeasible_step_fraction": batch.infeasible_step_fraction,
+            "collisions": int(batch.collisions.sum()), "min_distance": batch.min_distance,
+            "success_rate": float(batch.success.mean()),
+            "time_to_rendezvous": float(reached.mean()) if reached.size else float("nan"),
+            "mean_correction": float(batch.mean_correction.mean()),
+            "mean_return": float(batch.returns.mean()),
+        })  # fmt: skip
     if out is not None:
         with Path(out).open("w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=EVAL_COLUMNS)

@@ -1,0 +1,130 @@
+"""Chunked runs: checkpoints, resume, and the Ray backend (local Ray instance, 2 CPUs)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cbf_marl import InvalidArgumentError
+from cbf_marl.experiments.backends import Chunk, LocalBackend, chunk_seeds, concatenate, run_chunk, run_chunks
+from cbf_marl.experiments.runner import run_episodes
+from cbf_marl.scenarios import make_scenario
+
+CALLS = Path(os.environ.get("CBF_MARL_TEST_CALLS", "/tmp/cbf_marl_test_calls"))
+
+
+def counting(chunk):
+    with CALLS.open("a") as handle:
+        handle.write(chunk.key + "\n")
+    return sum(chunk.seeds)
+
+
+def small_chunks(n=4):
+    return [Chunk(key=f"c{i}", scenario="paper_2d", scheme="asymmetric", seeds=(i, i + 1)) for i in range(n)]
+
+
+def test_chunk_seeds_come_from_the_seed_sequence():
+    seeds = chunk_seeds(7, 3, 4)
+    children = np.random.SeedSequence(7).spawn(3)
+    assert seeds[2] == [int(s) for s in children[2].generate_state(4, dtype=np.uint32)]
+    assert chunk_seeds(7, 3, 4) == seeds and chunk_seeds(8, 3, 4) != seeds
+
+
+def test_resume_skips_finished_chunks(tmp_path, monkeypatch):
+    calls = tmp_path / "calls"
+    monkeypatch.setattr(sys.modules[__name__], "CALLS", calls)
+    chunks = small_chunks()
+    first = run_chunks(chunks[:2], checkpoint_dir=tmp_path / "ck", fn=counting)
+    assert first == {"c0": 1, "c1": 3}
+    # an interrupted run of all four chunks left c0 and c1: resume runs only c2 and c3
+    stamp = tmp_path / "ck2"
+    run_chunks(chunks, checkpoint_dir=stamp, fn=counting)
+    (stamp / "c2.pkl").unlink()
+    (stamp / "c3.pkl").unlink()
+    calls.write_text("")
+    resumed = run_chunks(chunks, checkpoint_dir=stamp, resume=True, fn=counting)
+    assert calls.read_text().split() == ["c2", "c3"]
+    assert resumed == {"c0": 1, "c1": 3, "c2": 5, "c3": 7}
+    with pytest.raises(InvalidArgumentError, match="different run"):
+        run_chunks(small_chunks(3), checkpoint_dir=stamp, resume=True, fn=counting)
+    calls.write_text("")
+    run_chunks(chunks, checkpoint_dir=stamp, resume=False, fn=counting)  # no resume: everything again
+    assert len(calls.read_text().split()) == 4
+
+
+def test_chunked_episodes_equal_one_batch():
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    seeds = chunk_seeds(0, 2, 3)
+    parts = [
+        run_chunk(
+            Chunk(
+                key=f"k{c}",
+                scenario="paper_2d",
+                scheme="symmetric",
+                seeds=tuple(seeds[c]),
+                changes={"gamma": 5.0},
+                run_kwargs={"steps": 120},
+            )
+        )
+        for c in range(2)
+    ]
+    whole = run_episodes(scenario, "symmetric", seeds=seeds[0] + seeds[1], steps=120)
+    merged = concatenate(parts)
+    for name in ("no_solution_steps", "centralized_margin", "min_distance_per_step", "returns"):
+        np.testing.assert_array_equal(getattr(merged, name), getattr(whole, name))
+
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def ray_backend():
+    from cbf_marl.experiments.backends import RayBackend
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers cannot import this test file
+    backend = RayBackend(num_cpus=2)
+    yield backend
+    ray.shutdown()
+
+
+def dies_once(chunk):
+    marker = Path(chunk.run_kwargs["marker"])
+    if not marker.exists():
+        marker.write_text("died")
+        os._exit(1)  # the worker process dies mid-task
+    return chunk.key
+
+
+@pytest.mark.slow
+def test_ray_retries_a_killed_worker(ray_backend, tmp_path):
+    chunk = Chunk(
+        key="k", scenario="paper_2d", scheme="asymmetric", seeds=(0,), run_kwargs={"marker": str(tmp_path / "marker")}
+    )
+    assert run_chunks([chunk], ray_backend, fn=dies_once) == {"k": "k"}
+    assert (tmp_path / "marker").read_text() == "died"
+
+
+@pytest.mark.slow
+def test_ray_results_equal_local(ray_backend, tmp_path):
+    chunks = [Chunk(key=f"k{c}", scenario="paper_2d", scheme=scheme, seeds=tuple(s), changes={"gamma": 5.0},
+                    run_kwargs={"steps": 100})
+              for c, s in enumerate(chunk_seeds(3, 2, 2)) for scheme in ("symmetric",)]  # fmt: skip
+    local = run_chunks(chunks, LocalBackend())
+    remote = run_chunks(chunks, ray_backend)
+    for key in local:
+        np.testing.assert_array_equal(local[key].no_solution_steps, remote[key].no_solution_steps)
+        np.testing.assert_array_equal(local[key].centralized_margin, remote[key].centralized_margin)
+
+
+@pytest.mark.slow
+def test_reproduce_quick_on_ray_gives_the_same_table3(tmp_path, ray_backend):
+    base = [sys.executable, "-m", "cbf_marl.cli", "reproduce", "--quick", "--no-sweep", "--no-progress"]
+    ray.shutdown()  # the CLI starts its own local instance
+    subprocess.run([*base, "--out", str(tmp_path / "local")], check=True, capture_output=True)
+    subprocess.run([*base, "--out", str(tmp_path / "ray"), "--backend", "ray"], check=True, capture_output=True)
+    local = (tmp_path / "local" / "table3.csv").read_bytes()
+    assert local == (tmp_path / "ray" / "table3.csv").read_bytes()
+    assert len(local.splitlines()) == 10
