@@ -10,7 +10,9 @@ from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 from cbf_marl.wrappers import SafetyFilter
 
-DISCRETE_TIME_TOLERANCE = 1e-6  # m below r_s allowed for the zero-order hold (measured: 6e-8)
+DISCRETE_TIME_TOLERANCE = (
+    1e-6  # m below r_s allowed for the zero-order hold (measured: up to 4.4e-7 in the full Table 3 run)
+)
 
 
 def zero_actions(env):

@@ -13,7 +13,7 @@ from cbf_marl.shield import CBFShield, ShieldedEngine
 
 COLLISION_TOL = 1e-6
 """A pair counts as a collision when closer than ``r_s - COLLISION_TOL`` m. The zero-order hold
-lets a shielded pair dip below r_s by a discrete-time amount (measured about 6e-8 m in
+lets a shielded pair dip below r_s by a discrete-time amount (measured up to 4.4e-7 m in
 ``paper_2d``); this keeps that round-off-sized dip apart from a real breach."""
 
 
