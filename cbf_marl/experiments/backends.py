@@ -88,11 +88,13 @@ class RayBackend:
             starts a local Ray instance.
         num_cpus: CPUs of a local instance (None: all).
         max_retries: retries of a task whose worker died.
+        runtime_env: Ray runtime environment of the workers (e.g. ``{"env_vars": {...}}``).
     """
 
     name = "ray"
 
-    def __init__(self, address: str | None = None, *, num_cpus: int | None = None, max_retries: int = 3):
+    def __init__(self, address: str | None = None, *, num_cpus: int | None = None, max_retries: int = 3,
+                 runtime_env: dict | None = None):
         try:
             import ray
         except ImportError as error:
@@ -101,7 +103,7 @@ class RayBackend:
         self.max_retries = max_retries
         if not ray.is_initialized():
             kwargs = {"address": address} if address else {"num_cpus": num_cpus, "include_dashboard": False}
-            ray.init(log_to_driver=False, **kwargs)
+            ray.init(log_to_driver=False, runtime_env=runtime_env, **kwargs)
 
     def map(self, fn: Callable, chunks: Sequence[Chunk]) -> Iterator[tuple[Chunk, object]]:
         ray = self.ray
