@@ -175,6 +175,15 @@ class Scenario:
         )
 
 
+def line_state(n_agents: int, half_width: float, speed: float, goal) -> tuple[np.ndarray, np.ndarray]:
+    """Robots evenly on the x axis in ``[-half_width, half_width]`` around ``goal``, each moving
+    toward the centre at ``speed`` (a robot at the centre at rest)."""
+    x = np.linspace(-half_width, half_width, n_agents)
+    positions = np.stack([x, np.zeros_like(x)], axis=-1) + np.asarray(goal)
+    vx = -np.sign(x) * speed
+    return positions, np.stack([vx, np.zeros_like(vx)], axis=-1)
+
+
 @dataclass(frozen=True)
 class Paper1D(Scenario):
     """Section 3's 1D squeeze: robots at x = -10, 0, 10 with v = 5, 0, -5 and ``u_nom = 0``.
@@ -201,10 +210,7 @@ class Paper1D(Scenario):
     speed: float = 5.0
 
     def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
-        x = np.linspace(-self.spacing, self.spacing, self.n_agents)
-        positions = np.stack([x, np.zeros_like(x)], axis=-1) + np.asarray(self.goal)
-        vx = -np.sign(x) * self.speed
-        return positions, np.stack([vx, np.zeros_like(vx)], axis=-1)
+        return line_state(self.n_agents, self.spacing, self.speed, self.goal)
 
 
 @dataclass(frozen=True)
@@ -271,10 +277,7 @@ class RobotExperiment(Scenario):
     speed: float = 0.3
 
     def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
-        x = np.linspace(-self.gap, self.gap, self.n_agents)
-        positions = np.stack([x, np.zeros_like(x)], axis=-1) + np.asarray(self.goal)
-        vx = -np.sign(x) * self.speed
-        return positions, np.stack([vx, np.zeros_like(vx)], axis=-1)
+        return line_state(self.n_agents, self.gap, self.speed, self.goal)
 
 
 @dataclass(frozen=True)

@@ -93,8 +93,14 @@ class RayBackend:
 
     name = "ray"
 
-    def __init__(self, address: str | None = None, *, num_cpus: int | None = None, max_retries: int = 3,
-                 runtime_env: dict | None = None):
+    def __init__(
+        self,
+        address: str | None = None,
+        *,
+        num_cpus: int | None = None,
+        max_retries: int = 3,
+        runtime_env: dict | None = None,
+    ):
         try:
             import ray
         except ImportError as error:

@@ -35,6 +35,8 @@ SCHEMES = ("asymmetric", "speed_ratio", "symmetric")
 NOISE_LEVELS = (0.0, 0.01, 0.03, 0.1)
 """Sensing-noise std on relative positions (m) swept in ``robot_experiment`` (velocity: twice it, m/s)."""
 GAMMAS = (0.5, 1.0, 5.0)
+TABLE3_MD_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
+                     "infeasible_step_fraction", "min_distance", "collisions", "success_rate"]  # fmt: skip
 TABLE3_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
                   "infeasible_step_fraction", "min_distance", "collisions", "min_centralized_margin",
                   "success_rate", "seeds"]  # fmt: skip
@@ -455,9 +457,7 @@ def reproduce(config: ReproduceConfig) -> dict:
         )
     rows, margins = table3(config, results)
     _write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
-    md_columns = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
-                  "infeasible_step_fraction", "min_distance", "collisions", "success_rate"]  # fmt: skip
-    (out / "table3.md").write_text(_markdown_table(rows, md_columns) + "\n")
+    (out / "table3.md").write_text(_markdown_table(rows, TABLE3_MD_COLUMNS) + "\n")
     _plot_margins(margins, out / "fig5_7_centralized_margin.png", scenario_2d.dt)
     summary["table3"] = rows
     if config.sweep:
@@ -487,17 +487,6 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
             f"({entry['no_solution_steps']} steps)"
         )
 
-    md_columns = [
-        "scheme",
-        "gamma",
-        "trials",
-        "no_solution_episodes",
-        "paper_no_solution_episodes",
-        "infeasible_step_fraction",
-        "min_distance",
-        "collisions",
-        "success_rate",
-    ]
     lines = [
         "# cbf-marl: reproduction of Etchu, Origane and Kurabayashi",
         "",
@@ -530,7 +519,7 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         "and gamma. "
         f"Collisions: robot pairs that came closer than r_s - {COLLISION_TOL:g} m.",
         "",
-        _markdown_table(rows, md_columns),
+        _markdown_table(rows, TABLE3_MD_COLUMNS),
         "",
         "The asymmetric column is the paper's: no no-solution at any gamma, and no pair closer than r_s beyond "
         "the zero-order hold's round-off. The symmetric and speed-ratio counts depend on what the paper leaves "
