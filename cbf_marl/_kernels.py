@@ -18,7 +18,7 @@ try:  # optional dependency
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised where numba is missing
-    numba = None
+    numba = None  # type: ignore[assignment]
     HAVE_NUMBA = False
 
 SCHEME_CODES = {"symmetric": 0, "speed_ratio": 1, "asymmetric": 2}

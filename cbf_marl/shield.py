@@ -192,7 +192,7 @@ class CBFShield:
                     u_nominal[env_idx, robot_idx], rows, solver="exact", tol=self.tol, on_infeasible=self.on_infeasible
                 )
             except InfeasibleQPError as error:
-                robots = [(int(env_idx[r]), int(robot_idx[r])) for (r,) in error.robots]
+                robots: list[tuple[int, ...]] = [(int(env_idx[r]), int(robot_idx[r])) for (r,) in error.robots]
                 raise InfeasibleQPError(
                     f"no input satisfies the CBF rows of {len(robots)} robot(s) (env, robot): {robots[:10]}", robots
                 ) from error

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
@@ -94,7 +96,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     - v0: initial release.
     """
 
-    metadata = {
+    metadata: dict[str, Any] = {
         "name": "rendezvous_v0",
         "render_modes": ["human", "rgb_array"],
         "render_fps": 20,

@@ -17,6 +17,7 @@ import pickle
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -58,7 +59,7 @@ class Chunk:
 def run_chunk(chunk: Chunk) -> EpisodeBatch:
     """Run one chunk (in whichever process the backend chose)."""
     scenario = make_scenario(chunk.scenario, **chunk.changes)
-    policy = None
+    policy: Callable[[np.ndarray], np.ndarray] | None = None
     if chunk.policy == "random":
         from cbf_marl.policies import RandomPolicy
 
@@ -191,7 +192,7 @@ def run_chunks(
 def concatenate(batches: Sequence[EpisodeBatch]) -> EpisodeBatch:
     """One :class:`EpisodeBatch` from several of the same configuration (episodes stacked)."""
     first = batches[0]
-    fields = {}
+    fields: dict[str, Any] = {}
     for name, value in vars(first).items():
         if isinstance(value, np.ndarray):
             fields[name] = np.concatenate([getattr(b, name) for b in batches], axis=0)

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -90,7 +91,7 @@ class ReproduceConfig:
 class _Progress:
     total: int
     enabled: bool
-    bar: object = field(default=None, init=False)
+    bar: Any = field(default=None, init=False)
 
     def __enter__(self):
         if self.enabled:
@@ -228,7 +229,7 @@ def figures_1d(out: Path, seed: int = 0) -> dict:
     return summary
 
 
-def figures_robot_experiment(out: Path, seed: int = 0) -> dict:
+def figures_robot_experiment(out: Path, seed: int = 0) -> dict[str, Any]:
     """Figs. 10-13: the rail experiment with sensing noise, symmetric and asymmetric."""
     import matplotlib
 
@@ -246,7 +247,7 @@ def figures_robot_experiment(out: Path, seed: int = 0) -> dict:
     )
     _bounds_csv(out / "fig10_11_bounds_robot_experiment.csv", runs)
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), sharey=True)
-    summary = {}
+    summary: dict[str, Any] = {}
     for ax, (scheme, run) in zip(axes, runs.items(), strict=True):
         ax.plot(run["time"], run["gap"], color="black")
         ax.axhline(scenario.cbf.r_s, color="tab:red", ls="--", label="r_s")
@@ -475,9 +476,9 @@ def reproduce(config: ReproduceConfig) -> dict:
 def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
     one_d = summary["paper_1d"]
     rail = summary["robot_experiment"]
-    sc2 = make_scenario("paper_2d")
+    sc2: Any = make_scenario("paper_2d")
     sc1 = make_scenario("paper_1d")
-    rex = make_scenario("robot_experiment")
+    rex: Any = make_scenario("robot_experiment")
 
     def when(entry):
         if entry["first_no_solution_time"] is None:

@@ -74,7 +74,8 @@ def evaluate(
     n_chunks = -(-episodes // size)
     seeds = chunk_seeds(seed, n_chunks, size)
     seeds[-1] = seeds[-1][: episodes - size * (n_chunks - 1)]
-    configs, chunks = [], []
+    configs: list[tuple[str, str, float, str]] = []
+    chunks: list[Chunk] = []
     for name in policies:
         for gamma in gammas:
             changes = {} if gamma is None else {"gamma": float(gamma)}
@@ -84,10 +85,11 @@ def evaluate(
                 chunks += [Chunk(key=f"eval__{tag}__{c:03d}", scenario=scenario, scheme=scheme, seeds=tuple(seeds[c]),
                                  changes=changes, policy=str(name), run_kwargs=dict(run_kwargs))
                            for c in range(n_chunks)]  # fmt: skip
-    results = run_chunks(chunks, make_backend(backend, ray_address), checkpoint_dir=checkpoint_dir, resume=resume)
+    checkpoints = None if checkpoint_dir is None else Path(checkpoint_dir)
+    results = run_chunks(chunks, make_backend(backend, ray_address), checkpoint_dir=checkpoints, resume=resume)
     rows = []
     for name, scheme, gamma, tag in configs:
-        batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])
+        batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])  # type: ignore[misc]
         reached = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]
         rows.append({
             "policy": str(name), "scheme": scheme, "gamma": gamma, "episodes": batch.episodes,

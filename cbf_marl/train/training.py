@@ -7,6 +7,7 @@ import json
 import random
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -105,13 +106,14 @@ def train(config: TrainConfig | None = None, **overrides) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     seed_everything(config.seed)
     venv = make_vec_env(config)
-    common = {
+    common: dict[str, Any] = {
         "seed": config.seed,
         "verbose": 0,
         "tensorboard_log": str(out / "tb"),
         "device": "cpu",
         "learning_rate": config.learning_rate,
     }
+    model: Any
     if config.algo == "ppo":
         model = PPO("MlpPolicy", venv, n_steps=config.n_steps, batch_size=config.batch_size, **common)
     else:
