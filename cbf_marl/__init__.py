@@ -13,7 +13,6 @@ from cbf_marl.errors import (
     CBFError,
     InfeasibleQPError,
     InvalidArgumentError,
-    SolverError,
     UnknownNameError,
     UnsafeStateError,
 )
@@ -26,7 +25,6 @@ __all__ = [
     "CBFParams",
     "InfeasibleQPError",
     "InvalidArgumentError",
-    "SolverError",
     "UnknownNameError",
     "UnsafeStateError",
     "__version__",

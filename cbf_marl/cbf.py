@@ -39,8 +39,6 @@ class Constraints:
         mask: ``(..., N, M)`` bool, True for a row that applies.
         brake: ``(..., N, 2)`` Theorem 2's input ``-m (gamma + 1/T_c) v_i``, or None when the
             rows were not built from velocities.
-        neighbor_index: ``(..., N, M)`` int index of the neighbour each row comes from, or None
-            for the dense layout where column ``j`` is robot ``j``.
         row_norm: ``|a|`` of every applying row when they all share it (CBF rows:
             ``2 T_c / m``), which spares the solver a normalisation; None if unknown.
     """
@@ -49,7 +47,6 @@ class Constraints:
     b: np.ndarray
     mask: np.ndarray
     brake: np.ndarray | None = None
-    neighbor_index: np.ndarray | None = None
     row_norm: float | None = None
 
     @property
@@ -63,15 +60,11 @@ class Constraints:
         shape = self.b.shape[:-1]
         a = np.broadcast_to(a, (*shape, a.shape[-2], 2))
         b = np.broadcast_to(b, (*shape, b.shape[-1]))
-        index = None
-        if self.neighbor_index is not None:
-            index = np.concatenate([self.neighbor_index, np.full(b.shape, -1)], axis=-1)
         return Constraints(
             a=np.concatenate([self.a, a], axis=-2),
             b=np.concatenate([self.b, b], axis=-1),
             mask=np.concatenate([self.mask, np.ones(b.shape, dtype=bool)], axis=-1),
             brake=self.brake,
-            neighbor_index=index,
         )
 
 

@@ -29,7 +29,3 @@ class InfeasibleQPError(CBFError):
     def __init__(self, message: str, robots: list[tuple[int, ...]]):
         super().__init__(message)
         self.robots = robots
-
-
-class SolverError(CBFError):
-    """A QP back end failed in a way that cannot be reported as a status."""

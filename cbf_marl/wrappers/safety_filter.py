@@ -97,8 +97,8 @@ class SafetyFilter(BaseParallelWrapper):
         else:
             filtered = {agent: out.u[0, i].copy() for agent, i in base._index.items() if agent in actions}
             observations, rewards, terminations, truncations, infos = self.env.step(filtered)
-        pending_nearest = np.array([[infos[a]["nearest_distance"] for a in base.possible_agents]])
-        stats.update(out, centralized, pending_nearest)
+        nearest = np.array([[infos[a]["nearest_distance"] for a in base.possible_agents]])
+        stats.update(out, centralized, nearest)
         self.shielded.last, self.shielded.last_centralized = out, centralized
         base.flagged[:] = ~out.result.feasible[0]
         res = out.result
