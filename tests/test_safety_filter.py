@@ -200,3 +200,16 @@ def test_bad_arguments():
         SafetyFilter(rendezvous_v0.parallel_env(), on_infeasible="ignore")
     with pytest.raises(TypeError, match="rendezvous_v0"):
         SafetyFilter(object())
+
+
+def test_reset_reports_whether_the_start_is_in_the_safe_set():
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=2))
+    _, infos = env.reset(
+        seed=0,
+        options={"positions": np.array([[0.0, 0.0], [0.1, 0.0]]), "velocities": np.array([[0.0, 0.0], [-1.0, 0.0]])},
+    )
+    # h = d + T_c (v_rel . n) - r_s = 0.1 + 0.025 * (-1) - 0.08 < 0: closing too fast
+    assert infos["robot_0"]["cbf"]["min_h"] == pytest.approx(0.1 - 0.025 - 0.08)
+    assert infos["robot_0"]["cbf"]["in_safe_set"] is False
+    _, infos = env.reset(seed=0)
+    assert all(info["cbf"]["in_safe_set"] for info in infos.values())

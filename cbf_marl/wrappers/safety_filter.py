@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from cbf_marl import qp
+from cbf_marl import cbf, qp
 from cbf_marl.envs.rendezvous import RendezvousEnv
 from cbf_marl.params import CBFParams
 from cbf_marl.shield import CBFShield, ShieldedEngine
@@ -81,8 +81,19 @@ class SafetyFilter(BaseParallelWrapper):
         return self.shielded.stats
 
     def reset(self, seed=None, options=None):
+        """Reset; ``infos[agent]["cbf"]`` then holds ``min_h``, robot i's smallest ECBF value (8)
+        over its pairs, and ``in_safe_set`` (``min_h >= 0``): Theorem 2's invariance starts from
+        states where every pair has ``h >= 0``; from others robots may still dip below r_s."""
         observations, infos = self.env.reset(seed=seed, options=options)
         self.shielded.stats.reset()
+        engine = self.base.engine
+        p_rel, v_rel = cbf.relative_states(engine.positions[0], engine.velocities[0])
+        off = ~np.eye(engine.n_agents, dtype=bool)
+        values = np.full(off.shape, np.inf)
+        values[off] = cbf.h(p_rel[off], v_rel[off], self.shield.params)
+        for agent, i in self.base._index.items():
+            lowest = float(values[i].min())
+            infos[agent]["cbf"] = {"min_h": lowest, "in_safe_set": lowest >= 0.0}
         return observations, infos
 
     def step(self, actions):
