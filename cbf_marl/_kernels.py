@@ -86,6 +86,10 @@ if HAVE_NUMBA:
         radius,
         lim_a,
         lim_b,
+        order,
+        sorted_keys,
+        cells,
+        n_y,
         u_out,
         empty,
         n_rows,
@@ -95,6 +99,9 @@ if HAVE_NUMBA:
         """Rows (17)/(44)-(45)/(42) and the QP of every robot of every env, fused.
 
         ``p_noise``/``v_noise`` are ``(B, N, N, 2)`` sensing noise or ``(0, 0, 0, 2)`` for none.
+        With a sensing radius, ``order``/``sorted_keys``/``cells`` are a uniform grid of cell
+        size >= radius (see :func:`grid`): robot i looks only at the 3 x 3 cells around its own;
+        empty ``(0, 0)`` arrays mean every robot is a candidate.
         """
         n_envs, n_agents = positions.shape[0], positions.shape[1]
         n_lim = lim_b.shape[0]
@@ -111,50 +118,59 @@ if HAVE_NUMBA:
             vix = velocities[e, i, 0]
             viy = velocities[e, i, 1]
             m = 0
-            for j in range(n_agents):
-                if j == i:
-                    continue
-                px = positions[e, j, 0] - positions[e, i, 0]
-                py = positions[e, j, 1] - positions[e, i, 1]
-                vx = velocities[e, j, 0] - vix
-                vy = velocities[e, j, 1] - viy
-                if noisy:
-                    px += p_noise[e, i, j, 0]
-                    py += p_noise[e, i, j, 1]
-                    vx += v_noise[e, i, j, 0]
-                    vy += v_noise[e, i, j, 1]
-                d = math.sqrt(px * px + py * py)
-                if d > radius:
-                    continue
-                if d < 1e-12:
-                    nx = 1.0 if j > i else -1.0
-                    ny = 0.0
-                    d = 1e-12
+            use_grid = order.shape[0] > 0
+            for q in range(3 if use_grid else 1):
+                if use_grid:
+                    low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
+                    start = np.searchsorted(sorted_keys[e], low, side="left")
+                    stop = np.searchsorted(sorted_keys[e], low + 2, side="right")
                 else:
-                    nx = px / d
-                    ny = py / d
-                cross = ny * vx - nx * vy
-                curvature = t_c * cross * cross / d
-                if scheme == 2:
-                    vin = nx * vix + ny * viy
-                    b = -2.0 * vin + curvature + gamma * (d - 2.0 * t_c * vin - r_s)
-                else:
-                    vrn = nx * vx + ny * vy
-                    drift = vrn + curvature
-                    barrier = d + t_c * vrn - r_s
-                    if scheme == 0:
-                        b = drift + gamma * barrier
+                    start, stop = 0, n_agents
+                for s in range(start, stop):
+                    j = order[e, s] if use_grid else s
+                    if j == i:
+                        continue
+                    px = positions[e, j, 0] - positions[e, i, 0]
+                    py = positions[e, j, 1] - positions[e, i, 1]
+                    vx = velocities[e, j, 0] - vix
+                    vy = velocities[e, j, 1] - viy
+                    if noisy:
+                        px += p_noise[e, i, j, 0]
+                        py += p_noise[e, i, j, 1]
+                        vx += v_noise[e, i, j, 0]
+                        vy += v_noise[e, i, j, 1]
+                    d = math.sqrt(px * px + py * py)
+                    if d > radius:
+                        continue
+                    if d < 1e-12:
+                        nx = 1.0 if j > i else -1.0
+                        ny = 0.0
+                        d = 1e-12
                     else:
-                        si = math.sqrt(vix * vix + viy * viy)
-                        wx = vix + vx
-                        wy = viy + vy
-                        sj = math.sqrt(wx * wx + wy * wy)
-                        w2 = sj / (si + sj) if si + sj > 0 else 0.5
-                        b = drift + w2 * gamma * barrier
-                ax[m] = nx
-                ay[m] = ny
-                bb[m] = b / norm
-                m += 1
+                        nx = px / d
+                        ny = py / d
+                    cross = ny * vx - nx * vy
+                    curvature = t_c * cross * cross / d
+                    if scheme == 2:
+                        vin = nx * vix + ny * viy
+                        b = -2.0 * vin + curvature + gamma * (d - 2.0 * t_c * vin - r_s)
+                    else:
+                        vrn = nx * vx + ny * vy
+                        drift = vrn + curvature
+                        barrier = d + t_c * vrn - r_s
+                        if scheme == 0:
+                            b = drift + gamma * barrier
+                        else:
+                            si = math.sqrt(vix * vix + viy * viy)
+                            wx = vix + vx
+                            wy = viy + vy
+                            sj = math.sqrt(wx * wx + wy * wy)
+                            w2 = sj / (si + sj) if si + sj > 0 else 0.5
+                            b = drift + w2 * gamma * barrier
+                    ax[m] = nx
+                    ay[m] = ny
+                    bb[m] = b / norm
+                    m += 1
             n_cbf = m
             for q in range(n_lim):
                 ax[m] = lim_a[q, 0]
@@ -175,6 +191,20 @@ if HAVE_NUMBA:
             n_rows[e, i] = m
             n_active[e, i] = active
             margin[e, i] = lowest
+
+    def grid(positions: np.ndarray, cell: float):
+        """A uniform grid per env for :func:`shield_kernel`: ``(order, sorted_keys, cells, n_y)``.
+
+        Robot i's cell is ``floor((p_i - min_e p) / cell)``; its key ``c_x n_y + c_y`` with
+        ``n_y`` = the largest ``c_y`` + 3, so the three cells ``c_y - 1 .. c_y + 1`` of a column
+        are one key range, and robots sorted by key give each range by binary search.
+        """
+        low = positions.min(axis=1, keepdims=True)
+        cells = np.floor((positions - low) / cell).astype(np.int64)
+        n_y = int(cells[..., 1].max()) + 3
+        keys = cells[..., 0] * n_y + cells[..., 1]
+        order = np.argsort(keys, axis=1, kind="stable")
+        return order, np.take_along_axis(keys, order, axis=1), cells, n_y
 
     @numba.njit(parallel=True, cache=True, fastmath=False)
     def centralized_margin_kernel(positions, velocities, inputs, t_c, gamma, r_s, mass, out):  # pragma: no cover

@@ -17,6 +17,7 @@ from cbf_marl.envs.engine import RendezvousEngine, Sensed, StepResult
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams, check_positive
 
+_GRID_MIN_AGENTS = 64  # with a sensing radius, a neighbour grid pays off from about this many robots
 FILTER_SCHEMES: tuple[str, ...] = ("none", *SCHEMES)
 """Schemes of the filter; ``"none"`` passes actions through but still measures."""
 
@@ -174,11 +175,15 @@ class CBFShield:
         n_active = np.empty((n_envs, n_agents), dtype=np.int64)
         margin = np.empty((n_envs, n_agents))
         radius = np.inf if self.neighbors is None else float(self.neighbors)
+        no_grid = np.zeros((0, 0), dtype=np.int64)
+        order, keys, cells, n_y = no_grid, no_grid, np.zeros((0, 0, 2), dtype=np.int64), 1
+        if np.isfinite(radius) and sensed.p_noise is None and n_agents >= _GRID_MIN_AGENTS:
+            order, keys, cells, n_y = _kernels.grid(sensed.positions, radius)
         _kernels.shield_kernel(
             np.ascontiguousarray(sensed.positions), np.ascontiguousarray(sensed.velocities),
             none if sensed.p_noise is None else sensed.p_noise, none if sensed.v_noise is None else sensed.v_noise,
             np.ascontiguousarray(u_nominal, dtype=np.float64), _kernels.SCHEME_CODES[self.scheme], p.t_c, p.gamma,
-            p.r_s, p.mass, radius, lim_a, lim_b, u, empty, n_rows, n_active, margin,
+            p.r_s, p.mass, radius, lim_a, lim_b, order, keys, cells, n_y, u, empty, n_rows, n_active, margin,
         )  # fmt: skip
         feasible = np.ones((n_envs, n_agents), dtype=bool)
         max_violation = np.zeros((n_envs, n_agents))

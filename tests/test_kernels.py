@@ -90,3 +90,28 @@ def test_least_violation_kernel_equals_numpy():
     ref = qp._least_violation_numpy(a, b, mask)
     np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
     assert np.isfinite(ref).sum() > 500
+
+
+@pytest.mark.parametrize("scheme", ["symmetric", "asymmetric"])
+def test_neighbour_grid_equals_the_dense_reference(scheme):
+    """With >= 64 robots and a sensing radius the kernel looks up neighbours in a grid."""
+    from cbf_marl.scenarios import CustomScenario
+
+    rng = np.random.default_rng(4)
+    idx = np.arange(150)
+    p = np.stack([(idx % 15) * 0.1, (idx // 15) * 0.1], axis=-1) + rng.uniform(-0.005, 0.005, (150, 2))
+    v = -0.5 * (p - p.mean(axis=0)) + rng.normal(0, 0.2, (150, 2))
+    scenario = CustomScenario(
+        positions=tuple(map(tuple, p)), velocities=tuple(map(tuple, v)), cbf=make_scenario("paper_2d", gamma=5.0).cbf
+    )
+    engine = RendezvousEngine(scenario, 2)
+    engine.reset([0, 1])
+    for radius in (0.12, 0.3, 5.0):
+        u_nom = rng.normal(0, 1, (2, 150, 2))
+        outs = [CBFShield(scheme, scenario.cbf, backend=b, neighbors=radius)(engine.sense(), u_nom)
+                for b in ("numpy", "numba")]  # fmt: skip
+        ref, fast = outs
+        np.testing.assert_array_equal(fast.result.n_rows, ref.result.n_rows)
+        np.testing.assert_array_equal(fast.result.feasible, ref.result.feasible)
+        np.testing.assert_allclose(fast.u, ref.u, atol=1e-9, rtol=1e-9)
+        assert ref.result.n_rows.min() > 0
