@@ -207,8 +207,41 @@ if HAVE_NUMBA:
         return order, np.take_along_axis(keys, order, axis=1), cells, n_y
 
     @numba.njit(parallel=True, cache=True, fastmath=False)
+    def centralized_margin_by_robot(positions, velocities, inputs, t_c, gamma, r_s, mass, out):  # pragma: no cover
+        """:func:`centralized_margin_kernel` parallel over robots i (each taking its pairs j > i),
+        for a few large envs."""
+        n_envs, n_agents = positions.shape[0], positions.shape[1]
+        per_robot = np.empty(n_envs * n_agents)
+        for r in numba.prange(n_envs * n_agents):
+            e = r // n_agents
+            i = r - e * n_agents
+            lowest = np.inf
+            for j in range(i + 1, n_agents):
+                px = positions[e, j, 0] - positions[e, i, 0]
+                py = positions[e, j, 1] - positions[e, i, 1]
+                d = math.sqrt(px * px + py * py)
+                if d < 1e-12:
+                    lowest = -np.inf
+                    continue
+                nx = px / d
+                ny = py / d
+                vx = velocities[e, j, 0] - velocities[e, i, 0]
+                vy = velocities[e, j, 1] - velocities[e, i, 1]
+                vrn = nx * vx + ny * vy
+                cross = ny * vx - nx * vy
+                drift = vrn + t_c * cross * cross / d
+                ux = inputs[e, j, 0] - inputs[e, i, 0]
+                uy = inputs[e, j, 1] - inputs[e, i, 1]
+                value = drift + (t_c / mass) * (nx * ux + ny * uy) + gamma * (d + t_c * vrn - r_s)
+                lowest = min(lowest, value)
+            per_robot[r] = lowest
+        for e in range(n_envs):
+            out[e] = per_robot[e * n_agents : (e + 1) * n_agents].min()
+
+    @numba.njit(parallel=True, cache=True, fastmath=False)
     def centralized_margin_kernel(positions, velocities, inputs, t_c, gamma, r_s, mass, out):  # pragma: no cover
-        """Min over pairs of (10) with the applied inputs, per env (as :func:`cbf.centralized_margin`)."""
+        """Min over pairs of (10) with the applied inputs, per env (as :func:`cbf.centralized_margin`);
+        parallel over envs."""
         n_envs, n_agents = positions.shape[0], positions.shape[1]
         for e in numba.prange(n_envs):
             lowest = np.inf

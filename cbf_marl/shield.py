@@ -259,7 +259,8 @@ def centralized_margin(positions: np.ndarray, velocities: np.ndarray, inputs: np
     if not _kernels.HAVE_NUMBA:
         return cbf.centralized_margin(positions, velocities, inputs, params)
     out = np.empty(positions.shape[0])
-    _kernels.centralized_margin_kernel(
+    kernel = _kernels.centralized_margin_kernel if positions.shape[0] >= 8 else _kernels.centralized_margin_by_robot
+    kernel(
         np.ascontiguousarray(positions),
         np.ascontiguousarray(velocities),
         np.ascontiguousarray(inputs),

@@ -48,14 +48,15 @@ def test_compiled_shield_equals_numpy(scheme, scenario, extra):
 
 def test_centralized_margin_and_nearest_kernels():
     rng = np.random.default_rng(0)
-    p = rng.uniform(-2, 2, (5, 12, 2))
-    v = rng.normal(size=(5, 12, 2))
-    u = rng.normal(size=(5, 12, 2))
     params = make_scenario("paper_2d").cbf
-    np.testing.assert_allclose(
-        centralized_margin(p, v, u, params), cbf.centralized_margin(p, v, u, params), rtol=1e-12, atol=1e-12
-    )
-    np.testing.assert_allclose(nearest_distance(p), pairwise_distance(p).min(axis=-1), rtol=1e-14)
+    for n_envs in (5, 10):  # parallel over robots (few envs) and over envs
+        p = rng.uniform(-2, 2, (n_envs, 12, 2))
+        v = rng.normal(size=(n_envs, 12, 2))
+        u = rng.normal(size=(n_envs, 12, 2))
+        np.testing.assert_allclose(
+            centralized_margin(p, v, u, params), cbf.centralized_margin(p, v, u, params), rtol=1e-12, atol=1e-12
+        )
+        np.testing.assert_allclose(nearest_distance(p), pairwise_distance(p).min(axis=-1), rtol=1e-14)
 
 
 def test_compiled_constraints_are_built_on_demand():
