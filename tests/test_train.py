@@ -106,3 +106,9 @@ def test_evaluate_counts_like_a_hand_count(tmp_path):
     assert row["mean_correction"] == pytest.approx(np.mean(corrections))
     with (tmp_path / "e.csv").open() as handle:
         assert list(csv.DictReader(handle))[0].keys() == set(EVAL_COLUMNS)
+
+
+def test_tiny_sac_run_loads_and_acts(tmp_path):
+    path = train(TrainConfig(algo="sac", out=str(tmp_path / "sac"), n_agents=3, timesteps=600, n_envs=2, batch_size=64))
+    actions = load_policy(path)(np.zeros((4, 34), dtype=np.float32))
+    assert actions.shape == (4, 2) and np.all(np.abs(actions) <= 2.0)
