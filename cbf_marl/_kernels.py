@@ -206,6 +206,25 @@ if HAVE_NUMBA:
         order = np.argsort(keys, axis=1, kind="stable")
         return order, np.take_along_axis(keys, order, axis=1), cells, n_y
 
+    @numba.njit(cache=True, fastmath=False)
+    def _pair_condition(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass):  # pragma: no cover
+        """(10) of the pair (i, j) of env e with the applied inputs; -inf for coincident robots."""
+        px = positions[e, j, 0] - positions[e, i, 0]
+        py = positions[e, j, 1] - positions[e, i, 1]
+        d = math.sqrt(px * px + py * py)
+        if d < 1e-12:
+            return -np.inf
+        nx = px / d
+        ny = py / d
+        vx = velocities[e, j, 0] - velocities[e, i, 0]
+        vy = velocities[e, j, 1] - velocities[e, i, 1]
+        vrn = nx * vx + ny * vy
+        cross = ny * vx - nx * vy
+        drift = vrn + t_c * cross * cross / d
+        ux = inputs[e, j, 0] - inputs[e, i, 0]
+        uy = inputs[e, j, 1] - inputs[e, i, 1]
+        return drift + (t_c / mass) * (nx * ux + ny * uy) + gamma * (d + t_c * vrn - r_s)
+
     @numba.njit(parallel=True, cache=True, fastmath=False)
     def centralized_margin_by_robot(positions, velocities, inputs, t_c, gamma, r_s, mass, out):  # pragma: no cover
         """:func:`centralized_margin_kernel` parallel over robots i (each taking its pairs j > i),
@@ -217,23 +236,7 @@ if HAVE_NUMBA:
             i = r - e * n_agents
             lowest = np.inf
             for j in range(i + 1, n_agents):
-                px = positions[e, j, 0] - positions[e, i, 0]
-                py = positions[e, j, 1] - positions[e, i, 1]
-                d = math.sqrt(px * px + py * py)
-                if d < 1e-12:
-                    lowest = -np.inf
-                    continue
-                nx = px / d
-                ny = py / d
-                vx = velocities[e, j, 0] - velocities[e, i, 0]
-                vy = velocities[e, j, 1] - velocities[e, i, 1]
-                vrn = nx * vx + ny * vy
-                cross = ny * vx - nx * vy
-                drift = vrn + t_c * cross * cross / d
-                ux = inputs[e, j, 0] - inputs[e, i, 0]
-                uy = inputs[e, j, 1] - inputs[e, i, 1]
-                value = drift + (t_c / mass) * (nx * ux + ny * uy) + gamma * (d + t_c * vrn - r_s)
-                lowest = min(lowest, value)
+                lowest = min(lowest, _pair_condition(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass))
             per_robot[r] = lowest
         for e in range(n_envs):
             out[e] = per_robot[e * n_agents : (e + 1) * n_agents].min()
@@ -247,22 +250,7 @@ if HAVE_NUMBA:
             lowest = np.inf
             for i in range(n_agents):
                 for j in range(i + 1, n_agents):
-                    px = positions[e, j, 0] - positions[e, i, 0]
-                    py = positions[e, j, 1] - positions[e, i, 1]
-                    d = math.sqrt(px * px + py * py)
-                    if d < 1e-12:
-                        lowest = -np.inf
-                        continue
-                    nx = px / d
-                    ny = py / d
-                    vx = velocities[e, j, 0] - velocities[e, i, 0]
-                    vy = velocities[e, j, 1] - velocities[e, i, 1]
-                    vrn = nx * vx + ny * vy
-                    cross = ny * vx - nx * vy
-                    drift = vrn + t_c * cross * cross / d
-                    ux = inputs[e, j, 0] - inputs[e, i, 0]
-                    uy = inputs[e, j, 1] - inputs[e, i, 1]
-                    value = drift + (t_c / mass) * (nx * ux + ny * uy) + gamma * (d + t_c * vrn - r_s)
+                    value = _pair_condition(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass)
                     lowest = min(lowest, value)
             out[e] = lowest
 
