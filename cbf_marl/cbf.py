@@ -49,11 +49,6 @@ class Constraints:
     brake: np.ndarray | None = None
     row_norm: float | None = None
 
-    @property
-    def n_rows(self) -> np.ndarray:
-        """``(..., N)`` number of rows that apply to each robot."""
-        return self.mask.sum(axis=-1)
-
     def append(self, a: np.ndarray, b: np.ndarray) -> Constraints:
         """Return these constraints with extra rows ``a (..., N, K, 2)``, ``b (..., N, K)`` that apply
         to every robot (used for input limits)."""

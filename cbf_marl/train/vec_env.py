@@ -61,7 +61,6 @@ class RendezvousVecEnv(VecEnv):
         act_space = spaces.Box(-action_bound, action_bound, (2,), np.float32)
         super().__init__(n_envs * scenario.n_agents, obs_space, act_space)
         self._actions: np.ndarray | None = None
-        self._returns = np.zeros((n_envs, self.n_agents))
         self._needs_reset = True
 
     def _env_seeds(self) -> list[int | None]:
@@ -70,7 +69,6 @@ class RendezvousVecEnv(VecEnv):
     def reset(self) -> np.ndarray:
         self.shielded.reset(self._env_seeds())
         self._reset_seeds()
-        self._returns[:] = 0.0
         self._needs_reset = False
         return self.engine.observations().reshape(self.num_envs, -1)
 
@@ -87,7 +85,6 @@ class RendezvousVecEnv(VecEnv):
         u_nom = self._actions.reshape(self.n_envs_inner, self.n_agents, 2)
         result, out = self.shielded.step(u_nom)
         rewards = result.rewards.astype(np.float32)
-        self._returns += result.rewards
         obs = self.engine.observations()
         done_envs = np.flatnonzero(result.truncated)
         infos: list[dict[str, Any]] = []
@@ -111,7 +108,6 @@ class RendezvousVecEnv(VecEnv):
                     slot["success"] = bool(result.success[e])
                     slot["no_solution_steps"] = int(stats.no_solution_steps[e, i])
             self.shielded.reset(None, done_envs)
-            self._returns[done_envs] = 0.0
             obs = self.engine.observations()
         dones = np.repeat(result.truncated, self.n_agents)
         return obs.reshape(self.num_envs, -1), rewards.reshape(-1), dones, infos
