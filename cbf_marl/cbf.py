@@ -19,14 +19,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cbf_marl import _compiled, schemes
+from cbf_marl._formulas import COINCIDENT, curvature, distance, pair_condition, unit
 from cbf_marl._validation import as_float_array, check_choice
 from cbf_marl.errors import InvalidArgumentError, UnsafeStateError
 from cbf_marl.params import CBFParams
 
-SCHEMES: tuple[str, ...] = ("symmetric", "speed_ratio", "asymmetric")
-"""The decentralization schemes: (17), (44)-(45) and the paper's (42)."""
-
-_COINCIDENT = 1e-12  # distances below this (m) are coincident robots: no direction n exists
+SCHEMES: tuple[str, ...] = schemes.names()
+"""The built-in decentralization schemes: (17), (44)-(45) and the paper's (42). Every registered
+scheme (:func:`cbf_marl.schemes.names`) is accepted wherever a scheme is."""
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,28 @@ def relative_states(positions: np.ndarray, velocities: np.ndarray) -> tuple[np.n
 
 
 def _distance(p_rel: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("...k,...k->...", p_rel, p_rel))
+    return distance(p_rel[..., 0], p_rel[..., 1])
+
+
+def pairwise_distance(positions: np.ndarray) -> np.ndarray:
+    """``(..., N, N)`` distances between the robots of ``positions (..., N, 2)``, ``+inf`` on the diagonal."""
+    dist = _distance(positions[..., None, :, :] - positions[..., :, None, :])
+    n_agents = positions.shape[-2]
+    dist[..., np.arange(n_agents), np.arange(n_agents)] = np.inf
+    return dist
+
+
+def nearest_distance(positions: np.ndarray, *, compute: str = "auto") -> np.ndarray:
+    """``(..., N)`` distance from each robot of ``positions (..., N, 2)`` to its nearest other robot.
+
+    ``compute``: ``"auto"``, ``"numpy"`` or ``"numba"`` (see :data:`cbf_marl.COMPUTES`).
+    """
+    if _compiled.resolve(compute) == "numpy":
+        return pairwise_distance(positions).min(axis=-1)
+    flat = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, *positions.shape[-2:])
+    out = np.empty(flat.shape[:2])
+    _compiled.pick("nearest", flat.shape[0] * flat.shape[1] ** 2)(flat, out)
+    return out.reshape(positions.shape[:-1])
 
 
 def h0(p_rel: np.ndarray, r_s: float) -> np.ndarray:
@@ -104,7 +126,8 @@ def cross_term(p_rel: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
 def lf_h(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.ndarray:
     """Drift term (13): ``Lf_h = v_ij . n + T_c cross^2 / d^3``. Inputs ``(..., 2)``; returns ``(...)``."""
     d = _distance(p_rel)
-    return np.einsum("...k,...k->...", v_rel, p_rel) / d + params.t_c * cross_term(p_rel, v_rel) ** 2 / d**3
+    nx, ny = unit(p_rel[..., 0], p_rel[..., 1], d)
+    return nx * v_rel[..., 0] + ny * v_rel[..., 1] + curvature(nx, ny, v_rel[..., 0], v_rel[..., 1], d, params.t_c)
 
 
 def lg_h(p_rel: np.ndarray, params: CBFParams) -> np.ndarray:
@@ -132,25 +155,34 @@ def centralized_condition(
     n_agents = positions.shape[-2]
     eye = np.eye(n_agents, dtype=bool)
     d = _distance(p_rel)
-    coincident = (d < _COINCIDENT) & ~eye
-    safe = np.where((eye | coincident)[..., None], 1.0, p_rel)
-    value = (
-        lf_h(safe, v_rel, params)
-        + np.einsum("...k,...k->...", lg_h(safe, params), u_rel)
-        + params.gamma * h(safe, v_rel, params)
-    )
+    coincident = (d < COINCIDENT) & ~eye
+    undefined = eye | coincident
+    d = np.where(undefined, 1.0, d)
+    nx, ny = unit(np.where(undefined, 1.0, p_rel[..., 0]), np.where(undefined, 0.0, p_rel[..., 1]), d)
+    value = pair_condition(
+        d, nx, ny, v_rel[..., 0], v_rel[..., 1], u_rel[..., 0], u_rel[..., 1],
+        params.t_c, params.gamma, params.r_s, params.mass,
+    )  # fmt: skip
     value = np.where(coincident, -np.inf, value)
     return np.where(eye, np.inf, value)
 
 
 def centralized_margin(
-    positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams
+    positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams, *, compute: str = "auto"
 ) -> np.ndarray:
     """Minimum over pairs ``i != j`` of (10) with the applied inputs: what Figs. 5-7 plot.
 
-    Arguments are ``(..., N, 2)``; returns ``(...)``.
+    Arguments are ``(..., N, 2)``; returns ``(...)``. ``compute``: ``"auto"``, ``"numpy"`` or ``"numba"``.
     """
-    return centralized_condition(positions, velocities, inputs, params).min(axis=(-2, -1))
+    if _compiled.resolve(compute) == "numpy":
+        return centralized_condition(positions, velocities, inputs, params).min(axis=(-2, -1))
+    shape = positions.shape[:-2]
+    flat = [np.ascontiguousarray(x, dtype=np.float64).reshape(-1, *positions.shape[-2:])
+            for x in (positions, velocities, inputs)]  # fmt: skip
+    out = np.empty(flat[0].shape[0])
+    kernel = _compiled.pick("centralized_margin", flat[0].shape[0] * flat[0].shape[1] ** 2 // 2)
+    kernel(*flat, params.t_c, params.gamma, params.r_s, params.mass, out)
+    return out.reshape(shape)
 
 
 # ----------------------------------------------------------------------------- rows
@@ -174,7 +206,8 @@ def rows(
         v_rel: ``(..., N, M, 2)`` relative velocities ``v_j - v_i``, m/s.
         v_self: ``(..., N, 2)`` each robot's own velocity ``v_i``, m/s.
         mask: ``(..., N, M)`` bool, True where the row applies.
-        scheme: ``"symmetric"`` (17), ``"speed_ratio"`` (44)-(45) or ``"asymmetric"`` (42).
+        scheme: a registered scheme (:mod:`cbf_marl.schemes`): ``"symmetric"`` (17),
+            ``"speed_ratio"`` (44)-(45) or ``"asymmetric"`` (42).
         params: the CBF parameters.
         on_coincident: what to do where two robots coincide (distance < 1e-12 m), so that n is
             undefined: ``"raise"`` (:class:`UnsafeStateError`), or ``"fixed"``, used inside
@@ -196,46 +229,31 @@ def rows(
     Raises:
         UnsafeStateError: two robots coincide where a row applies (no direction exists).
     """
-    check_choice("scheme", scheme, SCHEMES)
+    spec = schemes.get(scheme)
     check_choice("on_coincident", on_coincident, ("raise", "fixed"))
     d = _distance(p_rel)
-    coincident = mask & (d < _COINCIDENT)
+    coincident = mask & (d < COINCIDENT)
     if np.any(coincident) and on_coincident == "fixed":
         n_rows, n_cols = mask.shape[-2:]
         own = np.arange(n_rows) if self_index is None else np.asarray(self_index)
         sign = np.where(np.arange(n_cols)[None, :] > own[:, None], 1.0, -1.0)
-        fixed = np.stack([sign, np.zeros_like(sign)], axis=-1) * _COINCIDENT
+        fixed = np.stack([sign, np.zeros_like(sign)], axis=-1) * COINCIDENT
         p_rel = np.where(coincident[..., None], fixed, p_rel)
-        d = np.where(coincident, _COINCIDENT, d)
+        d = np.where(coincident, COINCIDENT, d)
     elif np.any(coincident):
         where = tuple(int(i) for i in np.argwhere(coincident)[0])
         raise UnsafeStateError(
-            f"positions: robots coincide (distance {d[where]:.3g} m < {_COINCIDENT} m) at pair "
+            f"positions: robots coincide (distance {d[where]:.3g} m < {COINCIDENT} m) at pair "
             f"index {where}; the CBF direction n is undefined"
         )
     d = np.where(mask, d, 1.0)
-    n = np.where(mask[..., None], p_rel, 0.0) / d[..., None]
-    v_rel = np.where(mask[..., None], v_rel, 0.0)
-    t_c, gamma = params.t_c, params.gamma
-    curvature = t_c * cross_term(n, v_rel) ** 2 / d  # T_c cross^2 / d^3, with cross from p = d n
-    if scheme == "asymmetric":
-        v_self_n = np.einsum("...mk,...k->...m", n, v_self)
-        b = -2.0 * v_self_n + curvature + gamma * (d - 2.0 * t_c * v_self_n - params.r_s)
-    else:
-        v_rel_n = np.einsum("...k,...k->...", v_rel, n)
-        drift = v_rel_n + curvature  # Lf_h (13)
-        barrier = d + t_c * v_rel_n - params.r_s  # h (8)
-        if scheme == "symmetric":
-            b = drift + gamma * barrier
-        else:
-            speed_i = np.linalg.norm(v_self, axis=-1)[..., None]
-            speed_j = np.linalg.norm(v_self[..., None, :] + v_rel, axis=-1)
-            total = speed_i + speed_j
-            w2 = np.divide(speed_j, total, out=np.full_like(total, 0.5), where=total > 0)
-            b = drift + w2 * gamma * barrier
-    norm = 2.0 * t_c / params.mass
+    nx, ny = unit(np.where(mask, p_rel[..., 0], 0.0), np.where(mask, p_rel[..., 1], 0.0), d)
+    vx, vy = np.where(mask, v_rel[..., 0], 0.0), np.where(mask, v_rel[..., 1], 0.0)
+    vix, viy = v_self[..., :, None, 0], v_self[..., :, None, 1]
+    b = spec.rhs(d, nx, ny, vx, vy, vix, viy, params.t_c, params.gamma, params.r_s)
+    norm = 2.0 * params.t_c / params.mass
     return Constraints(
-        a=norm * n,
+        a=norm * np.stack([nx, ny], axis=-1),
         b=np.where(mask, b, 0.0),
         mask=mask,
         brake=brake_input(v_self, params),
@@ -268,8 +286,7 @@ def neighbor_mask(positions: np.ndarray, neighbors: float | np.ndarray | None) -
         radius = float(neighbors)
         if not np.isfinite(radius) or radius <= 0:
             raise InvalidArgumentError(f"neighbors: a sensing radius must be finite and > 0, got {neighbors!r}")
-        p_rel = positions[..., None, :, :] - positions[..., :, None, :]
-        return (_distance(p_rel) <= radius) & ~eye
+        return pairwise_distance(positions) <= radius
     raise InvalidArgumentError(
         f"neighbors must be None, a sensing radius (float) or a bool mask array, got {type(neighbors).__name__}"
     )
@@ -306,7 +323,7 @@ def constraints(
         raise InvalidArgumentError(f"positions: need at least 2 robots, got {positions.shape[-2]}")
     if not isinstance(params, CBFParams):
         raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
-    check_choice("scheme", scheme, SCHEMES)
+    schemes.get(scheme)
     mask = neighbor_mask(positions, neighbors)
     p_rel, v_rel = relative_states(positions, velocities)
     return rows(p_rel, v_rel, velocities, mask, scheme=scheme, params=params)

@@ -29,3 +29,11 @@ class InfeasibleQPError(CBFError):
     def __init__(self, message: str, robots: list[tuple[int, ...]]):
         super().__init__(message)
         self.robots = robots
+
+
+class MissingDependencyError(CBFError, ImportError):
+    """An optional package is needed; the message names the extra that installs it."""
+
+    def __init__(self, what: str, *, extra: str):
+        super().__init__(f'{what}: pip install "cbf-marl[{extra}]"')
+        self.extra = extra

@@ -29,6 +29,18 @@ from functools import cache
 
 import numpy as np
 
+from cbf_marl import _compiled
+from cbf_marl._formulas import (
+    PARALLEL,
+    clip_to_interval,
+    foot,
+    is_active,
+    line_cut,
+    opposite_support,
+    round_off,
+    triple_support,
+    violation,
+)
 from cbf_marl._validation import as_float_array, check_choice
 from cbf_marl.cbf import Constraints
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
@@ -39,8 +51,6 @@ FALLBACKS: tuple[str, ...] = ("relax", "brake", "nominal", "raise")
 RELAX_WEIGHT = 1e6
 """Penalty weight on squared (unit-scaled) row violations of the ``"relax"`` fallback."""
 
-_SLACK = 1e-12  # relative round-off allowance of the exact geometry (far below any tol)
-_ACTIVE = 1e-9  # a scaled row within this of equality counts as active
 _CHUNK = 4096  # robots per chunk in the O(M^2) and O(M^3) stages, bounding memory
 
 
@@ -99,7 +109,8 @@ def _unit_rows(cons: Constraints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _violation(u: np.ndarray, a_hat: np.ndarray, b_hat: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``(R, M)`` scaled violation ``a . u - b`` of each row at ``u (R, 2)``, -inf where masked."""
-    return np.where(mask, np.einsum("rmk,rk->rm", a_hat, u) - b_hat, -np.inf)
+    excess = violation(a_hat[..., 0], a_hat[..., 1], b_hat, u[:, None, 0], u[:, None, 1])
+    return np.where(mask, excess, -np.inf)
 
 
 def _line_interval(foot, tangent, a_hat, b_hat, mask, slack):
@@ -109,19 +120,28 @@ def _line_interval(foot, tangent, a_hat, b_hat, mask, slack):
     with ``ok`` False where the interval is empty (a parallel row cuts the whole line off, or
     the bounds cross by more than ``slack``).
     """
-    alpha = np.einsum("rlj,rkj->rkl", a_hat, tangent)  # (R, K, L): a_l . t_k
-    beta = b_hat[:, None, :] - np.einsum("rlj,rkj->rkl", a_hat, foot)  # b_l - a_l . foot_k
+    alpha, beta = line_cut(  # (R, K, L): row l on line k
+        a_hat[:, None, :, 0], a_hat[:, None, :, 1], b_hat[:, None, :],
+        foot[..., 0, None], foot[..., 1, None], tangent[..., 0, None], tangent[..., 1, None],
+    )  # fmt: skip
     rows_l = mask[:, None, :]
-    parallel = np.abs(alpha) <= 1e-14
+    parallel = np.abs(alpha) <= PARALLEL
     ratio = np.divide(beta, alpha, out=np.zeros_like(beta), where=~parallel)
-    t_hi = np.where(rows_l & (alpha > 1e-14), ratio, np.inf).min(axis=-1, initial=np.inf)
-    t_lo = np.where(rows_l & (alpha < -1e-14), ratio, -np.inf).max(axis=-1, initial=-np.inf)
+    t_hi = np.where(rows_l & (alpha > PARALLEL), ratio, np.inf).min(axis=-1, initial=np.inf)
+    t_lo = np.where(rows_l & (alpha < -PARALLEL), ratio, -np.inf).max(axis=-1, initial=-np.inf)
     blocked = (rows_l & parallel & (beta < -slack[:, None, None])).any(axis=-1)
     return t_lo, t_hi, ~blocked & (t_lo <= t_hi + slack[:, None])
 
 
 def _slack(u0, b_hat, mask):
-    return _SLACK * (1.0 + np.abs(u0).sum(axis=-1) + np.where(mask, np.abs(b_hat), 0.0).max(axis=-1, initial=0.0))
+    return round_off(u0[:, 0], u0[:, 1], np.where(mask, np.abs(b_hat), 0.0).max(axis=-1, initial=0.0))
+
+
+def _foot(a_hat, b_hat, u0):
+    """Feet ``(..., 2)`` of ``u0 (R, 2)`` on the lines of rows ``(R, ..., 2)`` and their tangents."""
+    shape = (u0.shape[0],) + (1,) * (b_hat.ndim - 1)
+    fx, fy = foot(a_hat[..., 0], a_hat[..., 1], b_hat, u0[:, 0].reshape(shape), u0[:, 1].reshape(shape))
+    return np.stack([fx, fy], axis=-1), np.stack([-a_hat[..., 1], a_hat[..., 0]], axis=-1)
 
 
 def _project_enumerate(u0, a_hat, b_hat, mask):
@@ -132,14 +152,12 @@ def _project_enumerate(u0, a_hat, b_hat, mask):
     Returns ``(u (R, 2), found (R,))``; ``found`` is False where the polygon is empty.
     """
     slack = _slack(u0, b_hat, mask)
-    excess = np.einsum("rmk,rk->rm", a_hat, u0) - b_hat  # (R, M) how far u0 is past each line
-    lines = mask & (excess > 0)  # only violated rows' lines can hold the solution
-    foot = u0[:, None, :] - excess[..., None] * a_hat  # (R, K, 2) projection onto line k
-    tangent = np.stack([-a_hat[..., 1], a_hat[..., 0]], axis=-1)  # (R, K, 2)
-    t_lo, t_hi, ok = _line_interval(foot, tangent, a_hat, b_hat, mask, slack)
+    lines = _violation(u0, a_hat, b_hat, mask) > 0  # only violated rows' lines can hold the solution
+    feet, tangent = _foot(a_hat, b_hat, u0)  # (R, K, 2) projection onto line k
+    t_lo, t_hi, ok = _line_interval(feet, tangent, a_hat, b_hat, mask, slack)
     ok &= lines
-    t = np.where(ok, np.clip(0.0, t_lo, np.maximum(t_lo, t_hi)), 0.0)
-    candidate = foot + t[..., None] * tangent
+    t = np.where(ok, clip_to_interval(t_lo, t_hi), 0.0)
+    candidate = feet + t[..., None] * tangent
     step = candidate - u0[:, None]
     dist = np.where(ok, np.einsum("rkj,rkj->rk", step, step), np.inf)
     best = np.argmin(dist, axis=-1)
@@ -165,22 +183,20 @@ def _project_incremental(u0, a_hat, b_hat, mask):
     todo = np.arange(u0.shape[0])
     for _ in range(mask.shape[1]):
         if todo.size == u0.shape[0]:  # first pass: no gathering
-            viol = np.where(mask, np.einsum("rmk,rk->rm", a_hat, u) - b_hat, -np.inf)
+            viol = _violation(u, a_hat, b_hat, mask)
         else:
-            viol = np.where(mask[todo], np.einsum("rmk,rk->rm", a_hat[todo], u[todo]) - b_hat[todo], -np.inf)
+            viol = _violation(u[todo], a_hat[todo], b_hat[todo], mask[todo])
         k = np.argmax(viol, axis=-1)
         going = viol[np.arange(todo.size), k] > slack[todo]
         todo, k = todo[going], k[going]
         if todo.size == 0:
             break
-        a_k, b_k, u0_t = a_hat[todo, k], b_hat[todo, k], u0[todo]
-        foot = u0_t - (np.einsum("rj,rj->r", a_k, u0_t) - b_k)[:, None] * a_k
-        tangent = np.stack([-a_k[:, 1], a_k[:, 0]], axis=-1)
+        feet, tangent = _foot(a_hat[todo, k], b_hat[todo, k], u0[todo])
         t_lo, t_hi, ok = _line_interval(
-            foot[:, None], tangent[:, None], a_hat[todo], b_hat[todo], taken[todo], slack[todo]
+            feet[:, None], tangent[:, None], a_hat[todo], b_hat[todo], taken[todo], slack[todo]
         )
-        t = np.clip(0.0, t_lo[:, 0], np.maximum(t_lo[:, 0], t_hi[:, 0]))
-        u[todo] = foot + t[:, None] * tangent
+        t = clip_to_interval(t_lo[:, 0], t_hi[:, 0])
+        u[todo] = feet + t[:, None] * tangent
         taken[todo, k] = True
         dead = ~ok[:, 0]
         alive[todo[dead]] = False
@@ -207,22 +223,18 @@ def _least_violation_chunk(a_hat, b_hat, mask):
     pairs, triples = _supports(n_rows)
     if len(pairs):
         ak, al = a_hat[:, pairs[:, 0]], a_hat[:, pairs[:, 1]]
-        both = mask[:, pairs[:, 0]] & mask[:, pairs[:, 1]]
-        opposite = both & (np.linalg.norm(ak + al, axis=-1) <= 1e-9)
-        value = -0.5 * (b_hat[:, pairs[:, 0]] + b_hat[:, pairs[:, 1]])
+        opposite, value = opposite_support(
+            ak[..., 0], ak[..., 1], al[..., 0], al[..., 1], b_hat[:, pairs[:, 0]], b_hat[:, pairs[:, 1]]
+        )
+        opposite &= mask[:, pairs[:, 0]] & mask[:, pairs[:, 1]]
         best = np.maximum(best, np.where(opposite, value, -np.inf).max(axis=-1))
     if len(triples):
         a0, a1, a2 = (a_hat[:, triples[:, c]] for c in range(3))
-
-        def cross(p, q):
-            return p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
-
-        lam = np.stack([cross(a1, a2), cross(a2, a0), cross(a0, a1)], axis=-1)  # (R, T, 3)
-        total = lam.sum(axis=-1)
-        valid = mask[:, triples].all(axis=-1) & (np.abs(total) > 1e-14)
-        lam = lam / np.where(valid, total, 1.0)[..., None]
-        valid &= (lam >= -1e-15).all(axis=-1)
-        value = -np.einsum("rtc,rtc->rt", lam, b_hat[:, triples])
+        b0, b1, b2 = (b_hat[:, triples[:, c]] for c in range(3))
+        valid, value = triple_support(
+            a0[..., 0], a0[..., 1], a1[..., 0], a1[..., 1], a2[..., 0], a2[..., 1], b0, b1, b2
+        )
+        valid &= mask[:, triples].all(axis=-1)
         best = np.maximum(best, np.where(valid, value, -np.inf).max(axis=-1))
     return best
 
@@ -246,11 +258,9 @@ def _least_violation_lp(a_hat, b_hat, mask):
     return out
 
 
-def _least_violation(a_hat, b_hat, mask):
-    """Exact least worst violation per robot: compiled when numba is installed, else numpy."""
-    from cbf_marl import _kernels
-
-    if not _kernels.HAVE_NUMBA or a_hat.shape[0] == 0:
+def _least_violation(a_hat, b_hat, mask, compute: str = "numpy"):
+    """Exact least worst violation per robot (``compute``: ``"numpy"`` or ``"numba"``)."""
+    if compute == "numpy" or a_hat.shape[0] == 0:
         return _least_violation_numpy(a_hat, b_hat, mask)
     out = np.full(a_hat.shape[0], -np.inf)
     many = mask.sum(axis=-1) > _ENUMERATE_MAX_ROWS
@@ -259,11 +269,23 @@ def _least_violation(a_hat, b_hat, mask):
     few = ~many
     if few.any():
         result = np.empty(int(few.sum()))
-        _kernels.least_violation_kernel(
+        work = int(few.sum()) * mask.shape[1] ** 3 // 6
+        _compiled.pick("least_violation", work)(
             np.ascontiguousarray(a_hat[few]), np.ascontiguousarray(b_hat[few]), np.ascontiguousarray(mask[few]), result
         )
         out[few] = result
     return out
+
+
+def _project_compiled(u0, a_hat, b_hat, mask):
+    """:func:`_project_incremental` by the compiled loop (same formulas, robot by robot)."""
+    u = np.empty_like(u0)
+    found = np.empty(u0.shape[0], dtype=bool)
+    _compiled.pick("project_rows", u0.shape[0] * mask.shape[1] * 4)(
+        np.ascontiguousarray(a_hat), np.ascontiguousarray(b_hat), np.ascontiguousarray(mask),
+        np.ascontiguousarray(u0), u, found,
+    )  # fmt: skip
+    return u, found
 
 
 def _least_violation_numpy(a_hat, b_hat, mask):
@@ -299,7 +321,7 @@ _STEP_SIZES = 0.5 ** np.arange(30)
 
 def _relax_objective(u, u0, a_hat, b_hat, mask, weight):
     """``|u - u0|^2 + weight * sum max(0, a.u - b)^2`` for ``u (R, S, 2)`` candidates."""
-    viol = np.einsum("rmk,rsk->rsm", a_hat, u) - b_hat[:, None, :]
+    viol = violation(a_hat[:, None, :, 0], a_hat[:, None, :, 1], b_hat[:, None, :], u[..., 0, None], u[..., 1, None])
     viol = np.where(mask[:, None, :] & (viol > 0), viol, 0.0)
     step = u - u0[:, None, :]
     return np.einsum("rsk,rsk->rs", step, step) + weight * np.einsum("rsm,rsm->rs", viol, viol)
@@ -317,7 +339,7 @@ def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
     eye = np.eye(2)
     for _ in range(100):
         a_t, b_t, m_t, u0_t, u_t = a_hat[todo], b_hat[todo], mask[todo], u0[todo], u[todo]
-        viol = np.where(m_t, np.einsum("rmk,rk->rm", a_t, u_t) - b_t, 0.0)
+        viol = np.where(m_t, _violation(u_t, a_t, b_t, m_t), 0.0)
         w = weight * (viol > 0)
         grad = 2.0 * (u_t - u0_t) + 2.0 * np.einsum("rm,rm,rmi->ri", w, viol, a_t)
         hess = 2.0 * (eye + np.einsum("rm,rmi,rmj->rij", w, a_t, a_t))
@@ -329,7 +351,7 @@ def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
         accept = f_trial <= f_now[:, None] + 1e-4 * _STEP_SIZES[None, :] * slope[:, None]
         first = np.where(accept.any(axis=-1), accept.argmax(axis=-1), len(_STEP_SIZES) - 1)
         u[todo] = trial[np.arange(todo.size), first]
-        new_viol = np.where(m_t, np.einsum("rmk,rk->rm", a_t, u[todo]) - b_t, 0.0)
+        new_viol = np.where(m_t, _violation(u[todo], a_t, b_t, m_t), 0.0)
         same = ((new_viol > 0) == (viol > 0)).all(axis=-1) & (first == 0)
         tiny = np.abs(direction).max(axis=-1) <= 1e-15 * (1.0 + np.abs(u_t).max(axis=-1))
         todo = todo[~(same | tiny)]
@@ -343,8 +365,10 @@ def _chunks(n: int):
         yield slice(start, min(n, start + _CHUNK))
 
 
-def _solve_exact(u0, a_hat, b_hat, mask, tol, project=_project_incremental):
+def _solve_exact(u0, a_hat, b_hat, mask, tol, compute: str = "numpy", project=None):
     """Flat ``(R, ...)`` exact solve. Returns ``u, feasible, max_violation``."""
+    if project is None:
+        project = _project_compiled if compute == "numba" else _project_incremental
     n_robots = u0.shape[0]
     u = u0.copy()
     feasible = np.ones(n_robots, dtype=bool)
@@ -359,7 +383,7 @@ def _solve_exact(u0, a_hat, b_hat, mask, tol, project=_project_incremental):
         u[idx] = u_part
         empty.append(idx[~found])
     empty_idx = np.concatenate(empty)
-    least[empty_idx] = np.maximum(_least_violation(a_hat[empty_idx], b_hat[empty_idx], mask[empty_idx]), 0.0)
+    least[empty_idx] = np.maximum(_least_violation(a_hat[empty_idx], b_hat[empty_idx], mask[empty_idx], compute), 0.0)
     within = empty_idx[least[empty_idx] <= tol]
     if within.size:  # empty by at most tol: feasible, projected onto the tol-relaxed polygon
         b_relaxed = b_hat[within] + tol
@@ -424,6 +448,7 @@ def solve(
     on_infeasible: str = "relax",
     relax_weight: float = RELAX_WEIGHT,
     solver_options: dict | None = None,
+    compute: str = "auto",
 ) -> QPResult:
     """Solve every robot's CBF QP ``min 1/2 |u - u_nom|^2 s.t. a . u <= b``.
 
@@ -439,6 +464,8 @@ def solve(
             ``"nominal"`` (``u_nom`` unchanged) or ``"raise"`` (:class:`InfeasibleQPError`).
         relax_weight: penalty weight of ``"relax"``.
         solver_options: keyword arguments for a qpsolvers back end (e.g. tolerances).
+        compute: ``"auto"`` (compiled when numba is installed), ``"numpy"`` (no compiled code)
+            or ``"numba"``: how the ``"exact"`` solver and the least violation run.
 
     Returns:
         :class:`QPResult`.
@@ -455,6 +482,7 @@ def solve(
     if solver not in names:
         raise UnknownNameError(f"solver must be one of {', '.join(map(repr, names))}; got {solver!r}")
     check_choice("on_infeasible", on_infeasible, FALLBACKS)
+    compute = _compiled.resolve(compute)
     if not (np.isfinite(tol) and tol >= 0):
         raise InvalidArgumentError(f"tol must be finite and >= 0, got {tol!r}")
     if on_infeasible == "brake" and constraints.brake is None:
@@ -468,13 +496,13 @@ def solve(
     a_hat, b_hat, mask = _unit_rows(Constraints(a, b, mask, row_norm=constraints.row_norm))
 
     if solver == "exact":
-        u, feasible, least = _solve_exact(u0, a_hat, b_hat, mask, tol)
+        u, feasible, least = _solve_exact(u0, a_hat, b_hat, mask, tol, compute)
         status = np.where(feasible, Status.OPTIMAL, Status.INFEASIBLE).astype(np.int8)
     else:
         u, feasible, status = _solve_qpsolvers(u0, a, b, mask, solver, dict(solver_options or {}))
         least = np.maximum(_violation(u, a_hat, b_hat, mask).max(axis=-1, initial=-np.inf), 0.0)
         missing = np.flatnonzero(~feasible)
-        least[missing] = np.maximum(_least_violation(a_hat[missing], b_hat[missing], mask[missing]), 0.0)
+        least[missing] = np.maximum(_least_violation(a_hat[missing], b_hat[missing], mask[missing], compute), 0.0)
         least = np.where(np.isfinite(least), least, 0.0)
 
     failed = np.flatnonzero(~feasible)
@@ -499,8 +527,8 @@ def solve(
         else:
             u[failed] = u0[failed]
 
-    gap = np.abs(np.where(mask, np.einsum("rmk,rk->rm", a_hat, u) - b_hat, np.inf))
-    n_active = (gap <= _ACTIVE * (1.0 + np.abs(b_hat))).sum(axis=-1)
+    active = is_active(a_hat[..., 0], a_hat[..., 1], b_hat, u[:, None, 0], u[:, None, 1])
+    n_active = (mask & active).sum(axis=-1)
     return QPResult(
         u=u.reshape(u_nominal.shape),
         feasible=feasible.reshape(batch_shape),

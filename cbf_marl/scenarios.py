@@ -15,19 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cbf_marl._validation import as_float_array
+from cbf_marl.cbf import pairwise_distance
 from cbf_marl.errors import InvalidArgumentError, UnknownNameError, UnsafeStateError
 from cbf_marl.params import CBFParams, check_positive
 
 _RESAMPLE_TRIES = 1000
-
-
-def min_pair_distance(positions: np.ndarray) -> np.ndarray:
-    """``(...)`` the smallest distance between two robots of ``positions (..., N, 2)``."""
-    diff = positions[..., None, :, :] - positions[..., :, None, :]
-    dist = np.sqrt(np.einsum("...k,...k->...", diff, diff))
-    n_agents = positions.shape[-2]
-    dist[..., np.arange(n_agents), np.arange(n_agents)] = np.inf
-    return dist.min(axis=(-2, -1))
 
 
 def check_initial_state(
@@ -39,7 +31,7 @@ def check_initial_state(
     for name, array in (("positions", positions), ("velocities", velocities)):
         if array.shape != (n_agents, 2):
             raise InvalidArgumentError(f"{name} must have shape ({n_agents}, 2), got {array.shape}")
-    closest = float(min_pair_distance(positions))
+    closest = float(pairwise_distance(positions).min())
     if closest < r_s:
         raise UnsafeStateError(f"positions: two robots start {closest:.6g} m apart, closer than r_s = {r_s:g} m")
     return positions, velocities
@@ -154,7 +146,7 @@ class Scenario:
             dv = np.zeros((self.n_agents, 2))
             dp[:, :axes] = rng.normal(0.0, self.position_perturbation, size=(self.n_agents, axes))
             dv[:, :axes] = rng.normal(0.0, self.velocity_perturbation, size=(self.n_agents, axes))
-            if min_pair_distance(positions + dp) >= self.cbf.r_s:
+            if pairwise_distance(positions + dp).min() >= self.cbf.r_s:
                 return positions + dp, velocities + dv
         raise UnsafeStateError(
             f"could not draw an initial state with every distance >= r_s = {self.cbf.r_s} in "

@@ -2,24 +2,36 @@
 
 :class:`CBFShield` maps what the robots sense and the policy's actions (``u_nom``) to safe
 inputs for every robot of every env at once. :class:`ShieldedEngine` couples it to a
-:class:`~cbf_marl.envs.RendezvousEngine` and keeps episode statistics. The PettingZoo
-:class:`~cbf_marl.wrappers.SafetyFilter` and the SB3 adapter are thin views of these.
+:class:`~cbf_marl.envs.RendezvousEngine` and keeps episode statistics
+(:class:`~cbf_marl.stats.ShieldStats`); its :meth:`~ShieldedEngine.step` is the only place a
+shielded step happens. The PettingZoo env (and so :class:`~cbf_marl.wrappers.SafetyFilter`),
+the SB3 VecEnv and the experiments all step through it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from cbf_marl import _kernels, cbf, qp
+from cbf_marl import _compiled, cbf, qp, schemes
+from cbf_marl._formulas import violation
 from cbf_marl._validation import check_choice
-from cbf_marl.cbf import SCHEMES, Constraints
+from cbf_marl.cbf import Constraints
 from cbf_marl.envs.engine import RendezvousEngine, Sensed, StepResult
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams, check_positive
+from cbf_marl.stats import ShieldStats
 
-_GRID_MIN_AGENTS = 64  # with a sensing radius, a neighbour grid pays off from about this many robots
-FILTER_SCHEMES: tuple[str, ...] = ("none", *SCHEMES)
-"""Schemes of the filter; ``"none"`` passes actions through but still measures."""
+__all__ = ["CBFShield", "ShieldOutput", "ShieldStats", "ShieldedEngine", "filter_schemes", "input_limit_rows"]
+
+
+def filter_schemes() -> tuple[str, ...]:
+    """Schemes a filter accepts: ``"none"`` (actions pass unchanged, still measured) and every
+    registered scheme."""
+    return ("none", *schemes.names())
+
+
+FILTER_SCHEMES: tuple[str, ...] = filter_schemes()
+"""The built-in filter schemes (``"none"`` and :data:`cbf_marl.cbf.SCHEMES`)."""
 
 
 def input_limit_rows(u_max: float, sides: int = 16) -> tuple[np.ndarray, np.ndarray]:
@@ -68,22 +80,27 @@ class ShieldOutput:
 class CBFShield:
     """Every robot's decentralized CBF QP, batched over robots and envs.
 
+    A shield is configuration only (no state, no reference to an env), so it copies, pickles
+    and travels to worker processes as it is.
+
     Args:
-        scheme: ``"asymmetric"`` (42, default), ``"symmetric"`` (17), ``"speed_ratio"``
-            (44)-(45) or ``"none"`` (actions pass unchanged; rows of ``measure_scheme`` are
-            still built, solved and reported, for baselines).
+        scheme: a registered scheme (:mod:`cbf_marl.schemes`): ``"asymmetric"`` (42, default),
+            ``"symmetric"`` (17), ``"speed_ratio"`` (44)-(45); or ``"none"`` (actions pass
+            unchanged; rows of ``measure_scheme`` are still built, solved and reported, for baselines).
         params: CBF parameters.
         solver: ``"exact"`` or a qpsolvers back end (see :func:`cbf_marl.qp.solve`).
-        tol: no-solution threshold.
+        tol: no-solution threshold (>= 0).
         on_infeasible: ``"relax"``, ``"brake"``, ``"nominal"`` or ``"raise"``.
         neighbors: None (every robot, as the paper), a sensing radius (m, on sensed distances)
             or a bool mask ``(B, N, N)``.
         u_max: input limit ``|u_i| <= u_max`` as extra rows (a 16-gon inscribed in the disc,
             see :func:`input_limit_rows`); with it no scheme is guaranteed feasible.
         measure_scheme: the rows reported under ``scheme="none"``.
-        backend: ``"auto"`` (compiled kernels when numba is installed and the configuration
-            allows: solver ``"exact"``, ``neighbors`` None or a radius, scheme not ``"none"``),
-            ``"numpy"`` (the reference implementation) or ``"numba"``.
+        compute: ``"auto"`` (compiled kernels when numba is installed), ``"numpy"`` (the
+            reference: no compiled code at all) or ``"numba"``. With ``"numba"``, solver
+            ``"exact"``, a scheme other than ``"none"`` and ``neighbors`` None or a radius, rows
+            and QP run fused in one kernel; otherwise rows come from numpy and the QP from
+            :func:`cbf_marl.qp.solve` with the same ``compute``.
     """
 
     def __init__(
@@ -97,16 +114,22 @@ class CBFShield:
         neighbors: float | np.ndarray | None = None,
         u_max: float | None = None,
         measure_scheme: str = "asymmetric",
-        backend: str = "auto",
+        compute: str = "auto",
     ):
-        self.scheme = check_choice("scheme", scheme, FILTER_SCHEMES)
-        self.measure_scheme = check_choice("measure_scheme", measure_scheme, SCHEMES)
+        self.scheme = check_choice("scheme", scheme, filter_schemes())
+        self.measure_scheme = schemes.get(measure_scheme).name
         if not isinstance(params, CBFParams):
             raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
         self.params = params
         if solver not in qp.solver_names():
             raise UnknownNameError(f"solver must be one of {', '.join(map(repr, qp.solver_names()))}; got {solver!r}")
         self.solver = solver
+        if (
+            isinstance(tol, bool)
+            or not isinstance(tol, (int, float, np.integer, np.floating))
+            or not (np.isfinite(tol) and tol >= 0)
+        ):
+            raise InvalidArgumentError(f"tol must be a finite number >= 0, got {tol!r}")
         self.tol = float(tol)
         self.on_infeasible = check_choice("on_infeasible", on_infeasible, qp.FALLBACKS)
         if neighbors is not None and not isinstance(neighbors, np.ndarray):
@@ -114,15 +137,13 @@ class CBFShield:
         self.neighbors = neighbors
         self.u_max = None if u_max is None else check_positive("u_max", u_max)
         self._limit_rows = None if self.u_max is None else input_limit_rows(self.u_max)
-        self.backend = check_choice("backend", backend, ("auto", "numpy", "numba"))
-        compiled_ok = solver == "exact" and self.scheme != "none" and not isinstance(neighbors, np.ndarray)
-        if backend == "numba" and not (_kernels.HAVE_NUMBA and compiled_ok):
-            raise InvalidArgumentError(
-                "backend='numba' needs numba installed (pip install cbf-marl[fast]), solver='exact', a scheme "
-                f"other than 'none' and neighbors None or a radius; got numba={_kernels.HAVE_NUMBA}, "
-                f"solver={solver!r}, scheme={scheme!r}, neighbors={type(neighbors).__name__}"
-            )
-        self.compiled = backend != "numpy" and _kernels.HAVE_NUMBA and compiled_ok
+        self.compute = _compiled.resolve(compute)
+        self.fused = (
+            self.compute == "numba"
+            and solver == "exact"
+            and self.scheme != "none"
+            and not isinstance(neighbors, np.ndarray)
+        )
 
     @property
     def row_scheme(self) -> str:
@@ -138,8 +159,7 @@ class CBFShield:
         elif isinstance(self.neighbors, np.ndarray):
             mask = np.broadcast_to(self.neighbors, sensed.p_rel.shape[:-1]) & ~eye
         else:
-            dist2 = np.einsum("...k,...k->...", sensed.p_rel, sensed.p_rel)
-            mask = (dist2 <= self.neighbors**2) & ~eye
+            mask = (cbf._distance(sensed.p_rel) <= self.neighbors) & ~eye
         rows = cbf.rows(
             sensed.p_rel,
             sensed.v_rel,
@@ -153,49 +173,38 @@ class CBFShield:
             rows = rows.append(*self._limit_rows)
         return rows
 
+    def _solve(self, u_nominal: np.ndarray, rows: Constraints) -> qp.QPResult:
+        return qp.solve(
+            u_nominal, rows, solver=self.solver, tol=self.tol, on_infeasible=self.on_infeasible, compute=self.compute
+        )
+
     def __call__(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
         """Filter ``u_nominal (B, N, 2)`` given ``sensed``."""
-        if self.compiled:
-            return self._call_compiled(sensed, u_nominal)
+        if self.fused:
+            return self._call_fused(sensed, u_nominal)
         rows = self.constraints(sensed)
-        result = qp.solve(u_nominal, rows, solver=self.solver, tol=self.tol, on_infeasible=self.on_infeasible)
+        result = self._solve(u_nominal, rows)
         u = u_nominal if self.scheme == "none" else result.u
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
         return ShieldOutput(u, u_nominal, result, _margin(rows, u), fallback_used, constraints=rows)
 
-    def _call_compiled(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
-        """The fused kernel for every robot; robots with an empty polygon go through numpy."""
+    def _call_fused(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
+        """The fused kernel for every robot; robots with an empty polygon go through :func:`qp.solve`."""
         n_envs, n_agents = u_nominal.shape[:2]
-        p = self.params
-        none = np.zeros((0, 0, 0, 2))
-        lim_a, lim_b = self._limit_rows if self._limit_rows is not None else (np.zeros((0, 2)), np.zeros(0))
-        u = np.empty((n_envs, n_agents, 2))
-        empty = np.empty((n_envs, n_agents), dtype=np.bool_)
-        n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
-        n_active = np.empty((n_envs, n_agents), dtype=np.int64)
-        margin = np.empty((n_envs, n_agents))
         radius = np.inf if self.neighbors is None else float(self.neighbors)
-        no_grid = np.zeros((0, 0), dtype=np.int64)
-        order, keys, cells, n_y = no_grid, no_grid, np.zeros((0, 0, 2), dtype=np.int64), 1
-        if np.isfinite(radius) and sensed.p_noise is None and n_agents >= _GRID_MIN_AGENTS:
-            order, keys, cells, n_y = _kernels.grid(sensed.positions, radius)
-        _kernels.shield_kernel(
-            np.ascontiguousarray(sensed.positions), np.ascontiguousarray(sensed.velocities),
-            none if sensed.p_noise is None else sensed.p_noise, none if sensed.v_noise is None else sensed.v_noise,
-            np.ascontiguousarray(u_nominal, dtype=np.float64), _kernels.SCHEME_CODES[self.scheme], p.t_c, p.gamma,
-            p.r_s, p.mass, radius, lim_a, lim_b, order, keys, cells, n_y, u, empty, n_rows, n_active, margin,
+        u, empty, n_rows, n_active, margin = _compiled.shield_step(
+            sensed.positions, sensed.velocities, sensed.p_noise, sensed.v_noise, u_nominal,
+            code=schemes.get(self.scheme).code, params=self.params, radius=radius, limit_rows=self._limit_rows,
         )  # fmt: skip
         feasible = np.ones((n_envs, n_agents), dtype=bool)
         max_violation = np.zeros((n_envs, n_agents))
         status = np.zeros((n_envs, n_agents), dtype=np.int8)
         fallback, n_fallback = None, 0
         env_idx, robot_idx = np.nonzero(empty)
-        if env_idx.size:  # empty polygons: exact least violation and fallback in numpy
+        if env_idx.size:  # empty polygons: exact least violation and fallback
             rows = self._subset_rows(sensed, env_idx, robot_idx)
             try:
-                sub = qp.solve(
-                    u_nominal[env_idx, robot_idx], rows, solver="exact", tol=self.tol, on_infeasible=self.on_infeasible
-                )
+                sub = self._solve(u_nominal[env_idx, robot_idx], rows)
             except InfeasibleQPError as error:
                 robots: list[tuple[int, ...]] = [(int(env_idx[r]), int(robot_idx[r])) for (r,) in error.robots]
                 raise InfeasibleQPError(
@@ -232,7 +241,7 @@ class CBFShield:
         mask = np.ones(p_rel.shape[:-1], dtype=bool)
         mask[np.arange(env_idx.size), robot_idx] = False
         if self.neighbors is not None:
-            mask &= np.einsum("rmk,rmk->rm", p_rel, p_rel) <= float(self.neighbors) ** 2
+            mask &= cbf._distance(p_rel) <= float(self.neighbors)
         rows = cbf.rows(
             p_rel,
             v_rel,
@@ -250,78 +259,27 @@ class CBFShield:
 
 def _margin(rows: Constraints, u: np.ndarray) -> np.ndarray:
     """``min_j (b_j - a_j . u)`` over each robot's rows (``+inf`` with none)."""
-    slack = np.where(rows.mask, rows.b - np.einsum("...mk,...k->...m", rows.a, u), np.inf)
-    return slack.min(axis=-1, initial=np.inf)
+    slack = -violation_of(rows, u)
+    return np.where(rows.mask, slack, np.inf).min(axis=-1, initial=np.inf)
 
 
-def centralized_margin(positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams):
-    """``(B,)`` :func:`cbf_marl.cbf.centralized_margin`, compiled when numba is installed."""
-    if not _kernels.HAVE_NUMBA:
-        return cbf.centralized_margin(positions, velocities, inputs, params)
-    out = np.empty(positions.shape[0])
-    kernel = _kernels.centralized_margin_kernel if positions.shape[0] >= 8 else _kernels.centralized_margin_by_robot
-    kernel(
-        np.ascontiguousarray(positions),
-        np.ascontiguousarray(velocities),
-        np.ascontiguousarray(inputs),
-        params.t_c,
-        params.gamma,
-        params.r_s,
-        params.mass,
-        out,
-    )
-    return out
-
-
-class ShieldStats:
-    """Per-episode totals of a shielded batch, reset with the envs.
-
-    Attributes (``B`` envs, ``N`` robots):
-        no_solution_steps: ``(B, N)`` steps each robot's QP had no solution.
-        first_no_solution_step: ``(B, N)`` first such step (0-based), -1 if none yet.
-        fallback_count: ``(B,)`` robot-steps whose input came from ``on_infeasible``.
-        min_centralized_margin: ``(B,)`` lowest (10) over pairs and steps, applied inputs.
-        min_distance: ``(B,)`` closest approach of any two robots, m.
-        steps: ``(B,)`` steps so far.
-    """
-
-    def __init__(self, n_envs: int, n_agents: int):
-        self.no_solution_steps = np.zeros((n_envs, n_agents), dtype=np.int64)
-        self.first_no_solution_step = np.full((n_envs, n_agents), -1, dtype=np.int64)
-        self.fallback_count = np.zeros(n_envs, dtype=np.int64)
-        self.min_centralized_margin = np.full(n_envs, np.inf)
-        self.min_distance = np.full(n_envs, np.inf)
-        self.steps = np.zeros(n_envs, dtype=np.int64)
-
-    def reset(self, env_ids: np.ndarray | None = None) -> None:
-        ids = slice(None) if env_ids is None else env_ids
-        self.no_solution_steps[ids] = 0
-        self.first_no_solution_step[ids] = -1
-        self.fallback_count[ids] = 0
-        self.min_centralized_margin[ids] = np.inf
-        self.min_distance[ids] = np.inf
-        self.steps[ids] = 0
-
-    def update(self, out: ShieldOutput, centralized: np.ndarray, nearest: np.ndarray) -> None:
-        infeasible = ~out.result.feasible
-        first = infeasible & (self.first_no_solution_step < 0)
-        self.first_no_solution_step[first] = np.broadcast_to(self.steps[:, None], first.shape)[first]
-        self.no_solution_steps += infeasible
-        self.fallback_count += out.fallback_used.sum(axis=-1)
-        self.min_centralized_margin = np.minimum(self.min_centralized_margin, centralized)
-        self.min_distance = np.minimum(self.min_distance, nearest.min(axis=-1))
-        self.steps += 1
+def violation_of(rows: Constraints, u: np.ndarray) -> np.ndarray:
+    """``a . u - b`` of every row at the robots' inputs ``u (..., N, 2)``: ``(..., N, M)``."""
+    return violation(rows.a[..., 0], rows.a[..., 1], rows.b, u[..., None, 0], u[..., None, 1])
 
 
 class ShieldedEngine:
-    """A :class:`RendezvousEngine` whose every step goes through a :class:`CBFShield`.
+    """A :class:`RendezvousEngine` whose every step goes through a :class:`CBFShield` (or, with
+    ``shield=None``, applies the inputs as given). The one place a shielded step happens.
 
-    ``step(u_nominal)`` senses, filters, records the centralized margin (10) of the applied
-    inputs on the true state (the paper's Figs. 5-7), steps the engine and updates
-    :class:`ShieldStats`.
+    ``step(u_nominal)`` checks the inputs, senses, filters, records the centralized margin (10)
+    of the applied inputs on the true state (the paper's Figs. 5-7), steps the engine and
+    updates :attr:`stats`.
     """
 
-    def __init__(self, engine: RendezvousEngine, shield: CBFShield):
+    def __init__(self, engine: RendezvousEngine, shield: CBFShield | None):
+        if shield is not None and not isinstance(shield, CBFShield):
+            raise InvalidArgumentError(f"shield must be a CBFShield or None, got {type(shield).__name__}")
         self.engine = engine
         self.shield = shield
         self.stats = ShieldStats(engine.n_envs, engine.n_agents)
@@ -332,15 +290,17 @@ class ShieldedEngine:
         self.engine.reset(seeds, env_ids, **state)
         self.stats.reset(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
 
-    def filter(self, u_nominal: np.ndarray) -> tuple[ShieldOutput, np.ndarray]:
-        """Filter without stepping: ``(output, centralized margin (B,))``."""
+    def step(self, u_nominal: np.ndarray) -> tuple[StepResult, ShieldOutput | None]:
+        """One step of every env with the policy's actions ``u_nominal (B, N, 2)``."""
         u_nominal = self.engine.check_inputs(u_nominal)
-        out = self.shield(self.engine.sense(), u_nominal)
-        return out, centralized_margin(self.engine.positions, self.engine.velocities, out.u, self.shield.params)
-
-    def step(self, u_nominal: np.ndarray) -> tuple[StepResult, ShieldOutput]:
-        out, centralized = self.filter(u_nominal)
-        result = self.engine.step(out.u)
-        self.stats.update(out, centralized, result.nearest_distance)
+        if self.shield is None:
+            return self.engine.step(u_nominal), None
+        engine, shield = self.engine, self.shield
+        out = shield(engine.sense(), u_nominal)
+        centralized = cbf.centralized_margin(
+            engine.positions, engine.velocities, out.u, shield.params, compute=shield.compute
+        )
+        result = engine.step(out.u)
+        self.stats.update(out.result.feasible, out.fallback_used, centralized, result.nearest_distance)
         self.last, self.last_centralized = out, centralized
         return result, out

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from cbf_marl import _kernels, cbf
+from cbf_marl import _compiled, cbf
+from cbf_marl.cbf import nearest_distance, pairwise_distance
 from cbf_marl.envs import RendezvousEngine
-from cbf_marl.envs.engine import nearest_distance, pairwise_distance
 from cbf_marl.scenarios import make_scenario
-from cbf_marl.shield import CBFShield, centralized_margin
+from cbf_marl.shield import CBFShield
 
-pytestmark = pytest.mark.skipif(not _kernels.HAVE_NUMBA, reason="numba is not installed")
+pytestmark = pytest.mark.skipif(not _compiled.HAVE_NUMBA, reason="numba is not installed")
 
 
 @pytest.mark.parametrize("scheme", ["symmetric", "speed_ratio", "asymmetric"])
@@ -21,7 +21,7 @@ pytestmark = pytest.mark.skipif(not _kernels.HAVE_NUMBA, reason="numba is not in
 def test_compiled_shield_equals_numpy(scheme, scenario, extra):
     sc = make_scenario(scenario, gamma=5.0) if scenario == "paper_2d" else make_scenario(scenario)
     engines = [RendezvousEngine(sc, 6) for _ in range(2)]
-    shields = [CBFShield(scheme, sc.cbf, backend=b, **extra) for b in ("numpy", "numba")]
+    shields = [CBFShield(scheme, sc.cbf, compute=b, **extra) for b in ("numpy", "numba")]
     for engine in engines:
         engine.reset(list(range(6)))
     compared = infeasible = 0
@@ -54,16 +54,19 @@ def test_centralized_margin_and_nearest_kernels():
         v = rng.normal(size=(n_envs, 12, 2))
         u = rng.normal(size=(n_envs, 12, 2))
         np.testing.assert_allclose(
-            centralized_margin(p, v, u, params), cbf.centralized_margin(p, v, u, params), rtol=1e-12, atol=1e-12
+            cbf.centralized_margin(p, v, u, params, compute="numba"),
+            cbf.centralized_margin(p, v, u, params, compute="numpy"),
+            rtol=1e-12,
+            atol=1e-12,
         )
-        np.testing.assert_allclose(nearest_distance(p), pairwise_distance(p).min(axis=-1), rtol=1e-14)
+        np.testing.assert_allclose(nearest_distance(p, compute="numba"), pairwise_distance(p).min(axis=-1), rtol=1e-14)
 
 
 def test_compiled_constraints_are_built_on_demand():
     sc = make_scenario("paper_2d")
     engine = RendezvousEngine(sc, 2)
     engine.reset([0, 1])
-    out = CBFShield("asymmetric", sc.cbf, backend="numba")(engine.sense(), np.zeros((2, 20, 2)))
+    out = CBFShield("asymmetric", sc.cbf, compute="numba")(engine.sense(), np.zeros((2, 20, 2)))
     rows = out.constraints
     assert rows.a.shape == (2, 20, 20, 2)
     np.testing.assert_allclose(
@@ -87,7 +90,7 @@ def test_least_violation_kernel_equals_numpy():
     for i, (ai, bi, _) in enumerate(problems):
         norm = np.linalg.norm(ai, axis=1)
         a[i, : len(bi)], b[i, : len(bi)], mask[i, : len(bi)] = ai / norm[:, None], bi / norm, True
-    fast = qp._least_violation(a, b, mask)
+    fast = qp._least_violation(a, b, mask, "numba")
     ref = qp._least_violation_numpy(a, b, mask)
     np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
     assert np.isfinite(ref).sum() > 500
@@ -109,7 +112,7 @@ def test_neighbour_grid_equals_the_dense_reference(scheme):
     engine.reset([0, 1])
     for radius in (0.12, 0.3, 5.0):
         u_nom = rng.normal(0, 1, (2, 150, 2))
-        outs = [CBFShield(scheme, scenario.cbf, backend=b, neighbors=radius)(engine.sense(), u_nom)
+        outs = [CBFShield(scheme, scenario.cbf, compute=b, neighbors=radius)(engine.sense(), u_nom)
                 for b in ("numpy", "numba")]  # fmt: skip
         ref, fast = outs
         np.testing.assert_array_equal(fast.result.n_rows, ref.result.n_rows)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from cbf_marl import InfeasibleQPError, UnknownNameError, cbf, rendezvous_v0
+from cbf_marl import InfeasibleQPError, InvalidArgumentError, UnknownNameError, cbf, rendezvous_v0
 from cbf_marl.envs import RendezvousEngine
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
@@ -24,7 +24,7 @@ def run_1d(scheme, **kwargs):
     env.reset(seed=0)
     infeasible_times, infos_seen = [], []
     while env.agents:
-        t = env.base.engine.steps[0] * env.base.scenario.dt
+        t = env.unwrapped.engine.steps[0] * env.unwrapped.scenario.dt
         _, _, _, _, infos = env.step(zero_actions(env))
         infos_seen.append(infos)
         if not infos["robot_1"]["cbf"]["feasible"]:
@@ -86,7 +86,7 @@ def test_paper_2d_gamma_5_asymmetric_20_episodes_always_feasible_and_safe():
 def test_pettingzoo_filter_equals_batched_engine():
     env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d"), scheme="symmetric")
     obs, _ = env.reset(seed=9)
-    scenario = env.base.scenario
+    scenario = env.unwrapped.scenario
     engine = RendezvousEngine(scenario, 1)
     shielded = ShieldedEngine(engine, CBFShield("symmetric", scenario.cbf))
     shielded.reset(seeds=[9])
@@ -97,7 +97,7 @@ def test_pettingzoo_filter_equals_batched_engine():
         actions = {a: pd(obs[a]) for a in env.agents}
         obs, _, _, _, infos = env.step(actions)
         _, out = shielded.step(np.stack([actions[a] for a in env.possible_agents])[None])
-        np.testing.assert_array_equal(env.base.engine.positions, engine.positions)
+        np.testing.assert_array_equal(env.unwrapped.engine.positions, engine.positions)
         assert [infos[a]["cbf"]["feasible"] for a in env.possible_agents] == out.result.feasible[0].tolist()
     np.testing.assert_array_equal(env.stats.no_solution_steps, shielded.stats.no_solution_steps)
 
@@ -108,9 +108,9 @@ def test_on_infeasible_choices_are_applied_and_counted(fallback):
     env.reset(seed=0)
     used = 0
     while env.agents:
-        velocities = env.base.engine.velocities[0].copy()
+        velocities = env.unwrapped.engine.velocities[0].copy()
         _, _, _, _, infos = env.step(zero_actions(env))
-        out = env.shielded.last
+        out = env.unwrapped.last_output
         for i, agent in enumerate(env.possible_agents):
             info = infos[agent]["cbf"]
             assert info["fallback"] == (None if info["feasible"] else fallback)
@@ -139,7 +139,7 @@ def test_scheme_none_passes_actions_but_reports():
     crossed = False
     while env.agents:
         _, _, _, _, infos = env.step(zero_actions(env))
-        np.testing.assert_array_equal(env.shielded.last.u, 0.0)
+        np.testing.assert_array_equal(env.unwrapped.last_output.u, 0.0)
         assert infos["robot_1"]["cbf"]["fallback"] is None
         crossed |= infos["robot_1"]["cbf"]["centralized_margin"] < 0
     assert crossed and env.stats.min_distance[0] < 0.5  # unfiltered robots collide
@@ -150,7 +150,7 @@ def test_input_limit_rows():
     obs, infos = env.reset(seed=0)
     big = {a: np.array([5.0, -3.0]) for a in env.agents}
     _, _, _, _, infos = env.step(big)
-    assert np.all(np.linalg.norm(env.shielded.last.u, axis=-1) <= 0.8 + 1e-12)
+    assert np.all(np.linalg.norm(env.unwrapped.last_output.u, axis=-1) <= 0.8 + 1e-12)
     assert infos["robot_0"]["cbf"]["n_rows"] == 19 + 16
 
 
@@ -158,10 +158,10 @@ def test_sensing_radius():
     env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", radius=1.0), neighbors=0.35)
     env.reset(seed=0)
     _, _, _, _, infos = env.step(zero_actions(env))
-    p = env.base.engine.positions[0]
+    p = env.unwrapped.engine.positions[0]
     # rows were built on the state before the step; count neighbours within the radius there
-    rows = env.shielded.last.constraints
-    dist = np.linalg.norm(env.base.engine.sense().p_rel[0], axis=-1)  # after the step (noise-free)
+    rows = env.unwrapped.last_output.constraints
+    dist = np.linalg.norm(env.unwrapped.engine.sense().p_rel[0], axis=-1)  # after the step (noise-free)
     assert rows.mask.shape == (1, 20, 20)
     assert 0 < rows.mask.sum() < 20 * 19
     assert infos["robot_0"]["cbf"]["n_rows"] == int(rows.mask[0, 0].sum())
@@ -185,7 +185,7 @@ def test_render_marks_infeasible_robots_red():
     first = env.render()
     for _ in range(70):  # past t = 1.5 s, robot_1 has no solution
         env.step(zero_actions(env))
-    assert env.base.flagged.tolist() == [False, True, False]
+    assert env.unwrapped.flagged.tolist() == [False, True, False]
     frame = env.render()
     red = (frame[..., 0] > 200) & (frame[..., 1] < 60)
     assert red.sum() > 0 and ((first[..., 0] > 200) & (first[..., 1] < 60)).sum() == 0
@@ -198,7 +198,7 @@ def test_bad_arguments():
         SafetyFilter(rendezvous_v0.parallel_env(), solver="fmincon")
     with pytest.raises(UnknownNameError, match="on_infeasible"):
         SafetyFilter(rendezvous_v0.parallel_env(), on_infeasible="ignore")
-    with pytest.raises(TypeError, match="rendezvous_v0"):
+    with pytest.raises(InvalidArgumentError, match="rendezvous_v0"):
         SafetyFilter(object())
 
 

@@ -11,8 +11,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cbf_marl import _kernels, dynamics
+from cbf_marl import _compiled, dynamics
 from cbf_marl._validation import as_float_array
+from cbf_marl.cbf import nearest_distance
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.scenarios import Scenario, check_initial_state
 
@@ -81,24 +82,6 @@ class StepResult(NamedTuple):
     truncated: np.ndarray  #: (B,) the episode reached max_cycles
 
 
-def pairwise_distance(positions: np.ndarray) -> np.ndarray:
-    """``(..., N, N)`` distances, ``+inf`` on the diagonal."""
-    diff = positions[..., None, :, :] - positions[..., :, None, :]
-    dist = np.sqrt(np.einsum("...k,...k->...", diff, diff))
-    n_agents = positions.shape[-2]
-    dist[..., np.arange(n_agents), np.arange(n_agents)] = np.inf
-    return dist
-
-
-def nearest_distance(positions: np.ndarray) -> np.ndarray:
-    """``(B, N)`` distance from each robot to its nearest other robot (compiled when numba is there)."""
-    if _kernels.HAVE_NUMBA:
-        out = np.empty(positions.shape[:2])
-        _kernels.nearest_kernel(np.ascontiguousarray(positions), out)
-        return out
-    return pairwise_distance(positions).min(axis=-1)
-
-
 class RendezvousEngine:
     """B rendezvous episodes of one scenario.
 
@@ -107,6 +90,8 @@ class RendezvousEngine:
         n_envs: batch size B.
         k_neighbors: neighbours K in each observation.
         reward_weights: weights of the dense reward.
+        compute: ``"auto"``, ``"numpy"`` or ``"numba"`` for the per-step distances (see
+            :data:`cbf_marl.COMPUTES`).
 
     Observation of robot i (float32, ``4 + 5 K`` values): ``goal - p_i`` (2), ``v_i`` (2), then
     for each of its K nearest sensed neighbours ``p_j - p_i`` (2), ``v_j - v_i`` (2) and a presence
@@ -120,6 +105,7 @@ class RendezvousEngine:
         *,
         k_neighbors: int = 6,
         reward_weights: RewardWeights | None = None,
+        compute: str = "auto",
     ):
         if not isinstance(scenario, Scenario):
             raise InvalidArgumentError(f"scenario must be a Scenario, got {type(scenario).__name__}")
@@ -132,6 +118,7 @@ class RendezvousEngine:
         self.n_agents = scenario.n_agents
         self.k_neighbors = int(k_neighbors)
         self.reward_weights = reward_weights or RewardWeights()
+        self.compute = _compiled.resolve(compute)
         self.max_cycles = scenario.max_cycles
         self.goal = np.asarray(scenario.goal, dtype=np.float64)
         shape = (self.n_envs, self.n_agents, 2)
@@ -283,7 +270,7 @@ class RendezvousEngine:
         self.steps += 1
         self._sensed = None
         goal_distance = np.linalg.norm(self.goal - self.positions, axis=-1)
-        nearest = nearest_distance(self.positions)
+        nearest = nearest_distance(self.positions, compute=self.compute)
         collision = nearest < sc.cbf.r_s
         w = self.reward_weights
         rewards = (

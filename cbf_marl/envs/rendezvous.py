@@ -10,10 +10,13 @@ from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
+from cbf_marl import cbf, qp
 from cbf_marl._validation import check_choice
+from cbf_marl.cbf import nearest_distance
 from cbf_marl.envs.engine import RendezvousEngine, RewardWeights, StepResult
-from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 from cbf_marl.scenarios import Scenario, make_scenario
+from cbf_marl.shield import CBFShield, ShieldedEngine, ShieldOutput
 
 
 class RendezvousEnv(ParallelEnv, EzPickle):
@@ -84,12 +87,22 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     - ``action_bound``: bound of the action space, default inf.
     - ``reward_weights``: :class:`cbf_marl.envs.RewardWeights`.
     - ``render_mode``: None, ``"rgb_array"`` or ``"human"`` (pygame window).
+    - ``compute``: ``"auto"`` (default), ``"numpy"`` or ``"numba"`` (see :data:`cbf_marl.COMPUTES`).
     - any scenario field by keyword, e.g. ``radius=2.0``, ``gamma=5.0``, ``position_noise=0.02``.
 
     ## Infos
 
     ``goal_distance``, ``nearest_distance`` (m), ``collision`` (bool), ``success`` (bool) and
-    ``step`` (int): plain Python types, no wall-clock values.
+    ``step`` (int): plain Python types, no wall-clock values. With a shield installed (by
+    :class:`~cbf_marl.wrappers.SafetyFilter`) also ``infos[agent]["cbf"]``.
+
+    ## Shield
+
+    :meth:`install_shield` makes every step of this env go through a
+    :class:`~cbf_marl.shield.CBFShield`: the actions are the policy's nominal inputs, checked
+    against the action space, and the robots get the filtered inputs. The shield is part of the
+    env's state: ``copy.deepcopy``, ``pickle`` and ``cloudpickle`` re-create the env (EzPickle)
+    with the same shield, so a copy filters as the original does (a copy starts unreset).
 
     ## Version History
 
@@ -113,6 +126,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         action_bound: float = np.inf,
         reward_weights: RewardWeights | None = None,
         render_mode: str | None = None,
+        compute: str = "auto",
         **scenario_params,
     ):
         EzPickle.__init__(
@@ -124,6 +138,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             action_bound=action_bound,
             reward_weights=reward_weights,
             render_mode=render_mode,
+            compute=compute,
             **scenario_params,
         )
         if n_agents is not None:
@@ -137,7 +152,10 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             raise InvalidArgumentError(f"action_bound must be a number > 0, got {action_bound!r}")
         self.render_mode = render_mode
         self.action_bound = float(action_bound)
-        self.engine = RendezvousEngine(self.scenario, 1, k_neighbors=k_neighbors, reward_weights=reward_weights)
+        self.engine = RendezvousEngine(
+            self.scenario, 1, k_neighbors=k_neighbors, reward_weights=reward_weights, compute=compute
+        )
+        self._shielded = ShieldedEngine(self.engine, None)
         self.possible_agents = [f"robot_{i}" for i in range(self.scenario.n_agents)]
         self.agents: list[str] = []
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
@@ -150,6 +168,47 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         self._trail: list[np.ndarray] = []
         self._window = None
         self._seeded = False
+
+    # ------------------------------------------------------------------ the shield
+
+    def install_shield(self, shield: CBFShield) -> None:
+        """Filter every step of this env through ``shield`` (see the class docstring).
+
+        Raises:
+            InvalidArgumentError: ``shield`` is not a CBFShield, or this env already has one.
+        """
+        if not isinstance(shield, CBFShield):
+            raise InvalidArgumentError(f"shield must be a CBFShield, got {type(shield).__name__}")
+        if self._shielded.shield is not None:
+            raise InvalidArgumentError("this env already has a shield (it is wrapped in a SafetyFilter already)")
+        self._shielded = ShieldedEngine(self.engine, shield)
+
+    @property
+    def shield(self) -> CBFShield | None:
+        """The installed :class:`~cbf_marl.shield.CBFShield`, or None."""
+        return self._shielded.shield
+
+    @property
+    def stats(self):
+        """This episode's totals (:class:`cbf_marl.stats.ShieldStats`, batch of one)."""
+        return self._shielded.stats
+
+    @property
+    def last_output(self) -> ShieldOutput | None:
+        """The shield's output of the last step (None before the first or without a shield)."""
+        return self._shielded.last
+
+    def __getstate__(self) -> dict:
+        state = EzPickle.__getstate__(self)
+        state["shield"] = self.shield
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        shield = state.pop("shield", None)
+        EzPickle.__setstate__(self, state)
+        if shield is not None:
+            self.install_shield(shield)
 
     # max_cycles lives on the engine (parallel_api_test sets it on the env)
     @property
@@ -173,12 +232,14 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         if seed is None and not self._seeded:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
         self._seeded = True
-        self.engine.reset([seed], positions=options.get("positions"), velocities=options.get("velocities"))
+        self._shielded.reset([seed], positions=options.get("positions"), velocities=options.get("velocities"))
         self.agents = list(self.possible_agents)
         self.flagged[:] = False
         self._trail = [self.engine.positions[0].copy()]
         observations = self._observations()
         infos = self._infos(None)
+        if self.shield is not None:
+            self._add_reset_cbf_infos(infos)
         return observations, infos
 
     def actions_to_array(self, actions: dict) -> np.ndarray:
@@ -209,14 +270,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     def step(self, actions: dict):
         if not self.agents:
             raise InvalidArgumentError("step() called on a finished episode; call reset() first")
-        step = self.step_inputs(self.actions_to_array(actions))
-        if self.render_mode == "human":
-            self.render()
-        return step
-
-    def step_inputs(self, inputs: np.ndarray):
-        """Step with ``(1, N, 2)`` inputs and return the PettingZoo 5-tuple (used by wrappers)."""
-        result = self.engine.step(inputs)
+        result, out = self._shielded.step(self.actions_to_array(actions))
         self._trail.append(self.engine.positions[0].copy())
         self._trail = self._trail[-200:]
         observations = self._observations()
@@ -225,9 +279,46 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         truncated = bool(result.truncated[0])
         truncations = dict.fromkeys(self.agents, truncated)
         infos = self._infos(result)
+        if out is not None:
+            self.flagged[:] = ~out.result.feasible[0]
+            self._add_step_cbf_infos(infos, out)
         if truncated:
             self.agents = []
+        if self.render_mode == "human":
+            self.render()
         return observations, rewards, terminations, truncations, infos
+
+    def _add_reset_cbf_infos(self, infos: dict) -> None:
+        """``min_h``: robot i's smallest ECBF value (8) over its pairs, and ``in_safe_set``
+        (``min_h >= 0``): Theorem 2's invariance starts from states where every pair has h >= 0."""
+        engine = self.engine
+        p_rel, v_rel = cbf.relative_states(engine.positions[0], engine.velocities[0])
+        off = ~np.eye(engine.n_agents, dtype=bool)
+        values = np.full(off.shape, np.inf)
+        values[off] = cbf.h(p_rel[off], v_rel[off], self.scenario.cbf if self.shield is None else self.shield.params)
+        for agent, i in self._index.items():
+            lowest = float(values[i].min())
+            infos[agent]["cbf"] = {"min_h": lowest, "in_safe_set": lowest >= 0.0}
+
+    def _add_step_cbf_infos(self, infos: dict, out: ShieldOutput) -> None:
+        res, stats = out.result, self.stats
+        centralized = float(self._shielded.last_centralized[0])
+        dt = self.scenario.dt
+        for agent, i in self._index.items():
+            first = int(stats.first_no_solution_step[0, i])
+            infos[agent]["cbf"] = {
+                "feasible": bool(res.feasible[0, i]),
+                "max_violation": float(res.max_violation[0, i]),
+                "n_rows": int(res.n_rows[0, i]),
+                "n_active": int(res.n_active[0, i]),
+                "correction": float(out.correction[0, i]),
+                "margin": float(out.margin[0, i]),
+                "fallback": res.fallback if out.fallback_used[0, i] else None,
+                "status": qp.Status(int(res.status[0, i])).name.lower(),
+                "centralized_margin": centralized,
+                "no_solution_steps": int(stats.no_solution_steps[0, i]),
+                "first_no_solution_time": None if first < 0 else first * dt,
+            }
 
     def _observations(self) -> dict:
         obs = self.engine.observations()[0]
@@ -237,9 +328,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         engine = self.engine
         if result is None:
             goal = np.linalg.norm(engine.goal - engine.positions[0], axis=-1)
-            from cbf_marl.envs.engine import pairwise_distance
-
-            nearest = pairwise_distance(engine.positions[0]).min(axis=-1)
+            nearest = nearest_distance(engine.positions, compute=engine.compute)[0]
             success = bool(engine.success()[0])
         else:
             goal, nearest, success = result.goal_distance[0], result.nearest_distance[0], bool(result.success[0])
@@ -283,7 +372,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         try:
             import pygame
         except ImportError as error:
-            raise ImportError("render_mode='human' needs pygame: pip install pygame") from error
+            raise MissingDependencyError("render_mode='human' needs pygame", extra="render") from error
         if self._window is None:
             pygame.init()
             self._window = pygame.display.set_mode(frame.shape[:2][::-1])

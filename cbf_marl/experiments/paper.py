@@ -420,9 +420,9 @@ def _sweep_markdown(rows: list[dict], config: ReproduceConfig) -> str:
 
 def _versions() -> dict[str, str]:
     versions = {"python": platform.python_version(), "platform": platform.platform()}
-    from cbf_marl import _kernels
+    from cbf_marl import _compiled
 
-    versions["backend"] = "numba kernels" if _kernels.HAVE_NUMBA else "numpy"
+    versions["compute"] = "numba kernels" if _compiled.HAVE_NUMBA else "numpy"
     for name in (
         "cbf-marl",
         "numpy",

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_marl.envs.engine import RendezvousEngine, pairwise_distance
+from cbf_marl.cbf import pairwise_distance
+from cbf_marl.envs.engine import RendezvousEngine
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
@@ -87,7 +88,7 @@ def run_episodes(
     neighbors: float | None = None,
     u_max: float | None = None,
     tol: float = 1e-6,
-    backend: str = "auto",
+    compute: str = "auto",
     steps: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> EpisodeBatch:
@@ -102,16 +103,24 @@ def run_episodes(
             does, without building observations.
         initial_states: optional ``(B, N, 2)`` positions and velocities instead of the
             scenario's (for sweeps that batch several scenarios' states).
-        solver, on_infeasible, neighbors, u_max, tol, backend: see :class:`CBFShield`.
+        solver, on_infeasible, neighbors, u_max, tol, compute: see :class:`CBFShield`
+            (``compute`` also runs the per-step statistics).
         steps: episode length (default the scenario's ``max_cycles``).
         progress: called with 1 after every step (for progress bars).
     """
     seeds = np.asarray(seeds, dtype=np.int64)
     n_envs = int(seeds.shape[0])
     steps = scenario.max_cycles if steps is None else int(steps)
-    engine = RendezvousEngine(scenario, n_envs)
+    engine = RendezvousEngine(scenario, n_envs, compute=compute)
     shield = CBFShield(
-        scheme, scenario.cbf, solver=solver, tol=tol, on_infeasible=on_infeasible, neighbors=neighbors, u_max=u_max
+        scheme,
+        scenario.cbf,
+        solver=solver,
+        tol=tol,
+        on_infeasible=on_infeasible,
+        neighbors=neighbors,
+        u_max=u_max,
+        compute=compute,
     )
     shielded = ShieldedEngine(engine, shield)
     if initial_states is None:

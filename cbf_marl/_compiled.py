@@ -1,0 +1,214 @@
+"""The compiled path (numba): the same formulas as the numpy path, compiled from their source.
+
+:func:`kernels` writes one Python file made of the source of :mod:`cbf_marl._formulas`, of every
+scheme in :mod:`cbf_marl.schemes` (renamed ``scheme_<code>``), a generated
+``scheme_rhs(code, ...)`` that dispatches on the registry code, and the loops of
+:mod:`cbf_marl._kernel_source`; numba compiles that file. The file's name is the hash of its
+text, so numba's on-disk cache can never serve code compiled from an older formula, and a
+scheme registered at run time gets kernels of its own. Nothing here restates a formula.
+
+Each kernel exists serial and parallel (``<name>__parallel``); :func:`pick` takes the
+parallel one only for work large enough to pay for a thread pool (see :data:`PARALLEL_MIN_WORK`).
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import importlib.util
+import inspect
+import os
+import sys
+import tempfile
+import textwrap
+import threading
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+from cbf_marl import _formulas, _kernel_source, schemes
+from cbf_marl._validation import check_choice
+from cbf_marl.errors import MissingDependencyError
+
+try:  # optional dependency
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised where numba is missing
+    numba = None
+    HAVE_NUMBA = False
+
+COMPUTES: tuple[str, ...] = ("auto", "numpy", "numba")
+"""Values of every ``compute=`` option: ``"numpy"`` (the reference, no compiled code at all),
+``"numba"`` (compiled kernels; needs the ``fast`` extra) or ``"auto"`` (numba when installed)."""
+
+KERNELS = ("shield", "project_rows", "least_violation", "centralized_margin", "nearest")
+"""The loops of :mod:`cbf_marl._kernel_source` that are compiled serial and parallel."""
+
+PARALLEL_MIN_WORK = 200_000
+"""Pair evaluations per call from which a kernel runs parallel (when numba has > 1 thread).
+Below it a thread pool's start and wake-up cost more than the loop (measured in
+``benchmarks/bench_step.py``); a batch of one 20-robot env is about 400."""
+
+_MARKER = "# ----- compiled source starts below this line -----"
+_HEADER = "import numpy as np\nimport numba\n\nprange = numba.prange\n\n"
+_lock = threading.Lock()
+_modules: dict[tuple[str, ...], ModuleType] = {}
+
+
+def resolve(compute: str) -> str:
+    """``"numpy"`` or ``"numba"`` for a ``compute=`` value (``"auto"``: numba when installed).
+
+    Raises:
+        UnknownNameError: ``compute`` is not one of :data:`COMPUTES`.
+        MissingDependencyError: ``"numba"`` without numba installed.
+    """
+    check_choice("compute", compute, COMPUTES)
+    if compute == "numpy" or (compute == "auto" and not HAVE_NUMBA):
+        return "numpy"
+    if not HAVE_NUMBA:
+        raise MissingDependencyError("compute='numba' needs numba", extra="fast")
+    return "numba"
+
+
+def _function_source(function, name: str) -> str:
+    """``function``'s source without decorators, renamed ``name``."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(function)))
+    node = tree.body[0]
+    assert isinstance(node, ast.FunctionDef)
+    node.decorator_list = []
+    node.name = name
+    return ast.unparse(node)
+
+
+def _module_source(registered: tuple[schemes.Scheme, ...]) -> str:
+    formulas = inspect.getsource(_formulas).replace("from __future__ import annotations\n", "")
+    parts = [_HEADER, formulas]
+    parts += [_function_source(s.rhs, f"scheme_{s.code}") for s in registered]
+    args = "d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s"
+    dispatch = [f"def scheme_rhs(code, {args}):"]
+    dispatch += [f"    if code == {s.code}:\n        return scheme_{s.code}({args})" for s in registered]
+    dispatch.append("    return np.nan  # unreachable: codes come from the registry")
+    parts.append("\n".join(dispatch))
+    loops = inspect.getsource(_kernel_source).split(_MARKER, 1)[1]
+    parts.append(loops)
+    parallel = loops
+    for name in KERNELS:
+        parallel = parallel.replace(f"\ndef {name}(", f"\ndef {name}__parallel(")
+    parts.append(parallel)
+    helpers = [n for n in _helper_names(formulas) if n not in KERNELS]
+    helpers += [f"scheme_{s.code}" for s in registered] + ["scheme_rhs", "project"]
+    jit = [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in helpers]
+    jit += [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in KERNELS]
+    jit += [
+        f"{n}__parallel = numba.njit(parallel=True, cache=True, error_model='numpy')({n}__parallel)" for n in KERNELS
+    ]
+    parts.append("\n".join(jit))
+    return "\n\n".join(parts) + "\n"
+
+
+def _helper_names(source: str) -> list[str]:
+    return [node.name for node in ast.parse(source).body if isinstance(node, ast.FunctionDef)]
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("CBF_MARL_CACHE_DIR") or os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    for folder in (Path(base) / "cbf_marl", Path(tempfile.gettempdir()) / "cbf_marl"):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            probe = folder / f".probe-{os.getpid()}"
+            probe.write_text("")
+            probe.unlink()
+            return folder
+        except OSError:
+            continue
+    raise OSError("no writable folder for cbf-marl's compiled kernels; set CBF_MARL_CACHE_DIR")  # pragma: no cover
+
+
+def kernels() -> ModuleType:
+    """The compiled module for the schemes registered now (built on first use, then cached)."""
+    if not HAVE_NUMBA:
+        raise MissingDependencyError("the compiled kernels need numba", extra="fast")
+    registered = schemes.all_schemes()
+    key = tuple(s.name for s in registered)
+    module = _modules.get(key)
+    if module is not None:
+        return module
+    with _lock:
+        if key in _modules:
+            return _modules[key]
+        text = _module_source(registered)
+        digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+        path = _cache_dir() / f"kernels_{digest}.py"
+        if not path.exists() or path.read_text() != text:
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(text)
+            tmp.replace(path)  # atomic: concurrent workers never read half a file
+        name = f"cbf_marl_kernels_{digest}"
+        spec = importlib.util.spec_from_file_location(name, path)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+        _modules[key] = module
+        return module
+
+
+def pick(name: str, work: int):
+    """Kernel ``name``, parallel when ``work`` (pair evaluations) reaches :data:`PARALLEL_MIN_WORK`."""
+    module = kernels()
+    if work >= PARALLEL_MIN_WORK and numba.get_num_threads() > 1:
+        return getattr(module, f"{name}__parallel")
+    return getattr(module, name)
+
+
+def grid(positions: np.ndarray, cell: float):
+    """A uniform grid per env for the ``shield`` kernel: ``(order, sorted_keys, cells, n_y)``.
+
+    Robot i's cell is ``floor((p_i - min_e p) / cell)``; its key ``c_x n_y + c_y`` with
+    ``n_y`` = the largest ``c_y`` + 3, so the three cells ``c_y - 1 .. c_y + 1`` of a column
+    are one key range, and robots sorted by key give each range by binary search.
+    """
+    low = positions.min(axis=1, keepdims=True)
+    cells = np.floor((positions - low) / cell).astype(np.int64)
+    n_y = int(cells[..., 1].max()) + 3
+    keys = cells[..., 0] * n_y + cells[..., 1]
+    order = np.argsort(keys, axis=1, kind="stable")
+    return order, np.take_along_axis(keys, order, axis=1), cells, n_y
+
+
+GRID_MIN_AGENTS = 64
+"""With a sensing radius, a neighbour grid pays off from about this many robots."""
+
+
+def shield_step(positions, velocities, p_noise, v_noise, u_nominal, *, code, params, radius, limit_rows):
+    """Rows of scheme ``code`` and every robot's QP, fused: ``(u, empty, n_rows, n_active, margin)``.
+
+    Arguments are ``(B, N, 2)`` arrays (noise ``(B, N, N, 2)`` or None), ``radius`` a sensing
+    radius or ``inf``, ``limit_rows`` ``(a (K, 2), b (K,))`` or None. Robots with ``empty``
+    True have an empty polygon: their ``u`` is not a solution, the caller solves them exactly.
+    """
+    n_envs, n_agents = u_nominal.shape[:2]
+    none = np.zeros((0, 0, 0, 2))
+    lim_a, lim_b = limit_rows if limit_rows is not None else (np.zeros((0, 2)), np.zeros(0))
+    u = np.empty((n_envs, n_agents, 2))
+    empty = np.empty((n_envs, n_agents), dtype=np.bool_)
+    n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
+    n_active = np.empty((n_envs, n_agents), dtype=np.int64)
+    margin = np.empty((n_envs, n_agents))
+    no_grid = np.zeros((0, 0), dtype=np.int64)
+    order, keys, cells, n_y = no_grid, no_grid, np.zeros((0, 0, 2), dtype=np.int64), 1
+    candidates = n_agents
+    if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
+        order, keys, cells, n_y = grid(positions, radius)
+        candidates = min(n_agents, 32)  # about the neighbours in 3 x 3 cells
+    kernel = pick("shield", n_envs * n_agents * candidates)
+    kernel(
+        np.ascontiguousarray(positions), np.ascontiguousarray(velocities),
+        none if p_noise is None else p_noise, none if v_noise is None else v_noise,
+        np.ascontiguousarray(u_nominal, dtype=np.float64), code, params.t_c, params.gamma,
+        params.r_s, params.mass, float(radius), lim_a, lim_b, order, keys, cells, n_y,
+        u, empty, n_rows, n_active, margin,
+    )  # fmt: skip
+    return u, empty, n_rows, n_active, margin

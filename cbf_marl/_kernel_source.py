@@ -1,0 +1,239 @@
+"""Loops of the compiled path: robot by robot over the arithmetic of :mod:`cbf_marl._formulas`.
+
+This file is not imported to run: :mod:`cbf_marl._compiled` puts the text below the marker
+line after the source of :mod:`cbf_marl._formulas` and of every registered scheme, and numba
+compiles the result. The functions hold only loops, indexing and bookkeeping; every formula
+they evaluate is a call into those modules, so there is no second copy of the math here.
+``scheme_rhs(code, ...)`` is generated from the scheme registry. Each kernel is compiled
+twice: serial (``prange`` is ``range``) and parallel (``<name>__parallel``).
+"""
+
+# ruff: noqa: F821 (names come from _formulas and the generated scheme dispatch)
+# mypy: ignore-errors
+from __future__ import annotations
+
+import numpy as np
+
+prange = range
+
+# ----- compiled source starts below this line -----
+
+
+def project(ax, ay, bb, m, u0x, u0y, taken):
+    """Greedy Seidel projection of ``u0`` onto ``{a_k . u <= b_k, k < m}`` (unit rows), as
+    :func:`cbf_marl.qp._project_incremental`. Returns ``(ux, uy, found)``."""
+    largest = 0.0
+    for j in range(m):
+        largest = max(largest, abs(bb[j]))
+    slack = round_off(u0x, u0y, largest)
+    ux, uy = u0x, u0y
+    n_taken = 0
+    for _ in range(m):
+        worst = slack
+        k = -1
+        for j in range(m):
+            excess = violation(ax[j], ay[j], bb[j], ux, uy)
+            if excess > worst:
+                worst = excess
+                k = j
+        if k < 0:
+            return ux, uy, True
+        fx, fy = foot(ax[k], ay[k], bb[k], u0x, u0y)
+        tx = -ay[k]
+        ty = ax[k]
+        lo = -np.inf
+        hi = np.inf
+        for q in range(n_taken):
+            j = taken[q]
+            alpha, beta = line_cut(ax[j], ay[j], bb[j], fx, fy, tx, ty)
+            if abs(alpha) <= PARALLEL:
+                if beta < -slack:
+                    return ux, uy, False
+            elif alpha > 0:
+                hi = min(hi, beta / alpha)
+            else:
+                lo = max(lo, beta / alpha)
+        if lo > hi + slack:
+            return ux, uy, False
+        t = clip_to_interval(lo, hi)
+        ux = fx + t * tx
+        uy = fy + t * ty
+        taken[n_taken] = k
+        n_taken += 1  # noqa: SIM113 (a numba loop)
+    return ux, uy, True
+
+
+def shield(
+    positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, gamma, r_s, mass, radius,
+    lim_a, lim_b, order, sorted_keys, cells, n_y, u_out, empty, n_rows, n_active, margin,
+):  # fmt: skip
+    """Rows and QP of every robot of every env, fused (no ``(B, N, N)`` temporaries).
+
+    ``p_noise``/``v_noise``: ``(B, N, N, 2)`` sensing noise or ``(0, 0, 0, 2)`` for none.
+    ``scheme``: a registry code (:attr:`cbf_marl.schemes.Scheme.code`). With a sensing radius,
+    ``order``/``sorted_keys``/``cells`` are a uniform grid of cell size >= radius: robot i
+    looks only at the 3 x 3 cells around its own; ``(0, 0)`` arrays mean every robot.
+    Outputs: ``u_out``, ``empty`` (polygon empty: left to the caller), ``n_rows``,
+    ``n_active``, ``margin`` (``min_k (b_k - a_k . u)`` in unscaled units).
+    """
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    n_lim = lim_b.shape[0]
+    size = n_agents - 1 + n_lim
+    norm = 2.0 * t_c / mass
+    noisy = p_noise.shape[0] > 0
+    use_grid = order.shape[0] > 0
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        ax = np.empty(size)
+        ay = np.empty(size)
+        bb = np.empty(size)
+        taken = np.empty(size, dtype=np.int64)
+        vix = velocities[e, i, 0]
+        viy = velocities[e, i, 1]
+        m = 0
+        for q in range(3 if use_grid else 1):
+            if use_grid:
+                low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
+                start = np.searchsorted(sorted_keys[e], low, side="left")
+                stop = np.searchsorted(sorted_keys[e], low + 2, side="right")
+            else:
+                start, stop = 0, n_agents
+            for s in range(start, stop):
+                j = order[e, s] if use_grid else s
+                if j == i:
+                    continue
+                px = positions[e, j, 0] - positions[e, i, 0]
+                py = positions[e, j, 1] - positions[e, i, 1]
+                vx = velocities[e, j, 0] - vix
+                vy = velocities[e, j, 1] - viy
+                if noisy:
+                    px += p_noise[e, i, j, 0]
+                    py += p_noise[e, i, j, 1]
+                    vx += v_noise[e, i, j, 0]
+                    vy += v_noise[e, i, j, 1]
+                d = distance(px, py)
+                if d > radius:
+                    continue
+                if d < COINCIDENT:  # as cbf.rows(on_coincident="fixed")
+                    nx = 1.0 if j > i else -1.0
+                    ny = 0.0
+                    d = COINCIDENT
+                else:
+                    nx, ny = unit(px, py, d)
+                ax[m] = nx
+                ay[m] = ny
+                bb[m] = scheme_rhs(scheme, d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s) / norm
+                m += 1
+        n_cbf = m
+        for q in range(n_lim):
+            ax[m] = lim_a[q, 0]
+            ay[m] = lim_a[q, 1]
+            bb[m] = lim_b[q]
+            m += 1
+        ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken)
+        u_out[e, i, 0] = ux
+        u_out[e, i, 1] = uy
+        empty[e, i] = not found
+        lowest = np.inf
+        active = 0
+        for k in range(m):
+            if is_active(ax[k], ay[k], bb[k], ux, uy):
+                active += 1
+            slack = -violation(ax[k], ay[k], bb[k], ux, uy)
+            lowest = min(lowest, slack * norm if k < n_cbf else slack)
+        n_rows[e, i] = m
+        n_active[e, i] = active
+        margin[e, i] = lowest
+
+
+def project_rows(a_hat, b_hat, mask, u0, u_out, found):
+    """:func:`project` for each robot of flat unit rows ``(R, M, 2)``, ``(R, M)``, ``mask (R, M)``."""
+    n_robots, n_cols = mask.shape
+    for r in prange(n_robots):
+        ax = np.empty(n_cols)
+        ay = np.empty(n_cols)
+        bb = np.empty(n_cols)
+        taken = np.empty(n_cols, dtype=np.int64)
+        m = 0
+        for k in range(n_cols):
+            if mask[r, k]:
+                ax[m] = a_hat[r, k, 0]
+                ay[m] = a_hat[r, k, 1]
+                bb[m] = b_hat[r, k]
+                m += 1
+        ux, uy, ok = project(ax, ay, bb, m, u0[r, 0], u0[r, 1], taken)
+        u_out[r, 0] = ux
+        u_out[r, 1] = uy
+        found[r] = ok
+
+
+def least_violation(a_hat, b_hat, mask, out):
+    """Exact ``min_u max_k (a_k . u - b_k)`` per robot from the dual LP's vertices, as
+    :func:`cbf_marl.qp._least_violation_chunk` (``-inf`` where unbounded)."""
+    n_robots, n_cols = mask.shape
+    for r in prange(n_robots):
+        best = -np.inf
+        for k in range(n_cols):
+            if not mask[r, k]:
+                continue
+            for q in range(k + 1, n_cols):
+                if not mask[r, q]:
+                    continue
+                valid, value = opposite_support(
+                    a_hat[r, k, 0], a_hat[r, k, 1], a_hat[r, q, 0], a_hat[r, q, 1], b_hat[r, k], b_hat[r, q]
+                )
+                if valid:
+                    best = max(best, value)
+                for w in range(q + 1, n_cols):
+                    if not mask[r, w]:
+                        continue
+                    valid, value = triple_support(
+                        a_hat[r, k, 0], a_hat[r, k, 1], a_hat[r, q, 0], a_hat[r, q, 1], a_hat[r, w, 0],
+                        a_hat[r, w, 1], b_hat[r, k], b_hat[r, q], b_hat[r, w],
+                    )  # fmt: skip
+                    if valid:
+                        best = max(best, value)
+        out[r] = best
+
+
+def centralized_margin(positions, velocities, inputs, t_c, gamma, r_s, mass, out):
+    """Min over pairs of (10) with the applied inputs, per env, as
+    :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots)."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    per_robot = np.empty(n_envs * n_agents)
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        lowest = np.inf
+        for j in range(i + 1, n_agents):
+            px = positions[e, j, 0] - positions[e, i, 0]
+            py = positions[e, j, 1] - positions[e, i, 1]
+            d = distance(px, py)
+            if d < COINCIDENT:
+                lowest = -np.inf
+                continue
+            nx, ny = unit(px, py, d)
+            vx = velocities[e, j, 0] - velocities[e, i, 0]
+            vy = velocities[e, j, 1] - velocities[e, i, 1]
+            ux = inputs[e, j, 0] - inputs[e, i, 0]
+            uy = inputs[e, j, 1] - inputs[e, i, 1]
+            lowest = min(lowest, pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass))
+        per_robot[r] = lowest
+    for e in range(n_envs):
+        out[e] = per_robot[e * n_agents : (e + 1) * n_agents].min()
+
+
+def nearest(positions, out):
+    """Distance from each robot to its nearest other robot, ``(B, N)``."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        best = np.inf
+        for j in range(n_agents):
+            if j != i:
+                best = min(
+                    best, distance(positions[e, j, 0] - positions[e, i, 0], positions[e, j, 1] - positions[e, i, 1])
+                )
+        out[e, i] = best

@@ -1,0 +1,119 @@
+"""The decentralization schemes: how the pair condition (10) is split into one row per robot.
+
+Robot i's row from neighbour j is ``a_ij . u_i <= b_ij`` with ``a_ij = 2 (T_c / m) n`` for every
+scheme; a scheme is its right-hand side ``b_ij``, one function registered here with
+:func:`register`. That function is the only definition of the scheme: numpy runs it on whole
+arrays (:func:`cbf_marl.cbf.rows`) and the compiled path compiles its source
+(:mod:`cbf_marl._compiled`), so adding a scheme is this one function plus its tests.
+
+A right-hand side takes ``(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s)`` (see
+:mod:`cbf_marl._formulas` for the conventions), floats or broadcasting arrays, and returns
+``b_ij`` (before the rows are scaled). It must follow the rules of :mod:`cbf_marl._formulas`:
+arithmetic and numpy ufuncs only, no branches on values, and only names from that module
+and ``np``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from cbf_marl._formulas import curvature, distance
+from cbf_marl.errors import UnknownNameError
+
+
+@dataclass(frozen=True)
+class Scheme:
+    """One decentralization scheme.
+
+    Attributes:
+        name: the name users pass (``scheme="asymmetric"``).
+        rhs: the right-hand side ``b_ij`` (see the module docstring).
+        equation: where it comes from, e.g. ``"(42)"``.
+        summary: one line for listings and ``--help``.
+        code: its index in the registry (how the compiled path names it).
+    """
+
+    name: str
+    rhs: Callable
+    equation: str
+    summary: str
+    code: int
+
+
+_REGISTRY: dict[str, Scheme] = {}
+
+
+def register(name: str, *, equation: str, summary: str) -> Callable[[Callable], Callable]:
+    """Decorator: register ``rhs`` as the scheme ``name`` (its docstring is its documentation)."""
+
+    def add(rhs: Callable) -> Callable:
+        if name in _REGISTRY or name == "none":
+            raise UnknownNameError(f"scheme {name!r} is already registered (or reserved)")
+        _REGISTRY[name] = Scheme(name, rhs, equation, summary, len(_REGISTRY))
+        return rhs
+
+    return add
+
+
+def names() -> tuple[str, ...]:
+    """Every registered scheme's name, in registration order."""
+    return tuple(_REGISTRY)
+
+
+def get(name: str) -> Scheme:
+    """The registered scheme ``name``; :class:`~cbf_marl.errors.UnknownNameError` otherwise."""
+    if not isinstance(name, str) or name not in _REGISTRY:
+        raise UnknownNameError(f"scheme must be one of {', '.join(map(repr, _REGISTRY))}; got {name!r}")
+    return _REGISTRY[name]
+
+
+def all_schemes() -> tuple[Scheme, ...]:
+    """Every registered :class:`Scheme`, in code order."""
+    return tuple(_REGISTRY.values())
+
+
+# ----------------------------------------------------------------------------- the schemes
+
+
+@register("symmetric", equation="(17)", summary="Wang et al.: each robot takes half of (10)")
+def symmetric(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
+    """(17): ``b_ij = Lf_h + gamma h``, the same bound for both robots of a pair."""
+    vrn = nx * vx + ny * vy
+    drift = vrn + curvature(nx, ny, vx, vy, d, t_c)  # Lf_h (13)
+    return drift + gamma * (d + t_c * vrn - r_s)  # + gamma h (8)
+
+
+@register("speed_ratio", equation="(44)-(45)", summary="earlier work [17]: gamma h split by the speed ratio")
+def speed_ratio(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
+    """(44)-(45) as printed: ``b_ij = Lf_h + w2_ij gamma h`` with ``w2_ij = |v_j| / (|v_i| + |v_j|)``.
+
+    The weights of a pair add to 1, not the 2 that (41) needs. When both robots are at rest
+    (0/0) ``w2 = 1/2``, the symmetric share.
+    """
+    vrn = nx * vx + ny * vy
+    drift = vrn + curvature(nx, ny, vx, vy, d, t_c)
+    barrier = d + t_c * vrn - r_s
+    speed_i = distance(vix, viy)
+    speed_j = distance(vix + vx, viy + vy)
+    total = speed_i + speed_j
+    at_rest = total == 0.0
+    w2 = (speed_j + 0.5 * at_rest) / (total + at_rest)  # sj / total, or 1/2 at rest
+    return drift + w2 * gamma * barrier
+
+
+@register("asymmetric", equation="(42)", summary="Etchu et al.: always feasible (Theorem 2)")
+def asymmetric(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
+    """(42): ``b_ij = -2 v_i.n + T_c cross^2/d^3 + gamma (d - 2 T_c v_i.n - r_s)``.
+
+    Computed directly, never through the weights (38)-(39), which divide by ``Lf_h`` and ``h``.
+    """
+    vin = nx * vix + ny * viy
+    return -2.0 * vin + curvature(nx, ny, vx, vy, d, t_c) + gamma * (d - 2.0 * t_c * vin - r_s)
+
+
+def rhs(name: str, d, nx, ny, vx, vy, vix, viy, t_c: float, gamma: float, r_s: float) -> np.ndarray:
+    """``b_ij`` of the scheme ``name`` on numpy arrays (the reference execution)."""
+    return np.asarray(get(name).rhs(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s), dtype=np.float64)
