@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from cbf_marl.experiments.backends import LocalBackend, RayBackend, run_chunks
+from cbf_marl.experiments.executors import LocalExecutor, RayExecutor, run_chunks
 from cbf_marl.experiments.paper import ReproduceConfig, table3_chunks
 
 
@@ -23,16 +23,16 @@ def main() -> None:
     import ray
 
     chunks = table3_chunks(ReproduceConfig(trials=args.trials))
-    print(f"| backend | workers | wall time s ({len(chunks)} chunks) |")
+    print(f"| executor | workers | wall time s ({len(chunks)} chunks) |")
     print("|---|---|---|")
     start = time.perf_counter()
-    run_chunks(chunks, LocalBackend())
+    run_chunks(chunks, LocalExecutor())
     print(f"| local (numba threads) | 1 process | {time.perf_counter() - start:.1f} |", flush=True)
     for workers in (1, 2):
         start = time.perf_counter()
-        backend = RayBackend(num_cpus=workers, runtime_env={"env_vars": {"NUMBA_NUM_THREADS": "1"}})
+        executor = RayExecutor(num_cpus=workers, runtime_env={"env_vars": {"NUMBA_NUM_THREADS": "1"}})
         started = time.perf_counter() - start
-        run_chunks(chunks, backend)
+        run_chunks(chunks, executor)
         print(f"| ray | {workers} | {time.perf_counter() - start:.1f} (start-up {started:.1f}) |", flush=True)
         ray.shutdown()
 

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
+import warnings
 from pathlib import Path
+
+from cbf_marl import __version__
+from cbf_marl._compiled import COMPUTES
+from cbf_marl.errors import CBFError
+from cbf_marl.experiments.executors import EXECUTORS
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -16,45 +23,37 @@ def _reproduce(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "sweep": not args.no_sweep,
         "progress": not args.no_progress,
-        "backend": args.backend,
+        "executor": args.executor,
         "ray_address": args.ray_address,
         "resume": args.resume,
+        "compute": args.compute,
     }
     if args.trials is not None:
         changes["trials"] = args.trials
     if args.sweep_trials is not None:
         changes["sweep_trials"] = args.sweep_trials
-    for key, value in changes.items():
-        setattr(base, key, value)
-    summary = reproduce(base)
-    print((Path(args.out) / "table3.md").read_text())
-    print(f"wrote {args.out}/report.md in {summary['run_time_s']:.1f} s")
+    config = dataclasses.replace(base, **changes)
+    summary = reproduce(config)
+    print((config.out / "table3.md").read_text())
+    print(f"wrote {config.out}/report.md in {summary['run_time_s']:.1f} s")
     return 0
+
+
+_TRAIN_OPTIONS = ("algo", "scheme", "scenario", "gamma", "n_agents", "timesteps", "seed", "n_envs", "out", "compute")
 
 
 def _train(args: argparse.Namespace) -> int:
     from cbf_marl.train import TrainConfig, train
 
-    config = TrainConfig(
-        algo=args.algo,
-        scheme=args.scheme,
-        scenario=args.scenario,
-        gamma=args.gamma,
-        n_agents=args.n_agents,
-        timesteps=args.timesteps,
-        seed=args.seed,
-        n_envs=args.n_envs,
-        out=args.out,
-        progress_bar=not args.no_progress,
-    )
+    config = TrainConfig(progress_bar=not args.no_progress, **{name: getattr(args, name) for name in _TRAIN_OPTIONS})
     path = train(config)
     print(f"wrote {path} and {path.parent / 'config.json'}")
     return 0
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from cbf_marl.experiments.paper import _markdown_table
-    from cbf_marl.train import EVAL_COLUMNS, evaluate
+    from cbf_marl.experiments.evaluate import EVAL_COLUMNS, evaluate
+    from cbf_marl.experiments.tables import markdown_table
 
     rows = evaluate(
         args.policy,
@@ -64,70 +63,102 @@ def _evaluate(args: argparse.Namespace) -> int:
         seed=args.seed,
         scenario=args.scenario,
         out=args.out,
+        executor=args.executor,
+        ray_address=args.ray_address,
+        compute=args.compute,
     )
-    print(_markdown_table(rows, EVAL_COLUMNS))
+    print(markdown_table(rows, EVAL_COLUMNS))
     if args.out:
         print(f"wrote {args.out}")
     return 0
 
 
-def _add_backend(parser: argparse.ArgumentParser) -> None:
+class _DeprecatedBackend(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None):
+        warnings.warn("--backend is now --executor", DeprecationWarning, stacklevel=1)
+        print("cbf-marl: --backend is deprecated; use --executor", file=sys.stderr)
+        namespace.executor = values
+
+
+def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--backend",
-        choices=["local", "ray"],
-        default="local",
-        help="where chunks of episodes run (ray: pip install 'cbf-marl[ray]')",
+        "--executor", choices=EXECUTORS, default="local", help="where chunks of episodes run (ray: the ray extra)"
     )
+    parser.add_argument("--backend", choices=EXECUTORS, action=_DeprecatedBackend, help=argparse.SUPPRESS)
+    parser.add_argument("--ray-address", default=None, help="a running Ray cluster (default: start Ray locally)")
     parser.add_argument(
-        "--ray-address", default=None, help="address of a running Ray cluster (default: start a local Ray instance)"
+        "--compute", choices=COMPUTES, default="auto", help="numpy, or numba kernels (auto: numba when installed)"
     )
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from cbf_marl.shield import filter_schemes
+    from cbf_marl.train.training import ALGOS, TrainConfig
+
+    formatter = argparse.ArgumentDefaultsHelpFormatter
     parser = argparse.ArgumentParser(prog="cbf-marl", description="Decentralized CBF safety filters for robot swarms")
+    parser.add_argument("--version", action="version", version=f"cbf-marl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    rep = sub.add_parser("reproduce", help="reproduce the paper's figures and Table 3, plus a sensitivity sweep")
-    rep.add_argument("--out", default="results", help="output folder (default: results)")
-    rep.add_argument("--quick", action="store_true", help="10 trials and 3 per sweep cell (under 2 minutes)")
+    rep = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's figures and Table 3, plus a sensitivity sweep",
+        formatter_class=formatter,
+    )
+    rep.add_argument("--out", default="results", help="output folder")
+    rep.add_argument("--quick", action="store_true", help="10 trials per Table 3 cell and 3 per sweep cell")
     rep.add_argument("--trials", type=int, default=None, help="Table 3 trials per configuration (default 100)")
     rep.add_argument("--sweep-trials", type=int, default=None, help="trials per sensitivity cell (default 20)")
-    rep.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    rep.add_argument("--seed", type=int, default=0, help="seed of the SeedSequence every chunk's seeds come from")
     rep.add_argument("--no-sweep", action="store_true", help="skip the sensitivity sweep")
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
-    _add_backend(rep)
+    _add_run_options(rep)
     rep.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run in OUT/chunks")
     rep.set_defaults(func=_reproduce)
 
-    schemes = ["none", "symmetric", "speed_ratio", "asymmetric"]
-    tr = sub.add_parser("train", help="train an SB3 policy (shared by every robot) behind the CBF shield")
-    tr.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
-    tr.add_argument("--scheme", choices=schemes, default="asymmetric", help="shield during training")
-    tr.add_argument("--scenario", default="paper_2d")
-    tr.add_argument("--gamma", type=float, default=None, help="CBF gamma (default: the scenario's)")
-    tr.add_argument("--n-agents", type=int, default=None)
-    tr.add_argument("--timesteps", type=int, default=200_000, help="robot-steps of experience")
-    tr.add_argument("--n-envs", type=int, default=4, help="rendezvous envs stepped together")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--out", default="runs/ppo", help="folder for model.zip, config.json, tb/")
-    tr.add_argument("--no-progress", action="store_true")
+    schemes = list(filter_schemes())
+    defaults = TrainConfig()
+    tr = sub.add_parser(
+        "train", help="train an SB3 policy (shared by every robot) behind the CBF shield", formatter_class=formatter
+    )
+    tr.add_argument("--algo", choices=ALGOS, default=defaults.algo, help="SB3 algorithm")
+    tr.add_argument("--scheme", choices=schemes, default=defaults.scheme, help="shield during training")
+    tr.add_argument("--scenario", default=defaults.scenario, help="scenario name")
+    tr.add_argument("--gamma", type=float, default=defaults.gamma, help="CBF gamma (None: the scenario's)")
+    tr.add_argument("--n-agents", type=int, default=defaults.n_agents, help="robots (None: the scenario's)")
+    tr.add_argument("--timesteps", type=int, default=defaults.timesteps, help="robot-steps of experience")
+    tr.add_argument("--n-envs", type=int, default=defaults.n_envs, help="rendezvous envs stepped together")
+    tr.add_argument("--seed", type=int, default=defaults.seed, help="seeds Python, numpy, torch and the envs")
+    tr.add_argument("--out", default=defaults.out, help="folder for model.zip, config.json, tb/")
+    tr.add_argument("--compute", choices=COMPUTES, default=defaults.compute, help="numpy or numba kernels")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 
-    ev = sub.add_parser("evaluate", help="no-solution rates, collisions and success of policies under schemes")
-    ev.add_argument("--policy", nargs="+", default=["pd"], help="pd, random, or paths of model.zip files")
-    ev.add_argument("--scheme", nargs="+", default=["asymmetric"], choices=schemes)
+    ev = sub.add_parser(
+        "evaluate",
+        help="no-solution rates, collisions and success of policies under schemes",
+        formatter_class=formatter,
+    )
+    ev.add_argument(
+        "--policy", nargs="+", default=["pd"], help="pd, random, or paths of model.zip files (pickles: only your own)"
+    )
+    ev.add_argument("--scheme", nargs="+", default=["asymmetric"], choices=schemes, help="filter schemes")
     ev.add_argument("--gamma", nargs="+", type=float, default=None, help="CBF gammas (default: the scenario's)")
-    ev.add_argument("--episodes", type=int, default=20)
-    ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument("--scenario", default="paper_2d")
+    ev.add_argument("--episodes", type=int, default=20, help="episodes per row")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the SeedSequence the episode seeds come from")
+    ev.add_argument("--scenario", default="paper_2d", help="scenario name")
     ev.add_argument("--out", default=None, help="CSV file for the table")
-    _add_backend(ev)
+    _add_run_options(ev)
     ev.set_defaults(func=_evaluate)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except CBFError as error:  # a user's mistake: one line, as argparse does
+        parser.exit(2, f"cbf-marl: error: {error}\n")
 
 
 if __name__ == "__main__":

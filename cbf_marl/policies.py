@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from cbf_marl.dynamics import pd_input
+from cbf_marl.errors import MissingDependencyError
 from cbf_marl.scenarios import Scenario
 
 
@@ -51,3 +55,28 @@ class RandomPolicy:
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         shape = np.asarray(observation).shape[:-1] + (2,)
         return self._rng.uniform(-self.bound, self.bound, size=shape)
+
+
+def load_policy(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
+    """A batched policy ``(..., obs_dim) -> (..., 2)`` from a saved SB3 model (deterministic).
+
+    The algorithm (``"ppo"`` or ``"sac"``) comes from ``config.json`` beside the model when it
+    exists. An SB3 ``model.zip`` holds pickles, and loading one runs code from it: load only
+    models you made or trust.
+    """
+    path = Path(path)
+    config_path = path.parent / "config.json"
+    algo = json.loads(config_path.read_text())["algo"] if config_path.exists() else "ppo"
+    try:
+        from stable_baselines3 import PPO, SAC
+    except ImportError as error:
+        raise MissingDependencyError("loading a learned policy needs stable-baselines3", extra="train") from error
+
+    model = (PPO if algo == "ppo" else SAC).load(path, device="cpu")
+
+    def policy(observations: np.ndarray) -> np.ndarray:
+        flat = observations.reshape(-1, observations.shape[-1])
+        actions, _ = model.predict(flat, deterministic=True)
+        return np.asarray(actions, dtype=np.float64).reshape(*observations.shape[:-1], 2)
+
+    return policy

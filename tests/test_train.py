@@ -87,7 +87,7 @@ def test_same_seed_same_actions(tmp_path):
 
 def test_evaluate_counts_like_a_hand_count(tmp_path):
     """paper_1d, u_nom = 0, symmetric: count through the PettingZoo SafetyFilter by hand."""
-    from cbf_marl.experiments.backends import chunk_seeds
+    from cbf_marl.experiments.executors import chunk_seeds
 
     env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_1d"), scheme="symmetric")
     env.reset(seed=chunk_seeds(0, 1, 1)[0][0])  # the seed evaluate gives its one episode

@@ -6,7 +6,6 @@ CSV, PNG and Markdown files and a ``report.md`` into one folder.
 
 from __future__ import annotations
 
-import csv
 import json
 import platform
 import time
@@ -20,8 +19,9 @@ import numpy as np
 
 from cbf_marl import cbf
 from cbf_marl.envs import RendezvousEngine
-from cbf_marl.experiments.backends import Chunk, chunk_seeds, concatenate, make_backend, run_chunks
+from cbf_marl.experiments.executors import Chunk, chunk_seeds, concatenate, episode_chunks, make_executor, run_chunks
 from cbf_marl.experiments.runner import COLLISION_TOL, EpisodeBatch
+from cbf_marl.experiments.tables import markdown_table, write_csv
 from cbf_marl.scenarios import Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
@@ -61,7 +61,9 @@ class ReproduceConfig:
         chunk_size: episodes per chunk (a unit of work and of checkpointing); chunk ``c`` takes
             its seeds from the ``c``-th child of ``SeedSequence(seed)``, the same for every
             configuration, so schemes and gammas see the same initial states.
-        backend: ``"local"`` or ``"ray"``. ray_address: a Ray cluster (None: start one locally).
+        executor: where chunks run, ``"local"`` or ``"ray"``. ray_address: a Ray cluster (None:
+            start one locally).
+        compute: ``"auto"``, ``"numpy"`` or ``"numba"`` (see :data:`cbf_marl.COMPUTES`).
         resume: keep the chunks already in ``out/chunks`` from an interrupted run of the same
             configuration and run only the rest.
     """
@@ -77,8 +79,9 @@ class ReproduceConfig:
     perturbations: Sequence[float] = (0.001, 0.01, 0.05)
     progress: bool = True
     chunk_size: int = 25
-    backend: str = "local"
+    executor: str = "local"
     ray_address: str | None = None
+    compute: str = "auto"
     resume: bool = False
 
     @classmethod
@@ -109,37 +112,20 @@ class _Progress:
             self.bar.close()
 
 
-def _write_csv(path: Path, rows: list[dict], columns: Sequence[str]) -> None:
-    with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(columns))
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({c: row[c] for c in columns})
-
-
-def _markdown_table(rows: list[dict], columns: Sequence[str]) -> str:
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    for row in rows:
-        cells = []
-        for c in columns:
-            value = row[c]
-            cells.append(f"{value:.4g}" if isinstance(value, float) else str(value))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
 # ----------------------------------------------------------------------------- 1D (Figs. 2-3)
 
 
-def bounds_run(scenario: Scenario, scheme: str, *, seed: int = 0, robot: int = 1) -> dict[str, np.ndarray]:
+def bounds_run(
+    scenario: Scenario, scheme: str, *, seed: int = 0, robot: int = 1, compute: str = "auto"
+) -> dict[str, np.ndarray]:
     """One episode with ``u_nom`` from the scenario, recording ``robot``'s input bounds along x.
 
     Returns arrays over steps: ``time``, ``lower``, ``upper`` (Figs. 2, 3, 10, 11), ``feasible``,
     ``u`` (applied input of ``robot``), ``x`` (every robot's x), and ``gap`` (distance from
     ``robot`` to its nearest neighbour).
     """
-    engine = RendezvousEngine(scenario, 1)
-    shielded = ShieldedEngine(engine, CBFShield(scheme, scenario.cbf))
+    engine = RendezvousEngine(scenario, 1, compute=compute)
+    shielded = ShieldedEngine(engine, CBFShield(scheme, scenario.cbf, compute=compute))
     shielded.reset([seed])
     record: dict[str, list] = {k: [] for k in ("time", "lower", "upper", "feasible", "u", "x", "gap")}
     for t in range(scenario.max_cycles):
@@ -208,13 +194,13 @@ def _bounds_csv(path: Path, runs: dict[str, dict]) -> None:
             }
             row.update({f"x{i}": v for i, v in enumerate(run["x"][k])})
             rows.append(row)
-    _write_csv(path, rows, list(rows[0]))
+    write_csv(path, rows, list(rows[0]))
 
 
-def figures_1d(out: Path, seed: int = 0) -> dict:
+def figures_1d(out: Path, seed: int = 0, compute: str = "auto") -> dict:
     """Figs. 2-3: the centre robot's bounds in ``paper_1d``, symmetric beside asymmetric."""
     scenario = make_scenario("paper_1d")
-    runs = {s: bounds_run(scenario, s, seed=seed) for s in ("symmetric", "asymmetric")}
+    runs = {s: bounds_run(scenario, s, seed=seed, compute=compute) for s in ("symmetric", "asymmetric")}
     _plot_bounds(runs, out / "fig2_3_bounds_1d.png", "paper_1d: robot 2's input bounds (Figs. 2 and 3)", ylim=60)
     _bounds_csv(out / "fig2_3_bounds_1d.csv", runs)
     summary = {}
@@ -229,7 +215,7 @@ def figures_1d(out: Path, seed: int = 0) -> dict:
     return summary
 
 
-def figures_robot_experiment(out: Path, seed: int = 0) -> dict[str, Any]:
+def figures_robot_experiment(out: Path, seed: int = 0, compute: str = "auto") -> dict[str, Any]:
     """Figs. 10-13: the rail experiment with sensing noise, symmetric and asymmetric."""
     import matplotlib
 
@@ -237,7 +223,7 @@ def figures_robot_experiment(out: Path, seed: int = 0) -> dict[str, Any]:
     import matplotlib.pyplot as plt
 
     scenario = make_scenario("robot_experiment")
-    runs = {s: bounds_run(scenario, s, seed=seed) for s in ("symmetric", "asymmetric")}
+    runs = {s: bounds_run(scenario, s, seed=seed, compute=compute) for s in ("symmetric", "asymmetric")}
     _plot_bounds(
         runs,
         out / "fig10_11_bounds_robot_experiment.png",
@@ -273,7 +259,7 @@ def figures_robot_experiment(out: Path, seed: int = 0) -> dict[str, Any]:
     for noise in NOISE_LEVELS:  # the paper does not give the LiDAR's noise: sweep it
         noisy = scenario.replace(position_noise=noise, velocity_noise=2 * noise)
         for scheme in ("symmetric", "asymmetric"):
-            run = bounds_run(noisy, scheme, seed=seed)
+            run = bounds_run(noisy, scheme, seed=seed, compute=compute)
             noise_rows.append(
                 {
                     "scheme": scheme,
@@ -283,7 +269,7 @@ def figures_robot_experiment(out: Path, seed: int = 0) -> dict[str, Any]:
                     "closest_approach": float(run["gap"].min()),
                 }
             )
-    _write_csv(out / "robot_experiment_noise.csv", noise_rows, list(noise_rows[0]))
+    write_csv(out / "robot_experiment_noise.csv", noise_rows, list(noise_rows[0]))
     summary["noise_sweep"] = noise_rows
     return summary
 
@@ -309,14 +295,11 @@ def _table_row(batch: EpisodeBatch, seeds: str) -> dict:
 
 def table3_chunks(config: ReproduceConfig) -> list[Chunk]:
     """Table 3's work: every (gamma, scheme) in chunks of ``chunk_size`` episodes."""
-    size = min(config.chunk_size, config.trials)
-    n_chunks = -(-config.trials // size)
-    seeds = chunk_seeds(config.seed, n_chunks, size)
-    seeds[-1] = seeds[-1][: config.trials - size * (n_chunks - 1)]
+    seeds = episode_chunks(config.seed, config.trials, config.chunk_size)
     return [
         Chunk(key=f"table3__{scheme}__gamma{float(gamma):g}__{c:03d}", scenario="paper_2d", scheme=scheme,
-              seeds=tuple(seeds[c]), changes={"gamma": float(gamma)})
-        for gamma in config.gammas for scheme in config.schemes for c in range(n_chunks)
+              seeds=tuple(seeds[c]), changes={"gamma": float(gamma)}, run_kwargs={"compute": config.compute})
+        for gamma in config.gammas for scheme in config.schemes for c in range(len(seeds))
     ]  # fmt: skip
 
 
@@ -377,7 +360,8 @@ def sensitivity_chunks(config: ReproduceConfig) -> list[Chunk]:
         Chunk(key=f"sweep__{scheme}__gamma{float(g):g}__r{float(r):g}__p{float(p):g}", scenario="paper_2d",
               scheme=scheme, seeds=seeds, changes={"gamma": float(g), "radius": float(r),
                                                     "position_perturbation": float(p),
-                                                    "velocity_perturbation": float(p)})
+                                                    "velocity_perturbation": float(p)},
+              run_kwargs={"compute": config.compute})
         for g in config.gammas for scheme in config.schemes for r in config.radii for p in config.perturbations
     ]  # fmt: skip
 
@@ -448,22 +432,22 @@ def reproduce(config: ReproduceConfig) -> dict:
     started = time.perf_counter()
     scenario_2d = make_scenario("paper_2d")
     chunks = table3_chunks(config) + (sensitivity_chunks(config) if config.sweep else [])
-    backend = make_backend(config.backend, config.ray_address)
+    executor = make_executor(config.executor, config.ray_address)
     summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()}}
-    summary["paper_1d"] = figures_1d(out, seed=config.seed)
-    summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed)
+    summary["paper_1d"] = figures_1d(out, seed=config.seed, compute=config.compute)
+    summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed, compute=config.compute)
     with _Progress(len(chunks), config.progress) as progress:
         results = run_chunks(
-            chunks, backend, checkpoint_dir=out / "chunks", resume=config.resume, on_result=lambda chunk: progress(1)
+            chunks, executor, checkpoint_dir=out / "chunks", resume=config.resume, on_result=lambda chunk: progress(1)
         )
     rows, margins = table3(config, results)
-    _write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
-    (out / "table3.md").write_text(_markdown_table(rows, TABLE3_MD_COLUMNS) + "\n")
+    write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
+    (out / "table3.md").write_text(markdown_table(rows, TABLE3_MD_COLUMNS) + "\n")
     _plot_margins(margins, out / "fig5_7_centralized_margin.png", scenario_2d.dt)
     summary["table3"] = rows
     if config.sweep:
         sweep_rows = sensitivity(config, results)
-        _write_csv(out / "sensitivity.csv", sweep_rows, list(sweep_rows[0]))
+        write_csv(out / "sensitivity.csv", sweep_rows, list(sweep_rows[0]))
         (out / "sensitivity.md").write_text(_sweep_markdown(sweep_rows, config) + "\n")
         summary["sensitivity"] = sweep_rows
     summary["run_time_s"] = time.perf_counter() - started
@@ -493,7 +477,8 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         "",
         f"Run time {summary['run_time_s']:.1f} s. Command: `cbf-marl reproduce --out {config.out}"
         f"{' --quick' if config.trials == 10 and config.sweep_trials == 3 else ''} --seed {config.seed}`"
-        f" (trials {config.trials}, sweep trials {config.sweep_trials}, backend {config.backend}).",
+        f" (trials {config.trials}, sweep trials {config.sweep_trials}, executor {config.executor},"
+        f" compute {config.compute}).",
         "",
         "## paper_1d: the symmetric squeeze (Figs. 2, 3)",
         "",
@@ -520,7 +505,7 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         "and gamma. "
         f"Collisions: robot pairs that came closer than r_s - {COLLISION_TOL:g} m.",
         "",
-        _markdown_table(rows, TABLE3_MD_COLUMNS),
+        markdown_table(rows, TABLE3_MD_COLUMNS),
         "",
         "The asymmetric column is the paper's: no no-solution at any gamma, and no pair closer than r_s beyond "
         "the zero-order hold's round-off. The symmetric and speed-ratio counts depend on what the paper leaves "
@@ -549,7 +534,7 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         f"no-solution steps of the centre robot over {rex.max_cycles} steps as the noise grows (velocity noise "
         f"twice the position noise, in m/s):",
         "",
-        _markdown_table(rail["noise_sweep"], ["scheme", "position_noise", "no_solution_steps", "closest_approach"]),
+        markdown_table(rail["noise_sweep"], ["scheme", "position_noise", "no_solution_steps", "closest_approach"]),
         "",
     ]
     if "sensitivity" in summary:

@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 
 from cbf_marl._validation import check_choice
-from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 from cbf_marl.scenarios import make_scenario
-from cbf_marl.shield import FILTER_SCHEMES
+from cbf_marl.shield import filter_schemes
 
 ALGOS = ("ppo", "sac")
 
@@ -38,6 +38,7 @@ class TrainConfig:
         batch_size: minibatch size.
         out: output folder (``model.zip``, ``config.json``, ``tb/``).
         progress_bar: show SB3's progress bar.
+        compute: ``"auto"``, ``"numpy"`` or ``"numba"`` for the shielded engine.
     """
 
     algo: str = "ppo"
@@ -54,10 +55,11 @@ class TrainConfig:
     batch_size: int = 1024
     out: str = "runs/ppo"
     progress_bar: bool = False
+    compute: str = "auto"
 
     def __post_init__(self) -> None:
         check_choice("algo", self.algo, ALGOS)
-        check_choice("scheme", self.scheme, FILTER_SCHEMES)
+        check_choice("scheme", self.scheme, filter_schemes())
         if self.timesteps < 1:
             raise InvalidArgumentError(f"timesteps must be >= 1, got {self.timesteps}")
 
@@ -86,7 +88,11 @@ def make_vec_env(config: TrainConfig):
     from cbf_marl.train.vec_env import RendezvousVecEnv
 
     venv = RendezvousVecEnv(
-        config.make_scenario(), config.n_envs, scheme=config.scheme, action_bound=config.action_bound
+        config.make_scenario(),
+        config.n_envs,
+        scheme=config.scheme,
+        action_bound=config.action_bound,
+        compute=config.compute,
     )
     venv.seed(config.seed)
     return VecMonitor(venv)
@@ -100,7 +106,10 @@ def train(config: TrainConfig | None = None, **overrides) -> Path:
     TensorBoard logs under ``tb/`` in ``config.out``.
     """
     config = dataclasses.replace(config or TrainConfig(), **overrides)
-    from stable_baselines3 import PPO, SAC
+    try:
+        from stable_baselines3 import PPO, SAC
+    except ImportError as error:
+        raise MissingDependencyError("training needs stable-baselines3 and torch", extra="train") from error
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,7 @@ class RendezvousVecEnv(VecEnv):
         action_bound: actions are ``Box(-action_bound, action_bound, (2,))`` (SB3 clips to it).
         k_neighbors: neighbours in each observation.
         reward_weights: the dense reward's weights.
+        compute: ``"auto"``, ``"numpy"`` or ``"numba"`` (engine and shield).
         shield_kwargs: more :class:`~cbf_marl.shield.CBFShield` arguments (solver,
             on_infeasible, neighbors, u_max, tol).
 
@@ -48,12 +49,15 @@ class RendezvousVecEnv(VecEnv):
         action_bound: float = 2.0,
         k_neighbors: int = 6,
         reward_weights: RewardWeights | None = None,
+        compute: str = "auto",
         **shield_kwargs: Any,
     ):
         if not (np.isfinite(action_bound) and action_bound > 0):
             raise InvalidArgumentError(f"action_bound must be finite and > 0, got {action_bound!r}")
-        self.engine = RendezvousEngine(scenario, n_envs, k_neighbors=k_neighbors, reward_weights=reward_weights)
-        self.shielded = ShieldedEngine(self.engine, CBFShield(scheme, scenario.cbf, **shield_kwargs))
+        self.engine = RendezvousEngine(
+            scenario, n_envs, k_neighbors=k_neighbors, reward_weights=reward_weights, compute=compute
+        )
+        self.shielded = ShieldedEngine(self.engine, CBFShield(scheme, scenario.cbf, compute=compute, **shield_kwargs))
         self.n_agents = scenario.n_agents
         self.n_envs_inner = n_envs
         self.render_mode = None

@@ -1,4 +1,4 @@
-"""Chunked runs: checkpoints, resume, and the Ray backend (local Ray instance, 2 CPUs)."""
+"""Chunked runs: checkpoints, resume, and the Ray executor (local Ray instance, 2 CPUs)."""
 
 import os
 import subprocess
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cbf_marl import InvalidArgumentError
-from cbf_marl.experiments.backends import Chunk, LocalBackend, chunk_seeds, concatenate, run_chunk, run_chunks
+from cbf_marl.experiments.executors import Chunk, LocalExecutor, chunk_seeds, concatenate, run_chunk, run_chunks
 from cbf_marl.experiments.runner import run_episodes
 from cbf_marl.scenarios import make_scenario
 
@@ -81,12 +81,12 @@ ray = pytest.importorskip("ray")
 
 
 @pytest.fixture(scope="module")
-def ray_backend():
-    from cbf_marl.experiments.backends import RayBackend
+def ray_executor():
+    from cbf_marl.experiments.executors import RayExecutor
 
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers cannot import this test file
-    backend = RayBackend(num_cpus=2)
-    yield backend
+    executor = RayExecutor(num_cpus=2)
+    yield executor
     ray.shutdown()
 
 
@@ -99,32 +99,32 @@ def dies_once(chunk):
 
 
 @pytest.mark.slow
-def test_ray_retries_a_killed_worker(ray_backend, tmp_path):
+def test_ray_retries_a_killed_worker(ray_executor, tmp_path):
     chunk = Chunk(
         key="k", scenario="paper_2d", scheme="asymmetric", seeds=(0,), run_kwargs={"marker": str(tmp_path / "marker")}
     )
-    assert run_chunks([chunk], ray_backend, fn=dies_once) == {"k": "k"}
+    assert run_chunks([chunk], ray_executor, fn=dies_once) == {"k": "k"}
     assert (tmp_path / "marker").read_text() == "died"
 
 
 @pytest.mark.slow
-def test_ray_results_equal_local(ray_backend, tmp_path):
+def test_ray_results_equal_local(ray_executor, tmp_path):
     chunks = [Chunk(key=f"k{c}", scenario="paper_2d", scheme=scheme, seeds=tuple(s), changes={"gamma": 5.0},
                     run_kwargs={"steps": 100})
               for c, s in enumerate(chunk_seeds(3, 2, 2)) for scheme in ("symmetric",)]  # fmt: skip
-    local = run_chunks(chunks, LocalBackend())
-    remote = run_chunks(chunks, ray_backend)
+    local = run_chunks(chunks, LocalExecutor())
+    remote = run_chunks(chunks, ray_executor)
     for key in local:
         np.testing.assert_array_equal(local[key].no_solution_steps, remote[key].no_solution_steps)
         np.testing.assert_array_equal(local[key].centralized_margin, remote[key].centralized_margin)
 
 
 @pytest.mark.slow
-def test_reproduce_quick_on_ray_gives_the_same_table3(tmp_path, ray_backend):
+def test_reproduce_quick_on_ray_gives_the_same_table3(tmp_path, ray_executor):
     base = [sys.executable, "-m", "cbf_marl.cli", "reproduce", "--quick", "--no-sweep", "--no-progress"]
     ray.shutdown()  # the CLI starts its own local instance
     subprocess.run([*base, "--out", str(tmp_path / "local")], check=True, capture_output=True)
-    subprocess.run([*base, "--out", str(tmp_path / "ray"), "--backend", "ray"], check=True, capture_output=True)
+    subprocess.run([*base, "--out", str(tmp_path / "ray"), "--executor", "ray"], check=True, capture_output=True)
     local = (tmp_path / "local" / "table3.csv").read_bytes()
     assert local == (tmp_path / "ray" / "table3.csv").read_bytes()
     assert len(local.splitlines()) == 10

@@ -1,37 +1,20 @@
-"""``cbf_marl.train.evaluate``: PD, random and learned policies under every scheme."""
+"""PD, random and learned policies under every scheme: ``cbf-marl evaluate``."""
 
 from __future__ import annotations
 
-import csv
-import json
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from cbf_marl.experiments.backends import Chunk, chunk_seeds, concatenate, make_backend, run_chunks
+from cbf_marl.experiments.executors import Chunk, concatenate, episode_chunks, make_executor, run_chunks
+from cbf_marl.experiments.tables import write_csv
 from cbf_marl.scenarios import make_scenario
 
 EVAL_COLUMNS = ["policy", "scheme", "gamma", "episodes", "no_solution_episodes", "infeasible_step_fraction",
                 "collisions", "min_distance", "success_rate", "time_to_rendezvous", "mean_correction",
                 "mean_return"]  # fmt: skip
-
-
-def load_policy(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
-    """A batched policy ``(..., obs_dim) -> (..., 2)`` from a saved SB3 model (deterministic)."""
-    path = Path(path)
-    config_path = path.parent / "config.json"
-    algo = json.loads(config_path.read_text())["algo"] if config_path.exists() else "ppo"
-    from stable_baselines3 import PPO, SAC
-
-    model = (PPO if algo == "ppo" else SAC).load(path, device="cpu")
-
-    def policy(observations: np.ndarray) -> np.ndarray:
-        flat = observations.reshape(-1, observations.shape[-1])
-        actions, _ = model.predict(flat, deterministic=True)
-        return np.asarray(actions, dtype=np.float64).reshape(*observations.shape[:-1], 2)
-
-    return policy
 
 
 def evaluate(
@@ -43,11 +26,12 @@ def evaluate(
     seed: int = 0,
     scenario: str = "paper_2d",
     out: str | Path | None = None,
-    backend: str = "local",
+    executor: str = "local",
     ray_address: str | None = None,
     chunk_size: int = 25,
     checkpoint_dir: str | Path | None = None,
     resume: bool = False,
+    backend: str | None = None,
     **run_kwargs,
 ) -> list[dict]:
     """One row per policy x scheme x gamma, each over ``episodes`` seeded episodes.
@@ -60,9 +44,12 @@ def evaluate(
             the ``c``-th child of ``SeedSequence(seed)``, the same for every row.
         scenario: scenario name.
         out: optional CSV path.
-        backend, ray_address: ``"local"`` or ``"ray"`` (see :mod:`cbf_marl.experiments.backends`).
+        executor, ray_address: where chunks run, ``"local"`` or ``"ray"`` (see
+            :mod:`cbf_marl.experiments.executors`).
         checkpoint_dir, resume: write chunks there as they finish; skip those already there.
-        run_kwargs: more :func:`~cbf_marl.experiments.run_episodes` arguments.
+        backend: deprecated name of ``executor``.
+        run_kwargs: more :func:`~cbf_marl.experiments.run_episodes` arguments (``compute``,
+            ``neighbors``, ``u_max``, ...).
 
     Returns:
         Rows with :data:`EVAL_COLUMNS`: episodes with any no-solution, the fraction of
@@ -70,10 +57,11 @@ def evaluate(
         distance, the rendezvous success rate, the mean time to rendezvous of successful
         episodes (NaN if none), the mean correction ``|u - u_nom|`` and the mean return per robot.
     """
-    size = min(chunk_size, episodes)
-    n_chunks = -(-episodes // size)
-    seeds = chunk_seeds(seed, n_chunks, size)
-    seeds[-1] = seeds[-1][: episodes - size * (n_chunks - 1)]
+    if backend is not None:
+        warnings.warn("evaluate(backend=...) is now evaluate(executor=...)", DeprecationWarning, stacklevel=2)
+        executor = backend
+    seeds = episode_chunks(seed, episodes, chunk_size)
+    n_chunks = len(seeds)
     configs: list[tuple[str, str, float, str]] = []
     chunks: list[Chunk] = []
     for name in policies:
@@ -86,7 +74,7 @@ def evaluate(
                                  changes=changes, policy=str(name), run_kwargs=dict(run_kwargs))
                            for c in range(n_chunks)]  # fmt: skip
     checkpoints = None if checkpoint_dir is None else Path(checkpoint_dir)
-    results = run_chunks(chunks, make_backend(backend, ray_address), checkpoint_dir=checkpoints, resume=resume)
+    results = run_chunks(chunks, make_executor(executor, ray_address), checkpoint_dir=checkpoints, resume=resume)
     rows = []
     for name, scheme, gamma, tag in configs:
         batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])  # type: ignore[misc]
@@ -102,8 +90,5 @@ def evaluate(
             "mean_return": float(batch.returns.mean()),
         })  # fmt: skip
     if out is not None:
-        with Path(out).open("w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=EVAL_COLUMNS)
-            writer.writeheader()
-            writer.writerows(rows)
+        write_csv(out, rows, EVAL_COLUMNS)
     return rows

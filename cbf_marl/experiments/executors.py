@@ -1,0 +1,214 @@
+"""Where chunks of episodes run (the *executor*): in this process, or on a Ray cluster; with checkpoints.
+
+A run is a list of :class:`Chunk` s, each a plain description of a batch of seeded episodes
+(``run_chunk`` turns it into an :class:`~cbf_marl.experiments.EpisodeBatch` on the batched
+engine: never one task per step). An executor maps chunks to results; :func:`run_chunks`
+writes each result to ``checkpoint_dir`` as it arrives and, with ``resume=True``, skips the
+chunks already there, so an interrupted run loses only the chunks in flight. Chunk seeds come
+from the run's seed and the chunk's index (``SeedSequence.spawn``), never from a worker, so a
+result is the same on any executor and any number of workers. (How the arithmetic runs,
+numpy or numba, is ``compute``, a :func:`run_episodes` argument; see :data:`cbf_marl.COMPUTES`.)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cbf_marl.errors import InvalidArgumentError, MissingDependencyError, UnknownNameError
+from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
+from cbf_marl.policies import load_policy
+from cbf_marl.scenarios import make_scenario
+
+EXECUTORS = ("local", "ray")
+"""Where chunks run: ``"local"`` (this process, one after another) or ``"ray"``."""
+
+
+def chunk_seeds(seed: int, n_chunks: int, chunk_size: int) -> list[list[int]]:
+    """Episode seeds of every chunk: chunk ``c`` draws ``chunk_size`` seeds from the ``c``-th
+    child of ``SeedSequence(seed)``."""
+    children = np.random.SeedSequence(seed).spawn(n_chunks)
+    return [[int(s) for s in child.generate_state(chunk_size, dtype=np.uint32)] for child in children]
+
+
+def episode_chunks(seed: int, episodes: int, chunk_size: int) -> list[list[int]]:
+    """Seeds of ``episodes`` episodes in chunks of at most ``chunk_size`` (the last one shorter):
+    the first ``episodes`` of :func:`chunk_seeds` ``(seed, n_chunks, size)``, chunk by chunk."""
+    if episodes < 1 or chunk_size < 1:
+        raise InvalidArgumentError(f"episodes and chunk_size must be >= 1, got {episodes} and {chunk_size}")
+    size = min(chunk_size, episodes)
+    n_chunks = -(-episodes // size)
+    seeds = chunk_seeds(seed, n_chunks, size)
+    seeds[-1] = seeds[-1][: episodes - size * (n_chunks - 1)]
+    return seeds
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """A batch of seeded episodes of one configuration, as plain data (picklable, JSON-able).
+
+    Attributes:
+        key: unique name, also the checkpoint file name.
+        scenario: scenario name. changes: its changed fields (``gamma``, ``radius``, ...).
+        scheme: filter scheme. seeds: one per episode.
+        policy: ``"pd"`` (the scenario's PD on the true state), ``"random"`` or a model path.
+        run_kwargs: more :func:`run_episodes` arguments.
+    """
+
+    key: str
+    scenario: str
+    scheme: str
+    seeds: tuple[int, ...]
+    changes: dict = field(default_factory=dict)
+    policy: str = "pd"
+    run_kwargs: dict = field(default_factory=dict)
+
+
+def run_chunk(chunk: Chunk) -> EpisodeBatch:
+    """Run one chunk (in whichever process the executor chose)."""
+    scenario = make_scenario(chunk.scenario, **chunk.changes)
+    policy: Callable[[np.ndarray], np.ndarray] | None = None
+    if chunk.policy == "random":
+        from cbf_marl.policies import RandomPolicy
+
+        policy = RandomPolicy(bound=2.0, seed=int(chunk.seeds[0]))
+    elif chunk.policy != "pd":
+        policy = load_policy(chunk.policy)
+    return run_episodes(scenario, chunk.scheme, seeds=list(chunk.seeds), policy=policy, **chunk.run_kwargs)
+
+
+class LocalExecutor:
+    """Chunks one after another in this process."""
+
+    name = "local"
+
+    def map(self, fn: Callable, chunks: Sequence[Chunk]) -> Iterator[tuple[Chunk, object]]:
+        for chunk in chunks:
+            yield chunk, fn(chunk)
+
+
+class RayExecutor:
+    """Chunks as Ray tasks, retried if a worker dies (``max_retries``), yielded as they finish.
+
+    Args:
+        address: a running cluster's address (``"auto"``, ``"ray://host:10001"``, ...); None
+            starts a local Ray instance.
+        num_cpus: CPUs of a local instance (None: all).
+        max_retries: retries of a task whose worker died.
+        runtime_env: Ray runtime environment of the workers (e.g. ``{"env_vars": {...}}``).
+    """
+
+    name = "ray"
+
+    def __init__(
+        self,
+        address: str | None = None,
+        *,
+        num_cpus: int | None = None,
+        max_retries: int = 3,
+        runtime_env: dict | None = None,
+    ):
+        try:
+            import ray
+        except ImportError as error:
+            raise MissingDependencyError("executor='ray' needs Ray", extra="ray") from error
+        self.ray = ray
+        self.max_retries = max_retries
+        if not ray.is_initialized():
+            kwargs = {"address": address} if address else {"num_cpus": num_cpus, "include_dashboard": False}
+            ray.init(log_to_driver=False, runtime_env=runtime_env, **kwargs)
+
+    def map(self, fn: Callable, chunks: Sequence[Chunk]) -> Iterator[tuple[Chunk, object]]:
+        ray = self.ray
+        remote = ray.remote(max_retries=self.max_retries, num_cpus=1)(fn)
+        pending = {remote.remote(chunk): chunk for chunk in chunks}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                yield pending.pop(ref), ray.get(ref)
+
+
+def make_executor(name: str = "local", address: str | None = None, **kwargs):
+    """``"local"`` or ``"ray"`` (with an optional cluster address)."""
+    if name == "local":
+        if address is not None:
+            raise InvalidArgumentError("ray_address is only for executor='ray'")
+        return LocalExecutor()
+    if name == "ray":
+        return RayExecutor(address, **kwargs)
+    raise UnknownNameError(f"executor must be one of {', '.join(map(repr, EXECUTORS))}; got {name!r}")
+
+
+def _fingerprint(chunks: Sequence[Chunk]) -> str:
+    text = json.dumps([asdict(c) for c in chunks], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def run_chunks(
+    chunks: Sequence[Chunk],
+    executor=None,
+    *,
+    checkpoint_dir: Path | None = None,
+    resume: bool = False,
+    fn: Callable = run_chunk,
+    on_result: Callable[[Chunk], None] | None = None,
+) -> dict[str, object]:
+    """Run ``chunks`` on ``executor`` (default :class:`LocalExecutor`) and return ``{chunk.key: result}``.
+
+    With ``checkpoint_dir`` every result is written there as it arrives; ``resume=True``
+    loads the ones already there (for the same chunks) and runs only the rest.
+    """
+    executor = executor or LocalExecutor()
+    keys = [c.key for c in chunks]
+    if len(set(keys)) != len(keys):
+        raise InvalidArgumentError("chunks must have unique keys")
+    results: dict[str, object] = {}
+    todo = list(chunks)
+    if checkpoint_dir is not None:
+        checkpoint_dir = Path(checkpoint_dir)
+        checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        stamp = checkpoint_dir / "run.json"
+        fingerprint = _fingerprint(chunks)
+        if resume and stamp.exists():
+            if json.loads(stamp.read_text())["fingerprint"] != fingerprint:
+                raise InvalidArgumentError(
+                    f"resume: the checkpoints in {checkpoint_dir} belong to a different run (other chunks or "
+                    "seeds); use another --out or run without --resume"
+                )
+            for chunk in chunks:
+                path = checkpoint_dir / f"{chunk.key}.pkl"
+                if path.exists():
+                    results[chunk.key] = pickle.loads(path.read_bytes())
+            todo = [c for c in chunks if c.key not in results]
+        else:
+            for old in checkpoint_dir.glob("*.pkl"):
+                old.unlink()
+        stamp.write_text(json.dumps({"fingerprint": fingerprint, "chunks": len(chunks)}) + "\n")
+    for chunk, result in executor.map(fn, todo):
+        results[chunk.key] = result
+        if checkpoint_dir is not None:
+            tmp = checkpoint_dir / f"{chunk.key}.pkl.tmp"
+            tmp.write_bytes(pickle.dumps(result))
+            tmp.replace(checkpoint_dir / f"{chunk.key}.pkl")  # atomic: a killed run leaves no half file
+        if on_result is not None:
+            on_result(chunk)
+    return results
+
+
+def concatenate(batches: Sequence[EpisodeBatch]) -> EpisodeBatch:
+    """One :class:`EpisodeBatch` from several of the same configuration (episodes stacked)."""
+    first = batches[0]
+    fields: dict[str, Any] = {}
+    for name, value in vars(first).items():
+        if isinstance(value, np.ndarray):
+            fields[name] = np.concatenate([getattr(b, name) for b in batches], axis=0)
+        else:
+            fields[name] = value
+    return EpisodeBatch(**fields)
