@@ -1,7 +1,8 @@
 """QP solve time per env-step: "exact" (batched) against qpsolvers back ends robot by robot.
 
-"exact" is the numpy implementation (rows given); "exact+rows (numba)" is the compiled kernel,
-which builds the rows and solves the QPs in one pass, so its time includes the rows.
+"rows+exact (public, numba|numpy)" is the documented math API, ``cbf.constraints`` then
+``qp.solve(solver="exact", compute=...)``, its time including the rows; "rows+exact (shield)" is
+the shield's fused kernel, which builds the rows and solves the QPs in one pass.
 
 States are congested rendezvous states: ``paper_2d`` (N robots, gamma = 1) run under the
 asymmetric filter until the robots crowd the goal. Prints a table; asserts nothing about time.
@@ -16,7 +17,7 @@ import time
 
 import numpy as np
 
-from cbf_marl import _kernels, cbf, qp
+from cbf_marl import _compiled, cbf, qp
 from cbf_marl.envs import RendezvousEngine
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
@@ -58,18 +59,23 @@ def main() -> None:
         rows = cbf.constraints(p, v, scheme="asymmetric", params=scenario.cbf)
         active = qp.solve(u_nom, rows)
         results = {}
-        for label, batch in (("exact", 1), ("exact", args.batch)):
-            sub = cbf.constraints(p[:batch], v[:batch], scheme="asymmetric", params=scenario.cbf)
-            seconds = best_of(lambda sub=sub, u=u_nom[:batch]: qp.solve(u, sub), args.repeats)
-            results[(label, batch)] = seconds / batch
-        if _kernels.HAVE_NUMBA:
+        computes = ("numba", "numpy") if _compiled.HAVE_NUMBA else ("numpy",)
+        for compute in computes:
+            for batch in (1, args.batch):
+
+                def public(p=p[:batch], v=v[:batch], u=u_nom[:batch], params=scenario.cbf, compute=compute):
+                    sub = cbf.constraints(p, v, scheme="asymmetric", params=params, compute=compute)
+                    return qp.solve(u, sub, compute=compute)
+
+                results[(f"rows+exact (public, {compute})", batch)] = best_of(public, args.repeats) / batch
+        if _compiled.HAVE_NUMBA:
             from cbf_marl.envs.engine import Sensed
 
-            shield = CBFShield("asymmetric", scenario.cbf, backend="numba")
+            shield = CBFShield("asymmetric", scenario.cbf, compute="numba")
             for batch in (1, args.batch):
                 sensed = Sensed(p[:batch], v[:batch], None, None, -p[:batch])
                 seconds = best_of(lambda sensed=sensed, u=u_nom[:batch], f=shield: f(sensed, u), args.repeats)
-                results[("exact+rows (numba)", batch)] = seconds / batch
+                results[("rows+exact (shield)", batch)] = seconds / batch
         one = cbf.constraints(p[:1], v[:1], scheme="asymmetric", params=scenario.cbf)
         for backend in args.backends:
             if backend not in available:

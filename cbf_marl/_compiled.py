@@ -43,13 +43,13 @@ COMPUTES: tuple[str, ...] = ("auto", "numpy", "numba")
 """Values of every ``compute=`` option: ``"numpy"`` (the reference, no compiled code at all),
 ``"numba"`` (compiled kernels; needs the ``fast`` extra) or ``"auto"`` (numba when installed)."""
 
-KERNELS = ("shield", "project_rows", "least_violation", "centralized_margin", "nearest")
+KERNELS = ("shield", "solve_rows", "dense_rows", "least_violation", "centralized_margin", "nearest")
 """The loops of :mod:`cbf_marl._kernel_source` that are compiled serial and parallel."""
 
-PARALLEL_MIN_WORK = 200_000
+PARALLEL_MIN_WORK = 100_000
 """Pair evaluations per call from which a kernel runs parallel (when numba has > 1 thread).
 Below it a thread pool's start and wake-up cost more than the loop (measured in
-``benchmarks/bench_step.py``); a batch of one 20-robot env is about 400."""
+``benchmarks/bench_step.py``); a batch of one 20-robot env is 400, 256 of them 102,400."""
 
 _MARKER = "# ----- compiled source starts below this line -----"
 _HEADER = "import numpy as np\nimport numba\n\nprange = numba.prange\n\n"

@@ -147,8 +147,9 @@ def shield(
         margin[e, i] = lowest
 
 
-def project_rows(a_hat, b_hat, mask, u0, u_out, found):
-    """:func:`project` for each robot of flat unit rows ``(R, M, 2)``, ``(R, M)``, ``mask (R, M)``."""
+def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
+    """:func:`project` for each robot of flat rows ``(R, M, 2)``, ``(R, M)``, ``mask (R, M)``
+    whose norm is ``scale`` (1 for unit rows; divided as read), and the rows active at the result."""
     n_robots, n_cols = mask.shape
     for r in prange(n_robots):
         ax = np.empty(n_cols)
@@ -158,14 +159,51 @@ def project_rows(a_hat, b_hat, mask, u0, u_out, found):
         m = 0
         for k in range(n_cols):
             if mask[r, k]:
-                ax[m] = a_hat[r, k, 0]
-                ay[m] = a_hat[r, k, 1]
-                bb[m] = b_hat[r, k]
+                ax[m] = a[r, k, 0] / scale
+                ay[m] = a[r, k, 1] / scale
+                bb[m] = b[r, k] / scale
                 m += 1
         ux, uy, ok = project(ax, ay, bb, m, u0[r, 0], u0[r, 1], taken)
         u_out[r, 0] = ux
         u_out[r, 1] = uy
         found[r] = ok
+        active = 0
+        for k in range(m):
+            if is_active(ax[k], ay[k], bb[k], ux, uy):
+                active += 1
+        n_active[r] = active
+
+
+def dense_rows(positions, velocities, mask, scheme, t_c, gamma, r_s, mass, a, b, coincident):
+    """Rows of scheme ``scheme`` (a registry code) for every pair where ``mask (B, N, N)``, as
+    :func:`cbf_marl.cbf.rows` on the true state: ``a (B, N, N, 2)``, ``b (B, N, N)`` (zero where
+    masked), and ``coincident (B, N, N)``, pairs closer than :data:`COINCIDENT` (rows left zero)."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    norm = 2.0 * t_c / mass
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        vix = velocities[e, i, 0]
+        viy = velocities[e, i, 1]
+        for j in range(n_agents):
+            a[e, i, j, 0] = 0.0
+            a[e, i, j, 1] = 0.0
+            b[e, i, j] = 0.0
+            coincident[e, i, j] = False
+            if not mask[e, i, j]:
+                continue
+            px = positions[e, j, 0] - positions[e, i, 0]
+            py = positions[e, j, 1] - positions[e, i, 1]
+            d = distance(px, py)
+            if d < COINCIDENT:
+                coincident[e, i, j] = True
+                continue
+            nx, ny = unit(px, py, d)
+            vx = velocities[e, j, 0] - vix
+            vy = velocities[e, j, 1] - viy
+            a[e, i, j, 0] = norm * nx
+            a[e, i, j, 1] = norm * ny
+            b[e, i, j] = scheme_rhs(scheme, d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s)
 
 
 def least_violation(a_hat, b_hat, mask, out):
@@ -199,29 +237,25 @@ def least_violation(a_hat, b_hat, mask, out):
 
 def centralized_margin(positions, velocities, inputs, t_c, gamma, r_s, mass, out):
     """Min over pairs of (10) with the applied inputs, per env, as
-    :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots)."""
+    :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots). Parallel over envs."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
-    per_robot = np.empty(n_envs * n_agents)
-    for r in prange(n_envs * n_agents):
-        e = r // n_agents
-        i = r - e * n_agents
+    for e in prange(n_envs):
         lowest = np.inf
-        for j in range(i + 1, n_agents):
-            px = positions[e, j, 0] - positions[e, i, 0]
-            py = positions[e, j, 1] - positions[e, i, 1]
-            d = distance(px, py)
-            if d < COINCIDENT:
-                lowest = -np.inf
-                continue
-            nx, ny = unit(px, py, d)
-            vx = velocities[e, j, 0] - velocities[e, i, 0]
-            vy = velocities[e, j, 1] - velocities[e, i, 1]
-            ux = inputs[e, j, 0] - inputs[e, i, 0]
-            uy = inputs[e, j, 1] - inputs[e, i, 1]
-            lowest = min(lowest, pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass))
-        per_robot[r] = lowest
-    for e in range(n_envs):
-        out[e] = per_robot[e * n_agents : (e + 1) * n_agents].min()
+        for i in range(n_agents):
+            for j in range(i + 1, n_agents):
+                px = positions[e, j, 0] - positions[e, i, 0]
+                py = positions[e, j, 1] - positions[e, i, 1]
+                d = distance(px, py)
+                if d < COINCIDENT:
+                    lowest = -np.inf
+                    continue
+                nx, ny = unit(px, py, d)
+                vx = velocities[e, j, 0] - velocities[e, i, 0]
+                vy = velocities[e, j, 1] - velocities[e, i, 1]
+                ux = inputs[e, j, 0] - inputs[e, i, 0]
+                uy = inputs[e, j, 1] - inputs[e, i, 1]
+                lowest = min(lowest, pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass))
+        out[e] = lowest
 
 
 def nearest(positions, out):

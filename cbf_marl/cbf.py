@@ -180,7 +180,8 @@ def centralized_margin(
     flat = [np.ascontiguousarray(x, dtype=np.float64).reshape(-1, *positions.shape[-2:])
             for x in (positions, velocities, inputs)]  # fmt: skip
     out = np.empty(flat[0].shape[0])
-    kernel = _compiled.pick("centralized_margin", flat[0].shape[0] * flat[0].shape[1] ** 2 // 2)
+    n_envs, n_agents = flat[0].shape[:2]
+    kernel = _compiled.pick("centralized_margin", n_envs * n_agents**2 // 2 if n_envs > 1 else 0)
     kernel(*flat, params.t_c, params.gamma, params.r_s, params.mass, out)
     return out.reshape(shape)
 
@@ -299,6 +300,7 @@ def constraints(
     scheme: str,
     params: CBFParams,
     neighbors: float | np.ndarray | None = None,
+    compute: str = "auto",
 ) -> Constraints:
     """Every robot's decentralized CBF rows from the true state (dense layout, ``M = N``).
 
@@ -308,6 +310,8 @@ def constraints(
         scheme: one of :data:`SCHEMES`.
         params: CBF parameters.
         neighbors: see :func:`neighbor_mask`.
+        compute: ``"auto"`` (compiled when numba is installed), ``"numpy"`` or ``"numba"``;
+            both run the scheme's one definition and agree to round-off.
 
     Returns:
         :class:`Constraints` with ``a (..., N, N, 2)``, ``b (..., N, N)``, ``mask (..., N, N)``;
@@ -323,10 +327,41 @@ def constraints(
         raise InvalidArgumentError(f"positions: need at least 2 robots, got {positions.shape[-2]}")
     if not isinstance(params, CBFParams):
         raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
-    schemes.get(scheme)
+    spec = schemes.get(scheme)
     mask = neighbor_mask(positions, neighbors)
+    if _compiled.resolve(compute) == "numba":
+        return _constraints_compiled(positions, velocities, mask, spec, params)
     p_rel, v_rel = relative_states(positions, velocities)
     return rows(p_rel, v_rel, velocities, mask, scheme=scheme, params=params)
+
+
+def _constraints_compiled(positions, velocities, mask, spec: schemes.Scheme, params: CBFParams) -> Constraints:
+    """:func:`constraints` by the compiled loop over the same scheme function."""
+    n_agents = positions.shape[-2]
+    shape = positions.shape[:-2]
+    p = np.ascontiguousarray(positions).reshape(-1, n_agents, 2)
+    v = np.ascontiguousarray(velocities).reshape(-1, n_agents, 2)
+    full = (*shape, n_agents, n_agents)
+    flat_mask = np.ascontiguousarray(np.broadcast_to(mask, full)).reshape(-1, n_agents, n_agents)
+    a = np.empty((*p.shape[:2], n_agents, 2))
+    b = np.empty(flat_mask.shape)
+    coincident = np.empty(flat_mask.shape, dtype=bool)
+    _compiled.pick("dense_rows", flat_mask.size)(
+        p, v, flat_mask, spec.code, params.t_c, params.gamma, params.r_s, params.mass, a, b, coincident
+    )
+    if coincident.any():
+        where = tuple(int(i) for i in np.unravel_index(int(np.argmax(coincident)), full))
+        raise UnsafeStateError(
+            f"positions: robots coincide (distance < {COINCIDENT} m) at pair index {where}; "
+            "the CBF direction n is undefined"
+        )
+    return Constraints(
+        a=a.reshape(*full, 2),
+        b=b.reshape(full),
+        mask=flat_mask.reshape(full),
+        brake=brake_input(velocities, params),
+        row_norm=2.0 * params.t_c / params.mass,
+    )
 
 
 def input_bounds_1d(cons: Constraints, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -107,6 +107,34 @@ def _unit_rows(cons: Constraints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return a_hat, b_hat, cons.mask
 
 
+class _UnitRows:
+    """Flat rows ``(R, M, ...)`` scaled to unit ``|a|`` on demand: ``a / scale``, ``b / scale``.
+
+    With a known common norm (CBF rows) the division waits until a subset of robots needs it
+    (the compiled solve divides as it reads); otherwise the rows are normalised at once.
+    """
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, mask: np.ndarray, row_norm: float | None):
+        self.scale = 1.0
+        if row_norm is None:
+            a, b, mask = _unit_rows(Constraints(a, b, mask))
+        else:
+            self.scale = float(row_norm)
+        self.a, self.b, self.mask = a, b, mask
+        self._full: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def take(self, idx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(a_hat, b_hat, mask)`` of the robots ``idx``."""
+        if self.scale == 1.0:
+            return self.a[idx], self.b[idx], self.mask[idx]
+        return self.a[idx] / self.scale, self.b[idx] / self.scale, self.mask[idx]
+
+    def full(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._full is None:
+            self._full = self.take(slice(None))
+        return self._full
+
+
 def _violation(u: np.ndarray, a_hat: np.ndarray, b_hat: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``(R, M)`` scaled violation ``a . u - b`` of each row at ``u (R, 2)``, -inf where masked."""
     excess = violation(a_hat[..., 0], a_hat[..., 1], b_hat, u[:, None, 0], u[:, None, 1])
@@ -277,15 +305,23 @@ def _least_violation(a_hat, b_hat, mask, compute: str = "numpy"):
     return out
 
 
-def _project_compiled(u0, a_hat, b_hat, mask):
-    """:func:`_project_incremental` by the compiled loop (same formulas, robot by robot)."""
+def _solve_compiled(u0, a, b, mask, scale: float = 1.0):
+    """:func:`_project_incremental` by the compiled loop (same formulas, robot by robot) on rows
+    of norm ``scale``, with the rows active at the result: ``(u, found, n_active)``."""
     u = np.empty_like(u0)
     found = np.empty(u0.shape[0], dtype=bool)
-    _compiled.pick("project_rows", u0.shape[0] * mask.shape[1] * 4)(
-        np.ascontiguousarray(a_hat), np.ascontiguousarray(b_hat), np.ascontiguousarray(mask),
-        np.ascontiguousarray(u0), u, found,
+    n_active = np.empty(u0.shape[0], dtype=np.int64)
+    _compiled.pick("solve_rows", u0.shape[0] * mask.shape[1])(
+        np.ascontiguousarray(a), np.ascontiguousarray(b), np.ascontiguousarray(mask), scale,
+        np.ascontiguousarray(u0), u, found, n_active,
     )  # fmt: skip
-    return u, found
+    return u, found, n_active
+
+
+def _count_active(u, a_hat, b_hat, mask):
+    """``(R,)`` rows active at ``u (R, 2)``."""
+    active = is_active(a_hat[..., 0], a_hat[..., 1], b_hat, u[:, None, 0], u[:, None, 1])
+    return (mask & active).sum(axis=-1)
 
 
 def _least_violation_numpy(a_hat, b_hat, mask):
@@ -365,32 +401,43 @@ def _chunks(n: int):
         yield slice(start, min(n, start + _CHUNK))
 
 
-def _solve_exact(u0, a_hat, b_hat, mask, tol, compute: str = "numpy", project=None):
-    """Flat ``(R, ...)`` exact solve. Returns ``u, feasible, max_violation``."""
-    if project is None:
-        project = _project_compiled if compute == "numba" else _project_incremental
+def _solve_exact(u0, rows: _UnitRows, tol, compute: str = "numpy", project=None):
+    """Flat ``(R, ...)`` exact solve: ``u, feasible, max_violation, n_active`` (``n_active`` None
+    when not counted yet). ``project`` overrides the projection (tests compare the reference)."""
     n_robots = u0.shape[0]
-    u = u0.copy()
     feasible = np.ones(n_robots, dtype=bool)
     least = np.zeros(n_robots)
-    outside = np.flatnonzero((_violation(u0, a_hat, b_hat, mask) > 0).any(axis=-1))
-    if outside.size == 0:
-        return u, feasible, least
-    empty = []
-    for part in _chunks(outside.size):
-        idx = outside[part]
-        u_part, found = project(u0[idx], a_hat[idx], b_hat[idx], mask[idx])
-        u[idx] = u_part
-        empty.append(idx[~found])
-    empty_idx = np.concatenate(empty)
-    least[empty_idx] = np.maximum(_least_violation(a_hat[empty_idx], b_hat[empty_idx], mask[empty_idx], compute), 0.0)
-    within = empty_idx[least[empty_idx] <= tol]
+    if compute == "numba" and project is None:  # one compiled pass over every robot
+        u, found, n_active = _solve_compiled(u0, rows.a, rows.b, rows.mask, rows.scale)
+        empty_idx = np.flatnonzero(~found)
+    else:
+        project = project or _project_incremental
+        a_hat, b_hat, mask = rows.full()
+        u, n_active = u0.copy(), None
+        outside = np.flatnonzero((_violation(u0, a_hat, b_hat, mask) > 0).any(axis=-1))
+        empty = [np.zeros(0, dtype=np.intp)]
+        for part in _chunks(outside.size):
+            idx = outside[part]
+            u_part, found = project(u0[idx], a_hat[idx], b_hat[idx], mask[idx])
+            u[idx] = u_part
+            empty.append(idx[~found])
+        empty_idx = np.concatenate(empty)
+    if empty_idx.size == 0:
+        return u, feasible, least, n_active
+    a_hat, b_hat, mask = rows.take(empty_idx)
+    least[empty_idx] = np.maximum(_least_violation(a_hat, b_hat, mask, compute), 0.0)
+    near = least[empty_idx] <= tol
+    within = empty_idx[near]
     if within.size:  # empty by at most tol: feasible, projected onto the tol-relaxed polygon
-        b_relaxed = b_hat[within] + tol
-        u_within, _found = project(u0[within], a_hat[within], b_relaxed, mask[within])
-        u[within] = u_within
+        a_w, b_w, mask_w = a_hat[near], b_hat[near], mask[near]
+        if project is None:
+            u[within] = _solve_compiled(u0[within], a_w, b_w + tol, mask_w)[0]
+        else:
+            u[within] = project(u0[within], a_w, b_w + tol, mask_w)[0]
+        if n_active is not None:
+            n_active[within] = _count_active(u[within], a_w, b_w, mask_w)
     feasible[empty_idx] = least[empty_idx] <= tol
-    return u, feasible, least
+    return u, feasible, least, n_active
 
 
 # ----------------------------------------------------------------------------- qpsolvers
@@ -493,13 +540,15 @@ def solve(
     a = np.asarray(constraints.a, dtype=np.float64).reshape(-1, n_rows_total, 2)
     b = np.asarray(constraints.b, dtype=np.float64).reshape(-1, n_rows_total)
     mask = np.asarray(constraints.mask, dtype=bool).reshape(-1, n_rows_total)
-    a_hat, b_hat, mask = _unit_rows(Constraints(a, b, mask, row_norm=constraints.row_norm))
+    rows = _UnitRows(a, b, mask, constraints.row_norm)
 
     if solver == "exact":
-        u, feasible, least = _solve_exact(u0, a_hat, b_hat, mask, tol, compute)
+        u, feasible, least, n_active = _solve_exact(u0, rows, tol, compute)
         status = np.where(feasible, Status.OPTIMAL, Status.INFEASIBLE).astype(np.int8)
     else:
         u, feasible, status = _solve_qpsolvers(u0, a, b, mask, solver, dict(solver_options or {}))
+        n_active = None
+        a_hat, b_hat, mask = rows.full()
         least = np.maximum(_violation(u, a_hat, b_hat, mask).max(axis=-1, initial=-np.inf), 0.0)
         missing = np.flatnonzero(~feasible)
         least[missing] = np.maximum(_least_violation(a_hat[missing], b_hat[missing], mask[missing], compute), 0.0)
@@ -520,15 +569,17 @@ def solve(
         if on_infeasible == "relax":
             for part in _chunks(failed.size):
                 idx = failed[part]
-                u[idx] = _relax_chunk(u0[idx], a_hat[idx], b_hat[idx], mask[idx], relax_weight)
+                u[idx] = _relax_chunk(u0[idx], *rows.take(idx), relax_weight)
         elif on_infeasible == "brake":
             assert constraints.brake is not None
             u[failed] = np.broadcast_to(constraints.brake, u_nominal.shape).reshape(-1, 2)[failed]
         else:
             u[failed] = u0[failed]
 
-    active = is_active(a_hat[..., 0], a_hat[..., 1], b_hat, u[:, None, 0], u[:, None, 1])
-    n_active = (mask & active).sum(axis=-1)
+    if n_active is None:
+        n_active = _count_active(u, *rows.full())
+    elif failed.size:
+        n_active[failed] = _count_active(u[failed], *rows.take(failed))
     return QPResult(
         u=u.reshape(u_nominal.shape),
         feasible=feasible.reshape(batch_shape),

@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import nnls
 
-from cbf_marl import InfeasibleQPError, InvalidArgumentError, UnknownNameError, qp
+from cbf_marl import InfeasibleQPError, InvalidArgumentError, UnknownNameError, _compiled, qp
 from cbf_marl.cbf import Constraints
 
 CLARABEL_TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10}
@@ -64,14 +64,21 @@ def test_verdict_and_violation_against_an_lp(problems, exact):
             assert bool(exact.feasible[i, 0]) == (least <= 1e-6)
 
 
-def test_incremental_equals_enumeration_reference(problems):
+@pytest.mark.parametrize("fast", ["incremental", "compiled"])
+def test_incremental_equals_enumeration_reference(problems, fast):
+    """Seidel's method (numpy, or compiled from the same formulas) against trying every line."""
+    if fast == "compiled" and not _compiled.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
     u, cons = pack(problems[:3000])
-    a_hat, b_hat, mask = qp._unit_rows(Constraints(cons.a[:, 0], cons.b[:, 0], cons.mask[:, 0]))
-    fast = qp._solve_exact(u[:, 0], a_hat, b_hat, mask, 1e-6, qp._project_incremental)
-    ref = qp._solve_exact(u[:, 0], a_hat, b_hat, mask, 1e-6, qp._project_enumerate)
-    np.testing.assert_array_equal(fast[1], ref[1])
-    np.testing.assert_allclose(fast[0][ref[1]], ref[0][ref[1]], atol=1e-9)
-    np.testing.assert_allclose(fast[2], ref[2], atol=1e-12)
+    rows = qp._UnitRows(cons.a[:, 0], cons.b[:, 0], cons.mask[:, 0], None)
+    if fast == "compiled":
+        got = qp._solve_exact(u[:, 0], rows, 1e-6, compute="numba")
+    else:
+        got = qp._solve_exact(u[:, 0], rows, 1e-6, project=qp._project_incremental)
+    ref = qp._solve_exact(u[:, 0], rows, 1e-6, project=qp._project_enumerate)
+    np.testing.assert_array_equal(got[1], ref[1])
+    np.testing.assert_allclose(got[0][ref[1]], ref[0][ref[1]], atol=1e-9)
+    np.testing.assert_allclose(got[2], ref[2], atol=1e-12)
 
 
 @settings(max_examples=300, deadline=None)
