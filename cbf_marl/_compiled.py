@@ -36,7 +36,7 @@ try:  # optional dependency
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised where numba is missing
-    numba = None
+    numba = None  # type: ignore[assignment]
     HAVE_NUMBA = False
 
 COMPUTES: tuple[str, ...] = ("auto", "numpy", "numba")

@@ -52,7 +52,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from cbf_marl.experiments.evaluate import EVAL_COLUMNS, evaluate
+    from cbf_marl.experiments.evaluation import EVAL_COLUMNS, evaluate
     from cbf_marl.experiments.tables import markdown_table
 
     rows = evaluate(

@@ -40,3 +40,17 @@ def random_problem(rng, n_rows, degenerate=False):
             b[1] = (-b[0] / np.linalg.norm(a[0]) + rng.choice([0.0, 0.3])) * np.linalg.norm(a[1])
     u_nom = rng.normal(0, 2, 2)
     return a, b, u_nom
+
+
+def pd_episode(env, seed=0):
+    """One PD episode of a PettingZoo rendezvous env: ``(states (T + 1, 4N + 1), closest approach)``."""
+    from cbf_marl.policies import PDPolicy
+
+    pd = PDPolicy.from_scenario(env.unwrapped.scenario)
+    obs, _ = env.reset(seed=seed)
+    states, closest = [env.unwrapped.state().copy()], np.inf
+    while env.agents:
+        obs, _, _, _, infos = env.step({a: pd(obs[a]) for a in env.agents})
+        states.append(env.unwrapped.state().copy())
+        closest = min(closest, min(info["nearest_distance"] for info in infos.values()))
+    return np.array(states), closest

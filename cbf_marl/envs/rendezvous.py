@@ -302,6 +302,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
 
     def _add_step_cbf_infos(self, infos: dict, out: ShieldOutput) -> None:
         res, stats = out.result, self.stats
+        assert self._shielded.last_centralized is not None  # set by the step that made ``out``
         centralized = float(self._shielded.last_centralized[0])
         dt = self.scenario.dt
         for agent, i in self._index.items():

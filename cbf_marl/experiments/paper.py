@@ -133,6 +133,7 @@ def bounds_run(
         record["time"].append(t * scenario.dt)
         record["x"].append(engine.positions[0, :, 0].copy())
         _, out = shielded.step(u_nom)
+        assert out is not None  # the engine has a shield
         lower, upper = cbf.input_bounds_1d(out.constraints)
         record["lower"].append(lower[0, robot])
         record["upper"].append(upper[0, robot])

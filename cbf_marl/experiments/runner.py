@@ -141,6 +141,7 @@ def run_episodes(
         else:
             u_nominal = policy(engine.observations())
         result, out = shielded.step(u_nominal)
+        assert out is not None  # the engine has a shield
         infeasible[:, t] = (~out.result.feasible).sum(axis=-1)
         centralized[:, t] = shielded.last_centralized
         closest[:, t] = result.nearest_distance.min(axis=-1)

@@ -1,4 +1,4 @@
-"""The compiled kernels against the numpy reference implementation."""
+"""The compiled path (numba) against the numpy reference: two executions of one definition."""
 
 import numpy as np
 import pytest
@@ -6,6 +6,7 @@ import pytest
 from cbf_marl import _compiled, cbf
 from cbf_marl.cbf import nearest_distance, pairwise_distance
 from cbf_marl.envs import RendezvousEngine
+from cbf_marl.errors import UnknownNameError, UnsafeStateError
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield
 
@@ -119,3 +120,65 @@ def test_neighbour_grid_equals_the_dense_reference(scheme):
         np.testing.assert_array_equal(fast.result.feasible, ref.result.feasible)
         np.testing.assert_allclose(fast.u, ref.u, atol=1e-9, rtol=1e-9)
         assert ref.result.n_rows.min() > 0
+
+
+def test_compute_numpy_runs_no_compiled_code(monkeypatch):
+    """compute="numpy" is the reference: not one kernel, on every path that accepts it."""
+    from cbf_marl import qp, rendezvous_v0
+    from cbf_marl.experiments import run_episodes
+    from cbf_marl.wrappers import SafetyFilter
+
+    def no_kernels(*args, **kwargs):
+        raise AssertionError("compiled code ran under compute='numpy'")
+
+    monkeypatch.setattr(_compiled, "kernels", no_kernels)
+    monkeypatch.setattr(_compiled, "pick", no_kernels)
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    batch = run_episodes(scenario, "symmetric", seeds=[0, 1], steps=150, compute="numpy", neighbors=0.5)
+    assert batch.no_solution_steps.sum() > 0  # the fallback path ran too
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_1d", compute="numpy"), "symmetric", compute="numpy")
+    env.reset(seed=0)
+    while env.agents:
+        env.step({a: np.zeros(2) for a in env.agents})
+    assert env.stats.no_solution_steps[0, 1] > 0
+    p, v = np.random.default_rng(0).normal(size=(2, 4, 5, 2))
+    rows = cbf.constraints(p, v, scheme="asymmetric", params=scenario.cbf, compute="numpy")
+    qp.solve(np.zeros((4, 5, 2)), rows, compute="numpy")
+    cbf.nearest_distance(p, compute="numpy")
+    cbf.centralized_margin(p, v, v, scenario.cbf, compute="numpy")
+
+
+def test_compute_numba_without_numba_names_the_extra(monkeypatch):
+    from cbf_marl.errors import MissingDependencyError
+
+    monkeypatch.setattr(_compiled, "HAVE_NUMBA", False)
+    params = make_scenario("paper_2d").cbf
+    with pytest.raises(MissingDependencyError, match=r'pip install "cbf-marl\[fast\]"'):
+        CBFShield("asymmetric", params, compute="numba")
+    assert isinstance(MissingDependencyError("x", extra="fast"), ImportError)
+    assert CBFShield("asymmetric", params, compute="auto").compute == "numpy"  # auto falls back, and says so
+    with pytest.raises(UnknownNameError, match="compute must be one of 'auto', 'numpy', 'numba'; got 'gpu'"):
+        CBFShield("asymmetric", params, compute="gpu")
+
+
+def test_public_math_api_compiled_equals_numpy():
+    from cbf_marl import qp
+
+    rng = np.random.default_rng(3)
+    params = make_scenario("paper_2d", gamma=5.0).cbf
+    p = rng.uniform(-0.4, 0.4, (64, 12, 2))
+    v = rng.normal(0, 1.0, (64, 12, 2))
+    u = rng.normal(0, 3, (64, 12, 2))
+    rows = {c: cbf.constraints(p, v, scheme="symmetric", params=params, compute=c) for c in ("numpy", "numba")}
+    np.testing.assert_array_equal(rows["numba"].mask, rows["numpy"].mask)
+    np.testing.assert_allclose(rows["numba"].a, rows["numpy"].a, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(rows["numba"].b, rows["numpy"].b, rtol=1e-12, atol=1e-12)
+    ref = qp.solve(u, rows["numpy"], compute="numpy")
+    fast = qp.solve(u, rows["numba"], compute="numba")
+    assert (~ref.feasible).sum() > 10  # congested: no-solution robots, least violation and relax ran
+    np.testing.assert_array_equal(fast.feasible, ref.feasible)
+    np.testing.assert_allclose(fast.u, ref.u, atol=1e-9)
+    np.testing.assert_allclose(fast.max_violation, ref.max_violation, atol=1e-12)
+    np.testing.assert_array_equal(fast.n_active, ref.n_active)
+    with pytest.raises(UnsafeStateError, match="coincide"):
+        cbf.constraints(np.zeros((3, 2)), np.zeros((3, 2)), scheme="asymmetric", params=params, compute="numba")

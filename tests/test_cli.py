@@ -1,0 +1,121 @@
+"""The ``cbf-marl`` command: every option it accepts reaches the code that uses it."""
+
+import argparse
+import dataclasses
+
+import pytest
+
+from cbf_marl import cli
+from cbf_marl.experiments.executors import LocalExecutor
+
+
+class Captured(Exception):
+    """Raised by the stand-ins below once they have what the command passed."""
+
+
+TARGETS = {  # subcommand -> the function its handler calls, as imported there
+    "reproduce": "cbf_marl.experiments.paper.reproduce",
+    "train": "cbf_marl.train.train",
+    "evaluate": "cbf_marl.experiments.evaluation.evaluate",
+}
+
+
+def capture(monkeypatch, argv):
+    seen = {}
+
+    def stand_in(*args, **kwargs):
+        seen["call"] = (args, kwargs)
+        raise Captured
+
+    monkeypatch.setattr(TARGETS[argv[0]], stand_in)
+    with pytest.raises(Captured):
+        cli.main(argv)
+    args, kwargs = seen["call"]
+    return repr([dataclasses.asdict(a) if dataclasses.is_dataclass(a) else a for a in args]) + repr(kwargs)
+
+
+def other_value(action: argparse.Action):
+    """A command-line value for ``action`` different from its default."""
+    if action.nargs == 0:
+        return []
+    if action.choices:
+        choice = next(c for c in action.choices if c not in (action.default, [action.default], "auto"))
+        return [choice] if action.nargs == "+" else [str(choice)]
+    if action.type is int:
+        return [str((action.default or 2) + 3)]
+    if action.type is float:
+        return ["0.7"]
+    return ["elsewhere"] if action.dest != "policy" else ["random"]
+
+
+def options(command):
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+    return [a for a in sub._actions if a.help != argparse.SUPPRESS and not isinstance(a, argparse._HelpAction)]
+
+
+@pytest.mark.parametrize("command", list(TARGETS))
+def test_every_option_changes_what_runs(monkeypatch, command):
+    base = [command]
+    default = capture(monkeypatch, base)
+    checked = []
+    for action in options(command):
+        flag = action.option_strings[0]
+        values = other_value(action)
+        changed = capture(monkeypatch, [*base, flag, *(values if isinstance(values, list) else [values])])
+        assert changed != default, f"{command} {flag} {values} is parsed and dropped"
+        checked.append(flag)
+    assert "--compute" in checked and len(checked) >= 8
+
+
+@pytest.mark.parametrize("command", ["reproduce", "evaluate"])
+@pytest.mark.parametrize("flag", ["--executor", "--backend"])
+def test_executor_ray_reaches_make_executor(monkeypatch, tmp_path, command, flag):
+    """``--executor ray`` (and the deprecated ``--backend ray``) asks for Ray's executor."""
+    asked = []
+
+    def make_executor(name="local", address=None, **kwargs):
+        asked.append((name, address))
+        raise Captured
+
+    module = "cbf_marl.experiments.paper" if command == "reproduce" else "cbf_marl.experiments.evaluation"
+    monkeypatch.setattr(f"{module}.make_executor", make_executor)
+    argv = [command, flag, "ray", "--ray-address", "auto"]
+    argv += ["--out", str(tmp_path / "out")] if command == "reproduce" else ["--episodes", "2"]
+    if command == "reproduce":  # skip the figures: only the chunks' executor matters here
+        monkeypatch.setattr("cbf_marl.experiments.paper.figures_1d", lambda *a, **k: {})
+        monkeypatch.setattr("cbf_marl.experiments.paper.figures_robot_experiment", lambda *a, **k: {})
+    with pytest.raises(Captured):
+        cli.main(argv)
+    assert asked == [("ray", "auto")]
+
+
+def test_evaluate_runs_on_the_executor_it_is_given(monkeypatch):
+    ran = []
+
+    class Recording(LocalExecutor):
+        def map(self, fn, chunks):
+            ran.extend(chunks)
+            return super().map(fn, chunks)
+
+    monkeypatch.setattr("cbf_marl.experiments.evaluation.make_executor", lambda name, address=None: Recording())
+    from cbf_marl.experiments.evaluation import evaluate
+
+    rows = evaluate(["pd"], ["asymmetric"], episodes=2, executor="ray", steps=5)
+    assert len(ran) == 1 and rows[0]["episodes"] == 2
+
+
+def test_user_mistakes_are_one_line(capsys):
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["evaluate", "--scenario", "paper_3d", "--episodes", "1"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cbf-marl: error: scenario must be one of") and "\n" not in err
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--version"])
+    from cbf_marl import __version__
+
+    assert capsys.readouterr().out.strip() == f"cbf-marl {__version__}"

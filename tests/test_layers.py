@@ -1,0 +1,85 @@
+"""The package's layers point one way: every import, at the top of a module or inside a function."""
+
+import ast
+from pathlib import Path
+
+import cbf_marl
+
+PACKAGE = Path(cbf_marl.__file__).parent
+
+# lower layers never import higher ones (the same layer may import within itself, without cycles)
+LAYERS = [
+    ["cbf_marl.errors", "cbf_marl.params", "cbf_marl._validation", "cbf_marl._formulas", "cbf_marl._kernel_source"],
+    ["cbf_marl.schemes", "cbf_marl._compiled"],
+    ["cbf_marl.cbf", "cbf_marl.qp", "cbf_marl.dynamics"],
+    ["cbf_marl.scenarios", "cbf_marl.stats", "cbf_marl.envs.engine"],
+    ["cbf_marl.shield"],
+    ["cbf_marl.envs", "cbf_marl.render", "cbf_marl.wrappers", "cbf_marl.rendezvous_v0", "cbf_marl.policies"],
+    ["cbf_marl.experiments"],
+    ["cbf_marl.train"],
+    ["cbf_marl.cli"],
+]
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def layer(module: str) -> int:
+    if module == "cbf_marl":
+        return 2  # the package's own __init__ re-exports the math (cbf, qp) and the errors
+    best = None
+    for rank, prefixes in enumerate(LAYERS):
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and (best is None or len(prefix) > best[1]):
+                best = (rank, len(prefix))
+    assert best is not None, f"{module} has no layer: add it to LAYERS"
+    return best[0]
+
+
+def imports() -> dict[str, set[str]]:
+    modules = {module_name(p) for p in PACKAGE.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for path in PACKAGE.rglob("*.py"):
+        here = module_name(path)
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("cbf_marl"):
+                for alias in node.names:
+                    sub = f"{node.module}.{alias.name}"
+                    found.add(sub if sub in modules else node.module)
+            elif isinstance(node, ast.Import):
+                found |= {a.name for a in node.names if a.name.startswith("cbf_marl")}
+        graph[here] = found - {here}
+    return graph
+
+
+def test_every_import_points_down():
+    wrong = [
+        f"{importer} (layer {layer(importer)}) imports {imported} (layer {layer(imported)})"
+        for importer, targets in imports().items()
+        for imported in targets
+        if layer(imported) > layer(importer)
+    ]
+    assert not wrong, "\n".join(wrong)
+
+
+def test_no_import_cycles():
+    graph = imports()
+    packages = {m for m in graph if (PACKAGE.parent / m.replace(".", "/") / "__init__.py").exists()}
+    edges = {m: {t for t in targets if t not in packages} for m, targets in graph.items() if m not in packages}
+    state: dict[str, int] = {}
+
+    def visit(node, path):
+        state[node] = 1
+        for nxt in edges.get(node, ()):
+            assert state.get(nxt) != 1, "import cycle: " + " -> ".join([*path, nxt])
+            if nxt not in state:
+                visit(nxt, [*path, nxt])
+        state[node] = 2
+
+    for module in edges:
+        if module not in state:
+            visit(module, [module])
+    assert len(state) > 20

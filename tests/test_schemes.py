@@ -1,0 +1,119 @@
+"""The scheme registry: one function per scheme, accepted everywhere, never a wrong kernel."""
+
+import inspect
+
+import numpy as np
+import pytest
+
+from cbf_marl import _compiled, _formulas, cbf, rendezvous_v0, schemes
+from cbf_marl.envs import RendezvousEngine
+from cbf_marl.errors import UnknownNameError
+from cbf_marl.scenarios import make_scenario
+from cbf_marl.shield import CBFShield, filter_schemes
+from cbf_marl.wrappers import SafetyFilter
+
+needs_numba = pytest.mark.skipif(not _compiled.HAVE_NUMBA, reason="numba is not installed")
+
+
+@pytest.fixture
+def half_gamma():
+    """A fourth scheme, added the documented way: one registered function, nothing else."""
+    from cbf_marl._formulas import curvature
+
+    @schemes.register("test_half_gamma", equation="(37) with w1 = 1, w2 = 1/2", summary="test only")
+    def half(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
+        vrn = nx * vx + ny * vy
+        return vrn + curvature(nx, ny, vx, vy, d, t_c) + 0.5 * gamma * (d + t_c * vrn - r_s)
+
+    yield "test_half_gamma"
+    del schemes._REGISTRY["test_half_gamma"]  # the registry only grows in real use
+
+
+def random_state(seed=0, n_envs=3, n_agents=7):
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-1, 1, (n_envs, n_agents, 2))
+    v = rng.normal(0, 0.5, (n_envs, n_agents, 2))
+    return p, v
+
+
+@pytest.mark.parametrize("compute", ["numpy", pytest.param("numba", marks=needs_numba)])
+def test_a_registered_scheme_is_accepted_everywhere(half_gamma, compute):
+    params = make_scenario("paper_2d", gamma=2.0).cbf
+    p, v = random_state()
+    rows = cbf.constraints(p, v, scheme=half_gamma, params=params, compute=compute)
+    p_rel, v_rel = cbf.relative_states(p, v)
+    off = rows.mask
+    # independent: (37) with w1 = 1 and w2 = 1/2, from the pair terms (13) and (8)
+    expected = cbf.lf_h(p_rel[off], v_rel[off], params) + 0.5 * params.gamma * cbf.h(p_rel[off], v_rel[off], params)
+    np.testing.assert_allclose(rows.b[off], expected, rtol=1e-12, atol=1e-12)
+    assert half_gamma in filter_schemes()
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d"), scheme=half_gamma, compute=compute)
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})
+    assert infos["robot_0"]["cbf"]["n_rows"] == 19
+
+
+@needs_numba
+def test_a_registered_scheme_compiles_from_its_own_source(half_gamma):
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    engine = RendezvousEngine(scenario, 4)
+    engine.reset([0, 1, 2, 3])
+    crowd = CBFShield("asymmetric", scenario.cbf)
+    for _ in range(200):  # PD toward the goal until the robots crowd it
+        engine.step(crowd(engine.sense(), scenario.nominal_input(engine.positions, engine.velocities)).u)
+    u_nom = scenario.nominal_input(engine.positions, engine.velocities) * 5.0
+    ref, fast = (CBFShield(half_gamma, scenario.cbf, compute=c)(engine.sense(), u_nom) for c in ("numpy", "numba"))
+    assert CBFShield(half_gamma, scenario.cbf, compute="numba").fused
+    np.testing.assert_array_equal(ref.result.feasible, fast.result.feasible)
+    np.testing.assert_allclose(fast.u, ref.u, atol=1e-12, rtol=1e-12)
+    asymmetric = CBFShield("asymmetric", scenario.cbf, compute="numba")(engine.sense(), u_nom)
+    assert np.abs(asymmetric.u - fast.u).max() > 1e-3  # its own rows, not another scheme's
+
+
+@needs_numba
+def test_the_compiled_module_is_the_formulas_source():
+    module = _compiled.kernels()
+    with open(module.__file__) as handle:
+        text = handle.read()
+    for function in (_formulas.curvature, _formulas.pair_condition, _formulas.triple_support):
+        assert inspect.getsource(function) in text
+    for scheme in schemes.all_schemes():
+        assert f"def scheme_{scheme.code}(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):" in text
+    # a code no scheme has gives NaN rows, never another scheme's
+    assert np.isnan(module.scheme_rhs(len(schemes.names()), 1.0, 1.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.025, 1.0, 0.08))
+
+
+def test_the_built_in_schemes_and_unknown_names():
+    assert schemes.names()[:3] == ("symmetric", "speed_ratio", "asymmetric") == cbf.SCHEMES
+    assert [s.code for s in schemes.all_schemes()] == list(range(len(schemes.names())))
+    params = make_scenario("paper_2d").cbf
+    p, v = random_state()
+    for call in (
+        lambda: schemes.get("fair"),
+        lambda: cbf.constraints(p, v, scheme="fair", params=params),
+        lambda: CBFShield("fair", params),
+        lambda: CBFShield("none", params, measure_scheme="fair"),
+    ):
+        with pytest.raises(
+            UnknownNameError, match="scheme must be one of .*'symmetric', 'speed_ratio', 'asymmetric'; got 'fair'"
+        ):
+            call()
+    with pytest.raises(UnknownNameError, match="already registered"):
+        schemes.register("symmetric", equation="", summary="")(lambda *args: 0.0)
+
+
+@pytest.mark.parametrize("name", ["symmetric", "speed_ratio", "asymmetric"])
+def test_scheme_functions_broadcast_like_scalars(name):
+    """The one definition runs on floats (as compiled) and on arrays (numpy) with equal results."""
+    rng = np.random.default_rng(2)
+    args = rng.normal(size=(7, 50))
+    args[0] = np.abs(args[0]) + 0.1  # d > 0
+    norm = np.hypot(args[1], args[2])
+    args[1], args[2] = args[1] / norm, args[2] / norm
+    args[5:7, :5] = 0.0  # robot i at rest
+    args[3:5, :5] = 0.0  # and robot j too: speed_ratio's 0/0 case
+    rhs = schemes.get(name).rhs
+    vector = rhs(*args, 0.025, 2.0, 0.08)
+    scalar = [rhs(*(float(x) for x in args[:, k]), 0.025, 2.0, 0.08) for k in range(50)]
+    np.testing.assert_array_equal(vector, scalar)
+    assert np.all(np.isfinite(vector))
