@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -44,9 +45,7 @@ class CBFParams:
 
     def replace(self, **changes: float) -> CBFParams:
         """Return a copy with some fields changed (validated again)."""
-        fields = {"gamma": self.gamma, "t_c": self.t_c, "r_s": self.r_s, "mass": self.mass}
-        fields.update(changes)
-        return CBFParams(**fields)
+        return dataclasses.replace(self, **changes)
 
     @property
     def brake_gain(self) -> float:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 
 COLOURS = {
     "background": (250, 250, 250),
@@ -88,9 +88,7 @@ def save_animation(frames: Sequence[np.ndarray], path: str | Path, *, fps: int =
         try:
             import imageio.v2 as imageio
         except ImportError as error:
-            raise ImportError(
-                "writing MP4 needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg"
-            ) from error
+            raise MissingDependencyError("writing MP4 needs imageio and imageio-ffmpeg", extra="video") from error
         imageio.mimsave(path, list(frames), fps=fps)
     else:
         raise InvalidArgumentError(f"path must end in .gif or .mp4, got {path.name!r}")

@@ -128,3 +128,25 @@ def test_reproduce_quick_on_ray_gives_the_same_table3(tmp_path, ray_executor):
     local = (tmp_path / "local" / "table3.csv").read_bytes()
     assert local == (tmp_path / "ray" / "table3.csv").read_bytes()
     assert len(local.splitlines()) == 10
+
+
+def episode_in_a_worker(run, env):
+    states, closest = run(env)
+    return states, closest, env.unwrapped.shield is not None
+
+
+@pytest.mark.slow
+def test_a_filter_sent_to_a_ray_worker_still_filters(ray_executor):
+    """Ray ships the filtered env to a worker process by cloudpickle; the copy filters there."""
+    import helpers
+
+    from cbf_marl import rendezvous_v0
+    from cbf_marl.wrappers import SafetyFilter
+
+    ray.cloudpickle.register_pickle_by_value(helpers)
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", gamma=5.0), scheme="asymmetric")
+    remote = ray.remote(episode_in_a_worker).remote(helpers.pd_episode, env)
+    states, closest, shielded = ray.get(remote)
+    reference, _ = helpers.pd_episode(env)
+    assert shielded and closest >= 0.08 - 1e-6
+    np.testing.assert_array_equal(states, reference)
