@@ -7,7 +7,7 @@ the shield's fused kernel, which builds the rows and solves the QPs in one pass.
 States are congested rendezvous states: ``paper_2d`` (N robots, gamma = 1) run under the
 asymmetric filter until the robots crowd the goal. Prints a table; asserts nothing about time.
 
-    python benchmarks/bench_qp.py [--n 3 20 100] [--batch 256] [--backends daqp quadprog clarabel]
+    python benchmarks/bench_qp.py [--n 3 20 100] [--batch 256] [--solvers daqp quadprog clarabel]
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, nargs="+", default=[3, 20, 100])
     parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--backends", nargs="+", default=["daqp", "quadprog", "clarabel"])
+    parser.add_argument("--solvers", nargs="+", default=["daqp", "quadprog", "clarabel"], help="qpsolvers back ends")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     available = set(qp.solver_names())
@@ -77,13 +77,13 @@ def main() -> None:
                 seconds = best_of(lambda sensed=sensed, u=u_nom[:batch], f=shield: f(sensed, u), args.repeats)
                 results[("rows+exact (shield)", batch)] = seconds / batch
         one = cbf.constraints(p[:1], v[:1], scheme="asymmetric", params=scenario.cbf)
-        for backend in args.backends:
-            if backend not in available:
-                print(f"| {n} | {backend} | - | not installed | | |")
+        for solver in args.solvers:
+            if solver not in available:
+                print(f"| {n} | {solver} | - | not installed | | |")
                 continue
-            solve_one = lambda backend=backend, u=u_nom[:1], one=one: qp.solve(u, one, solver=backend)  # noqa: E731
+            solve_one = lambda solver=solver, u=u_nom[:1], one=one: qp.solve(u, one, solver=solver)  # noqa: E731
             seconds = best_of(solve_one, max(1, args.repeats // 2))
-            results[(backend, 1)] = seconds
+            results[(solver, 1)] = seconds
         ref = results.get(("daqp", 1))
         for (label, batch), per_step in results.items():
             ratio = f"{ref / per_step:.1f}x" if ref else "-"

@@ -3,7 +3,7 @@
     python benchmarks/bench_step.py [--sections batch filter scaling table3]
 
 Prints tables; asserts nothing about time. "numba" rows use the compiled kernels (the default
-when numba is installed), "numpy" rows the reference implementation.
+when numba is installed), "numpy" rows the reference implementation (``compute="numpy"``).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import tracemalloc
 
 import numpy as np
 
-from cbf_marl import _kernels, rendezvous_v0
+from cbf_marl import _compiled, rendezvous_v0
 from cbf_marl.envs import RendezvousEngine
 from cbf_marl.experiments import run_episodes
 from cbf_marl.policies import PDPolicy
@@ -22,12 +22,12 @@ from cbf_marl.scenarios import CustomScenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 from cbf_marl.wrappers import SafetyFilter
 
-BACKENDS = ("numba", "numpy") if _kernels.HAVE_NUMBA else ("numpy",)
+COMPUTES = ("numba", "numpy") if _compiled.HAVE_NUMBA else ("numpy",)
 
 
-def warm_engine(scenario, batch, backend, warm=60, **shield):
-    engine = RendezvousEngine(scenario, batch)
-    shielded = ShieldedEngine(engine, CBFShield("asymmetric", scenario.cbf, backend=backend, **shield))
+def warm_engine(scenario, batch, compute, warm=60, **shield):
+    engine = RendezvousEngine(scenario, batch, compute=compute)
+    shielded = ShieldedEngine(engine, CBFShield("asymmetric", scenario.cbf, compute=compute, **shield))
     shielded.reset(list(range(batch)))
     for _ in range(warm):  # into the congested phase
         shielded.step(scenario.nominal_input(engine.positions, engine.velocities))
@@ -43,23 +43,22 @@ def time_steps(engine, shielded, scenario, steps):
 
 def section_batch() -> None:
     print("\n## Batched engine, asymmetric, N = 20 (paper_2d, gamma = 1, steps 60-100)\n")
-    print("| backend | batch | ms per step | robot-steps/s |")
+    print("| compute | batch | ms per step | robot-steps/s |")
     print("|---|---|---|---|")
     scenario = make_scenario("paper_2d")
-    for backend in BACKENDS:
+    for compute in COMPUTES:
         for batch in (1, 64, 1024):
-            engine, shielded = warm_engine(scenario, batch, backend)
+            engine, shielded = warm_engine(scenario, batch, compute)
             per_step = time_steps(engine, shielded, scenario, 40)
-            print(f"| {backend} | {batch} | {1e3 * per_step:.3f} | {batch * 20 / per_step:,.0f} |")
+            print(f"| {compute} | {batch} | {1e3 * per_step:.3f} | {batch * 20 / per_step:,.0f} |")
 
 
 def section_filter() -> None:
     print("\n## PettingZoo SafetyFilter(parallel_env()), asymmetric, N = 20, PD on observations\n")
-    print("| backend | steps/s | robot-steps/s |")
+    print("| compute | steps/s | robot-steps/s |")
     print("|---|---|---|")
-    for backend in BACKENDS:
-        env = SafetyFilter(rendezvous_v0.parallel_env())
-        env.shielded.shield = CBFShield("asymmetric", env.shield.params, backend=backend)
+    for compute in COMPUTES:
+        env = SafetyFilter(rendezvous_v0.parallel_env(compute=compute), compute=compute)
         pd = PDPolicy.from_scenario(env.unwrapped.scenario)
         obs, _ = env.reset(seed=0)
         steps, start = 0, time.perf_counter()
@@ -67,7 +66,7 @@ def section_filter() -> None:
             obs, *_ = env.step({a: pd(obs[a]) for a in env.agents})
             steps += 1
         rate = steps / (time.perf_counter() - start)
-        print(f"| {backend} | {rate:,.0f} | {20 * rate:,.0f} |")
+        print(f"| {compute} | {rate:,.0f} | {20 * rate:,.0f} |")
 
 
 def grid_swarm(n_agents: int) -> CustomScenario:
@@ -84,43 +83,43 @@ def grid_swarm(n_agents: int) -> CustomScenario:
 
 def section_scaling() -> None:
     print("\n## Scaling in N: one filtered step of a dense swarm (grid, spacing 1.25 r_s, heading inward)\n")
-    print("| backend | N | neighbors | ms per step | peak traced MiB per step |")
+    print("| compute | N | neighbors | ms per step | peak traced MiB per step |")
     print("|---|---|---|---|---|")
-    for backend in BACKENDS:
+    for compute in COMPUTES:
         for n_agents in (20, 100, 300, 1000):
             for neighbors in (None, 0.3):
                 scenario = grid_swarm(n_agents)
-                engine, shielded = warm_engine(scenario, 1, backend, warm=2, neighbors=neighbors)
+                engine, shielded = warm_engine(scenario, 1, compute, warm=2, neighbors=neighbors)
                 per_step = time_steps(engine, shielded, scenario, 5 if n_agents >= 300 else 20)
                 tracemalloc.start()
                 shielded.step(scenario.nominal_input(engine.positions, engine.velocities))
                 peak = tracemalloc.get_traced_memory()[1] / 2**20
                 tracemalloc.stop()
                 label = "all" if neighbors is None else f"radius {neighbors}"
-                print(f"| {backend} | {n_agents} | {label} | {1e3 * per_step:.2f} | {peak:.1f} |", flush=True)
+                print(f"| {compute} | {n_agents} | {label} | {1e3 * per_step:.2f} | {peak:.1f} |", flush=True)
 
 
 def section_table3() -> None:
     print("\n## Full Table 3 protocol: 9 configurations x 100 episodes x 400 steps x 20 robots\n")
-    print("| backend | wall time s | robot-steps/s |")
+    print("| compute | wall time s | robot-steps/s |")
     print("|---|---|---|")
-    for backend in BACKENDS:
+    for compute in COMPUTES:
         start = time.perf_counter()
         for gamma in (0.5, 1.0, 5.0):
             scenario = make_scenario("paper_2d", gamma=gamma)
             for scheme in ("asymmetric", "speed_ratio", "symmetric"):
-                run_episodes(scenario, scheme, seeds=np.arange(100), backend=backend)
+                run_episodes(scenario, scheme, seeds=np.arange(100), compute=compute)
         wall = time.perf_counter() - start
-        print(f"| {backend} | {wall:.1f} | {900 * 400 * 20 / wall:,.0f} |", flush=True)
+        print(f"| {compute} | {wall:.1f} | {900 * 400 * 20 / wall:,.0f} |", flush=True)
 
 
 def main() -> None:
-    global BACKENDS
+    global COMPUTES
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sections", nargs="+", default=["batch", "filter", "scaling", "table3"])
-    parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=["numba", "numpy"])  # noqa: F823
+    parser.add_argument("--computes", nargs="+", default=list(COMPUTES), choices=["numba", "numpy"])  # noqa: F823
     args = parser.parse_args()
-    BACKENDS = tuple(args.backends)
+    COMPUTES = tuple(args.computes)
     for name in args.sections:
         globals()[f"section_{name}"]()
 

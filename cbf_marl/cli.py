@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import warnings
 from pathlib import Path
 
 from cbf_marl import __version__
@@ -75,7 +74,6 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 class _DeprecatedBackend(argparse.Action):
     def __call__(self, parser, namespace, values, option_string=None):
-        warnings.warn("--backend is now --executor", DeprecationWarning, stacklevel=1)
         print("cbf-marl: --backend is deprecated; use --executor", file=sys.stderr)
         namespace.executor = values
 
