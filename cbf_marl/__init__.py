@@ -8,11 +8,13 @@ Systems", with a batched exact QP solver, a PettingZoo rendezvous environment an
 
 from __future__ import annotations
 
-from cbf_marl import cbf, qp
+from cbf_marl import cbf, qp, schemes
+from cbf_marl._compiled import COMPUTES
 from cbf_marl.errors import (
     CBFError,
     InfeasibleQPError,
     InvalidArgumentError,
+    MissingDependencyError,
     UnknownNameError,
     UnsafeStateError,
 )
@@ -21,13 +23,16 @@ from cbf_marl.params import CBFParams
 __version__ = "0.1.0"
 
 __all__ = [
+    "COMPUTES",
     "CBFError",
     "CBFParams",
     "InfeasibleQPError",
     "InvalidArgumentError",
+    "MissingDependencyError",
     "UnknownNameError",
     "UnsafeStateError",
     "__version__",
     "cbf",
     "qp",
+    "schemes",
 ]
