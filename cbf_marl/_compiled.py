@@ -31,6 +31,12 @@ from cbf_marl import _formulas, _kernel_source, schemes
 from cbf_marl._validation import check_choice
 from cbf_marl.errors import MissingDependencyError
 
+# Idle OpenMP threads sleep instead of spinning: on a busy machine a spinning worker takes a
+# core from the main thread (and from other processes) between parallel regions. Read when the
+# OpenMP layer loads, at the first parallel kernel; a value the user set is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("KMP_BLOCKTIME", "0")
+
 try:  # optional dependency
     import numba
 
@@ -93,17 +99,19 @@ def _module_source(registered: tuple[schemes.Scheme, ...]) -> str:
     parts.append("\n".join(dispatch))
     loops = inspect.getsource(_kernel_source).split(_MARKER, 1)[1]
     parts.append(loops)
-    parallel = loops
-    for name in KERNELS:
-        parallel = parallel.replace(f"\ndef {name}(", f"\ndef {name}__parallel(")
-    parts.append(parallel)
-    helpers = [n for n in _helper_names(formulas) if n not in KERNELS]
-    helpers += [f"scheme_{s.code}" for s in registered] + ["scheme_rhs", "project"]
+    tree = ast.parse(loops)
+    defined = [node for node in tree.body if isinstance(node, ast.FunctionDef)]
+    for node in defined:  # each kernel again, renamed, to be compiled parallel
+        if node.name in KERNELS:
+            text = ast.get_source_segment(loops, node)
+            assert text is not None
+            parts.append(text.replace(f"def {node.name}(", f"def {node.name}__parallel(", 1))
+    helpers = _helper_names(formulas) + [f"scheme_{s.code}" for s in registered] + ["scheme_rhs"]
+    helpers += [node.name for node in defined if node.name not in KERNELS]
     jit = [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in helpers]
     jit += [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in KERNELS]
-    jit += [
-        f"{n}__parallel = numba.njit(parallel=True, cache=True, error_model='numpy')({n}__parallel)" for n in KERNELS
-    ]
+    parallel = "numba.njit(parallel=True, cache=True, error_model='numpy')"
+    jit += [f"{n}__parallel = {parallel}({n}__parallel)" for n in KERNELS]
     parts.append("\n".join(jit))
     return "\n\n".join(parts) + "\n"
 
@@ -153,6 +161,20 @@ def kernels() -> ModuleType:
         spec.loader.exec_module(module)
         _modules[key] = module
         return module
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return os.cpu_count() or 1
+
+
+def use_one_thread() -> None:
+    """Run this process's kernels single-threaded (worker processes: workers x threads <= CPUs)."""
+    if HAVE_NUMBA:
+        numba.set_num_threads(1)
 
 
 def pick(name: str, work: int):

@@ -18,6 +18,8 @@ prange = range
 
 # ----- compiled source starts below this line -----
 
+BLOCK = 64  # robots per block of a parallel loop: each block allocates its scratch rows once
+
 
 def project(ax, ay, bb, m, u0x, u0y, taken):
     """Greedy Seidel projection of ``u0`` onto ``{a_k . u <= b_k, k < m}`` (unit rows), as
@@ -82,96 +84,99 @@ def shield(
     norm = 2.0 * t_c / mass
     noisy = p_noise.shape[0] > 0
     use_grid = order.shape[0] > 0
-    for r in prange(n_envs * n_agents):
-        e = r // n_agents
-        i = r - e * n_agents
+    n_robots = n_envs * n_agents
+    for block in prange((n_robots + BLOCK - 1) // BLOCK):
         ax = np.empty(size)
         ay = np.empty(size)
         bb = np.empty(size)
         taken = np.empty(size, dtype=np.int64)
-        vix = velocities[e, i, 0]
-        viy = velocities[e, i, 1]
-        m = 0
-        for q in range(3 if use_grid else 1):
-            if use_grid:
-                low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
-                start = np.searchsorted(sorted_keys[e], low, side="left")
-                stop = np.searchsorted(sorted_keys[e], low + 2, side="right")
-            else:
-                start, stop = 0, n_agents
-            for s in range(start, stop):
-                j = order[e, s] if use_grid else s
-                if j == i:
-                    continue
-                px = positions[e, j, 0] - positions[e, i, 0]
-                py = positions[e, j, 1] - positions[e, i, 1]
-                vx = velocities[e, j, 0] - vix
-                vy = velocities[e, j, 1] - viy
-                if noisy:
-                    px += p_noise[e, i, j, 0]
-                    py += p_noise[e, i, j, 1]
-                    vx += v_noise[e, i, j, 0]
-                    vy += v_noise[e, i, j, 1]
-                d = distance(px, py)
-                if d > radius:
-                    continue
-                if d < COINCIDENT:  # as cbf.rows(on_coincident="fixed")
-                    nx = 1.0 if j > i else -1.0
-                    ny = 0.0
-                    d = COINCIDENT
+        for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+            e = r // n_agents
+            i = r - e * n_agents
+            vix = velocities[e, i, 0]
+            viy = velocities[e, i, 1]
+            m = 0
+            for q in range(3 if use_grid else 1):
+                if use_grid:
+                    low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
+                    start = np.searchsorted(sorted_keys[e], low, side="left")
+                    stop = np.searchsorted(sorted_keys[e], low + 2, side="right")
                 else:
-                    nx, ny = unit(px, py, d)
-                ax[m] = nx
-                ay[m] = ny
-                bb[m] = scheme_rhs(scheme, d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s) / norm
+                    start, stop = 0, n_agents
+                for s in range(start, stop):
+                    j = order[e, s] if use_grid else s
+                    if j == i:
+                        continue
+                    px = positions[e, j, 0] - positions[e, i, 0]
+                    py = positions[e, j, 1] - positions[e, i, 1]
+                    vx = velocities[e, j, 0] - vix
+                    vy = velocities[e, j, 1] - viy
+                    if noisy:
+                        px += p_noise[e, i, j, 0]
+                        py += p_noise[e, i, j, 1]
+                        vx += v_noise[e, i, j, 0]
+                        vy += v_noise[e, i, j, 1]
+                    d = distance(px, py)
+                    if d > radius:
+                        continue
+                    if d < COINCIDENT:  # as cbf.rows(on_coincident="fixed")
+                        nx = 1.0 if j > i else -1.0
+                        ny = 0.0
+                        d = COINCIDENT
+                    else:
+                        nx, ny = unit(px, py, d)
+                    ax[m] = nx
+                    ay[m] = ny
+                    bb[m] = scheme_rhs(scheme, d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s) / norm
+                    m += 1
+            n_cbf = m
+            for q in range(n_lim):
+                ax[m] = lim_a[q, 0]
+                ay[m] = lim_a[q, 1]
+                bb[m] = lim_b[q]
                 m += 1
-        n_cbf = m
-        for q in range(n_lim):
-            ax[m] = lim_a[q, 0]
-            ay[m] = lim_a[q, 1]
-            bb[m] = lim_b[q]
-            m += 1
-        ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken)
-        u_out[e, i, 0] = ux
-        u_out[e, i, 1] = uy
-        empty[e, i] = not found
-        lowest = np.inf
-        active = 0
-        for k in range(m):
-            if is_active(ax[k], ay[k], bb[k], ux, uy):
-                active += 1
-            slack = -violation(ax[k], ay[k], bb[k], ux, uy)
-            lowest = min(lowest, slack * norm if k < n_cbf else slack)
-        n_rows[e, i] = m
-        n_active[e, i] = active
-        margin[e, i] = lowest
+            ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken)
+            u_out[e, i, 0] = ux
+            u_out[e, i, 1] = uy
+            empty[e, i] = not found
+            lowest = np.inf
+            active = 0
+            for k in range(m):
+                if is_active(ax[k], ay[k], bb[k], ux, uy):
+                    active += 1
+                slack = -violation(ax[k], ay[k], bb[k], ux, uy)
+                lowest = min(lowest, slack * norm if k < n_cbf else slack)
+            n_rows[e, i] = m
+            n_active[e, i] = active
+            margin[e, i] = lowest
 
 
 def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
     """:func:`project` for each robot of flat rows ``(R, M, 2)``, ``(R, M)``, ``mask (R, M)``
     whose norm is ``scale`` (1 for unit rows; divided as read), and the rows active at the result."""
     n_robots, n_cols = mask.shape
-    for r in prange(n_robots):
+    for block in prange((n_robots + BLOCK - 1) // BLOCK):
         ax = np.empty(n_cols)
         ay = np.empty(n_cols)
         bb = np.empty(n_cols)
         taken = np.empty(n_cols, dtype=np.int64)
-        m = 0
-        for k in range(n_cols):
-            if mask[r, k]:
-                ax[m] = a[r, k, 0] / scale
-                ay[m] = a[r, k, 1] / scale
-                bb[m] = b[r, k] / scale
-                m += 1
-        ux, uy, ok = project(ax, ay, bb, m, u0[r, 0], u0[r, 1], taken)
-        u_out[r, 0] = ux
-        u_out[r, 1] = uy
-        found[r] = ok
-        active = 0
-        for k in range(m):
-            if is_active(ax[k], ay[k], bb[k], ux, uy):
-                active += 1
-        n_active[r] = active
+        for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+            m = 0
+            for k in range(n_cols):
+                if mask[r, k]:
+                    ax[m] = a[r, k, 0] / scale
+                    ay[m] = a[r, k, 1] / scale
+                    bb[m] = b[r, k] / scale
+                    m += 1
+            ux, uy, ok = project(ax, ay, bb, m, u0[r, 0], u0[r, 1], taken)
+            u_out[r, 0] = ux
+            u_out[r, 1] = uy
+            found[r] = ok
+            active = 0
+            for k in range(m):
+                if is_active(ax[k], ay[k], bb[k], ux, uy):
+                    active += 1
+            n_active[r] = active
 
 
 def dense_rows(positions, velocities, mask, scheme, t_c, gamma, r_s, mass, a, b, coincident):

@@ -24,6 +24,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         "progress": not args.no_progress,
         "executor": args.executor,
         "ray_address": args.ray_address,
+        "workers": args.workers,
         "resume": args.resume,
         "compute": args.compute,
     }
@@ -64,6 +65,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         out=args.out,
         executor=args.executor,
         ray_address=args.ray_address,
+        workers=args.workers,
         compute=args.compute,
     )
     print(markdown_table(rows, EVAL_COLUMNS))
@@ -84,6 +86,9 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--backend", choices=EXECUTORS, action=_DeprecatedBackend, help=argparse.SUPPRESS)
     parser.add_argument("--ray-address", default=None, help="a running Ray cluster (default: start Ray locally)")
+    parser.add_argument(
+        "--workers", type=int, default=None, help="processes of the local executor (default: every CPU; 1: in-process)"
+    )
     parser.add_argument(
         "--compute", choices=COMPUTES, default="auto", help="numpy, or numba kernels (auto: numba when installed)"
     )

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from cbf_marl._formulas import norm
+
 
 def step(
     positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, *, mass: float, dt: float
@@ -39,7 +41,7 @@ def pd_input(
     """
     u = k * goal_offset - c * velocities
     if push:
-        dist = np.linalg.norm(goal_offset, axis=-1, keepdims=True)
+        dist = norm(goal_offset)[..., None]
         far = dist > deadband
         u = u + np.where(far, push * goal_offset / np.where(far, dist, 1.0), 0.0)
     return u

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from cbf_marl import _compiled, cbf, qp, schemes
-from cbf_marl._formulas import violation
+from cbf_marl._formulas import norm, violation
 from cbf_marl._validation import check_choice
 from cbf_marl.cbf import Constraints
 from cbf_marl.envs.engine import RendezvousEngine, Sensed, StepResult
@@ -65,7 +65,7 @@ class ShieldOutput:
         self.u_nominal = u_nominal
         self.result = result
         self.margin = margin
-        self.correction = np.linalg.norm(u - u_nominal, axis=-1)
+        self.correction = norm(u - u_nominal)
         self.fallback_used = fallback_used
         self._constraints = constraints
         self._build = build
@@ -300,7 +300,7 @@ class ShieldedEngine:
         centralized = cbf.centralized_margin(
             engine.positions, engine.velocities, out.u, shield.params, compute=shield.compute
         )
-        result = engine.step(out.u)
+        result = engine.apply(out.u)
         self.stats.update(out.result.feasible, out.fallback_used, centralized, result.nearest_distance)
         self.last, self.last_centralized = out, centralized
         return result, out

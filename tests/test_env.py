@@ -205,3 +205,16 @@ def test_actions_outside_a_finite_space_are_refused():
     with pytest.raises(InvalidArgumentError, match=r"must lie in the action space \[-1, 1\]\^2"):
         env.step({**zero, "robot_2": np.array([1.5, 0.0])})
     env.step({**zero, "robot_2": np.array([1.0, -1.0])})  # the boundary is inside
+
+
+def test_the_action_space_accepts_everything_it_contains():
+    """The bound check runs against the float32 space itself: its own low and high pass (SB3
+    clips to them), anything beyond is refused naming the agent."""
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", action_bound=0.3)
+    env.reset(seed=0)
+    space = env.action_space("robot_0")
+    env.step({a: space.low.copy() if i % 2 else space.high.copy() for i, a in enumerate(env.agents)})
+    beyond = {a: np.zeros(2) for a in env.agents}
+    beyond["robot_3"] = np.array([0.0, np.nextafter(np.float32(0.3), np.float32(1.0))], dtype=np.float64)
+    with pytest.raises(InvalidArgumentError, match=r"actions\['robot_3'\] must lie in the action space"):
+        env.step(beyond)

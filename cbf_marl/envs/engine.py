@@ -12,6 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cbf_marl import _compiled, dynamics
+from cbf_marl._formulas import norm
 from cbf_marl._validation import as_float_array
 from cbf_marl.cbf import nearest_distance
 from cbf_marl.errors import InvalidArgumentError
@@ -190,7 +191,7 @@ class RendezvousEngine:
                 self.positions[env], self.velocities[env] = explicit[slot]
         self.steps[ids] = 0
         self._sensed = None
-        self._goal_distance = np.linalg.norm(self.goal - self.positions, axis=-1)
+        self._goal_distance = norm(self.goal - self.positions)
 
     # ------------------------------------------------------------------ sensing
 
@@ -259,7 +260,10 @@ class RendezvousEngine:
 
     def step(self, inputs: np.ndarray) -> StepResult:
         """Apply ``inputs (B, N, 2)`` for one step ``dt`` (exactly as given, no clipping)."""
-        inputs = self.check_inputs(inputs)
+        return self.apply(self.check_inputs(inputs))
+
+    def apply(self, inputs: np.ndarray) -> StepResult:
+        """:meth:`step` with inputs already checked (float64, ``(B, N, 2)``, finite): the shield's."""
         sc = self.scenario
         if sc.rail:
             inputs = inputs.copy()
@@ -269,7 +273,7 @@ class RendezvousEngine:
         )
         self.steps += 1
         self._sensed = None
-        goal_distance = np.linalg.norm(self.goal - self.positions, axis=-1)
+        goal_distance = norm(self.goal - self.positions)
         nearest = nearest_distance(self.positions, compute=self.compute)
         collision = nearest < sc.cbf.r_s
         w = self.reward_weights
@@ -291,7 +295,7 @@ class RendezvousEngine:
     def success(self, goal_distance: np.ndarray | None = None) -> np.ndarray:
         """``(B,)`` rendezvous reached: every robot within the success radius and slow."""
         if goal_distance is None:
-            goal_distance = np.linalg.norm(self.goal - self.positions, axis=-1)
-        speed = np.linalg.norm(self.velocities, axis=-1)
+            goal_distance = norm(self.goal - self.positions)
+        speed = norm(self.velocities)
         sc = self.scenario
         return np.all((goal_distance <= sc.goal_radius) & (speed <= sc.success_speed), axis=-1)

@@ -11,12 +11,15 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from cbf_marl import cbf, qp
+from cbf_marl._formulas import norm
 from cbf_marl._validation import check_choice
 from cbf_marl.cbf import nearest_distance
 from cbf_marl.envs.engine import RendezvousEngine, RewardWeights, StepResult
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 from cbf_marl.scenarios import Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine, ShieldOutput
+
+_STATUS_NAMES = {int(status): status.name.lower() for status in qp.Status}
 
 
 class RendezvousEnv(ParallelEnv, EzPickle):
@@ -152,6 +155,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             raise InvalidArgumentError(f"action_bound must be a number > 0, got {action_bound!r}")
         self.render_mode = render_mode
         self.action_bound = float(action_bound)
+        self._bound_float32 = float(np.float32(self.action_bound))  # what the float32 space holds
         self.engine = RendezvousEngine(
             self.scenario, 1, k_neighbors=k_neighbors, reward_weights=reward_weights, compute=compute
         )
@@ -252,19 +256,24 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise InvalidArgumentError(f"actions: missing for agent(s) {missing}")
-        inputs = np.zeros((1, self.scenario.n_agents, 2))
-        for agent in self.agents:
-            value = np.asarray(actions[agent], dtype=np.float64)
+        agents = self.agents
+        values = [np.asarray(actions[agent], dtype=np.float64) for agent in agents]
+        for agent, value in zip(agents, values, strict=True):
             if value.shape != (2,):
                 raise InvalidArgumentError(f"actions[{agent!r}] must have shape (2,), got {value.shape}")
-            if not np.all(np.isfinite(value)):
-                raise InvalidArgumentError(f"actions[{agent!r}] must be finite, got {value.tolist()}")
-            if np.any(np.abs(value) > self.action_bound):
-                raise InvalidArgumentError(
-                    f"actions[{agent!r}] must lie in the action space [-{self.action_bound:g}, "
-                    f"{self.action_bound:g}]^2, got {value.tolist()}"
-                )
-            inputs[0, self._index[agent]] = value
+        stacked = np.stack(values) if values else np.zeros((0, 2))
+        finite = np.isfinite(stacked).all(axis=1)
+        inside = (np.abs(stacked) <= self._bound_float32).all(axis=1)  # the float32 space's own bound
+        if not (finite.all() and inside.all()):
+            k = int(np.argmin(finite & inside))
+            what = (
+                "be finite"
+                if not finite[k]
+                else f"lie in the action space [-{self.action_bound:g}, {self.action_bound:g}]^2"
+            )
+            raise InvalidArgumentError(f"actions[{agents[k]!r}] must {what}, got {stacked[k].tolist()}")
+        inputs = np.zeros((1, self.scenario.n_agents, 2))
+        inputs[0, [self._index[agent] for agent in agents]] = stacked
         return inputs
 
     def step(self, actions: dict):
@@ -305,19 +314,26 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         assert self._shielded.last_centralized is not None  # set by the step that made ``out``
         centralized = float(self._shielded.last_centralized[0])
         dt = self.scenario.dt
-        for agent, i in self._index.items():
-            first = int(stats.first_no_solution_step[0, i])
+        columns = zip(
+            res.feasible[0].tolist(), res.max_violation[0].tolist(), res.n_rows[0].tolist(),
+            res.n_active[0].tolist(), out.correction[0].tolist(), out.margin[0].tolist(),
+            out.fallback_used[0].tolist(), res.status[0].tolist(), stats.no_solution_steps[0].tolist(),
+            stats.first_no_solution_step[0].tolist(), strict=True,
+        )  # fmt: skip
+        for agent, (feasible, violation, rows, active, correction, margin, fell, status, steps, first) in zip(
+            self.possible_agents, columns, strict=True
+        ):
             infos[agent]["cbf"] = {
-                "feasible": bool(res.feasible[0, i]),
-                "max_violation": float(res.max_violation[0, i]),
-                "n_rows": int(res.n_rows[0, i]),
-                "n_active": int(res.n_active[0, i]),
-                "correction": float(out.correction[0, i]),
-                "margin": float(out.margin[0, i]),
-                "fallback": res.fallback if out.fallback_used[0, i] else None,
-                "status": qp.Status(int(res.status[0, i])).name.lower(),
+                "feasible": feasible,
+                "max_violation": violation,
+                "n_rows": rows,
+                "n_active": active,
+                "correction": correction,
+                "margin": margin,
+                "fallback": res.fallback if fell else None,
+                "status": _STATUS_NAMES[status],
                 "centralized_margin": centralized,
-                "no_solution_steps": int(stats.no_solution_steps[0, i]),
+                "no_solution_steps": steps,
                 "first_no_solution_time": None if first < 0 else first * dt,
             }
 
@@ -328,7 +344,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     def _infos(self, result: StepResult | None) -> dict:
         engine = self.engine
         if result is None:
-            goal = np.linalg.norm(engine.goal - engine.positions[0], axis=-1)
+            goal = norm(engine.goal - engine.positions[0])
             nearest = nearest_distance(engine.positions, compute=engine.compute)[0]
             success = bool(engine.success()[0])
         else:

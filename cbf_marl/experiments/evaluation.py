@@ -28,6 +28,7 @@ def evaluate(
     out: str | Path | None = None,
     executor: str = "local",
     ray_address: str | None = None,
+    workers: int | None = None,
     chunk_size: int = 25,
     checkpoint_dir: str | Path | None = None,
     resume: bool = False,
@@ -46,6 +47,8 @@ def evaluate(
         out: optional CSV path.
         executor, ray_address: where chunks run, ``"local"`` or ``"ray"`` (see
             :mod:`cbf_marl.experiments.executors`).
+        workers: processes of the local executor (None: every CPU this process may use; 1:
+            in this process).
         checkpoint_dir, resume: write chunks there as they finish; skip those already there.
         backend: deprecated name of ``executor``.
         run_kwargs: more :func:`~cbf_marl.experiments.run_episodes` arguments (``compute``,
@@ -74,7 +77,8 @@ def evaluate(
                                  changes=changes, policy=str(name), run_kwargs=dict(run_kwargs))
                            for c in range(n_chunks)]  # fmt: skip
     checkpoints = None if checkpoint_dir is None else Path(checkpoint_dir)
-    results = run_chunks(chunks, make_executor(executor, ray_address), checkpoint_dir=checkpoints, resume=resume)
+    runner = make_executor(executor, ray_address, **({"workers": workers} if executor == "local" else {}))
+    results = run_chunks(chunks, runner, checkpoint_dir=checkpoints, resume=resume)
     rows = []
     for name, scheme, gamma, tag in configs:
         batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])  # type: ignore[misc]

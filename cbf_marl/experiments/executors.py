@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from cbf_marl import _compiled
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError, UnknownNameError
 from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.policies import load_policy
@@ -84,14 +85,48 @@ def run_chunk(chunk: Chunk) -> EpisodeBatch:
     return run_episodes(scenario, chunk.scheme, seeds=list(chunk.seeds), policy=policy, **chunk.run_kwargs)
 
 
+def _one_thread_call(fn: Callable, chunk: Chunk):
+    """``fn(chunk)`` with this worker's kernels single-threaded (the parallelism is the workers)."""
+    _compiled.use_one_thread()
+    return fn(chunk)
+
+
 class LocalExecutor:
-    """Chunks one after another in this process."""
+    """Chunks on this machine: one after another in this process (``workers=1``, the default
+    in Python), or on a pool of ``workers`` processes, each running its kernels single-threaded,
+    yielded as they finish.
+
+    Parallelism over independent chunks instead of threads inside each step: a busy machine
+    slows a process pool down gracefully, while fine-grained parallel regions stall on every
+    descheduled thread. ``fn`` and the chunks must pickle for ``workers > 1``.
+    """
 
     name = "local"
 
+    def __init__(self, workers: int = 1):
+        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+            raise InvalidArgumentError(f"workers must be an integer >= 1, got {workers!r}")
+        self.workers = int(workers)
+
     def map(self, fn: Callable, chunks: Sequence[Chunk]) -> Iterator[tuple[Chunk, object]]:
-        for chunk in chunks:
-            yield chunk, fn(chunk)
+        workers = min(self.workers, len(chunks))
+        if workers <= 1:
+            for chunk in chunks:
+                yield chunk, fn(chunk)
+            return
+        import multiprocessing
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+        context = multiprocessing.get_context("spawn")  # no fork of a process with threads
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+        try:
+            pending = {pool.submit(_one_thread_call, fn, chunk): chunk for chunk in chunks}
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    yield pending.pop(future), future.result()
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 class RayExecutor:
@@ -102,7 +137,9 @@ class RayExecutor:
             starts a local Ray instance.
         num_cpus: CPUs of a local instance (None: all).
         max_retries: retries of a task whose worker died.
-        runtime_env: Ray runtime environment of the workers (e.g. ``{"env_vars": {...}}``).
+        runtime_env: Ray runtime environment of the workers (e.g. ``{"env_vars": {...}}``);
+            ``NUMBA_NUM_THREADS=1`` is added unless it sets it, and every task runs its
+            kernels single-threaded, so workers x threads never exceeds the CPUs.
     """
 
     name = "ray"
@@ -123,24 +160,29 @@ class RayExecutor:
         self.max_retries = max_retries
         if not ray.is_initialized():
             kwargs = {"address": address} if address else {"num_cpus": num_cpus, "include_dashboard": False}
-            ray.init(log_to_driver=False, runtime_env=runtime_env, **kwargs)
+            env = dict(runtime_env or {})
+            env["env_vars"] = {"NUMBA_NUM_THREADS": "1", **env.get("env_vars", {})}
+            ray.init(log_to_driver=False, runtime_env=env, **kwargs)
 
     def map(self, fn: Callable, chunks: Sequence[Chunk]) -> Iterator[tuple[Chunk, object]]:
         ray = self.ray
-        remote = ray.remote(max_retries=self.max_retries, num_cpus=1)(fn)
-        pending = {remote.remote(chunk): chunk for chunk in chunks}
+        remote = ray.remote(max_retries=self.max_retries, num_cpus=1)(_one_thread_call)
+        pending = {remote.remote(fn, chunk): chunk for chunk in chunks}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
                 yield pending.pop(ref), ray.get(ref)
 
 
-def make_executor(name: str = "local", address: str | None = None, **kwargs):
-    """``"local"`` or ``"ray"`` (with an optional cluster address)."""
+def make_executor(name: str = "local", address: str | None = None, *, workers: int | None = None, **kwargs):
+    """``"local"`` (``workers`` processes; None: every CPU this process may use) or ``"ray"``
+    (with an optional cluster address)."""
     if name == "local":
         if address is not None:
             raise InvalidArgumentError("ray_address is only for executor='ray'")
-        return LocalExecutor()
+        return LocalExecutor(_compiled.available_cpus() if workers is None else workers)
+    if workers is not None:
+        raise InvalidArgumentError("workers is only for executor='local' (Ray has its own: num_cpus)")
     if name == "ray":
         return RayExecutor(address, **kwargs)
     raise UnknownNameError(f"executor must be one of {', '.join(map(repr, EXECUTORS))}; got {name!r}")

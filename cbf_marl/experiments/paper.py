@@ -62,7 +62,8 @@ class ReproduceConfig:
             its seeds from the ``c``-th child of ``SeedSequence(seed)``, the same for every
             configuration, so schemes and gammas see the same initial states.
         executor: where chunks run, ``"local"`` or ``"ray"``. ray_address: a Ray cluster (None:
-            start one locally).
+            start one locally). workers: processes of the local executor (None: every CPU this
+            process may use; 1: in this process).
         compute: ``"auto"``, ``"numpy"`` or ``"numba"`` (see :data:`cbf_marl.COMPUTES`).
         resume: keep the chunks already in ``out/chunks`` from an interrupted run of the same
             configuration and run only the rest.
@@ -81,6 +82,7 @@ class ReproduceConfig:
     chunk_size: int = 25
     executor: str = "local"
     ray_address: str | None = None
+    workers: int | None = None
     compute: str = "auto"
     resume: bool = False
 
@@ -433,7 +435,8 @@ def reproduce(config: ReproduceConfig) -> dict:
     started = time.perf_counter()
     scenario_2d = make_scenario("paper_2d")
     chunks = table3_chunks(config) + (sensitivity_chunks(config) if config.sweep else [])
-    executor = make_executor(config.executor, config.ray_address)
+    local = {"workers": config.workers} if config.executor == "local" else {}
+    executor = make_executor(config.executor, config.ray_address, **local)
     summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()}}
     summary["paper_1d"] = figures_1d(out, seed=config.seed, compute=config.compute)
     summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed, compute=config.compute)
