@@ -82,21 +82,29 @@ def grid_swarm(n_agents: int) -> CustomScenario:
 
 
 def section_scaling() -> None:
-    print("\n## Scaling in N: one filtered step of a dense swarm (grid, spacing 1.25 r_s, heading inward)\n")
+    print("\n## Scaling in N: one filtered step of one dense swarm (grid spacing 0.1 m, heading inward)\n")
     print("| compute | N | neighbors | ms per step | peak traced MiB per step |")
     print("|---|---|---|---|---|")
     for compute in COMPUTES:
-        for n_agents in (20, 100, 300, 1000):
-            for neighbors in (None, 0.3):
+        times = {}
+        for n_agents in (20, 100, 1000, 3000, 10000):
+            for neighbors in (None, 0.18):  # a radius of 0.18 m: about 10 neighbours per robot
+                if (neighbors is None and n_agents > 1000) or (compute == "numpy" and n_agents > 1000):
+                    continue
                 scenario = grid_swarm(n_agents)
                 engine, shielded = warm_engine(scenario, 1, compute, warm=2, neighbors=neighbors)
-                per_step = time_steps(engine, shielded, scenario, 5 if n_agents >= 300 else 20)
+                per_step = min(time_steps(engine, shielded, scenario, 3 if n_agents >= 3000 else 10) for _ in range(3))
                 tracemalloc.start()
                 shielded.step(scenario.nominal_input(engine.positions, engine.velocities))
                 peak = tracemalloc.get_traced_memory()[1] / 2**20
                 tracemalloc.stop()
                 label = "all" if neighbors is None else f"radius {neighbors}"
                 print(f"| {compute} | {n_agents} | {label} | {1e3 * per_step:.2f} | {peak:.1f} |", flush=True)
+                if neighbors is not None:
+                    times[n_agents] = per_step
+        if 1000 in times and 10000 in times:
+            exponent = np.log(times[10000] / times[1000]) / np.log(10.0)
+            print(f"\n{compute}, radius 0.18 m: time grows as N^{exponent:.2f} from N = 1,000 to 10,000\n")
 
 
 def section_table3() -> None:

@@ -49,7 +49,16 @@ COMPUTES: tuple[str, ...] = ("auto", "numpy", "numba")
 """Values of every ``compute=`` option: ``"numpy"`` (the reference, no compiled code at all),
 ``"numba"`` (compiled kernels; needs the ``fast`` extra) or ``"auto"`` (numba when installed)."""
 
-KERNELS = ("shield", "solve_rows", "dense_rows", "least_violation", "centralized_margin", "nearest")
+KERNELS = (
+    "shield",
+    "solve_rows",
+    "dense_rows",
+    "least_violation",
+    "centralized_margin",
+    "centralized_margin_near",
+    "nearest",
+    "nearest_near",
+)
 """The loops of :mod:`cbf_marl._kernel_source` that are compiled serial and parallel."""
 
 PARALLEL_MIN_WORK = 100_000

@@ -240,6 +240,69 @@ def least_violation(a_hat, b_hat, mask, out):
         out[r] = best
 
 
+def centralized_margin_near(
+    positions, velocities, inputs, t_c, gamma, r_s, mass, radius, order, sorted_keys, cells, n_y, per_robot
+):  # fmt: skip
+    """(10) over the pairs closer than ``radius``, found in a grid of cell size >= radius
+    (:func:`cbf_marl._compiled.grid`): ``per_robot (B, N)`` gets robot i's lowest over its pairs."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        lowest = np.inf
+        for q in range(3):
+            low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
+            start = np.searchsorted(sorted_keys[e], low, side="left")
+            stop = np.searchsorted(sorted_keys[e], low + 2, side="right")
+            for s in range(start, stop):
+                j = order[e, s]
+                if j == i:
+                    continue
+                px = positions[e, j, 0] - positions[e, i, 0]
+                py = positions[e, j, 1] - positions[e, i, 1]
+                d = distance(px, py)
+                if d > radius:
+                    continue
+                if d < COINCIDENT:
+                    lowest = -np.inf
+                    continue
+                nx, ny = unit(px, py, d)
+                vx = velocities[e, j, 0] - velocities[e, i, 0]
+                vy = velocities[e, j, 1] - velocities[e, i, 1]
+                ux = inputs[e, j, 0] - inputs[e, i, 0]
+                uy = inputs[e, j, 1] - inputs[e, i, 1]
+                lowest = min(lowest, pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass))
+        per_robot[e, i] = lowest
+
+
+def nearest_near(positions, cell, order, sorted_keys, cells, n_y, out):
+    """:func:`nearest` through a grid of cell size ``cell``: exact, since a robot outside the
+    3 x 3 cells around robot i is at least ``cell`` away; robots whose nearest found is
+    farther than ``cell`` (or none) scan every robot."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        best = np.inf
+        for q in range(3):
+            low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
+            start = np.searchsorted(sorted_keys[e], low, side="left")
+            stop = np.searchsorted(sorted_keys[e], low + 2, side="right")
+            for s in range(start, stop):
+                j = order[e, s]
+                if j != i:
+                    px = positions[e, j, 0] - positions[e, i, 0]
+                    py = positions[e, j, 1] - positions[e, i, 1]
+                    best = min(best, distance(px, py))
+        if best > cell:
+            for j in range(n_agents):
+                if j != i:
+                    px = positions[e, j, 0] - positions[e, i, 0]
+                    py = positions[e, j, 1] - positions[e, i, 1]
+                    best = min(best, distance(px, py))
+        out[e, i] = best
+
+
 def centralized_margin(positions, velocities, inputs, t_c, gamma, r_s, mass, out):
     """Min over pairs of (10) with the applied inputs, per env, as
     :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots). Parallel over envs."""

@@ -102,8 +102,15 @@ def nearest_distance(positions: np.ndarray, *, compute: str = "auto") -> np.ndar
     if _compiled.resolve(compute) == "numpy":
         return pairwise_distance(positions).min(axis=-1)
     flat = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, *positions.shape[-2:])
-    out = np.empty(flat.shape[:2])
-    _compiled.pick("nearest", flat.shape[0] * flat.shape[1] ** 2)(flat, out)
+    n_envs, n_agents = flat.shape[:2]
+    out = np.empty((n_envs, n_agents))
+    if n_agents < _compiled.GRID_MIN_AGENTS:
+        _compiled.pick("nearest", n_envs * n_agents**2)(flat, out)
+    else:  # a grid with about four robots per cell: exact (see the kernel), O(N) for a swarm
+        extent = np.ptp(flat, axis=1).max(axis=0)
+        cell = 2.0 * max(float(np.sqrt(extent[0] * extent[1] / n_agents)), float(extent.max()) / n_agents, 1e-9)
+        grid = _compiled.grid(flat, cell)
+        _compiled.pick("nearest_near", n_envs * n_agents * 40)(flat, cell, *grid, out)
     return out.reshape(positions.shape[:-1])
 
 
@@ -168,19 +175,37 @@ def centralized_condition(
 
 
 def centralized_margin(
-    positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams, *, compute: str = "auto"
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    inputs: np.ndarray,
+    params: CBFParams,
+    *,
+    compute: str = "auto",
+    radius: float | None = None,
 ) -> np.ndarray:
     """Minimum over pairs ``i != j`` of (10) with the applied inputs: what Figs. 5-7 plot.
 
-    Arguments are ``(..., N, 2)``; returns ``(...)``. ``compute``: ``"auto"``, ``"numpy"`` or ``"numba"``.
+    Arguments are ``(..., N, 2)``; returns ``(...)`` (``+inf`` where no pair counts).
+    ``compute``: ``"auto"``, ``"numpy"`` or ``"numba"``. ``radius``: None (every pair, as the
+    paper), or a sensing radius: only pairs closer than it count, the pairs that have rows
+    (O(N k) through a grid instead of O(N^2)).
     """
     if _compiled.resolve(compute) == "numpy":
-        return centralized_condition(positions, velocities, inputs, params).min(axis=(-2, -1))
+        condition = centralized_condition(positions, velocities, inputs, params)
+        if radius is not None:
+            condition = np.where(pairwise_distance(positions) <= radius, condition, np.inf)
+        return condition.min(axis=(-2, -1))
     shape = positions.shape[:-2]
     flat = [np.ascontiguousarray(x, dtype=np.float64).reshape(-1, *positions.shape[-2:])
             for x in (positions, velocities, inputs)]  # fmt: skip
-    out = np.empty(flat[0].shape[0])
     n_envs, n_agents = flat[0].shape[:2]
+    if radius is not None:
+        per_robot = np.empty((n_envs, n_agents))
+        grid = _compiled.grid(flat[0], float(radius))
+        kernel = _compiled.pick("centralized_margin_near", n_envs * n_agents * 40)
+        kernel(*flat, params.t_c, params.gamma, params.r_s, params.mass, float(radius), *grid, per_robot)
+        return per_robot.min(axis=-1).reshape(shape)
+    out = np.empty(n_envs)
     kernel = _compiled.pick("centralized_margin", n_envs * n_agents**2 // 2 if n_envs > 1 else 0)
     kernel(*flat, params.t_c, params.gamma, params.r_s, params.mass, out)
     return out.reshape(shape)

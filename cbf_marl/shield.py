@@ -273,7 +273,8 @@ class ShieldedEngine:
     ``shield=None``, applies the inputs as given). The one place a shielded step happens.
 
     ``step(u_nominal)`` checks the inputs, senses, filters, records the centralized margin (10)
-    of the applied inputs on the true state (the paper's Figs. 5-7), steps the engine and
+    of the applied inputs on the true state (the paper's Figs. 5-7: over every pair, or with a
+    sensing radius over the pairs within it, the pairs that have rows), steps the engine and
     updates :attr:`stats`.
     """
 
@@ -297,8 +298,9 @@ class ShieldedEngine:
             return self.engine.step(u_nominal), None
         engine, shield = self.engine, self.shield
         out = shield(engine.sense(), u_nominal)
+        radius = None if shield.neighbors is None or isinstance(shield.neighbors, np.ndarray) else shield.neighbors
         centralized = cbf.centralized_margin(
-            engine.positions, engine.velocities, out.u, shield.params, compute=shield.compute
+            engine.positions, engine.velocities, out.u, shield.params, compute=shield.compute, radius=radius
         )
         result = engine.apply(out.u)
         self.stats.update(out.result.feasible, out.fallback_used, centralized, result.nearest_distance)

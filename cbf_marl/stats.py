@@ -12,7 +12,8 @@ class ShieldStats:
         no_solution_steps: ``(B, N)`` steps each robot's QP had no solution.
         first_no_solution_step: ``(B, N)`` first such step (0-based), -1 if none yet.
         fallback_count: ``(B,)`` robot-steps whose input came from ``on_infeasible``.
-        min_centralized_margin: ``(B,)`` lowest (10) over pairs and steps, applied inputs.
+        min_centralized_margin: ``(B,)`` lowest (10) over pairs and steps, applied inputs (every
+            pair; with a sensing radius, the pairs within it).
         min_distance: ``(B,)`` closest approach of any two robots, m.
         steps: ``(B,)`` steps so far.
     """

@@ -182,3 +182,22 @@ def test_public_math_api_compiled_equals_numpy():
     np.testing.assert_array_equal(fast.n_active, ref.n_active)
     with pytest.raises(UnsafeStateError, match="coincide"):
         cbf.constraints(np.zeros((3, 2)), np.zeros((3, 2)), scheme="asymmetric", params=params, compute="numba")
+
+
+@pytest.mark.parametrize("n_agents", [30, 200])
+def test_grid_statistics_equal_the_dense_reference(n_agents):
+    """The nearest distance (exact through a grid, with a full scan for isolated robots) and the
+    centralized margin over the pairs within a sensing radius, against numpy's all-pairs values."""
+    rng = np.random.default_rng(n_agents)
+    params = make_scenario("paper_2d", gamma=5.0).cbf
+    side = int(np.ceil(np.sqrt(n_agents)))
+    idx = np.arange(n_agents)
+    p = np.stack([(idx % side) * 0.1, (idx // side) * 0.1], -1)[None] + rng.uniform(-0.03, 0.03, (3, n_agents, 2))
+    p[1, :5] *= 10.0  # a few isolated robots: their nearest lies outside the grid's 3 x 3 cells
+    v, u = rng.normal(0, 0.5, (3, n_agents, 2)), rng.normal(0, 2, (3, n_agents, 2))
+    np.testing.assert_array_equal(cbf.nearest_distance(p, compute="numba"), pairwise_distance(p).min(axis=-1))
+    for radius in (0.15, 0.3):
+        ref = cbf.centralized_margin(p, v, u, params, compute="numpy", radius=radius)
+        dense = cbf.centralized_condition(p, v, u, params)
+        assert np.all(ref >= dense.min(axis=(-2, -1)))  # a subset of the pairs
+        np.testing.assert_allclose(cbf.centralized_margin(p, v, u, params, compute="numba", radius=radius), ref)
