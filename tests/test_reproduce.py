@@ -82,3 +82,16 @@ def test_cli_help_runs_in_a_subprocess():
         [sys.executable, "-m", "cbf_marl.cli", "reproduce", "--help"], capture_output=True, text=True, check=True
     )
     assert "--quick" in result.stdout and "--trials" in result.stdout
+
+
+def test_progress_says_what_runs_from_the_first_second(tmp_path, capsys):
+    """A line per phase on stderr, the first at once; the bar counts episodes, not chunks."""
+    config = ReproduceConfig(out=tmp_path, trials=2, sweep=False, chunk_size=1, workers=1)
+    reproduce(config)
+    err = capsys.readouterr().err
+    phases = [line for line in err.splitlines() if line.startswith("cbf-marl reproduce [")]
+    assert float(phases[0].split("[")[1].split(" s]")[0]) < 1.0
+    expected = ["Figs. 2-3", "Table 3: 18 chunks, 18 episodes of 400 steps, on the local executor, 1 worker", "writing"]
+    for phase in expected:
+        assert any(phase in line for line in phases), phase
+    assert "18/18" in err  # 9 configurations x 2 episodes

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import platform
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -17,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from cbf_marl import cbf
+from cbf_marl import _compiled, cbf
 from cbf_marl.envs import RendezvousEngine
 from cbf_marl.experiments.executors import Chunk, chunk_seeds, concatenate, episode_chunks, make_executor, run_chunks
-from cbf_marl.experiments.runner import COLLISION_TOL, EpisodeBatch
+from cbf_marl.experiments.runner import COLLISION_TOL, EpisodeBatch, run_episodes
 from cbf_marl.experiments.tables import markdown_table, write_csv
 from cbf_marl.scenarios import Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
@@ -94,24 +95,38 @@ class ReproduceConfig:
 
 @dataclass
 class _Progress:
-    total: int
+    """What :func:`reproduce` is doing, on stderr: a line per phase from the first second, and a
+    bar over the chunks weighted by their episodes (every episode has the same length and robots)."""
+
     enabled: bool
+    started: float = field(default_factory=time.perf_counter)
     bar: Any = field(default=None, init=False)
 
-    def __enter__(self):
+    def say(self, text: str) -> None:
+        if self.enabled:
+            print(
+                f"cbf-marl reproduce [{time.perf_counter() - self.started:5.1f} s]: {text}", file=sys.stderr, flush=True
+            )
+
+    def chunks(self, chunks: Sequence[Chunk]) -> _Progress:
         if self.enabled:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=self.total, unit="chunk", desc="reproduce", mininterval=1.0)
+            total = sum(len(c.seeds) for c in chunks)
+            self.bar = tqdm(total=total, unit="episode", desc="chunks", mininterval=1.0, file=sys.stderr)
         return self
 
-    def __call__(self, n: int) -> None:
+    def __call__(self, chunk: Chunk) -> None:
         if self.bar is not None:
-            self.bar.update(n)
+            self.bar.update(len(chunk.seeds))
+
+    def __enter__(self):
+        return self
 
     def __exit__(self, *exc):
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
 
 
 # ----------------------------------------------------------------------------- 1D (Figs. 2-3)
@@ -430,20 +445,29 @@ def _versions() -> dict[str, str]:
 
 def reproduce(config: ReproduceConfig) -> dict:
     """Run everything and write it into ``config.out``. Returns the summary (also ``summary.json``)."""
+    progress = _Progress(config.progress)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     scenario_2d = make_scenario("paper_2d")
     chunks = table3_chunks(config) + (sensitivity_chunks(config) if config.sweep else [])
+    if _compiled.resolve(config.compute) == "numba":
+        progress.say("loading the compiled kernels (a first run compiles them: a few seconds)")
+        run_episodes(scenario_2d, "symmetric", seeds=[0], steps=2, compute=config.compute)  # compiles here, once
     local = {"workers": config.workers} if config.executor == "local" else {}
     executor = make_executor(config.executor, config.ray_address, **local)
+    where = f"{config.executor} executor" + (f", {executor.workers} worker(s)" if config.executor == "local" else "")
     summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()}}
+    progress.say("Figs. 2-3 (paper_1d) and 10-13 (robot_experiment, with its sensing-noise sweep)")
     summary["paper_1d"] = figures_1d(out, seed=config.seed, compute=config.compute)
     summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed, compute=config.compute)
-    with _Progress(len(chunks), config.progress) as progress:
-        results = run_chunks(
-            chunks, executor, checkpoint_dir=out / "chunks", resume=config.resume, on_result=lambda chunk: progress(1)
-        )
+    progress.say(
+        f"Table 3{' and the sensitivity sweep' if config.sweep else ''}: {len(chunks)} chunks, "
+        f"{sum(len(c.seeds) for c in chunks)} episodes of {scenario_2d.max_cycles} steps, on the {where}"
+    )
+    with progress.chunks(chunks):
+        results = run_chunks(chunks, executor, checkpoint_dir=out / "chunks", resume=config.resume, on_result=progress)
+    progress.say(f"writing the tables, Figs. 5-7 and report.md to {out}")
     rows, margins = table3(config, results)
     write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
     (out / "table3.md").write_text(markdown_table(rows, TABLE3_MD_COLUMNS) + "\n")
