@@ -21,6 +21,36 @@ prange = range
 BLOCK = 64  # robots per block of a parallel loop: each block allocates its scratch rows once
 
 
+def cell_range(sorted_keys, cells, n_y, e, i, q):
+    """Slots ``start:stop`` of ``order[e]`` with the robots of the 3 cells of column ``q - 1``
+    around robot i's cell, in a grid from :func:`cbf_marl._compiled.grid`."""
+    low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
+    return np.searchsorted(sorted_keys[e], low, side="left"), np.searchsorted(sorted_keys[e], low + 2, side="right")
+
+
+def pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass):
+    """``(d, value)``: the distance of the pair (i, j) of env e and its (10) with the applied
+    inputs (``-inf`` for coincident robots)."""
+    px = positions[e, j, 0] - positions[e, i, 0]
+    py = positions[e, j, 1] - positions[e, i, 1]
+    d = distance(px, py)
+    if d < COINCIDENT:
+        return d, -np.inf
+    nx, ny = unit(px, py, d)
+    vx = velocities[e, j, 0] - velocities[e, i, 0]
+    vy = velocities[e, j, 1] - velocities[e, i, 1]
+    ux = inputs[e, j, 0] - inputs[e, i, 0]
+    uy = inputs[e, j, 1] - inputs[e, i, 1]
+    return d, pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass)
+
+
+def gap(positions, e, i, j):
+    """Distance between robots i and j of env e; ``inf`` for the robot itself."""
+    if j == i:
+        return np.inf
+    return distance(positions[e, j, 0] - positions[e, i, 0], positions[e, j, 1] - positions[e, i, 1])
+
+
 def project(ax, ay, bb, m, u0x, u0y, taken):
     """Greedy Seidel projection of ``u0`` onto ``{a_k . u <= b_k, k < m}`` (unit rows), as
     :func:`cbf_marl.qp._project_incremental`. Returns ``(ux, uy, found)``."""
@@ -98,9 +128,7 @@ def shield(
             m = 0
             for q in range(3 if use_grid else 1):
                 if use_grid:
-                    low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
-                    start = np.searchsorted(sorted_keys[e], low, side="left")
-                    stop = np.searchsorted(sorted_keys[e], low + 2, side="right")
+                    start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
                 else:
                     start, stop = 0, n_agents
                 for s in range(start, stop):
@@ -251,27 +279,13 @@ def centralized_margin_near(
         i = r - e * n_agents
         lowest = np.inf
         for q in range(3):
-            low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
-            start = np.searchsorted(sorted_keys[e], low, side="left")
-            stop = np.searchsorted(sorted_keys[e], low + 2, side="right")
+            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
             for s in range(start, stop):
                 j = order[e, s]
-                if j == i:
-                    continue
-                px = positions[e, j, 0] - positions[e, i, 0]
-                py = positions[e, j, 1] - positions[e, i, 1]
-                d = distance(px, py)
-                if d > radius:
-                    continue
-                if d < COINCIDENT:
-                    lowest = -np.inf
-                    continue
-                nx, ny = unit(px, py, d)
-                vx = velocities[e, j, 0] - velocities[e, i, 0]
-                vy = velocities[e, j, 1] - velocities[e, i, 1]
-                ux = inputs[e, j, 0] - inputs[e, i, 0]
-                uy = inputs[e, j, 1] - inputs[e, i, 1]
-                lowest = min(lowest, pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass))
+                if j != i:
+                    d, value = pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass)
+                    if d <= radius:
+                        lowest = min(lowest, value)
         per_robot[e, i] = lowest
 
 
@@ -285,21 +299,12 @@ def nearest_near(positions, cell, order, sorted_keys, cells, n_y, out):
         i = r - e * n_agents
         best = np.inf
         for q in range(3):
-            low = (cells[e, i, 0] + q - 1) * n_y + cells[e, i, 1] - 1
-            start = np.searchsorted(sorted_keys[e], low, side="left")
-            stop = np.searchsorted(sorted_keys[e], low + 2, side="right")
+            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
             for s in range(start, stop):
-                j = order[e, s]
-                if j != i:
-                    px = positions[e, j, 0] - positions[e, i, 0]
-                    py = positions[e, j, 1] - positions[e, i, 1]
-                    best = min(best, distance(px, py))
+                best = min(best, gap(positions, e, i, order[e, s]))
         if best > cell:
             for j in range(n_agents):
-                if j != i:
-                    px = positions[e, j, 0] - positions[e, i, 0]
-                    py = positions[e, j, 1] - positions[e, i, 1]
-                    best = min(best, distance(px, py))
+                best = min(best, gap(positions, e, i, j))
         out[e, i] = best
 
 
@@ -311,18 +316,7 @@ def centralized_margin(positions, velocities, inputs, t_c, gamma, r_s, mass, out
         lowest = np.inf
         for i in range(n_agents):
             for j in range(i + 1, n_agents):
-                px = positions[e, j, 0] - positions[e, i, 0]
-                py = positions[e, j, 1] - positions[e, i, 1]
-                d = distance(px, py)
-                if d < COINCIDENT:
-                    lowest = -np.inf
-                    continue
-                nx, ny = unit(px, py, d)
-                vx = velocities[e, j, 0] - velocities[e, i, 0]
-                vy = velocities[e, j, 1] - velocities[e, i, 1]
-                ux = inputs[e, j, 0] - inputs[e, i, 0]
-                uy = inputs[e, j, 1] - inputs[e, i, 1]
-                lowest = min(lowest, pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass))
+                lowest = min(lowest, pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass)[1])
         out[e] = lowest
 
 
@@ -334,8 +328,5 @@ def nearest(positions, out):
         i = r - e * n_agents
         best = np.inf
         for j in range(n_agents):
-            if j != i:
-                best = min(
-                    best, distance(positions[e, j, 0] - positions[e, i, 0], positions[e, j, 1] - positions[e, i, 1])
-                )
+            best = min(best, gap(positions, e, i, j))
         out[e, i] = best
