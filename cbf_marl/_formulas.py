@@ -60,6 +60,22 @@ def curvature(nx, ny, vx, vy, d, t_c):
     return t_c * cross * cross / d
 
 
+def drift_and_barrier(d, nx, ny, vx, vy, t_c, r_s):
+    """``(Lf_h, h)``: the drift term (13) and the ECBF (8) of a pair."""
+    vrn = nx * vx + ny * vy
+    return vrn + curvature(nx, ny, vx, vy, d, t_c), d + t_c * vrn - r_s
+
+
+def share(part, whole):
+    """``part / whole`` of two speeds, and 1/2 when both are 0: the speed-ratio weight.
+
+    At ``(0, 0)`` the ratio has no limit (it depends on the direction of approach); 1/2 is the
+    only value that keeps a pair's two weights adding up to 1 and treats both robots alike.
+    """
+    at_rest = whole == 0.0
+    return (part + 0.5 * at_rest) / (whole + at_rest)
+
+
 def pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass):
     """Left side of the centralized pair condition (10), ``Lf_h + Lg_h . (u_j - u_i) + gamma h``,
     with ``(ux, uy) = u_j - u_i``; negative means the pair's safety condition is broken."""

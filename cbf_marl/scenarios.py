@@ -14,12 +14,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cbf_marl._validation import as_float_array
+from cbf_marl._validation import as_float_array, check_choice
 from cbf_marl.cbf import pairwise_distance
 from cbf_marl.errors import InvalidArgumentError, UnknownNameError, UnsafeStateError
 from cbf_marl.params import CBFParams, check_positive
 
 _RESAMPLE_TRIES = 1000
+PERTURBATIONS = ("gaussian", "box", "position_box")
+"""Distributions of the initial perturbation (:attr:`Scenario.perturbation`)."""
 
 
 def check_initial_state(
@@ -51,14 +53,24 @@ class Scenario:
         push: constant nominal input toward the goal, farther than ``push_deadband``.
         push_deadband: m.
         goal: the rendezvous point, m.
-        position_perturbation: std of Gaussian noise added to initial positions, m.
-        velocity_perturbation: std of Gaussian noise added to initial velocities, m/s.
+        position_perturbation: std of the noise added to initial positions, m.
+        velocity_perturbation: std of the noise added to initial velocities, m/s.
+        perturbation: its distribution (the paper says only "microrandomness"):
+            ``"gaussian"`` (default), ``"box"`` (uniform in a box of the same std, half-width
+            ``sqrt(3) std``, on positions and velocities) or ``"position_box"`` (the same box on
+            positions only; velocities unperturbed).
         position_noise: std of Gaussian sensing noise on relative positions, m.
         velocity_noise: std of Gaussian sensing noise on relative velocities, m/s.
         rail: robots move only along x (noise and inputs have no y component).
         success_radius: rendezvous success needs every robot this close to the goal, m;
             None means ``r_s (1 + sqrt(N))``, room for N discs of diameter r_s.
         success_speed: ... and every robot slower than this, m/s.
+        control_delay: steps between sensing and actuation: the input applied at step t was
+            computed from the state of step t - k (zero inputs for the first k steps).
+        actuator_lag: time constant of a first-order actuator, s (0: none): the applied input
+            moves toward the commanded one by ``1 - exp(-dt / lag)`` each step, then is held.
+        input_limit: saturation of the applied input, ``|u| <= input_limit`` (None: none); the
+            filter does not know it (unlike ``u_max``, which adds rows to the QP).
     """
 
     name = "custom"
@@ -79,6 +91,10 @@ class Scenario:
     rail: bool = False
     success_radius: float | None = None
     success_speed: float = 0.05
+    perturbation: str = "gaussian"
+    control_delay: int = 0
+    actuator_lag: float = 0.0
+    input_limit: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_agents, (int, np.integer)) or isinstance(self.n_agents, bool) or self.n_agents < 2:
@@ -89,6 +105,13 @@ class Scenario:
             raise InvalidArgumentError(f"cbf must be a CBFParams, got {type(self.cbf).__name__}")
         check_positive("dt", self.dt)
         check_positive("success_speed", self.success_speed)
+        check_choice("perturbation", self.perturbation, PERTURBATIONS)
+        if isinstance(self.control_delay, bool) or not isinstance(self.control_delay, (int, np.integer)):
+            raise InvalidArgumentError(f"control_delay must be an integer >= 0 (steps), got {self.control_delay!r}")
+        if self.control_delay < 0:
+            raise InvalidArgumentError(f"control_delay must be an integer >= 0 (steps), got {self.control_delay!r}")
+        if self.input_limit is not None:
+            check_positive("input_limit", self.input_limit)
         if self.success_radius is not None:
             check_positive("success_radius", self.success_radius)
         for name in (
@@ -100,6 +123,7 @@ class Scenario:
             "velocity_perturbation",
             "position_noise",
             "velocity_noise",
+            "actuator_lag",
         ):
             value = getattr(self, name)
             if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value >= 0):
@@ -141,11 +165,18 @@ class Scenario:
         if not (self.position_perturbation or self.velocity_perturbation):
             return check_initial_state(positions, velocities, self.cbf.r_s, self.n_agents)
         axes = 1 if self.rail else 2
+        shape = (self.n_agents, axes)
         for _ in range(_RESAMPLE_TRIES):
             dp = np.zeros((self.n_agents, 2))
             dv = np.zeros((self.n_agents, 2))
-            dp[:, :axes] = rng.normal(0.0, self.position_perturbation, size=(self.n_agents, axes))
-            dv[:, :axes] = rng.normal(0.0, self.velocity_perturbation, size=(self.n_agents, axes))
+            if self.perturbation == "gaussian":
+                dp[:, :axes] = rng.normal(0.0, self.position_perturbation, size=shape)
+                dv[:, :axes] = rng.normal(0.0, self.velocity_perturbation, size=shape)
+            else:  # uniform in a box of the same std: half-width sqrt(3) std
+                half = math.sqrt(3.0)
+                dp[:, :axes] = rng.uniform(-half, half, size=shape) * self.position_perturbation
+                if self.perturbation == "box":
+                    dv[:, :axes] = rng.uniform(-half, half, size=shape) * self.velocity_perturbation
             if pairwise_distance(positions + dp).min() >= self.cbf.r_s:
                 return positions + dp, velocities + dv
         raise UnsafeStateError(

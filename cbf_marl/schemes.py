@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_marl._formulas import curvature, distance
+from cbf_marl._formulas import curvature, distance, drift_and_barrier, share
 from cbf_marl.errors import UnknownNameError
 
 
@@ -81,9 +81,8 @@ def all_schemes() -> tuple[Scheme, ...]:
 @register("symmetric", equation="(17)", summary="Wang et al.: each robot takes half of (10)")
 def symmetric(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
     """(17): ``b_ij = Lf_h + gamma h``, the same bound for both robots of a pair."""
-    vrn = nx * vx + ny * vy
-    drift = vrn + curvature(nx, ny, vx, vy, d, t_c)  # Lf_h (13)
-    return drift + gamma * (d + t_c * vrn - r_s)  # + gamma h (8)
+    drift, barrier = drift_and_barrier(d, nx, ny, vx, vy, t_c, r_s)
+    return drift + gamma * barrier
 
 
 @register("speed_ratio", equation="(44)-(45)", summary="earlier work [17]: gamma h split by the speed ratio")
@@ -91,17 +90,11 @@ def speed_ratio(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
     """(44)-(45) as printed: ``b_ij = Lf_h + w2_ij gamma h`` with ``w2_ij = |v_j| / (|v_i| + |v_j|)``.
 
     The weights of a pair add to 1, not the 2 that (41) needs. When both robots are at rest
-    (0/0) ``w2 = 1/2``, the symmetric share.
+    (0/0) ``w2 = 1/2`` (:func:`~cbf_marl._formulas.share`): the symmetric share.
     """
-    vrn = nx * vx + ny * vy
-    drift = vrn + curvature(nx, ny, vx, vy, d, t_c)
-    barrier = d + t_c * vrn - r_s
-    speed_i = distance(vix, viy)
-    speed_j = distance(vix + vx, viy + vy)
-    total = speed_i + speed_j
-    at_rest = total == 0.0
-    w2 = (speed_j + 0.5 * at_rest) / (total + at_rest)  # sj / total, or 1/2 at rest
-    return drift + w2 * gamma * barrier
+    drift, barrier = drift_and_barrier(d, nx, ny, vx, vy, t_c, r_s)
+    speed_i, speed_j = distance(vix, viy), distance(vix + vx, viy + vy)
+    return drift + share(speed_j, speed_i + speed_j) * gamma * barrier
 
 
 @register("asymmetric", equation="(42)", summary="Etchu et al.: always feasible (Theorem 2)")
@@ -112,6 +105,42 @@ def asymmetric(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
     """
     vin = nx * vix + ny * viy
     return -2.0 * vin + curvature(nx, ny, vx, vy, d, t_c) + gamma * (d - 2.0 * t_c * vin - r_s)
+
+
+@register("speed_ratio_sum2", equation="(44)-(45), weights x 2 for (41)", summary="speed ratio, weights sum 2")
+def speed_ratio_sum2(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
+    """(44)-(45) with the weights rescaled to satisfy (41): ``w2_ij = 2 |v_j| / (|v_i| + |v_j|)``.
+
+    ``w2_ij + w2_ji = 2``, so the pair's rows add up to twice (10). Since ``w2`` only appears as
+    ``w2 gamma``, this is ``speed_ratio`` at twice the gamma. At rest (0/0) ``w2 = 1``, half of
+    the pair's sum: then the rows are the symmetric ones.
+    """
+    drift, barrier = drift_and_barrier(d, nx, ny, vx, vy, t_c, r_s)
+    speed_i, speed_j = distance(vix, viy), distance(vix + vx, viy + vy)
+    return drift + 2.0 * share(speed_j, speed_i + speed_j) * gamma * barrier
+
+
+@register("speed_ratio_own", equation="(44)-(45), speeds exchanged", summary="speed ratio of the robot's own speed")
+def speed_ratio_own(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
+    """(44) with the two speeds of (45) exchanged: ``w2_ij = |v_i| / (|v_i| + |v_j|)``, sum 1.
+
+    The faster robot of a pair takes the larger share of ``gamma h`` (a looser row). At rest
+    (0/0) ``w2 = 1/2``, as ``speed_ratio``.
+    """
+    drift, barrier = drift_and_barrier(d, nx, ny, vx, vy, t_c, r_s)
+    speed_i, speed_j = distance(vix, viy), distance(vix + vx, viy + vy)
+    return drift + share(speed_i, speed_i + speed_j) * gamma * barrier
+
+
+@register("speed_ratio_own_sum2", equation="(44)-(45), speeds exchanged, weights x 2", summary="own speed, sum 2")
+def speed_ratio_own_sum2(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
+    """``speed_ratio_own`` rescaled to satisfy (41): ``w2_ij = 2 |v_i| / (|v_i| + |v_j|)``, sum 2.
+
+    At rest (0/0) ``w2 = 1``: the symmetric rows.
+    """
+    drift, barrier = drift_and_barrier(d, nx, ny, vx, vy, t_c, r_s)
+    speed_i, speed_j = distance(vix, viy), distance(vix + vx, viy + vy)
+    return drift + 2.0 * share(speed_i, speed_i + speed_j) * gamma * barrier
 
 
 def rhs(name: str, d, nx, ny, vx, vy, vix, viy, t_c: float, gamma: float, r_s: float) -> np.ndarray:

@@ -218,3 +218,48 @@ def test_the_action_space_accepts_everything_it_contains():
     beyond["robot_3"] = np.array([0.0, np.nextafter(np.float32(0.3), np.float32(1.0))], dtype=np.float64)
     with pytest.raises(InvalidArgumentError, match=r"actions\['robot_3'\] must lie in the action space"):
         env.step(beyond)
+
+
+def test_control_delay_lag_and_saturation_act_as_documented():
+    base = make_scenario("paper_2d", n_agents=3, position_perturbation=0.0, velocity_perturbation=0.0)
+    command = np.array([[[0.3, -0.4]] * 3])  # |u| = 0.5
+    delayed = RendezvousEngine(base.replace(control_delay=2), 1)
+    delayed.reset([0])
+    applied = [delayed.step(command * (t + 1)).applied.copy() for t in range(4)]
+    np.testing.assert_array_equal(applied[0], 0.0)
+    np.testing.assert_array_equal(applied[1], 0.0)
+    np.testing.assert_array_equal(applied[2], command)  # the first command, two steps late
+    np.testing.assert_array_equal(applied[3], 2 * command)
+    lag = 0.1
+    lagged = RendezvousEngine(base.replace(actuator_lag=lag), 1)
+    lagged.reset([0])
+    for t in range(1, 6):
+        got = lagged.step(command).applied
+        np.testing.assert_allclose(got, command * (1 - np.exp(-t * base.dt / lag)), rtol=1e-12)
+    saturated = RendezvousEngine(base.replace(input_limit=0.2), 1)
+    saturated.reset([0])
+    got = saturated.step(command).applied
+    np.testing.assert_allclose(np.linalg.norm(got, axis=-1), 0.2)
+    np.testing.assert_allclose(got / 0.2, command / 0.5)  # the direction is kept
+    np.testing.assert_array_equal(saturated.step(command * 0.1).applied, command * 0.1)  # below: unchanged
+    for bad in ({"control_delay": -1}, {"control_delay": 1.5}, {"actuator_lag": -0.1}, {"input_limit": 0.0}):
+        with pytest.raises(InvalidArgumentError, match=next(iter(bad))):
+            base.replace(**bad)
+
+
+@pytest.mark.parametrize("distribution", ["gaussian", "box", "position_box"])
+def test_initial_perturbation_distributions(distribution):
+    scenario = make_scenario("paper_2d", perturbation=distribution, position_perturbation=0.01)
+    nominal_p, nominal_v = scenario.nominal_state()
+    rng = np.random.default_rng(0)
+    draws = [scenario.initial_state(rng) for _ in range(200)]
+    dp = np.concatenate([p - nominal_p for p, _ in draws]).ravel()
+    dv = np.concatenate([v - nominal_v for _, v in draws]).ravel()
+    assert abs(dp.std() - 0.01) < 0.0015  # the same std for every distribution
+    if distribution == "gaussian":
+        assert np.abs(dp).max() > np.sqrt(3) * 0.01
+    else:
+        assert np.abs(dp).max() <= np.sqrt(3) * 0.01 + 1e-12
+    assert (np.abs(dv).max() == 0.0) == (distribution == "position_box")
+    with pytest.raises(UnknownNameError, match="perturbation must be one of"):
+        make_scenario("paper_2d", perturbation="laplace")

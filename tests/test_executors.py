@@ -150,3 +150,13 @@ def test_a_filter_sent_to_a_ray_worker_still_filters(ray_executor):
     reference, _ = helpers.pd_episode(env)
     assert shielded and closest >= 0.08 - 1e-6
     np.testing.assert_array_equal(states, reference)
+
+
+@pytest.mark.parametrize("k, n", [(0, 10), (10, 10), (3, 10), (74, 100), (1, 1000), (999, 1000)])
+def test_wilson_interval_against_scipy(k, n):
+    from scipy.stats import binomtest
+
+    from cbf_marl.experiments.tables import wilson_interval
+
+    ref = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    assert wilson_interval(k, n) == pytest.approx((ref.low, ref.high), abs=1e-12)

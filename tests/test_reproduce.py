@@ -9,15 +9,19 @@ from cbf_marl.experiments.paper import PAPER_TABLE3, ReproduceConfig, reproduce
 EXPECTED_FILES = [
     "fig2_3_bounds_1d.png", "fig2_3_bounds_1d.csv", "fig10_11_bounds_robot_experiment.png",
     "fig10_11_bounds_robot_experiment.csv", "fig12_13_closest_approach.png", "robot_experiment_noise.csv",
-    "table3.csv", "table3.md", "fig5_7_centralized_margin.png", "sensitivity.csv", "sensitivity.md",
-    "report.md", "summary.json",
+    "table3.csv", "table3.md", "fig5_7_centralized_margin.png", "fig5_7_decentralized_margin.png",
+    "sensitivity.csv", "sensitivity.md", "perturbation.csv", "perturbation_fit.csv",
+    "robot_experiment_effects.csv", "fig12_13_robot_effects.png", "report.md", "summary.json",
 ]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
-    config = ReproduceConfig(out=out, trials=3, sweep_trials=1, radii=(0.5, 1.0), perturbations=(0.01,), progress=False)
+    config = ReproduceConfig(
+        out=out, trials=3, sweep_trials=1, radii=(0.5, 1.0), perturbations=(0.01,), perturbation_sizes=(0.001, 0.01),
+        perturbation_trials=2, progress=False,
+    )  # fmt: skip
     return out, reproduce(config)
 
 
@@ -44,10 +48,16 @@ def test_table3_columns_and_invariants(tiny_run):
         "collisions",
     ]:
         assert column in rows[0]
-    assert len(rows) == 9
+    assert len(rows) == 3 * 6  # three gammas, the paper's three schemes and three readings of speed_ratio
     for row in rows:
         key = (row["scheme"], float(row["gamma"]))
         assert int(row["paper_no_solution_episodes"]) == PAPER_TABLE3[key]
+        k, n = int(row["no_solution_episodes"]), int(row["trials"])
+        assert float(row["no_solution_low"]) <= k <= float(row["no_solution_high"]) <= n
+        inside = float(row["no_solution_low"]) <= PAPER_TABLE3[key] * n / 100 <= float(row["no_solution_high"])
+        assert row["paper_outside_95"] == ("no" if inside else "yes")
+        assert int(row["collision_episodes"]) <= min(n, int(row["collisions"]))
+        assert float(row["min_decentralized_margin"]) >= -1e-12 or k > 0  # below zero only via the fallback
         if row["scheme"] == "asymmetric":
             assert int(row["no_solution_episodes"]) == 0
             assert float(row["infeasible_step_fraction"]) == 0.0
@@ -91,7 +101,27 @@ def test_progress_says_what_runs_from_the_first_second(tmp_path, capsys):
     err = capsys.readouterr().err
     phases = [line for line in err.splitlines() if line.startswith("cbf-marl reproduce [")]
     assert float(phases[0].split("[")[1].split(" s]")[0]) < 1.0
-    expected = ["Figs. 2-3", "Table 3: 18 chunks, 18 episodes of 400 steps, on the local executor, 1 worker", "writing"]
+    expected = ["Figs. 2-3", "Table 3: 36 chunks, 36 episodes of 400 steps, on the local executor, 1 worker", "writing"]
     for phase in expected:
         assert any(phase in line for line in phases), phase
-    assert "18/18" in err  # 9 configurations x 2 episodes
+    assert "36/36" in err  # 18 configurations x 2 episodes
+
+
+def test_perturbation_and_robot_effect_tables(tiny_run):
+    out, summary = tiny_run
+    with (out / "perturbation.csv").open() as handle:
+        cells = list(csv.DictReader(handle))
+    assert len(cells) == 3 * 2 * 3  # distributions x sizes x gammas
+    fits = summary["perturbation_fit"]
+    assert len(fits) == 3 * 2 and fits[0]["log_likelihood"] == max(f["log_likelihood"] for f in fits)
+    effects = summary["robot_effects"]
+    assert {r["scheme"] for r in effects} == {"symmetric", "asymmetric"} and len(effects) == 2 * 10
+    baseline = {r["scheme"]: r for r in effects if r["effect"] == "none"}
+    assert baseline["asymmetric"]["no_solution_steps"] == 0
+    assert baseline["symmetric"]["closest_approach"] == pytest.approx(
+        summary["robot_experiment"]["symmetric"]["closest_approach"]
+    )
+    report = (out / "report.md").read_text()
+    headings = ["Which reading of the speed-ratio scheme", "Uncertainty", "The perturbation the paper did not state"]
+    for heading in [*headings, "What real robots add", "fig5_7_decentralized_margin.png"]:
+        assert heading in report

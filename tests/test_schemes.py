@@ -84,7 +84,7 @@ def test_the_compiled_module_is_the_formulas_source():
 
 
 def test_the_built_in_schemes_and_unknown_names():
-    assert schemes.names()[:3] == ("symmetric", "speed_ratio", "asymmetric") == cbf.SCHEMES
+    assert schemes.names()[:3] == ("symmetric", "speed_ratio", "asymmetric") == cbf.SCHEMES[:3]
     assert [s.code for s in schemes.all_schemes()] == list(range(len(schemes.names())))
     params = make_scenario("paper_2d").cbf
     p, v = random_state()
@@ -95,7 +95,7 @@ def test_the_built_in_schemes_and_unknown_names():
         lambda: CBFShield("none", params, measure_scheme="fair"),
     ):
         with pytest.raises(
-            UnknownNameError, match="scheme must be one of .*'symmetric', 'speed_ratio', 'asymmetric'; got 'fair'"
+            UnknownNameError, match="scheme must be one of .*'symmetric', 'speed_ratio', 'asymmetric'.*; got 'fair'"
         ):
             call()
     with pytest.raises(UnknownNameError, match="already registered"):
@@ -117,3 +117,42 @@ def test_scheme_functions_broadcast_like_scalars(name):
     scalar = [rhs(*(float(x) for x in args[:, k]), 0.025, 2.0, 0.08) for k in range(50)]
     np.testing.assert_array_equal(vector, scalar)
     assert np.all(np.isfinite(vector))
+
+
+READINGS = {  # scheme: (w2_ij from the speeds of i and j, the pair's weight sum, the 0/0 value)
+    "speed_ratio": (lambda si, sj: sj / (si + sj), 1.0, 0.5),
+    "speed_ratio_sum2": (lambda si, sj: 2 * sj / (si + sj), 2.0, 1.0),
+    "speed_ratio_own": (lambda si, sj: si / (si + sj), 1.0, 0.5),
+    "speed_ratio_own_sum2": (lambda si, sj: 2 * si / (si + sj), 2.0, 1.0),
+}
+
+
+@pytest.mark.parametrize("name", list(READINGS))
+@pytest.mark.parametrize("compute", ["numpy", pytest.param("numba", marks=needs_numba)])
+def test_speed_ratio_readings_against_their_formula(name, compute):
+    weight, pair_sum, at_rest = READINGS[name]
+    params = make_scenario("paper_2d", gamma=2.0).cbf
+    p, v = random_state(seed=5, n_envs=4, n_agents=6)
+    v[0, :2] = 0.0  # robots 0 and 1 of env 0 at rest: the 0/0 case
+    rows = cbf.constraints(p, v, scheme=name, params=params, compute=compute)
+    p_rel, v_rel = cbf.relative_states(p, v)
+    off = rows.mask
+    speed = np.linalg.norm(v, axis=-1)
+    si = np.broadcast_to(speed[..., :, None], off.shape)[off]
+    sj = np.broadcast_to(speed[..., None, :], off.shape)[off]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w2 = np.where(si + sj > 0, weight(si, sj), at_rest)
+    drift, barrier = cbf.lf_h(p_rel[off], v_rel[off], params), cbf.h(p_rel[off], v_rel[off], params)
+    np.testing.assert_allclose(rows.b[off], drift + w2 * params.gamma * barrier, rtol=1e-12, atol=1e-12)
+    # the pair-sum property: b_ij + b_ji = 2 Lf_h + (w2_ij + w2_ji) gamma h, with the weights adding to pair_sum
+    both = rows.b + np.swapaxes(rows.b, -1, -2)
+    lf, hh = cbf.lf_h(p_rel[off], v_rel[off], params), cbf.h(p_rel[off], v_rel[off], params)
+    np.testing.assert_allclose((both[off] - 2 * lf) / (params.gamma * hh), pair_sum, rtol=1e-9)
+    assert rows.b[0, 0, 1] == pytest.approx(drift[0] + at_rest * params.gamma * barrier[0])  # at rest
+
+
+def test_speed_ratio_sum2_is_speed_ratio_at_twice_gamma():
+    p, v = random_state(seed=6)
+    one = cbf.constraints(p, v, scheme="speed_ratio_sum2", params=make_scenario("paper_2d", gamma=1.5).cbf)
+    two = cbf.constraints(p, v, scheme="speed_ratio", params=make_scenario("paper_2d", gamma=3.0).cbf)
+    np.testing.assert_allclose(one.b, two.b, rtol=1e-12, atol=1e-12)

@@ -81,6 +81,7 @@ class StepResult(NamedTuple):
     collision: np.ndarray
     success: np.ndarray  #: (B,) every robot within the success radius of the goal and slow
     truncated: np.ndarray  #: (B,) the episode reached max_cycles
+    applied: np.ndarray  #: (B, N, 2) the inputs the robots received (after delay, lag, saturation)
 
 
 class RendezvousEngine:
@@ -127,6 +128,9 @@ class RendezvousEngine:
         self.velocities = np.zeros(shape)
         self.steps = np.zeros(self.n_envs, dtype=np.int64)
         self._rngs = [np.random.default_rng() for _ in range(self.n_envs)]
+        # the actuators (scenario.control_delay, actuator_lag): commands in flight, lagged output
+        self._commands = np.zeros((self.n_envs, scenario.control_delay, self.n_agents, 2))
+        self._actuator = np.zeros(shape)
         self._sensed: Sensed | None = None
 
     # ------------------------------------------------------------------ sizes
@@ -190,6 +194,8 @@ class RendezvousEngine:
             else:
                 self.positions[env], self.velocities[env] = explicit[slot]
         self.steps[ids] = 0
+        self._commands[ids] = 0.0
+        self._actuator[ids] = 0.0
         self._sensed = None
         self._goal_distance = norm(self.goal - self.positions)
 
@@ -265,6 +271,7 @@ class RendezvousEngine:
     def apply(self, inputs: np.ndarray) -> StepResult:
         """:meth:`step` with inputs already checked (float64, ``(B, N, 2)``, finite): the shield's."""
         sc = self.scenario
+        inputs = self._actuate(inputs)
         if sc.rail:
             inputs = inputs.copy()
             inputs[..., 1] = 0.0
@@ -290,7 +297,25 @@ class RendezvousEngine:
             collision=collision,
             success=self.success(goal_distance),
             truncated=self.steps >= self.max_cycles,
+            applied=inputs,
         )
+
+    def _actuate(self, commands: np.ndarray) -> np.ndarray:
+        """What the robots receive for ``commands``: delayed by ``control_delay`` steps, through
+        a first-order lag of time constant ``actuator_lag``, saturated at ``input_limit``."""
+        sc = self.scenario
+        inputs = commands
+        if sc.control_delay:
+            inputs = self._commands[:, 0].copy()
+            self._commands[:, :-1] = self._commands[:, 1:]
+            self._commands[:, -1] = commands
+        if sc.actuator_lag:
+            self._actuator += (1.0 - np.exp(-sc.dt / sc.actuator_lag)) * (inputs - self._actuator)
+            inputs = self._actuator.copy()
+        if sc.input_limit is not None:
+            size = norm(inputs)
+            inputs = inputs * np.minimum(1.0, sc.input_limit / np.maximum(size, 1e-300))[..., None]
+        return inputs
 
     def success(self, goal_distance: np.ndarray | None = None) -> np.ndarray:
         """``(B,)`` rendezvous reached: every robot within the success radius and slow."""

@@ -262,8 +262,8 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             if value.shape != (2,):
                 raise InvalidArgumentError(f"actions[{agent!r}] must have shape (2,), got {value.shape}")
         stacked = np.stack(values) if values else np.zeros((0, 2))
-        finite = np.isfinite(stacked).all(axis=1)
-        inside = (np.abs(stacked) <= self._bound_float32).all(axis=1)  # the float32 space's own bound
+        finite = np.asarray(np.isfinite(stacked).all(axis=1))
+        inside = np.asarray((np.abs(stacked) <= self._bound_float32).all(axis=1))  # the float32 space's bound
         if not (finite.all() and inside.all()):
             k = int(np.argmin(finite & inside))
             what = (

@@ -7,6 +7,7 @@ CSV, PNG and Markdown files and a ``report.md`` into one folder.
 from __future__ import annotations
 
 import json
+import math
 import platform
 import sys
 import time
@@ -22,26 +23,43 @@ from cbf_marl import _compiled, cbf
 from cbf_marl.envs import RendezvousEngine
 from cbf_marl.experiments.executors import Chunk, chunk_seeds, concatenate, episode_chunks, make_executor, run_chunks
 from cbf_marl.experiments.runner import COLLISION_TOL, EpisodeBatch, run_episodes
-from cbf_marl.experiments.tables import markdown_table, write_csv
-from cbf_marl.scenarios import Scenario, make_scenario
+from cbf_marl.experiments.tables import markdown_table, wilson_interval, write_csv
+from cbf_marl.scenarios import PERTURBATIONS, Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
+VARIANTS = ("speed_ratio_sum2", "speed_ratio_own", "speed_ratio_own_sum2")
+"""Readings of the paper's speed-ratio scheme besides (45) as printed (see :mod:`cbf_marl.schemes`)."""
 PAPER_TABLE3 = {
     ("asymmetric", 0.5): 0, ("asymmetric", 1.0): 0, ("asymmetric", 5.0): 0,
     ("speed_ratio", 0.5): 100, ("speed_ratio", 1.0): 100, ("speed_ratio", 5.0): 100,
     ("symmetric", 0.5): 74, ("symmetric", 1.0): 85, ("symmetric", 5.0): 100,
+    **{(variant, gamma): 100 for variant in VARIANTS for gamma in (0.5, 1.0, 5.0)},
 }  # fmt: skip
-"""Table 3 of the paper: episodes with any no-solution out of 100."""
+"""Table 3 of the paper: episodes with any no-solution out of 100 (each speed-ratio reading is
+compared with the paper's speed-ratio column)."""
 
-SCHEMES = ("asymmetric", "speed_ratio", "symmetric")
+SCHEMES = ("asymmetric", "speed_ratio", "symmetric", *VARIANTS)
+PERTURBATION_SIZES = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02)
+"""Initial perturbation stds (m and m/s) of the sweep for the symmetric column."""
+ROBOT_EFFECTS: tuple[dict[str, float], ...] = (
+    {}, {"control_delay": 1}, {"control_delay": 2}, {"control_delay": 3},
+    {"actuator_lag": 0.1}, {"actuator_lag": 0.3}, {"actuator_lag": 0.5},
+    {"input_limit": 0.1}, {"input_limit": 0.05}, {"input_limit": 0.02},
+)  # fmt: skip
+"""What real robots add, swept in ``robot_experiment`` one at a time (delay in 0.1 s steps, lag in s,
+saturation in m/s^2)."""
 NOISE_LEVELS = (0.0, 0.01, 0.03, 0.1)
 """Sensing-noise std on relative positions (m) swept in ``robot_experiment`` (velocity: twice it, m/s)."""
 GAMMAS = (0.5, 1.0, 5.0)
-TABLE3_MD_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
-                     "infeasible_step_fraction", "min_distance", "collisions", "success_rate"]  # fmt: skip
-TABLE3_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "paper_no_solution_episodes",
-                  "infeasible_step_fraction", "min_distance", "collisions", "min_centralized_margin",
-                  "success_rate", "seeds"]  # fmt: skip
+TABLE3_MD_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "no_solution_95",
+                     "paper_no_solution_episodes", "paper_outside_95", "infeasible_step_fraction", "min_distance",
+                     "collisions", "success_rate"]  # fmt: skip
+TABLE3_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "no_solution_low", "no_solution_high",
+                  "paper_no_solution_episodes", "paper_outside_95", "infeasible_step_fraction", "min_distance",
+                  "collisions", "collision_episodes", "collision_episodes_low", "collision_episodes_high",
+                  "min_centralized_margin", "min_decentralized_margin", "success_rate", "success_low", "success_high",
+                  "seeds"]  # fmt: skip
+"""Counts come with 95 % Wilson intervals (``_low``/``_high``, in episodes; success as a rate)."""
 
 
 @dataclass
@@ -54,10 +72,12 @@ class ReproduceConfig:
         seed: first seed; Table 3 uses seeds ``seed .. seed + trials - 1`` for every
             configuration, so schemes are compared on the same initial states.
         gammas, schemes: Table 3's grid.
-        sweep: run the sensitivity sweep.
+        sweep: run the sensitivity sweep (over ``sweep_schemes``) and the perturbation sweep.
         sweep_trials: episodes per sweep cell.
         radii, perturbations: the sweep's circle radii (m) and initial perturbation sizes (std
             of positions in m and of velocities in m/s).
+        perturbation_sizes, perturbation_trials: the symmetric column's sweep over the size and
+            distribution of the initial perturbation (with ``sweep``), episodes per cell.
         progress: show progress bars.
         chunk_size: episodes per chunk (a unit of work and of checkpointing); chunk ``c`` takes
             its seeds from the ``c``-th child of ``SeedSequence(seed)``, the same for every
@@ -76,9 +96,12 @@ class ReproduceConfig:
     gammas: Sequence[float] = GAMMAS
     schemes: Sequence[str] = SCHEMES
     sweep: bool = True
+    sweep_schemes: Sequence[str] = ("asymmetric", "speed_ratio", "symmetric")
     sweep_trials: int = 20
     radii: Sequence[float] = (0.5, 1.0, 2.0)
     perturbations: Sequence[float] = (0.001, 0.01, 0.05)
+    perturbation_sizes: Sequence[float] = PERTURBATION_SIZES
+    perturbation_trials: int = 50
     progress: bool = True
     chunk_size: int = 25
     executor: str = "local"
@@ -89,8 +112,8 @@ class ReproduceConfig:
 
     @classmethod
     def quick(cls, **changes) -> ReproduceConfig:
-        """The README's quick setting: 10 trials, 3 per sweep cell (under 2 minutes on 2 cores)."""
-        return cls(**{"trials": 10, "sweep_trials": 3, **changes})
+        """The README's quick setting: 10 trials, 3 per sweep cell, 5 per perturbation cell."""
+        return cls(**{"trials": 10, "sweep_trials": 3, "perturbation_trials": 5, **changes})
 
 
 @dataclass
@@ -296,17 +319,36 @@ def figures_robot_experiment(out: Path, seed: int = 0, compute: str = "auto") ->
 
 
 def _table_row(batch: EpisodeBatch, seeds: str) -> dict:
+    n = batch.episodes
+    no_solution = batch.no_solution_episodes
+    low, high = wilson_interval(no_solution, n)
+    collided = int((batch.collisions > 0).sum())
+    collided_low, collided_high = wilson_interval(collided, n)
+    successes = int(batch.success.sum())
+    success_low, success_high = wilson_interval(successes, n)
+    paper = PAPER_TABLE3.get((batch.scheme, batch.gamma))
+    outside = "" if paper is None else ("yes" if not low <= paper / 100 <= high else "no")
     return {
         "scheme": batch.scheme,
         "gamma": batch.gamma,
-        "trials": batch.episodes,
-        "no_solution_episodes": batch.no_solution_episodes,
-        "paper_no_solution_episodes": PAPER_TABLE3.get((batch.scheme, batch.gamma), ""),
+        "trials": n,
+        "no_solution_episodes": no_solution,
+        "no_solution_low": low * n,
+        "no_solution_high": high * n,
+        "no_solution_95": f"[{low * n:.1f}, {high * n:.1f}]",
+        "paper_no_solution_episodes": "" if paper is None else paper,
+        "paper_outside_95": outside,
         "infeasible_step_fraction": batch.infeasible_step_fraction,
         "min_distance": batch.min_distance,
         "collisions": int(batch.collisions.sum()),
+        "collision_episodes": collided,
+        "collision_episodes_low": collided_low * n,
+        "collision_episodes_high": collided_high * n,
         "min_centralized_margin": float(batch.centralized_margin.min()),
-        "success_rate": float(batch.success.mean()),
+        "min_decentralized_margin": float(batch.decentralized_margin.min()),
+        "success_rate": successes / n,
+        "success_low": success_low,
+        "success_high": success_high,
         "seeds": seeds,
     }
 
@@ -322,8 +364,10 @@ def table3_chunks(config: ReproduceConfig) -> list[Chunk]:
 
 
 def table3(config: ReproduceConfig, results: dict) -> tuple[list[dict], dict]:
-    """Table 3 and the per-step centralized margins of Figs. 5-7, from the chunks' results."""
-    rows, margins = [], {}
+    """Table 3 and the per-step margins of Figs. 5-7 (``{"centralized" | "decentralized":
+    {(scheme, gamma): (episodes, steps)}}``), from the chunks' results."""
+    rows: list[dict] = []
+    margins: dict[str, dict] = {"centralized": {}, "decentralized": {}}
     chunks = table3_chunks(config)
     for gamma in config.gammas:
         for scheme in config.schemes:
@@ -332,11 +376,37 @@ def table3(config: ReproduceConfig, results: dict) -> tuple[list[dict], dict]:
             rows.append(
                 _table_row(batch, f"SeedSequence({config.seed}), {len(parts)} chunk(s) of {len(parts[0].seeds)}")
             )
-            margins[(scheme, float(gamma))] = batch.centralized_margin
+            margins["centralized"][(scheme, float(gamma))] = batch.centralized_margin
+            margins["decentralized"][(scheme, float(gamma))] = batch.decentralized_margin
     return rows, margins
 
 
-def _plot_margins(margins: dict, path: Path, dt: float) -> None:
+def below_zero(margins: dict, dt: float, tol: float = 1e-9) -> list[dict]:
+    """Where each scheme's decentralized margin goes below zero: episodes, steps, first time."""
+    rows = []
+    for (scheme, gamma), values in margins.items():
+        below = values < -tol
+        hit = below.any(axis=1)
+        first = np.where(hit, below.argmax(axis=1), -1)
+        rows.append({
+            "scheme": scheme, "gamma": gamma, "episodes_below_zero": int(hit.sum()), "episodes": int(values.shape[0]),
+            "step_fraction_below_zero": float(below.mean()),
+            "earliest_time_below_zero": float(first[hit].min() * dt) if hit.any() else "",
+            "lowest": float(values.min()),
+        })  # fmt: skip
+    return rows
+
+
+_MARGIN_LABELS = {
+    "centralized": ("min over pairs of (10)", "Centralized condition (10) with applied inputs (Figs. 5-7)"),
+    "decentralized": (
+        "min over robots, rows of b - a.u",
+        "Each robot's decentralized constraint (42)/(17)/(44) with its applied input (the paper's Figs. 5-7)",
+    ),
+}
+
+
+def _plot_margins(margins: dict, path: Path, dt: float, kind: str = "centralized") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -358,10 +428,10 @@ def _plot_margins(margins: dict, path: Path, dt: float) -> None:
             ax.set_title(f"{scheme}, gamma = {gamma:g}", fontsize=9)
             ax.grid(alpha=0.3)
             if c == 0:
-                ax.set_ylabel("min over pairs of (10)")
+                ax.set_ylabel(_MARGIN_LABELS[kind][0], fontsize=8)
             if r == len(schemes) - 1:
                 ax.set_xlabel("time (s)")
-    fig.suptitle("Centralized condition (10) with applied inputs, every trial overlaid (Figs. 5-7)")
+    fig.suptitle(f"{_MARGIN_LABELS[kind][1]}, every trial overlaid")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -380,7 +450,7 @@ def sensitivity_chunks(config: ReproduceConfig) -> list[Chunk]:
                                                     "position_perturbation": float(p),
                                                     "velocity_perturbation": float(p)},
               run_kwargs={"compute": config.compute})
-        for g in config.gammas for scheme in config.schemes for r in config.radii for p in config.perturbations
+        for g in config.gammas for scheme in config.sweep_schemes for r in config.radii for p in config.perturbations
     ]  # fmt: skip
 
 
@@ -400,7 +470,7 @@ def sensitivity(config: ReproduceConfig, results: dict) -> list[dict]:
 
 def _sweep_markdown(rows: list[dict], config: ReproduceConfig) -> str:
     parts = []
-    for scheme in config.schemes:
+    for scheme in config.sweep_schemes:
         header = ["gamma \\ (radius, perturbation)"] + [
             f"({r:g}, {p:g})" for r in config.radii for p in config.perturbations
         ]
@@ -415,6 +485,93 @@ def _sweep_markdown(rows: list[dict], config: ReproduceConfig) -> str:
             lines.append(f"| {gamma:g} | " + " | ".join(cells) + " |")
         parts.append("\n".join(lines))
     return "\n\n".join(parts)
+
+
+# ----------------------------------------------------------------------------- the unstated perturbation
+
+
+def perturbation_chunks(config: ReproduceConfig) -> list[Chunk]:
+    """The symmetric column at every gamma for each size and distribution of the initial
+    perturbation, all cells on the same seeds (the first child of ``SeedSequence(seed + 2)``)."""
+    seeds = tuple(chunk_seeds(config.seed + 2, 1, config.perturbation_trials)[0])
+    return [
+        Chunk(key=f"perturb__{dist}__gamma{float(g):g}__p{float(size):g}", scenario="paper_2d", scheme="symmetric",
+              seeds=seeds, changes={"gamma": float(g), "position_perturbation": float(size),
+                                    "velocity_perturbation": float(size), "perturbation": dist},
+              run_kwargs={"compute": config.compute})
+        for dist in PERTURBATIONS for size in config.perturbation_sizes for g in config.gammas
+    ]  # fmt: skip
+
+
+def perturbation_fit(config: ReproduceConfig, results: dict) -> tuple[list[dict], list[dict]]:
+    """Counts per (distribution, size, gamma), and per setting how well they explain the paper's
+    symmetric column: the log-likelihood of the paper's counts (of 100) under binomials with our
+    rates ((k + 1/2) / (n + 1), so that 0 and n stay possible) and the distance sum |100 k/n - paper|."""
+    cells: list[dict[str, Any]] = []
+    fits: list[dict[str, Any]] = []
+    for dist in PERTURBATIONS:
+        for size in config.perturbation_sizes:
+            loglik, distance, counts = 0.0, 0.0, []
+            for gamma in config.gammas:
+                batch = results[f"perturb__{dist}__gamma{float(gamma):g}__p{float(size):g}"]
+                k, n = batch.no_solution_episodes, batch.episodes
+                low, high = wilson_interval(k, n)
+                cells.append({"perturbation": dist, "size": size, "gamma": gamma, "trials": n,
+                              "no_solution_episodes": k, "no_solution_low": low * n,
+                              "no_solution_high": high * n})  # fmt: skip
+                paper = PAPER_TABLE3.get(("symmetric", float(gamma)))
+                if paper is not None:
+                    rate = (k + 0.5) / (n + 1)
+                    loglik += (
+                        math.log(math.comb(100, paper)) + paper * math.log(rate) + (100 - paper) * math.log(1 - rate)
+                    )
+                    distance += abs(100 * k / n - paper)
+                counts.append(f"{k}/{n}")
+            fits.append({"perturbation": dist, "size": size, "counts": " ".join(counts),
+                         "log_likelihood": loglik, "distance": distance})  # fmt: skip
+    fits.sort(key=lambda row: -row["log_likelihood"])
+    return cells, fits
+
+
+# ----------------------------------------------------------------------------- what real robots add
+
+
+def robot_effects(out: Path, seed: int = 0, compute: str = "auto") -> list[dict]:
+    """The rail experiment with a control delay, an actuator lag or input saturation (one at a
+    time, :data:`ROBOT_EFFECTS`): closest approach and no-solution steps of both schemes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    base = make_scenario("robot_experiment")
+    r_s = base.cbf.r_s
+    rows = []
+    for effect in ROBOT_EFFECTS:
+        label = ", ".join(f"{k} = {v:g}" for k, v in effect.items()) or "none"
+        for scheme in ("symmetric", "asymmetric"):
+            run = bounds_run(base.replace(**effect), scheme, seed=seed, compute=compute)
+            closest = float(run["gap"].min())
+            rows.append({"effect": label, "scheme": scheme, "closest_approach": closest,
+                         "breach": closest < r_s - COLLISION_TOL,
+                         "no_solution_steps": int((~run["feasible"]).sum())})  # fmt: skip
+    write_csv(out / "robot_experiment_effects.csv", rows, list(rows[0]))
+    labels: list[str] = list(dict.fromkeys(str(r["effect"]) for r in rows))
+    fig, ax = plt.subplots(figsize=(11, 3.8))
+    x = np.arange(len(labels))
+    for k, scheme in enumerate(("symmetric", "asymmetric")):
+        values = [r["closest_approach"] for r in rows if r["scheme"] == scheme]
+        ax.bar(x + (k - 0.5) * 0.38, values, width=0.38, label=scheme)
+    ax.axhline(r_s, color="tab:red", ls="--", label="r_s")
+    ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
+    ax.set_ylim(r_s * 0.8, None)
+    ax.set_ylabel("closest approach of the centre robot (m)")
+    ax.set_title("robot_experiment with a control delay (steps of 0.1 s), an actuator lag (s) or saturation (m/s^2)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "fig12_13_robot_effects.png", dpi=120)
+    plt.close(fig)
+    return rows
 
 
 # ----------------------------------------------------------------------------- report
@@ -450,7 +607,9 @@ def reproduce(config: ReproduceConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     scenario_2d = make_scenario("paper_2d")
-    chunks = table3_chunks(config) + (sensitivity_chunks(config) if config.sweep else [])
+    chunks = table3_chunks(config)
+    if config.sweep:
+        chunks += sensitivity_chunks(config) + perturbation_chunks(config)
     if _compiled.resolve(config.compute) == "numba":
         progress.say("loading the compiled kernels (a first run compiles them: a few seconds)")
         run_episodes(scenario_2d, "symmetric", seeds=[0], steps=2, compute=config.compute)  # compiles here, once
@@ -458,11 +617,12 @@ def reproduce(config: ReproduceConfig) -> dict:
     executor = make_executor(config.executor, config.ray_address, **local)
     where = f"{config.executor} executor" + (f", {executor.workers} worker(s)" if config.executor == "local" else "")
     summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()}}
-    progress.say("Figs. 2-3 (paper_1d) and 10-13 (robot_experiment, with its sensing-noise sweep)")
+    progress.say("Figs. 2-3 (paper_1d) and 10-13 (robot_experiment: sensing noise, delay, lag, saturation)")
     summary["paper_1d"] = figures_1d(out, seed=config.seed, compute=config.compute)
     summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed, compute=config.compute)
+    summary["robot_effects"] = robot_effects(out, seed=config.seed, compute=config.compute)
     progress.say(
-        f"Table 3{' and the sensitivity sweep' if config.sweep else ''}: {len(chunks)} chunks, "
+        f"Table 3{' and the sweeps' if config.sweep else ''}: {len(chunks)} chunks, "
         f"{sum(len(c.seeds) for c in chunks)} episodes of {scenario_2d.max_cycles} steps, on the {where}"
     )
     with progress.chunks(chunks):
@@ -471,13 +631,19 @@ def reproduce(config: ReproduceConfig) -> dict:
     rows, margins = table3(config, results)
     write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
     (out / "table3.md").write_text(markdown_table(rows, TABLE3_MD_COLUMNS) + "\n")
-    _plot_margins(margins, out / "fig5_7_centralized_margin.png", scenario_2d.dt)
+    _plot_margins(margins["centralized"], out / "fig5_7_centralized_margin.png", scenario_2d.dt)
+    _plot_margins(margins["decentralized"], out / "fig5_7_decentralized_margin.png", scenario_2d.dt, "decentralized")
     summary["table3"] = rows
+    summary["decentralized_below_zero"] = below_zero(margins["decentralized"], scenario_2d.dt)
     if config.sweep:
         sweep_rows = sensitivity(config, results)
         write_csv(out / "sensitivity.csv", sweep_rows, list(sweep_rows[0]))
         (out / "sensitivity.md").write_text(_sweep_markdown(sweep_rows, config) + "\n")
         summary["sensitivity"] = sweep_rows
+        cells, fits = perturbation_fit(config, results)
+        write_csv(out / "perturbation.csv", cells, list(cells[0]))
+        write_csv(out / "perturbation_fit.csv", fits, list(fits[0]))
+        summary["perturbation_fit"] = fits
     summary["run_time_s"] = time.perf_counter() - started
     summary["versions"] = _versions()
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
@@ -537,11 +703,32 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         "",
         "The asymmetric column is the paper's: no no-solution at any gamma, and no pair closer than r_s beyond "
         "the zero-order hold's round-off. The symmetric and speed-ratio counts depend on what the paper leaves "
-        "open (circle radius, perturbation size); see the sensitivity sweep. Speed-ratio is implemented as "
-        "printed in (44)-(45), whose weights add to 1, not 2: its rows are then stricter than (10), which changes "
-        "how often it fails; the paper reports 100/100/100.",
+        "open (circle radius, perturbation size, which reading of (45)); see below. `no_solution_95` is the "
+        "95 % Wilson interval of our count; `paper_outside_95` says whether the paper's count lies outside it "
+        "(the paper's count is a sample of 100 too, so this is a screen, not a test).",
+        "",
+        *_table3_findings(summary, rows),
         "",
         "![margins](fig5_7_centralized_margin.png)",
+        "",
+        'The paper plots "the minimum constraint inequality (42)": each robot\'s own rows, `b_ij - a_ij . u_i`, '
+        "with its applied input. Per robot it is >= 0 whenever its QP had a solution, and below zero exactly where "
+        "the robot's input came from the fallback. Where each scheme goes below zero (over every episode):",
+        "",
+        markdown_table(
+            summary["decentralized_below_zero"],
+            [
+                "scheme",
+                "gamma",
+                "episodes_below_zero",
+                "episodes",
+                "step_fraction_below_zero",
+                "earliest_time_below_zero",
+                "lowest",
+            ],
+        ),  # fmt: skip
+        "",
+        "![decentralized margins](fig5_7_decentralized_margin.png)",
         "",
         "## robot_experiment (Figs. 10-13)",
         "",
@@ -564,6 +751,8 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         "",
         markdown_table(rail["noise_sweep"], ["scheme", "position_noise", "no_solution_steps", "closest_approach"]),
         "",
+        *_robot_effect_findings(summary["robot_effects"], rex.cbf.r_s),
+        "",
     ]
     if "sensitivity" in summary:
         lines += [
@@ -575,6 +764,97 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
             "",
             _sweep_markdown(summary["sensitivity"], config),
             "",
+            *_perturbation_findings(summary["perturbation_fit"], config),
+            "",
         ]
     lines += ["## Versions", "", "```", json.dumps(summary["versions"], indent=2), "```", ""]
     return "\n".join(lines)
+
+
+_READING_WEIGHTS = {  # w2_ij of each reading, in Markdown (escaped bars)
+    "speed_ratio": r"\|v_j\| / (\|v_i\| + \|v_j\|), sum 1 (as printed)",
+    "speed_ratio_sum2": r"2 \|v_j\| / (\|v_i\| + \|v_j\|), sum 2",
+    "speed_ratio_own": r"\|v_i\| / (\|v_i\| + \|v_j\|), sum 1",
+    "speed_ratio_own_sum2": r"2 \|v_i\| / (\|v_i\| + \|v_j\|), sum 2",
+}
+
+
+def _table3_findings(summary: dict, rows: list[dict]) -> list[str]:
+    """The paragraphs on the uncertainty and on the speed-ratio readings, from the numbers."""
+    compared = [r for r in rows if r["paper_outside_95"]]
+    outside = [
+        f"{r['scheme']} at gamma {r['gamma']:g} ({r['no_solution_episodes']} vs {r['paper_no_solution_episodes']})"
+        for r in compared
+        if r["paper_outside_95"] == "yes"
+    ]
+    lines = [
+        f"**Uncertainty.** {len(outside)} of {len(compared)} cells differ from the paper beyond our 95 % "
+        f"interval: {', '.join(outside) or 'none'}.",
+        "",
+    ]
+    readings = [s for s in _READING_WEIGHTS if any(r["scheme"] == s for r in rows)]
+    if len(readings) < 2:
+        return lines
+    counts = {s: [r for r in rows if r["scheme"] == s] for s in readings}
+    distance = {s: sum(abs(100 * r["no_solution_episodes"] / r["trials"] - 100) for r in counts[s]) for s in readings}
+    nearest = min(distance.values())
+    best = [s for s in readings if distance[s] == nearest]
+    gammas = " | ".join(f"gamma {r['gamma']:g}" for r in counts[readings[0]])
+    lines += [
+        "**Which reading of the speed-ratio scheme gives the paper's 100 / 100 / 100?** Episodes with any "
+        "no-solution per gamma (distance: the sum over gammas of |100 k/n - 100|):",
+        "",
+        f"| reading | w2_ij | {gammas} | distance |",
+        "|---|---|" + "---|" * len(counts[readings[0]]) + "---|",
+    ]
+    for s in readings:
+        cells = " | ".join(f"{r['no_solution_episodes']}/{r['trials']}" for r in counts[s])
+        lines.append(f"| {s} | {_READING_WEIGHTS[s]} | {cells} | {distance[s]:.0f} |")
+    names = " and ".join(f"`{s}`" for s in best)
+    exchanged = ""
+    if all("own" in s for s in best):
+        exchanged = " (the speeds of (45) exchanged: the faster robot of a pair gets the looser row)"
+    lines += [
+        "",
+        f"Closest to the paper: {names}{exchanged}. A hypothesis, not a fact about the authors' code: the "
+        f"paper's speed-ratio column is consistent with {names}, and not with (45) as printed at our "
+        "perturbation. Rescaling the weights to add to 2, as (41) requires, is the same as doubling gamma "
+        "(`speed_ratio_sum2` at gamma is `speed_ratio` at 2 gamma), so it only moves the counts along the gamma axis.",
+    ]
+    return lines
+
+
+def _perturbation_findings(fits: list[dict], config: ReproduceConfig) -> list[str]:
+    top = fits[:3]
+    return [
+        "## The perturbation the paper did not state",
+        "",
+        f"The symmetric column for each size (std, m and m/s) and distribution of the initial perturbation, "
+        f"{config.perturbation_trials} episodes per cell on the same seeds (SeedSequence({config.seed + 2})); "
+        "full counts with 95 % intervals in `perturbation.csv`, every setting's fit in `perturbation_fit.csv`. "
+        "The fit is the log-likelihood of the paper's 74 / 85 / 100 (of 100) under binomials with our rates "
+        "((k + 1/2) / (n + 1)), and the distance sum |100 k/n - paper|. Best settings:",
+        "",
+        markdown_table(top, ["perturbation", "size", "counts", "log_likelihood", "distance"]),
+        "",
+        f"Finding: the paper's symmetric counts are best explained by a {top[0]['perturbation']} perturbation of "
+        f"about {top[0]['size']:g} (m, m/s) here; the defaults are not changed to match the paper.",
+    ]
+
+
+def _robot_effect_findings(rows: list[dict], r_s: float) -> list[str]:
+    breached = {s: [r["effect"] for r in rows if r["scheme"] == s and r["breach"]] for s in ("symmetric", "asymmetric")}
+    return [
+        "### What real robots add: delay, actuator lag, saturation",
+        "",
+        "The same rail experiment with one effect at a time (a control delay in steps of 0.1 s, a first-order "
+        "actuator lag in s, saturation of the applied input in m/s^2; the filter knows none of them). Theorem 2 "
+        "assumes none of them. `breach`: closer than r_s - 1e-6.",
+        "",
+        markdown_table(rows, ["effect", "scheme", "closest_approach", "breach", "no_solution_steps"]),
+        "",
+        f"Symmetric breaches r_s = {r_s} m with: {', '.join(breached['symmetric']) or 'none of these'}; "
+        f"asymmetric with: {', '.join(breached['asymmetric']) or 'none of these'}.",
+        "",
+        "![effects](fig12_13_robot_effects.png)",
+    ]

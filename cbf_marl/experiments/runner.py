@@ -29,6 +29,9 @@ class EpisodeBatch:
         first_no_solution_step: ``(B, N)``, -1 if never.
         infeasible_per_step: ``(B, T)`` robots without a solution at each step.
         centralized_margin: ``(B, T)`` min over pairs of (10) with the applied inputs.
+        decentralized_margin: ``(B, T)`` min over robots and rows of ``b_ij - a_ij . u_i`` with
+            the applied inputs (the quantity of (42) and its counterparts; < 0 only where a
+            robot's input came from ``on_infeasible``).
         min_distance_per_step: ``(B, T)`` closest pair after each step, m.
         collisions: ``(B,)`` pairs that came closer than ``r_s - COLLISION_TOL``.
         success: ``(B,)`` rendezvous reached at the end.
@@ -47,6 +50,7 @@ class EpisodeBatch:
     first_no_solution_step: np.ndarray
     infeasible_per_step: np.ndarray
     centralized_margin: np.ndarray
+    decentralized_margin: np.ndarray
     min_distance_per_step: np.ndarray
     collisions: np.ndarray
     success: np.ndarray
@@ -130,6 +134,7 @@ def run_episodes(
     n = scenario.n_agents
     infeasible = np.zeros((n_envs, steps), dtype=np.int64)
     centralized = np.zeros((n_envs, steps))
+    decentralized = np.zeros((n_envs, steps))
     closest = np.zeros((n_envs, steps))
     pair_min = np.full((n_envs, n, n), np.inf)
     returns = np.zeros((n_envs, n))
@@ -144,6 +149,7 @@ def run_episodes(
         assert out is not None  # the engine has a shield
         infeasible[:, t] = (~out.result.feasible).sum(axis=-1)
         centralized[:, t] = shielded.last_centralized
+        decentralized[:, t] = out.margin.min(axis=-1)
         closest[:, t] = result.nearest_distance.min(axis=-1)
         np.minimum(pair_min, pairwise_distance(engine.positions), out=pair_min)
         returns += result.rewards
@@ -162,6 +168,7 @@ def run_episodes(
         first_no_solution_step=stats.first_no_solution_step.copy(),
         infeasible_per_step=infeasible,
         centralized_margin=centralized,
+        decentralized_margin=decentralized,
         min_distance_per_step=closest,
         collisions=collisions,
         success=engine.success(),
