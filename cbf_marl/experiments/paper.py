@@ -564,7 +564,7 @@ def robot_effects(out: Path, seed: int = 0, compute: str = "auto") -> list[dict]
         ax.bar(x + (k - 0.5) * 0.38, values, width=0.38, label=scheme)
     ax.axhline(r_s, color="tab:red", ls="--", label="r_s")
     ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
-    ax.set_ylim(r_s * 0.8, None)
+    ax.set_ylim(0.0, None)
     ax.set_ylabel("closest approach of the centre robot (m)")
     ax.set_title("robot_experiment with a control delay (steps of 0.1 s), an actuator lag (s) or saturation (m/s^2)")
     ax.legend(fontsize=8)

@@ -1,0 +1,33 @@
+"""Every Python block of the README runs on its own, as a script, and prints what the text says."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_the_readme_has_python_blocks():
+    assert len(BLOCKS) >= 2
+
+
+@pytest.mark.parametrize("index", range(len(BLOCKS)))
+def test_readme_block_runs_as_a_script(index, tmp_path):
+    script = tmp_path / f"block_{index}.py"
+    script.write_text(BLOCKS[index])
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip(), "a README block should print what its text says"
+
+
+def test_the_math_block_prints_the_squeeze(tmp_path):
+    """The second block's comment: the centre robot is squeezed, the outer ones are not."""
+    block = next(b for b in BLOCKS if "qp.solve" in b)
+    script = tmp_path / "squeeze.py"  # not math.py: it would shadow the standard library
+    script.write_text(block)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, check=True).stdout
+    assert "[ True False  True]" in out
