@@ -22,6 +22,13 @@ def check_positive(name: str, value: float) -> float:
     return number
 
 
+COLLISION_TOL = 1e-6
+"""Robots collide when closer than ``r_s - COLLISION_TOL`` m: the one definition that ``infos``,
+rewards and every reported count use. The zero-order hold lets a shielded pair dip below r_s by
+a discrete-time amount (measured up to 4.4e-7 m in ``paper_2d``); this keeps that round-off-sized
+dip apart from a real breach."""
+
+
 @dataclass(frozen=True)
 class CBFParams:
     """Parameters of the pairwise ECBF (8) and its condition (10).

@@ -25,14 +25,24 @@ PERTURBATIONS = ("gaussian", "box", "position_box")
 
 
 def check_initial_state(
-    positions: np.ndarray, velocities: np.ndarray, r_s: float, n_agents: int
+    positions: np.ndarray, velocities: np.ndarray, r_s: float, n_agents: int, rail_y: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Validate an explicit initial state: shapes ``(N, 2)``, finite, every distance >= r_s."""
+    """Validate an explicit initial state: shapes ``(N, 2)``, finite, every distance >= r_s, and
+    for robots on a rail at ``y = rail_y``, every robot on it and moving along it."""
     positions = as_float_array("positions", positions, last_dims=(2,), min_ndim=2)
     velocities = as_float_array("velocities", velocities, last_dims=(2,), min_ndim=2)
     for name, array in (("positions", positions), ("velocities", velocities)):
         if array.shape != (n_agents, 2):
             raise InvalidArgumentError(f"{name} must have shape ({n_agents}, 2), got {array.shape}")
+    if rail_y is not None:
+        if np.any(positions[:, 1] != rail_y):
+            raise InvalidArgumentError(
+                f"positions: robots on the rail need y = {rail_y:g}, got {positions[:, 1].tolist()}"
+            )
+        if np.any(velocities[:, 1] != 0.0):
+            raise InvalidArgumentError(
+                f"velocities: robots on the rail move along x only, got {velocities[:, 1].tolist()}"
+            )
     closest = float(pairwise_distance(positions).min())
     if closest < r_s:
         raise UnsafeStateError(f"positions: two robots start {closest:.6g} m apart, closer than r_s = {r_s:g} m")
@@ -148,6 +158,11 @@ class Scenario:
         """Unperturbed initial ``(positions, velocities)``, each ``(N, 2)``."""
         raise NotImplementedError
 
+    def check_state(self, positions, velocities) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`check_initial_state` for this scenario (its r_s, N and rail)."""
+        rail_y = self.goal[1] if self.rail else None
+        return check_initial_state(positions, velocities, self.cbf.r_s, self.n_agents, rail_y)
+
     @property
     def extent(self) -> float:
         """Half-width of the square the robots live in, for rendering, m."""
@@ -163,7 +178,7 @@ class Scenario:
         """
         positions, velocities = self.nominal_state()
         if not (self.position_perturbation or self.velocity_perturbation):
-            return check_initial_state(positions, velocities, self.cbf.r_s, self.n_agents)
+            return self.check_state(positions, velocities)
         axes = 1 if self.rail else 2
         shape = (self.n_agents, axes)
         for _ in range(_RESAMPLE_TRIES):
@@ -317,7 +332,7 @@ class CustomScenario(Scenario):
         velocities = np.asarray(self.velocities, dtype=float) if len(self.velocities) else np.zeros_like(positions)
         object.__setattr__(self, "n_agents", int(positions.shape[0]) if positions.ndim == 2 else 0)
         super().__post_init__()
-        positions, velocities = check_initial_state(positions, velocities, self.cbf.r_s, self.n_agents)
+        positions, velocities = self.check_state(positions, velocities)
         object.__setattr__(self, "positions", tuple(map(tuple, positions)))
         object.__setattr__(self, "velocities", tuple(map(tuple, velocities)))
 

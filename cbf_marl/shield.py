@@ -132,7 +132,13 @@ class CBFShield:
             raise InvalidArgumentError(f"tol must be a finite number >= 0, got {tol!r}")
         self.tol = float(tol)
         self.on_infeasible = check_choice("on_infeasible", on_infeasible, qp.FALLBACKS)
-        if neighbors is not None and not isinstance(neighbors, np.ndarray):
+        if isinstance(neighbors, np.ndarray):
+            if neighbors.dtype != bool or neighbors.ndim not in (2, 3) or neighbors.shape[-1] != neighbors.shape[-2]:
+                raise InvalidArgumentError(
+                    "neighbors: a mask must be a bool array (N, N) or (B, N, N), "
+                    f"got dtype {neighbors.dtype} and shape {neighbors.shape}"
+                )
+        elif neighbors is not None:
             check_positive("neighbors (sensing radius)", neighbors)
         self.neighbors = neighbors
         self.u_max = None if u_max is None else check_positive("u_max", u_max)

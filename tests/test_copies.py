@@ -144,7 +144,7 @@ def test_supersuit_vector_env_keeps_the_shield(num_cpus):
         ss.pettingzoo_env_to_vec_env_v1(env), 2, num_cpus=num_cpus, base_class="stable_baselines3"
     )
     try:
-        obs = venv.reset()
+        obs, _ = venv.venv.reset(seed=0)  # seeded (SB3's reset() draws fresh seeds): a reproducible test
         closest, corrected = np.inf, 0.0
         for _ in range(400):
             obs, _, _, infos = venv.step(pd(obs))

@@ -263,3 +263,51 @@ def test_initial_perturbation_distributions(distribution):
     assert (np.abs(dv).max() == 0.0) == (distribution == "position_box")
     with pytest.raises(UnknownNameError, match="perturbation must be one of"):
         make_scenario("paper_2d", perturbation="laplace")
+
+
+def test_mistakes_fail_up_front_with_the_argument_named():
+    from cbf_marl.envs import RewardWeights
+    from cbf_marl.wrappers import SafetyFilter
+
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=3)
+    with pytest.warns(UserWarning, match=r"options: unknown key\(s\) \['position'\] ignored"):
+        env.reset(seed=0, options={"position": np.zeros((3, 2))})
+    with pytest.raises(InvalidArgumentError, match="options must be a dict or None, got str"):
+        env.reset(seed=0, options="x")
+    with pytest.raises(InvalidArgumentError, match="RewardWeights.progress must be a finite number"):
+        RewardWeights(progress=float("nan"))
+    with pytest.raises(InvalidArgumentError, match="reward_weights must be a RewardWeights or None, got str"):
+        rendezvous_v0.parallel_env(reward_weights="x")
+    with pytest.raises(InvalidArgumentError, match="tol must be a finite number >= 0, got -1"):
+        SafetyFilter(rendezvous_v0.parallel_env(), tol=-1)
+    with pytest.raises(InvalidArgumentError, match=r"neighbors: a mask must be \(20, 20\), got shape \(3, 3\)"):
+        SafetyFilter(rendezvous_v0.parallel_env(), neighbors=np.ones((3, 3), dtype=bool))
+    with pytest.raises(InvalidArgumentError, match="neighbors: a mask must be a bool array"):
+        SafetyFilter(rendezvous_v0.parallel_env(), neighbors=np.ones((20, 20)))
+    with pytest.raises(InvalidArgumentError, match="env must be a PettingZoo ParallelEnv"):
+        SafetyFilter(rendezvous_v0.env())
+    assert rendezvous_v0.parallel_env(action_bound=np.float32(2.0)).action_space("robot_0").high[0] == 2.0
+    env.reset(seed=0)
+    with pytest.raises(InvalidArgumentError, match=r"actions\['robot_0'\] must be real"):
+        env.step({a: np.array([1 + 2j, 0.0]) for a in env.agents})
+    with pytest.raises(InvalidArgumentError, match="drove the state of env"):
+        for _ in range(60):
+            env.step({a: np.array([1.7e308, 1.7e308]) for a in env.agents})
+    rail = make_scenario("robot_experiment")
+    with pytest.raises(InvalidArgumentError, match="robots on the rail need y = 0"):
+        RendezvousEngine(rail, 1).reset([0], positions=np.array([[-1.0, 0.0], [0.0, 0.1], [1.0, 0.0]]))
+
+
+def test_one_collision_definition():
+    """infos["collision"], the reward's penalty and the counts use r_s - COLLISION_TOL."""
+    from cbf_marl.params import COLLISION_TOL
+
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=2, k_neighbors=1)
+    r_s = env.scenario.cbf.r_s
+    for gap, collides in ((r_s - COLLISION_TOL / 2, False), (r_s - 2 * COLLISION_TOL, True)):
+        closing = np.array([[0.0, 0.0], [-(r_s - gap) / env.scenario.dt, 0.0]])
+        env.reset(seed=0, options={"positions": np.array([[0.0, 0.0], [r_s, 0.0]]), "velocities": closing})
+        _, rewards, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})
+        assert infos["robot_0"]["nearest_distance"] == pytest.approx(gap, abs=1e-12)
+        assert infos["robot_0"]["collision"] is collides
+        assert (rewards["robot_0"] < -0.5) is collides

@@ -16,7 +16,8 @@ from cbf_marl._formulas import norm
 from cbf_marl._validation import as_float_array
 from cbf_marl.cbf import nearest_distance
 from cbf_marl.errors import InvalidArgumentError
-from cbf_marl.scenarios import Scenario, check_initial_state
+from cbf_marl.params import COLLISION_TOL
+from cbf_marl.scenarios import Scenario
 
 
 @dataclass(frozen=True)
@@ -25,12 +26,21 @@ class RewardWeights:
 
     ``progress * (|g - p_i|_before - |g - p_i|_after) - effort * |u_i|^2 dt - collision * c_i``
 
-    where ``c_i`` is 1 while another robot is closer than r_s to robot i.
+    where ``c_i`` is 1 while another robot is closer than ``r_s - COLLISION_TOL`` to robot i
+    (:data:`cbf_marl.params.COLLISION_TOL`, the definition every count uses). Weights are finite.
     """
 
     progress: float = 1.0
     effort: float = 0.01
     collision: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("progress", "effort", "collision"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise InvalidArgumentError(f"RewardWeights.{name} must be a finite number, got {value!r}")
+            if not np.isfinite(value):
+                raise InvalidArgumentError(f"RewardWeights.{name} must be a finite number, got {value!r}")
 
 
 class Sensed:
@@ -119,6 +129,10 @@ class RendezvousEngine:
         self.n_envs = int(n_envs)
         self.n_agents = scenario.n_agents
         self.k_neighbors = int(k_neighbors)
+        if reward_weights is not None and not isinstance(reward_weights, RewardWeights):
+            raise InvalidArgumentError(
+                f"reward_weights must be a RewardWeights or None, got {type(reward_weights).__name__}"
+            )
         self.reward_weights = reward_weights or RewardWeights()
         self.compute = _compiled.resolve(compute)
         self.max_cycles = scenario.max_cycles
@@ -181,11 +195,10 @@ class RendezvousEngine:
                         f"positions and velocities must have shape ({len(ids)}, {self.n_agents}, 2) for "
                         f"{len(ids)} reset envs, got {positions.shape} and {velocities.shape}"
                     )
-                r_s = self.scenario.cbf.r_s
                 pairs = zip(positions, velocities, strict=True)
-                explicit = [check_initial_state(p, v, r_s, self.n_agents) for p, v in pairs]
+                explicit = [self.scenario.check_state(p, v) for p, v in pairs]
             else:
-                explicit = [check_initial_state(positions, velocities, self.scenario.cbf.r_s, self.n_agents)] * len(ids)
+                explicit = [self.scenario.check_state(positions, velocities)] * len(ids)
         for slot, env in enumerate(ids):  # resets are rare; each env keeps its own generator
             if seeds is not None and seeds[slot] is not None:
                 self._rngs[env] = np.random.default_rng(seeds[slot])
@@ -275,14 +288,19 @@ class RendezvousEngine:
         if sc.rail:
             inputs = inputs.copy()
             inputs[..., 1] = 0.0
-        self.positions, self.velocities = dynamics.step(
-            self.positions, self.velocities, inputs, mass=sc.cbf.mass, dt=sc.dt
-        )
+        positions, velocities = dynamics.step(self.positions, self.velocities, inputs, mass=sc.cbf.mass, dt=sc.dt)
+        if not (np.isfinite(positions).all() and np.isfinite(velocities).all()):
+            envs = sorted({int(e) for e in np.argwhere(~np.isfinite(positions + velocities))[:, 0]})
+            raise InvalidArgumentError(
+                f"actions: the inputs (largest |u| = {float(np.abs(inputs).max()):.3g}) drove the state of "
+                f"env(s) {envs[:10]} to infinity at step {int(self.steps.max()) + 1}; the step was not taken"
+            )
+        self.positions, self.velocities = positions, velocities
         self.steps += 1
         self._sensed = None
         goal_distance = norm(self.goal - self.positions)
         nearest = nearest_distance(self.positions, compute=self.compute)
-        collision = nearest < sc.cbf.r_s
+        collision = nearest < sc.cbf.r_s - COLLISION_TOL
         w = self.reward_weights
         rewards = (
             w.progress * (self._goal_distance - goal_distance)

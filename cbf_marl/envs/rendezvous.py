@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,7 @@ from cbf_marl._validation import check_choice
 from cbf_marl.cbf import nearest_distance
 from cbf_marl.envs.engine import RendezvousEngine, RewardWeights, StepResult
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
+from cbf_marl.params import COLLISION_TOL
 from cbf_marl.scenarios import Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine, ShieldOutput
 
@@ -151,8 +153,10 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         self.scenario = make_scenario(scenario, **scenario_params)
         if render_mode is not None:
             check_choice("render_mode", render_mode, self.metadata["render_modes"])
-        if not (isinstance(action_bound, (int, float)) and action_bound > 0):
-            raise InvalidArgumentError(f"action_bound must be a number > 0, got {action_bound!r}")
+        if isinstance(action_bound, bool) or not (
+            isinstance(action_bound, (int, float, np.integer, np.floating)) and action_bound > 0
+        ):
+            raise InvalidArgumentError(f"action_bound must be a number > 0 (inf: unbounded), got {action_bound!r}")
         self.render_mode = render_mode
         self.action_bound = float(action_bound)
         self._bound_float32 = float(np.float32(self.action_bound))  # what the float32 space holds
@@ -232,7 +236,16 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     # ------------------------------------------------------------------ reset / step
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        if options is not None and not isinstance(options, dict):
+            raise InvalidArgumentError(f"options must be a dict or None, got {type(options).__name__}")
         options = options or {}
+        unknown = sorted(set(options) - {"positions", "velocities"})
+        if unknown:  # PettingZoo's API test passes an unknown option: warn, as gymnasium does, never ignore silently
+            warnings.warn(
+                f"options: unknown key(s) {unknown} ignored; known: 'positions', 'velocities'",
+                UserWarning,
+                stacklevel=2,
+            )
         if seed is None and not self._seeded:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
         self._seeded = True
@@ -257,6 +270,9 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         if missing:
             raise InvalidArgumentError(f"actions: missing for agent(s) {missing}")
         agents = self.agents
+        for agent in agents:
+            if np.iscomplexobj(actions[agent]):
+                raise InvalidArgumentError(f"actions[{agent!r}] must be real, got {actions[agent]!r}")
         values = [np.asarray(actions[agent], dtype=np.float64) for agent in agents]
         for agent, value in zip(agents, values, strict=True):
             if value.shape != (2,):
@@ -349,13 +365,13 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             success = bool(engine.success()[0])
         else:
             goal, nearest, success = result.goal_distance[0], result.nearest_distance[0], bool(result.success[0])
-        r_s = self.scenario.cbf.r_s
+        limit = self.scenario.cbf.r_s - COLLISION_TOL  # the one collision definition
         step = int(engine.steps[0])
         return {
             a: {
                 "goal_distance": float(goal[i]),
                 "nearest_distance": float(nearest[i]),
-                "collision": bool(nearest[i] < r_s),
+                "collision": bool(nearest[i] < limit),
                 "success": success,
                 "step": step,
             }

@@ -22,8 +22,9 @@ import numpy as np
 from cbf_marl import _compiled, cbf
 from cbf_marl.envs import RendezvousEngine
 from cbf_marl.experiments.executors import Chunk, chunk_seeds, concatenate, episode_chunks, make_executor, run_chunks
-from cbf_marl.experiments.runner import COLLISION_TOL, EpisodeBatch, run_episodes
+from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.experiments.tables import markdown_table, wilson_interval, write_csv
+from cbf_marl.params import COLLISION_TOL
 from cbf_marl.scenarios import PERTURBATIONS, Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 

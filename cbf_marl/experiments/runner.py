@@ -9,13 +9,9 @@ import numpy as np
 
 from cbf_marl.cbf import pairwise_distance
 from cbf_marl.envs.engine import RendezvousEngine
+from cbf_marl.params import COLLISION_TOL
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
-
-COLLISION_TOL = 1e-6
-"""A pair counts as a collision when closer than ``r_s - COLLISION_TOL`` m. The zero-order hold
-lets a shielded pair dip below r_s by a discrete-time amount (measured up to 4.4e-7 m in
-``paper_2d``); this keeps that round-off-sized dip apart from a real breach."""
 
 
 @dataclass(frozen=True)

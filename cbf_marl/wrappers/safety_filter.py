@@ -83,6 +83,11 @@ class SafetyFilter(BaseParallelWrapper):
         if not isinstance(base, RendezvousEnv):
             raise InvalidArgumentError(f"env must wrap a rendezvous_v0 parallel env, got {type(base).__name__}")
         params = base.scenario.cbf if params is None else params
+        n_agents = base.scenario.n_agents
+        if isinstance(neighbors, np.ndarray) and neighbors.shape[-2:] != (n_agents, n_agents):
+            raise InvalidArgumentError(
+                f"neighbors: a mask must be ({n_agents}, {n_agents}), got shape {neighbors.shape}"
+            )
         shield = CBFShield(
             scheme,
             params,
