@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from cbf_marl import cbf, qp, schemes
 from cbf_marl._compiled import COMPUTES
+from cbf_marl._registration import register_with_pettingzoo
 from cbf_marl.errors import (
     CBFError,
     InfeasibleQPError,
@@ -19,6 +20,8 @@ from cbf_marl.errors import (
     UnsafeStateError,
 )
 from cbf_marl.params import CBFParams
+
+register_with_pettingzoo()  # pettingzoo.make("parallel", "cbf_marl/rendezvous-v0") after import cbf_marl
 
 __version__ = "0.1.0"
 

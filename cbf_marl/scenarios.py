@@ -158,6 +158,15 @@ class Scenario:
         """Unperturbed initial ``(positions, velocities)``, each ``(N, 2)``."""
         raise NotImplementedError
 
+    @property
+    def default_action_bound(self) -> float:
+        """The action space's bound when the env is given none: twice the largest nominal (PD)
+        input at the unperturbed start, and at least 1 (paper_2d: 2, paper_1d and
+        robot_experiment: 1). Finite, as SB3, SuperSuit, RLlib and TorchRL expect."""
+        positions, velocities = self.nominal_state()
+        largest = float(np.abs(self.nominal_input(positions, velocities)).max(initial=0.0))
+        return max(1.0, 2.0 * largest)
+
     def check_state(self, positions, velocities) -> tuple[np.ndarray, np.ndarray]:
         """:func:`check_initial_state` for this scenario (its r_s, N and rail)."""
         rail_y = self.goal[1] if self.rail else None

@@ -44,6 +44,7 @@ def test_pd_on_a_single_robot_converges_to_the_goal():
         position_perturbation=0.0,
         velocity_perturbation=0.0,
         goal=(0.5, -0.25),
+        action_bound=np.inf,  # the PD input from 50 m away is far outside the scenario's default bound
     )
     obs, _ = env.reset(
         seed=0, options={"positions": np.array([[3.0, 1.0], [-50.0, -50.0]]), "velocities": np.zeros((2, 2))}

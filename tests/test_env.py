@@ -131,7 +131,7 @@ def test_rewards_and_infos():
 
 
 def test_collision_penalty_and_success():
-    env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=2, max_cycles=5)
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=2, max_cycles=5, action_bound=np.inf)
     env.reset(seed=0, options={"positions": np.array([[0.0, 0.0], [0.081, 0.0]]), "velocities": np.zeros((2, 2))})
     _, rewards, *_, infos = env.step({"robot_0": np.array([0.0, 0.0]), "robot_1": np.array([-10.0, 0.0])})
     assert infos["robot_0"]["collision"] and infos["robot_1"]["collision"]
@@ -269,7 +269,7 @@ def test_mistakes_fail_up_front_with_the_argument_named():
     from cbf_marl.envs import RewardWeights
     from cbf_marl.wrappers import SafetyFilter
 
-    env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=3)
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=3, action_bound=np.inf)
     with pytest.warns(UserWarning, match=r"options: unknown key\(s\) \['position'\] ignored"):
         env.reset(seed=0, options={"position": np.zeros((3, 2))})
     with pytest.raises(InvalidArgumentError, match="options must be a dict or None, got str"):
@@ -311,3 +311,23 @@ def test_one_collision_definition():
         assert infos["robot_0"]["nearest_distance"] == pytest.approx(gap, abs=1e-12)
         assert infos["robot_0"]["collision"] is collides
         assert (rewards["robot_0"] < -0.5) is collides
+
+
+def test_the_default_action_space_is_finite_and_from_the_scenario():
+    for name, bound in (("paper_2d", 2.0), ("paper_1d", 1.0), ("robot_experiment", 1.0)):
+        space = rendezvous_v0.parallel_env(scenario=name).action_space("robot_0")
+        assert np.all(np.isfinite(space.low)) and space.high[0] == bound == make_scenario(name).default_action_bound
+    wide = make_scenario("paper_2d", radius=3.0)
+    assert wide.default_action_bound == pytest.approx(2 * wide.k * 3.0)  # twice the PD input at the start
+    assert rendezvous_v0.parallel_env(action_bound=np.inf).action_space("robot_0").high[0] == np.inf
+
+
+def test_pettingzoo_make_after_import_cbf_marl():
+    import subprocess
+    import sys
+
+    code = (
+        "import cbf_marl, pettingzoo; print(len(pettingzoo.make('parallel', 'cbf_marl/rendezvous-v0').possible_agents))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "20"

@@ -9,7 +9,14 @@ PACKAGE = Path(cbf_marl.__file__).parent
 
 # lower layers never import higher ones (the same layer may import within itself, without cycles)
 LAYERS = [
-    ["cbf_marl.errors", "cbf_marl.params", "cbf_marl._validation", "cbf_marl._formulas", "cbf_marl._kernel_source"],
+    [
+        "cbf_marl.errors",
+        "cbf_marl.params",
+        "cbf_marl._validation",
+        "cbf_marl._formulas",
+        "cbf_marl._kernel_source",
+        "cbf_marl._registration",
+    ],  # fmt: skip
     ["cbf_marl.schemes", "cbf_marl._compiled"],
     ["cbf_marl.cbf", "cbf_marl.qp", "cbf_marl.dynamics"],
     ["cbf_marl.scenarios", "cbf_marl.stats", "cbf_marl.envs.engine"],

@@ -146,7 +146,7 @@ def test_scheme_none_passes_actions_but_reports():
 
 
 def test_input_limit_rows():
-    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d"), scheme="asymmetric", u_max=0.8)
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", action_bound=np.inf), "asymmetric", u_max=0.8)
     obs, infos = env.reset(seed=0)
     big = {a: np.array([5.0, -3.0]) for a in env.agents}
     _, _, _, _, infos = env.step(big)

@@ -89,7 +89,9 @@ class RendezvousEnv(ParallelEnv, EzPickle):
       :class:`cbf_marl.scenarios.Scenario`.
     - ``n_agents``, ``max_cycles``: override the scenario's.
     - ``k_neighbors``: K, default 6.
-    - ``action_bound``: bound of the action space, default inf.
+    - ``action_bound``: bound of the action space; None (default) takes the scenario's
+      :attr:`~cbf_marl.scenarios.Scenario.default_action_bound` (paper_2d: 2, the others: 1);
+      ``np.inf`` for an unbounded space.
     - ``reward_weights``: :class:`cbf_marl.envs.RewardWeights`.
     - ``render_mode``: None, ``"rgb_array"`` or ``"human"`` (pygame window).
     - ``compute``: ``"auto"`` (default), ``"numpy"`` or ``"numba"`` (see :data:`cbf_marl.COMPUTES`).
@@ -128,7 +130,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         n_agents: int | None = None,
         max_cycles: int | None = None,
         k_neighbors: int = 6,
-        action_bound: float = np.inf,
+        action_bound: float | None = None,
         reward_weights: RewardWeights | None = None,
         render_mode: str | None = None,
         compute: str = "auto",
@@ -153,6 +155,8 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         self.scenario = make_scenario(scenario, **scenario_params)
         if render_mode is not None:
             check_choice("render_mode", render_mode, self.metadata["render_modes"])
+        if action_bound is None:
+            action_bound = self.scenario.default_action_bound
         if isinstance(action_bound, bool) or not (
             isinstance(action_bound, (int, float, np.integer, np.floating)) and action_bound > 0
         ):
@@ -168,7 +172,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         self.agents: list[str] = []
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
         obs_space = spaces.Box(-np.inf, np.inf, (self.engine.obs_dim,), np.float32)
-        act_space = spaces.Box(-action_bound, action_bound, (2,), np.float32)
+        act_space = spaces.Box(-self.action_bound, self.action_bound, (2,), np.float32)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         self.action_spaces = {a: act_space for a in self.possible_agents}
         self.state_space = spaces.Box(-np.inf, np.inf, (self.engine.state_dim,), np.float64)
