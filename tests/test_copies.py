@@ -155,3 +155,37 @@ def test_supersuit_vector_env_keeps_the_shield(num_cpus):
         venv.close()
     assert corrected > 0.1  # the shield acted
     assert closest >= R_S - DIP
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("num_cpus", [0, 2])
+def test_sb3_ppo_through_supersuit_keeps_the_shield(num_cpus):
+    """SB3's PPO on SuperSuit's vector env of the filtered env, the way SuperSuit's docs use it:
+    every step PPO takes (exploring, so any action in the space) keeps the pairs apart."""
+    ss = pytest.importorskip("supersuit")
+    sb3 = pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Closest(BaseCallback):
+        closest, steps = np.inf, 0
+
+        def _on_step(self) -> bool:
+            infos = self.locals["infos"]
+            Closest.closest = min(Closest.closest, min(info["nearest_distance"] for info in infos))
+            Closest.steps += 1
+            assert all("cbf" in info for info in infos)
+            return True
+
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=5, max_cycles=100), "asymmetric")
+    vec = ss.pettingzoo_env_to_vec_env_v1(env)
+    venv = ss.concat_vec_envs_v1(vec, 2, num_cpus=num_cpus, base_class="stable_baselines3")
+    # SuperSuit 3.11's SB3 wrapper forwards seed() to vector envs that have none, and SB3 2.x seeds
+    # at construction: give them the seeding SB3 expects (reset(seed=s) seeds env i with s + i)
+    venv.venv.seed = lambda seed=None: [venv.venv.reset(seed=seed), [seed] * venv.num_envs][1]
+    try:
+        model = sb3.PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+        model.learn(total_timesteps=2 * 5 * 64 * 3, callback=Closest())
+    finally:
+        venv.close()
+    assert Closest.steps >= 3 * 64
+    assert Closest.closest >= R_S - DIP
