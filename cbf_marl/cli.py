@@ -9,7 +9,7 @@ from pathlib import Path
 
 from cbf_marl import __version__
 from cbf_marl._compiled import COMPUTES
-from cbf_marl.errors import CBFError
+from cbf_marl.errors import CBFError, InvalidArgumentError
 from cbf_marl.experiments.executors import EXECUTORS
 
 
@@ -26,6 +26,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         "ray_address": args.ray_address,
         "workers": args.workers,
         "resume": args.resume,
+        "overwrite": args.overwrite,
         "compute": args.compute,
     }
     if args.trials is not None:
@@ -55,6 +56,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     from cbf_marl.experiments.evaluation import EVAL_COLUMNS, evaluate
     from cbf_marl.experiments.tables import markdown_table
 
+    if (args.resume or args.overwrite) and args.out is None:
+        raise InvalidArgumentError("--resume and --overwrite need --out (the checkpoints go to OUT.chunks/)")
+    for policy in args.policy:
+        if policy not in ("pd", "random") and not Path(policy).is_file():
+            raise InvalidArgumentError(f"--policy: {policy!r} is neither 'pd', 'random' nor a model.zip file")
+
     rows = evaluate(
         args.policy,
         args.scheme,
@@ -67,6 +74,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         ray_address=args.ray_address,
         workers=args.workers,
         compute=args.compute,
+        checkpoint_dir=None if args.out is None else Path(args.out).with_suffix(".chunks"),
+        resume=args.resume,
+        overwrite=args.overwrite,
     )
     print(markdown_table(rows, EVAL_COLUMNS))
     if args.out:
@@ -87,7 +97,10 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=EXECUTORS, action=_DeprecatedBackend, help=argparse.SUPPRESS)
     parser.add_argument("--ray-address", default=None, help="a running Ray cluster (default: start Ray locally)")
     parser.add_argument(
-        "--workers", type=int, default=None, help="processes of the local executor (default: every CPU; 1: in-process)"
+        "--workers",
+        type=_count(1),
+        default=None,
+        help="processes of the local executor (default: every CPU; 1: in-process)",
     )
     parser.add_argument(
         "--compute", choices=COMPUTES, default="auto", help="numpy, or numba kernels (auto: numba when installed)"
@@ -101,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     formatter = argparse.ArgumentDefaultsHelpFormatter
     parser = argparse.ArgumentParser(prog="cbf-marl", description="Decentralized CBF safety filters for robot swarms")
     parser.add_argument("--version", action="version", version=f"cbf-marl {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     sub = parser.add_subparsers(dest="command", required=True)
     rep = sub.add_parser(
         "reproduce",
@@ -109,13 +123,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--out", default="results", help="output folder")
     rep.add_argument("--quick", action="store_true", help="10 trials per Table 3 cell and 3 per sweep cell")
-    rep.add_argument("--trials", type=int, default=None, help="Table 3 trials per configuration (default 100)")
-    rep.add_argument("--sweep-trials", type=int, default=None, help="trials per sensitivity cell (default 20)")
-    rep.add_argument("--seed", type=int, default=0, help="seed of the SeedSequence every chunk's seeds come from")
+    rep.add_argument("--trials", type=_count(1), default=None, help="Table 3 trials per configuration (default 100)")
+    rep.add_argument("--sweep-trials", type=_count(1), default=None, help="trials per sensitivity cell (default 20)")
+    rep.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence every chunk's seeds come from")
     rep.add_argument("--no-sweep", action="store_true", help="skip the sensitivity sweep")
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_run_options(rep)
     rep.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run in OUT/chunks")
+    rep.add_argument("--overwrite", action="store_true", help="discard finished chunks in OUT/chunks and run all")
     rep.set_defaults(func=_reproduce)
 
     schemes = list(filter_schemes())
@@ -127,10 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--scheme", choices=schemes, default=defaults.scheme, help="shield during training")
     tr.add_argument("--scenario", default=defaults.scenario, help="scenario name")
     tr.add_argument("--gamma", type=float, default=defaults.gamma, help="CBF gamma (None: the scenario's)")
-    tr.add_argument("--n-agents", type=int, default=defaults.n_agents, help="robots (None: the scenario's)")
-    tr.add_argument("--timesteps", type=int, default=defaults.timesteps, help="robot-steps of experience")
-    tr.add_argument("--n-envs", type=int, default=defaults.n_envs, help="rendezvous envs stepped together")
-    tr.add_argument("--seed", type=int, default=defaults.seed, help="seeds Python, numpy, torch and the envs")
+    tr.add_argument("--n-agents", type=_count(2), default=defaults.n_agents, help="robots (None: the scenario's)")
+    tr.add_argument("--timesteps", type=_count(1), default=defaults.timesteps, help="robot-steps of experience")
+    tr.add_argument("--n-envs", type=_count(1), default=defaults.n_envs, help="rendezvous envs stepped together")
+    tr.add_argument("--seed", type=_count(0), default=defaults.seed, help="seeds Python, numpy, torch and the envs")
     tr.add_argument("--out", default=defaults.out, help="folder for model.zip, config.json, tb/")
     tr.add_argument("--compute", choices=COMPUTES, default=defaults.compute, help="numpy or numba kernels")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -146,22 +161,67 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--scheme", nargs="+", default=["asymmetric"], choices=schemes, help="filter schemes")
     ev.add_argument("--gamma", nargs="+", type=float, default=None, help="CBF gammas (default: the scenario's)")
-    ev.add_argument("--episodes", type=int, default=20, help="episodes per row")
-    ev.add_argument("--seed", type=int, default=0, help="seed of the SeedSequence the episode seeds come from")
+    ev.add_argument("--episodes", type=_count(1), default=20, help="episodes per row")
+    ev.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence the episode seeds come from")
     ev.add_argument("--scenario", default="paper_2d", help="scenario name")
     ev.add_argument("--out", default=None, help="CSV file for the table")
     _add_run_options(ev)
+    ev.add_argument("--resume", action="store_true", help="keep finished chunks in OUT.chunks/ (needs --out)")
+    ev.add_argument("--overwrite", action="store_true", help="discard finished chunks in OUT.chunks/ and run all")
     ev.set_defaults(func=_evaluate)
     return parser
+
+
+def _count(minimum: int):
+    """An argparse type: an integer >= ``minimum``, or a one-line error naming what came."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _writable_folder(path: Path) -> None:
+    """Create ``path`` and check that files can be written there, before any work."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".cbf-marl-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        raise InvalidArgumentError(f"--out: cannot write to {str(path)!r} ({error.strerror or error})") from None
+
+
+def _resume_hint(args: argparse.Namespace) -> str:
+    if args.command in ("reproduce", "evaluate") and getattr(args, "out", None):
+        argv = [a for a in sys.argv[1:] if a not in ("--resume", "--overwrite")]
+        return f"; to continue, run: cbf-marl {' '.join(argv)} --resume"
+    return ""
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "out", None) is not None:
+            out = Path(args.out)
+            _writable_folder(out.parent if args.command == "evaluate" else out)
         return args.func(args)
-    except CBFError as error:  # a user's mistake: one line, as argparse does
+    except CBFError as error:  # a user's mistake: one line, as argparse does (--debug: the traceback)
+        if args.debug:
+            raise
         parser.exit(2, f"cbf-marl: error: {error}\n")
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        parser.exit(130, f"cbf-marl: interrupted{_resume_hint(args)}\n")
 
 
 if __name__ == "__main__":

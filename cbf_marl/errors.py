@@ -23,6 +23,10 @@ class UnsafeStateError(InvalidArgumentError):
     """A state in which two robots are closer than the safe distance, or coincide."""
 
 
+class CheckpointError(CBFError):
+    """A checkpoint file that is damaged or holds another chunk's result."""
+
+
 class InfeasibleQPError(CBFError):
     """A robot's CBF quadratic program has no solution and ``on_infeasible="raise"``."""
 

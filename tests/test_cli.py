@@ -6,6 +6,7 @@ import dataclasses
 import pytest
 
 from cbf_marl import cli
+from cbf_marl.errors import UnknownNameError
 from cbf_marl.experiments.executors import LocalExecutor
 
 
@@ -34,14 +35,16 @@ def capture(monkeypatch, argv):
     return repr([dataclasses.asdict(a) if dataclasses.is_dataclass(a) else a for a in args]) + repr(kwargs)
 
 
-def other_value(action: argparse.Action):
+def other_value(action: argparse.Action, tmp_path):
     """A command-line value for ``action`` different from its default."""
     if action.nargs == 0:
         return []
+    if action.dest == "out":
+        return [str(tmp_path / "elsewhere")]
     if action.choices:
         choice = next(c for c in action.choices if c not in (action.default, [action.default], "auto"))
         return [choice] if action.nargs == "+" else [str(choice)]
-    if action.type is int:
+    if action.type is int or getattr(action.type, "__name__", "").startswith("integer"):
         return [str((action.default or 2) + 3)]
     if action.type is float:
         return ["0.7"]
@@ -55,17 +58,20 @@ def options(command):
 
 
 @pytest.mark.parametrize("command", list(TARGETS))
-def test_every_option_changes_what_runs(monkeypatch, command):
-    base = [command]
+def test_every_option_changes_what_runs(monkeypatch, tmp_path, command):
+    base = [command, "--out", str(tmp_path / "out.csv")] if command == "evaluate" else [command]
+    monkeypatch.chdir(tmp_path)  # default output folders land here
     default = capture(monkeypatch, base)
     checked = []
     for action in options(command):
         flag = action.option_strings[0]
-        values = other_value(action)
+        values = other_value(action, tmp_path)
         changed = capture(monkeypatch, [*base, flag, *(values if isinstance(values, list) else [values])])
         assert changed != default, f"{command} {flag} {values} is parsed and dropped"
         checked.append(flag)
     assert "--compute" in checked and len(checked) >= 8
+    if command != "train":
+        assert "--resume" in checked and "--overwrite" in checked
 
 
 @pytest.mark.parametrize("command", ["reproduce", "evaluate"])
@@ -119,3 +125,46 @@ def test_version(capsys):
     from cbf_marl import __version__
 
     assert capsys.readouterr().out.strip() == f"cbf-marl {__version__}"
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["reproduce", "--trials", "0"], "--trials: expected an integer >= 1, got 0"),
+        (["evaluate", "--episodes", "x"], "--episodes: expected an integer >= 1, got 'x'"),
+        (["evaluate", "--seed", "-1"], "--seed: expected an integer >= 0, got -1"),
+        (["evaluate", "--policy", "PD"], "--policy: 'PD' is neither 'pd', 'random' nor a model.zip file"),
+        (["evaluate", "--resume"], "--resume and --overwrite need --out"),
+    ],
+)
+def test_mistakes_are_one_line_before_any_work(argv, message, capsys):
+    with pytest.raises(SystemExit) as stop:
+        cli.main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert message in err[-1]
+
+
+def test_output_folder_checked_before_any_work(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["reproduce", "--quick", "--out", str(blocker / "results")])
+    assert stop.value.code == 2 and "--out: cannot write to" in capsys.readouterr().err
+
+
+def test_ctrl_c_exits_130_naming_resume(monkeypatch, tmp_path, capsys):
+    def interrupted(config):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("cbf_marl.experiments.paper.reproduce", interrupted)
+    monkeypatch.setattr("sys.argv", ["cbf-marl", "reproduce", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["reproduce", "--out", str(tmp_path)])
+    assert stop.value.code == 130
+    assert f"cbf-marl reproduce --out {tmp_path} --resume" in capsys.readouterr().err
+
+
+def test_debug_shows_the_traceback():
+    with pytest.raises(UnknownNameError):
+        cli.main(["--debug", "evaluate", "--scenario", "paper_3d", "--episodes", "1"])

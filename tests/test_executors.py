@@ -42,17 +42,45 @@ def test_resume_skips_finished_chunks(tmp_path, monkeypatch):
     # an interrupted run of all four chunks left c0 and c1: resume runs only c2 and c3
     stamp = tmp_path / "ck2"
     run_chunks(chunks, checkpoint_dir=stamp, fn=counting)
-    (stamp / "c2.pkl").unlink()
-    (stamp / "c3.pkl").unlink()
+    (stamp / "c2.json").unlink()
+    (stamp / "c3.json").unlink()
     calls.write_text("")
     resumed = run_chunks(chunks, checkpoint_dir=stamp, resume=True, fn=counting)
     assert calls.read_text().split() == ["c2", "c3"]
     assert resumed == {"c0": 1, "c1": 3, "c2": 5, "c3": 7}
     with pytest.raises(InvalidArgumentError, match="different run"):
         run_chunks(small_chunks(3), checkpoint_dir=stamp, resume=True, fn=counting)
+    with pytest.raises(InvalidArgumentError, match="holds 4 finished chunk"):  # nothing deleted unasked
+        run_chunks(chunks, checkpoint_dir=stamp, fn=counting)
+    assert len(list(stamp.glob("*.json"))) == 5  # four chunks and run.json, untouched
     calls.write_text("")
-    run_chunks(chunks, checkpoint_dir=stamp, resume=False, fn=counting)  # no resume: everything again
+    run_chunks(chunks, checkpoint_dir=stamp, overwrite=True, fn=counting)  # everything again
     assert len(calls.read_text().split()) == 4
+
+
+def test_checkpoints_are_data_checked_on_load(tmp_path, capsys):
+    """A checkpoint is an npz or JSON file that names its chunk: never unpickled, never merged
+    when damaged or foreign (those chunks run again, with a line naming the file)."""
+    chunks = [Chunk(key=f"k{g}", scenario="paper_2d", scheme="asymmetric", seeds=(1, 2), changes={"gamma": g},
+                    run_kwargs={"steps": 30}) for g in (1.0, 5.0)]  # fmt: skip
+    folder = tmp_path / "chunks"
+    first = run_chunks(chunks, checkpoint_dir=folder)
+    assert sorted(p.name for p in folder.iterdir()) == ["k1.0.npz", "k5.0.npz", "run.json"]
+    again = run_chunks(chunks, checkpoint_dir=folder, resume=True, fn=pytest.fail)  # loads both, runs none
+    for key in first:
+        for name, value in vars(first[key]).items():
+            np.testing.assert_array_equal(getattr(again[key], name), value)
+    # another chunk's file copied in, a truncated file, and a pickle: each is refused and rerun
+    (folder / "k5.0.npz").write_bytes((folder / "k1.0.npz").read_bytes())
+    data = (folder / "k1.0.npz").read_bytes()
+    (folder / "k1.0.npz").write_bytes(data[: len(data) // 2])
+    (folder / "k9.pkl").write_bytes(b"cos\nsystem\n(S'echo pwned'\ntR.")
+    rerun = run_chunks(chunks, checkpoint_dir=folder, resume=True)
+    err = capsys.readouterr().err
+    assert "k5.0.npz holds another chunk ('k1.0'), not 'k5.0'; running that chunk again" in err
+    assert "k1.0.npz is damaged" in err and "pwned" not in err
+    np.testing.assert_array_equal(rerun["k5.0"].centralized_margin, first["k5.0"].centralized_margin)
+    np.testing.assert_array_equal(rerun["k1.0"].centralized_margin, first["k1.0"].centralized_margin)
 
 
 def test_chunked_episodes_equal_one_batch():

@@ -68,6 +68,12 @@ def test_vec_env_bad_actions():
 def test_tiny_training_saves_a_model_that_loads_and_acts(tmp_path):
     path = train(TrainConfig(out=str(tmp_path / "run"), **TINY))
     assert path.exists() and (path.parent / "config.json").exists() and (path.parent / "tb").is_dir()
+    import json
+
+    record = json.loads((path.parent / "config.json").read_text())
+    assert record["scenario_params"]["n_agents"] == record["n_agents"] or record["n_agents"] is None
+    assert isinstance(record["scenario_params"]["n_agents"], int)  # typed, not strings
+    assert record["scenario_params"]["cbf"]["gamma"] == 1.0
     policy = load_policy(path)
     env = rendezvous_v0.parallel_env(n_agents=3)
     obs, _ = env.reset(seed=0)

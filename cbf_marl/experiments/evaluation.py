@@ -32,6 +32,7 @@ def evaluate(
     chunk_size: int = 25,
     checkpoint_dir: str | Path | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     backend: str | None = None,
     **run_kwargs,
 ) -> list[dict]:
@@ -49,7 +50,8 @@ def evaluate(
             :mod:`cbf_marl.experiments.executors`).
         workers: processes of the local executor (None: every CPU this process may use; 1:
             in this process).
-        checkpoint_dir, resume: write chunks there as they finish; skip those already there.
+        checkpoint_dir, resume, overwrite: write chunks there as they finish; with ``resume`` keep
+            those already there, with ``overwrite`` discard them (see :func:`run_chunks`).
         backend: deprecated name of ``executor``.
         run_kwargs: more :func:`~cbf_marl.experiments.run_episodes` arguments (``compute``,
             ``neighbors``, ``u_max``, ...).
@@ -78,7 +80,7 @@ def evaluate(
                            for c in range(n_chunks)]  # fmt: skip
     checkpoints = None if checkpoint_dir is None else Path(checkpoint_dir)
     runner = make_executor(executor, ray_address, **({"workers": workers} if executor == "local" else {}))
-    results = run_chunks(chunks, runner, checkpoint_dir=checkpoints, resume=resume)
+    results = run_chunks(chunks, runner, checkpoint_dir=checkpoints, resume=resume, overwrite=overwrite)
     rows = []
     for name, scheme, gamma, tag in configs:
         batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])  # type: ignore[misc]

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import pickle
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from cbf_marl import _compiled
-from cbf_marl.errors import InvalidArgumentError, MissingDependencyError, UnknownNameError
+from cbf_marl.errors import CheckpointError, InvalidArgumentError, MissingDependencyError, UnknownNameError
 from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.policies import load_policy
 from cbf_marl.scenarios import make_scenario
@@ -193,19 +193,79 @@ def _fingerprint(chunks: Sequence[Chunk]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+_CHECKPOINT_SUFFIXES = (".npz", ".json")
+
+
+def save_result(directory: Path, chunk: Chunk, result: object) -> Path:
+    """Write ``result`` of ``chunk`` as data, never a pickle: an :class:`EpisodeBatch` as ``.npz``
+    (its arrays, and its other fields as JSON), anything JSON-able as ``.json``; each file
+    carries the chunk's key and fingerprint. Atomic: a killed run leaves no half file."""
+    meta: dict[str, Any] = {"key": chunk.key, "fingerprint": _fingerprint([chunk])}
+    if isinstance(result, EpisodeBatch):
+        fields = vars(result)
+        arrays = {name: value for name, value in fields.items() if isinstance(value, np.ndarray)}
+        meta["fields"] = {name: value for name, value in fields.items() if name not in arrays}
+        path, tmp = directory / f"{chunk.key}.npz", directory / f"{chunk.key}.tmp.npz"
+        np.savez(tmp, __meta__=np.array(json.dumps(meta)), **arrays)  # type: ignore[arg-type]
+    else:
+        try:
+            text = json.dumps({**meta, "result": result})
+        except TypeError as error:
+            raise InvalidArgumentError(
+                f"checkpoints hold an EpisodeBatch or JSON data; chunk {chunk.key!r} returned {type(result).__name__}"
+            ) from error
+        path, tmp = directory / f"{chunk.key}.json", directory / f"{chunk.key}.tmp.json"
+        tmp.write_text(text)
+    tmp.replace(path)
+    return path
+
+
+def load_result(path: Path, chunk: Chunk) -> object:
+    """The result in checkpoint ``path`` if it is ``chunk``'s, read without running any code.
+
+    Raises:
+        CheckpointError: the file is damaged, or holds another chunk (key or fingerprint differ).
+    """
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["__meta__"]))
+                arrays = {name: data[name] for name in data.files if name != "__meta__"}
+        else:
+            meta = json.loads(path.read_text())
+    except Exception as error:  # any unreadable file is damaged, whatever the reader raised
+        raise CheckpointError(f"checkpoint {path} is damaged ({type(error).__name__}: {error})") from error
+    if meta.get("key") != chunk.key or meta.get("fingerprint") != _fingerprint([chunk]):
+        raise CheckpointError(f"checkpoint {path} holds another chunk ({meta.get('key')!r}), not {chunk.key!r}")
+    if path.suffix == ".npz":
+        try:
+            return EpisodeBatch(**meta["fields"], **arrays)
+        except TypeError as error:
+            raise CheckpointError(f"checkpoint {path} is damaged (fields: {error})") from error
+    return meta["result"]
+
+
+def _finished(directory: Path) -> list[Path]:
+    return sorted(p for p in directory.iterdir() if p.suffix in (*_CHECKPOINT_SUFFIXES, ".pkl") and p.stem != "run")
+
+
 def run_chunks(
     chunks: Sequence[Chunk],
     executor=None,
     *,
     checkpoint_dir: Path | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     fn: Callable = run_chunk,
     on_result: Callable[[Chunk], None] | None = None,
 ) -> dict[str, object]:
     """Run ``chunks`` on ``executor`` (default :class:`LocalExecutor`) and return ``{chunk.key: result}``.
 
-    With ``checkpoint_dir`` every result is written there as it arrives; ``resume=True``
-    loads the ones already there (for the same chunks) and runs only the rest.
+    With ``checkpoint_dir`` every result is written there as it arrives (:func:`save_result`).
+    ``resume=True`` loads the ones already there that belong to these chunks (each file is
+    checked: a damaged or foreign one is named on stderr and its chunk run again; pickles are
+    never loaded) and runs only the rest. Finished chunks are deleted only with
+    ``overwrite=True``; a folder that has some and neither option raises.
     """
     executor = executor or LocalExecutor()
     keys = [c.key for c in chunks]
@@ -218,27 +278,35 @@ def run_chunks(
         checkpoint_dir.mkdir(parents=True, exist_ok=True)
         stamp = checkpoint_dir / "run.json"
         fingerprint = _fingerprint(chunks)
-        if resume and stamp.exists():
-            if json.loads(stamp.read_text())["fingerprint"] != fingerprint:
+        finished = _finished(checkpoint_dir)
+        if resume:
+            if stamp.exists() and json.loads(stamp.read_text()).get("fingerprint") != fingerprint:
                 raise InvalidArgumentError(
                     f"resume: the checkpoints in {checkpoint_dir} belong to a different run (other chunks or "
-                    "seeds); use another --out or run without --resume"
+                    "seeds); use another --out, or --overwrite to discard them"
                 )
             for chunk in chunks:
-                path = checkpoint_dir / f"{chunk.key}.pkl"
-                if path.exists():
-                    results[chunk.key] = pickle.loads(path.read_bytes())
+                for suffix in _CHECKPOINT_SUFFIXES:
+                    path = checkpoint_dir / f"{chunk.key}{suffix}"
+                    if path.exists():
+                        try:
+                            results[chunk.key] = load_result(path, chunk)
+                        except CheckpointError as error:
+                            print(f"cbf-marl: {error}; running that chunk again", file=sys.stderr)
             todo = [c for c in chunks if c.key not in results]
-        else:
-            for old in checkpoint_dir.glob("*.pkl"):
+        elif finished and not overwrite:
+            raise InvalidArgumentError(
+                f"{checkpoint_dir} holds {len(finished)} finished chunk(s) of an earlier run: --resume keeps "
+                "them, --overwrite discards them"
+            )
+        elif finished:
+            for old in finished:
                 old.unlink()
         stamp.write_text(json.dumps({"fingerprint": fingerprint, "chunks": len(chunks)}) + "\n")
     for chunk, result in executor.map(fn, todo):
         results[chunk.key] = result
         if checkpoint_dir is not None:
-            tmp = checkpoint_dir / f"{chunk.key}.pkl.tmp"
-            tmp.write_bytes(pickle.dumps(result))
-            tmp.replace(checkpoint_dir / f"{chunk.key}.pkl")  # atomic: a killed run leaves no half file
+            save_result(checkpoint_dir, chunk, result)
         if on_result is not None:
             on_result(chunk)
     return results

@@ -89,6 +89,8 @@ class ReproduceConfig:
         compute: ``"auto"``, ``"numpy"`` or ``"numba"`` (see :data:`cbf_marl.COMPUTES`).
         resume: keep the chunks already in ``out/chunks`` from an interrupted run of the same
             configuration and run only the rest.
+        overwrite: discard the chunks already in ``out/chunks`` (without it, or ``resume``, a
+            folder holding some raises instead of deleting them).
     """
 
     out: Path = Path("results")
@@ -110,6 +112,7 @@ class ReproduceConfig:
     workers: int | None = None
     compute: str = "auto"
     resume: bool = False
+    overwrite: bool = False
 
     @classmethod
     def quick(cls, **changes) -> ReproduceConfig:
@@ -627,7 +630,14 @@ def reproduce(config: ReproduceConfig) -> dict:
         f"{sum(len(c.seeds) for c in chunks)} episodes of {scenario_2d.max_cycles} steps, on the {where}"
     )
     with progress.chunks(chunks):
-        results = run_chunks(chunks, executor, checkpoint_dir=out / "chunks", resume=config.resume, on_result=progress)
+        results = run_chunks(
+            chunks,
+            executor,
+            checkpoint_dir=out / "chunks",
+            resume=config.resume,
+            overwrite=config.overwrite,
+            on_result=progress,
+        )
     progress.say(f"writing the tables, Figs. 5-7 and report.md to {out}")
     rows, margins = table3(config, results)
     write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)

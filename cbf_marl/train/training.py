@@ -135,6 +135,6 @@ def train(config: TrainConfig | None = None, **overrides) -> Path:
     path = out / "model.zip"
     model.save(path)
     record = dataclasses.asdict(config)
-    record["scenario_params"] = {k: str(v) for k, v in dataclasses.asdict(config.make_scenario()).items()}
+    record["scenario_params"] = dataclasses.asdict(config.make_scenario())  # numbers stay numbers
     (out / "config.json").write_text(json.dumps(record, indent=2) + "\n")
     return path
