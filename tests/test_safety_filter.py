@@ -213,3 +213,56 @@ def test_reset_reports_whether_the_start_is_in_the_safe_set():
     assert infos["robot_0"]["cbf"]["in_safe_set"] is False
     _, infos = env.reset(seed=0)
     assert all(info["cbf"]["in_safe_set"] for info in infos.values())
+
+
+def test_flat_infos_have_the_same_numeric_keys_at_reset_and_step():
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_1d"), scheme="symmetric", infos="flat")
+    _, at_reset = env.reset(seed=0)
+    keys = set(at_reset["robot_1"])
+    squeezed = False
+    while env.agents:
+        _, _, _, _, infos = env.step(zero_actions(env))
+        assert set(infos["robot_1"]) == keys
+        assert all(isinstance(v, (bool, int, float)) for v in infos["robot_1"].values())
+        squeezed |= not infos["robot_1"]["cbf_feasible"]
+    assert squeezed and infos["robot_1"]["cbf_no_solution_steps"] == env.stats.no_solution_steps[0, 1]
+    assert infos["robot_1"]["cbf_first_no_solution_time"] == pytest.approx(1.4, abs=0.06)
+    assert pickle_roundtrip(env).unwrapped._info_format == "flat"
+
+
+def pickle_roundtrip(env):
+    import pickle
+
+    return pickle.loads(pickle.dumps(env))
+
+
+def test_torchrl_pettingzoo_wrapper_on_the_filter():
+    """TorchRL's own wrapper, the way its docs use it: check_env_specs, then a rollout; the
+    shield holds on every step the rollout takes."""
+    pytest.importorskip("torchrl")
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+    from torchrl.envs.utils import check_env_specs
+
+    env = SafetyFilter(
+        rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=6, radius=0.3, max_cycles=150, gamma=5.0),
+        scheme="asymmetric",
+        infos="flat",
+    )
+    wrapped = PettingZooWrapper(env=env, return_state=False, use_mask=False, categorical_actions=False)
+    check_env_specs(wrapped)
+    import torch
+
+    from cbf_marl.policies import PDPolicy
+
+    pd = PDPolicy.from_scenario(env.unwrapped.scenario)
+
+    def rush_to_the_goal(td):  # PD, three times as hard: the shield has work to do
+        action = 3.0 * pd(td["robot", "observation"].numpy())
+        td["robot", "action"] = torch.as_tensor(action, dtype=torch.float32).clamp(-2.0, 2.0)
+        return td
+
+    rollout = wrapped.rollout(150, policy=rush_to_the_goal)
+    info = rollout["next", "robot", "info"]
+    assert rollout.shape[0] == 150
+    assert float(info["nearest_distance"].min()) >= env.unwrapped.scenario.cbf.r_s - DISCRETE_TIME_TOLERANCE
+    assert float(info["cbf_correction"].max()) > 0.0  # the shield acted on the random actions

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import Any
 
@@ -22,6 +23,13 @@ from cbf_marl.scenarios import Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine, ShieldOutput
 
 _STATUS_NAMES = {int(status): status.name.lower() for status in qp.Status}
+INFO_FORMATS = ("nested", "flat")
+"""How a shielded env reports (:meth:`RendezvousEnv.install_shield`)."""
+_FLAT_AT_RESET = {  # "flat" infos before the first step: the values of a robot with nothing to do
+    "cbf_feasible": True, "cbf_max_violation": 0.0, "cbf_n_rows": 0, "cbf_n_active": 0, "cbf_correction": 0.0,
+    "cbf_margin": math.inf, "cbf_fallback_used": False, "cbf_status": 0, "cbf_centralized_margin": math.inf,
+    "cbf_no_solution_steps": 0, "cbf_first_no_solution_time": math.nan,
+}  # fmt: skip
 
 
 class RendezvousEnv(ParallelEnv, EzPickle):
@@ -168,6 +176,8 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             self.scenario, 1, k_neighbors=k_neighbors, reward_weights=reward_weights, compute=compute
         )
         self._shielded = ShieldedEngine(self.engine, None)
+        self._info_format = "nested"
+        self._start_h: list[float] = [math.inf] * self.scenario.n_agents
         self.possible_agents = [f"robot_{i}" for i in range(self.scenario.n_agents)]
         self.agents: list[str] = []
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
@@ -183,8 +193,12 @@ class RendezvousEnv(ParallelEnv, EzPickle):
 
     # ------------------------------------------------------------------ the shield
 
-    def install_shield(self, shield: CBFShield) -> None:
+    def install_shield(self, shield: CBFShield, *, infos: str = "nested") -> None:
         """Filter every step of this env through ``shield`` (see the class docstring).
+
+        ``infos``: ``"nested"`` (``infos[agent]["cbf"]``, a dict) or ``"flat"`` (``cbf_*`` keys
+        in ``infos[agent]``, every value a number or bool, the same keys at reset and step: for
+        clients that turn infos into tensors, such as TorchRL).
 
         Raises:
             InvalidArgumentError: ``shield`` is not a CBFShield, or this env already has one.
@@ -193,6 +207,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             raise InvalidArgumentError(f"shield must be a CBFShield, got {type(shield).__name__}")
         if self._shielded.shield is not None:
             raise InvalidArgumentError("this env already has a shield (it is wrapped in a SafetyFilter already)")
+        self._info_format = check_choice("infos", infos, INFO_FORMATS)
         self._shielded = ShieldedEngine(self.engine, shield)
 
     @property
@@ -213,14 +228,16 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     def __getstate__(self) -> dict:
         state = EzPickle.__getstate__(self)
         state["shield"] = self.shield
+        state["info_format"] = self._info_format
         return state
 
     def __setstate__(self, state: dict) -> None:
         state = dict(state)
         shield = state.pop("shield", None)
+        info_format = state.pop("info_format", "nested")
         EzPickle.__setstate__(self, state)
         if shield is not None:
-            self.install_shield(shield)
+            self.install_shield(shield, infos=info_format)
 
     # max_cycles lives on the engine (parallel_api_test sets it on the env)
     @property
@@ -325,9 +342,12 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         off = ~np.eye(engine.n_agents, dtype=bool)
         values = np.full(off.shape, np.inf)
         values[off] = cbf.h(p_rel[off], v_rel[off], self.scenario.cbf if self.shield is None else self.shield.params)
-        for agent, i in self._index.items():
-            lowest = float(values[i].min())
-            infos[agent]["cbf"] = {"min_h": lowest, "in_safe_set": lowest >= 0.0}
+        self._start_h = values.min(axis=-1).tolist()
+        for agent, lowest in zip(self.possible_agents, self._start_h, strict=True):
+            if self._info_format == "nested":
+                infos[agent]["cbf"] = {"min_h": lowest, "in_safe_set": lowest >= 0.0}
+            else:
+                infos[agent].update(_FLAT_AT_RESET, cbf_min_h=lowest, cbf_in_safe_set=lowest >= 0.0)
 
     def _add_step_cbf_infos(self, infos: dict, out: ShieldOutput) -> None:
         res, stats = out.result, self.stats
@@ -340,9 +360,18 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             out.fallback_used[0].tolist(), res.status[0].tolist(), stats.no_solution_steps[0].tolist(),
             stats.first_no_solution_step[0].tolist(), strict=True,
         )  # fmt: skip
-        for agent, (feasible, violation, rows, active, correction, margin, fell, status, steps, first) in zip(
-            self.possible_agents, columns, strict=True
+        for agent, (feasible, violation, rows, active, correction, margin, fell, status, steps, first), h in zip(
+            self.possible_agents, columns, self._start_h, strict=True
         ):
+            if self._info_format == "flat":
+                infos[agent].update({
+                    "cbf_feasible": feasible, "cbf_max_violation": violation, "cbf_n_rows": rows,
+                    "cbf_n_active": active, "cbf_correction": correction, "cbf_margin": margin,
+                    "cbf_fallback_used": fell, "cbf_status": status, "cbf_centralized_margin": centralized,
+                    "cbf_no_solution_steps": steps, "cbf_first_no_solution_time": math.nan if first < 0 else first * dt,
+                    "cbf_min_h": h, "cbf_in_safe_set": h >= 0.0,
+                })  # fmt: skip
+                continue
             infos[agent]["cbf"] = {
                 "feasible": feasible,
                 "max_violation": violation,

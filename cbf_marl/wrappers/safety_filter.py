@@ -40,6 +40,11 @@ class SafetyFilter(BaseParallelWrapper):
         u_max: input limit ``|u| <= u_max`` as extra rows (16-gon), or None.
         tol: no-solution threshold on the least worst violation of unit-scaled rows (>= 0).
         compute: ``"auto"`` (default), ``"numpy"`` or ``"numba"``.
+        infos: ``"nested"`` (default: ``infos[agent]["cbf"]`` below) or ``"flat"``: the same values
+            as ``cbf_<key>`` entries of ``infos[agent]``, all numbers or bools and the same keys at
+            reset and step (``fallback`` becomes ``cbf_fallback_used``, ``status`` its
+            :class:`~cbf_marl.qp.Status` code, a missing time NaN, and ``min_h`` / ``in_safe_set``
+            those of the episode's start), for clients that make tensors of infos (TorchRL).
 
     ``infos[agent]["cbf"]`` every step (plain Python types):
 
@@ -73,6 +78,7 @@ class SafetyFilter(BaseParallelWrapper):
         u_max: float | None = None,
         tol: float = 1e-6,
         compute: str = "auto",
+        infos: str = "nested",
     ):
         if not isinstance(env, ParallelEnv):
             raise InvalidArgumentError(
@@ -99,7 +105,7 @@ class SafetyFilter(BaseParallelWrapper):
             compute=compute,
         )
         super().__init__(env)
-        base.install_shield(shield)
+        base.install_shield(shield, infos=infos)
 
     @property
     def shield(self) -> CBFShield:
