@@ -58,6 +58,7 @@ KERNELS = (
     "centralized_margin_near",
     "nearest",
     "nearest_near",
+    "k_nearest",
 )
 """The loops of :mod:`cbf_marl._kernel_source` that are compiled serial and parallel."""
 

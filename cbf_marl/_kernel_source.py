@@ -320,6 +320,49 @@ def centralized_margin(positions, velocities, inputs, t_c, gamma, r_s, mass, out
         out[e] = lowest
 
 
+def k_nearest(positions, k, cell, order, sorted_keys, cells, n_y, out):
+    """Indices ``out (B, N, k)`` of each robot's ``k`` nearest others, nearest first (ties by
+    index, as a stable sort of the distances), -1 past the ``N - 1`` that exist; through a grid
+    of cell size ``cell``, exact as :func:`nearest_near` (a robot whose k-th found is not closer
+    than ``cell`` scans every robot)."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        best = np.full(k, np.inf)
+        index = np.full(k, -1, dtype=np.int64)
+        for q in range(3):
+            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
+            for s in range(start, stop):
+                _keep_nearest(positions, e, i, order[e, s], best, index)
+        if k > 0 and not best[k - 1] < cell * cell:
+            best[:] = np.inf
+            index[:] = -1
+            for j in range(n_agents):
+                _keep_nearest(positions, e, i, j, best, index)
+        for m in range(k):
+            out[e, i, m] = index[m]
+
+
+def _keep_nearest(positions, e, i, j, best, index):
+    """Insert robot j into robot i's sorted ``(best, index)`` lists of squared distances."""
+    k = best.shape[0]
+    if j == i or k == 0:
+        return
+    px = positions[e, j, 0] - positions[e, i, 0]
+    py = positions[e, j, 1] - positions[e, i, 1]
+    d2 = px * px + py * py
+    if d2 > best[k - 1] or (d2 == best[k - 1] and (index[k - 1] >= 0 and j > index[k - 1])):
+        return
+    m = k - 1
+    while m > 0 and (d2 < best[m - 1] or (d2 == best[m - 1] and j < index[m - 1])):
+        best[m] = best[m - 1]
+        index[m] = index[m - 1]
+        m -= 1
+    best[m] = d2
+    index[m] = j
+
+
 def nearest(positions, out):
     """Distance from each robot to its nearest other robot, ``(B, N)``."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]

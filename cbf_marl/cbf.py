@@ -114,6 +114,22 @@ def nearest_distance(positions: np.ndarray, *, compute: str = "auto") -> np.ndar
     return out.reshape(positions.shape[:-1])
 
 
+def lowest_h(positions: np.ndarray, velocities: np.ndarray, params: CBFParams, *, block: int = 64) -> np.ndarray:
+    """``(N,)`` each robot's smallest ECBF value (8) over its pairs (``inf`` alone), from
+    ``(N, 2)`` states, in blocks of robots: memory O(block N), not O(N^2)."""
+    n_agents = positions.shape[0]
+    out = np.full(n_agents, np.inf)
+    for start in range(0, n_agents, block):
+        rows = np.arange(start, min(n_agents, start + block))
+        p_rel = positions[None, :, :] - positions[rows, None, :]
+        v_rel = velocities[None, :, :] - velocities[rows, None, :]
+        p_rel[np.arange(rows.size), rows] = 1.0  # self-pairs: any direction, masked below
+        values = h(p_rel, v_rel, params)
+        values[np.arange(rows.size), rows] = np.inf
+        out[rows] = values.min(axis=-1)
+    return out
+
+
 def h0(p_rel: np.ndarray, r_s: float) -> np.ndarray:
     """Distance barrier (7): ``h0 = |p_ij| - r_s``. ``p_rel``: ``(..., 2)``; returns ``(...)``."""
     return _distance(p_rel) - r_s

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cbf_marl._validation import as_float_array, check_choice
-from cbf_marl.cbf import pairwise_distance
+from cbf_marl.cbf import nearest_distance
 from cbf_marl.errors import InvalidArgumentError, UnknownNameError, UnsafeStateError
 from cbf_marl.params import CBFParams, check_positive
 
@@ -24,8 +24,18 @@ PERTURBATIONS = ("gaussian", "box", "position_box")
 """Distributions of the initial perturbation (:attr:`Scenario.perturbation`)."""
 
 
+def _closest(positions: np.ndarray, compute: str) -> float:
+    """The smallest pair distance; dense numpy for a few robots, the grid kernel for many."""
+    return float(nearest_distance(positions, compute="numpy" if len(positions) < 64 else compute).min())
+
+
 def check_initial_state(
-    positions: np.ndarray, velocities: np.ndarray, r_s: float, n_agents: int, rail_y: float | None = None
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    r_s: float,
+    n_agents: int,
+    rail_y: float | None = None,
+    compute: str = "auto",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Validate an explicit initial state: shapes ``(N, 2)``, finite, every distance >= r_s, and
     for robots on a rail at ``y = rail_y``, every robot on it and moving along it."""
@@ -43,7 +53,7 @@ def check_initial_state(
             raise InvalidArgumentError(
                 f"velocities: robots on the rail move along x only, got {velocities[:, 1].tolist()}"
             )
-    closest = float(pairwise_distance(positions).min())
+    closest = _closest(positions, compute)
     if closest < r_s:
         raise UnsafeStateError(f"positions: two robots start {closest:.6g} m apart, closer than r_s = {r_s:g} m")
     return positions, velocities
@@ -167,10 +177,10 @@ class Scenario:
         largest = float(np.abs(self.nominal_input(positions, velocities)).max(initial=0.0))
         return max(1.0, 2.0 * largest)
 
-    def check_state(self, positions, velocities) -> tuple[np.ndarray, np.ndarray]:
+    def check_state(self, positions, velocities, compute: str = "auto") -> tuple[np.ndarray, np.ndarray]:
         """:func:`check_initial_state` for this scenario (its r_s, N and rail)."""
         rail_y = self.goal[1] if self.rail else None
-        return check_initial_state(positions, velocities, self.cbf.r_s, self.n_agents, rail_y)
+        return check_initial_state(positions, velocities, self.cbf.r_s, self.n_agents, rail_y, compute)
 
     @property
     def extent(self) -> float:
@@ -179,7 +189,7 @@ class Scenario:
         span = np.abs(positions - np.asarray(self.goal)).max()
         return float(max(span, self.cbf.r_s) * 1.25 + 3 * self.position_perturbation)
 
-    def initial_state(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def initial_state(self, rng: np.random.Generator, compute: str = "auto") -> tuple[np.ndarray, np.ndarray]:
         """A seeded initial state: :meth:`nominal_state` plus the perturbations.
 
         Perturbed states with two robots closer than r_s are resampled (up to 1000 times);
@@ -187,7 +197,7 @@ class Scenario:
         """
         positions, velocities = self.nominal_state()
         if not (self.position_perturbation or self.velocity_perturbation):
-            return self.check_state(positions, velocities)
+            return self.check_state(positions, velocities, compute)
         axes = 1 if self.rail else 2
         shape = (self.n_agents, axes)
         for _ in range(_RESAMPLE_TRIES):
@@ -201,7 +211,7 @@ class Scenario:
                 dp[:, :axes] = rng.uniform(-half, half, size=shape) * self.position_perturbation
                 if self.perturbation == "box":
                     dv[:, :axes] = rng.uniform(-half, half, size=shape) * self.velocity_perturbation
-            if pairwise_distance(positions + dp).min() >= self.cbf.r_s:
+            if _closest(positions + dp, compute) >= self.cbf.r_s:
                 return positions + dp, velocities + dv
         raise UnsafeStateError(
             f"could not draw an initial state with every distance >= r_s = {self.cbf.r_s} in "

@@ -266,3 +266,29 @@ def test_torchrl_pettingzoo_wrapper_on_the_filter():
     assert rollout.shape[0] == 150
     assert float(info["nearest_distance"].min()) >= env.unwrapped.scenario.cbf.r_s - DISCRETE_TIME_TOLERANCE
     assert float(info["cbf_correction"].max()) > 0.0  # the shield acted on the random actions
+
+
+@pytest.mark.skipif(not __import__("cbf_marl")._compiled.HAVE_NUMBA, reason="the O(N k) path is compiled")
+def test_the_pettingzoo_path_with_a_radius_holds_no_n_squared_arrays():
+    """N = 1,500 with a sensing radius: a reset and a step stay far below one (N, N, 2) array."""
+    import tracemalloc
+
+    n = 1500
+    side = int(np.ceil(np.sqrt(n)))
+    idx = np.arange(n)
+    p = np.stack([(idx % side) * 0.1, (idx // side) * 0.1], axis=-1)
+    from cbf_marl.scenarios import CustomScenario
+
+    scenario = CustomScenario(positions=tuple(map(tuple, p)), velocities=tuple(map(tuple, -0.05 * p)),
+                              cbf=make_scenario("paper_2d").cbf)  # fmt: skip
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario=scenario, action_bound=np.inf), neighbors=0.3)
+    env.reset(seed=0)
+    env.step({a: np.zeros(2) for a in env.agents})  # compiled and warm
+    dense = n * n * 2 * 8
+    tracemalloc.start()
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < dense / 4, f"peak {peak / 2**20:.1f} MiB"
+    assert infos["robot_0"]["cbf"]["n_rows"] > 0

@@ -196,14 +196,14 @@ class RendezvousEngine:
                         f"{len(ids)} reset envs, got {positions.shape} and {velocities.shape}"
                     )
                 pairs = zip(positions, velocities, strict=True)
-                explicit = [self.scenario.check_state(p, v) for p, v in pairs]
+                explicit = [self.scenario.check_state(p, v, self.compute) for p, v in pairs]
             else:
-                explicit = [self.scenario.check_state(positions, velocities)] * len(ids)
+                explicit = [self.scenario.check_state(positions, velocities, self.compute)] * len(ids)
         for slot, env in enumerate(ids):  # resets are rare; each env keeps its own generator
             if seeds is not None and seeds[slot] is not None:
                 self._rngs[env] = np.random.default_rng(seeds[slot])
             if explicit is None:
-                self.positions[env], self.velocities[env] = self.scenario.initial_state(self._rngs[env])
+                self.positions[env], self.velocities[env] = self.scenario.initial_state(self._rngs[env], self.compute)
             else:
                 self.positions[env], self.velocities[env] = explicit[slot]
         self.steps[ids] = 0
@@ -243,19 +243,36 @@ class RendezvousEngine:
         parts = [sensed.goal_offset, sensed.v_self]
         k = self.k_neighbors
         if k:
-            dist = np.einsum("benk,benk->ben", sensed.p_rel, sensed.p_rel)
             n = self.n_agents
-            dist[:, np.arange(n), np.arange(n)] = np.inf
             present = min(k, n - 1)
-            order = np.argsort(dist, axis=-1, kind="stable")[..., :present]
-            near_p = np.take_along_axis(sensed.p_rel, order[..., None], axis=2)
-            near_v = np.take_along_axis(sensed.v_rel, order[..., None], axis=2)
+            if self.compute == "numba" and sensed.p_noise is None and n >= _compiled.GRID_MIN_AGENTS:
+                order = self._k_nearest(present)  # O(N k) memory: no (B, N, N) arrays
+                rows = np.arange(self.n_envs)[:, None, None]
+                near_p = self.positions[rows, order] - self.positions[:, :, None, :]
+                near_v = self.velocities[rows, order] - self.velocities[:, :, None, :]
+            else:
+                p_rel = sensed.p_rel
+                dist = p_rel[..., 0] * p_rel[..., 0] + p_rel[..., 1] * p_rel[..., 1]
+                dist[:, np.arange(n), np.arange(n)] = np.inf
+                order = np.argsort(dist, axis=-1, kind="stable")[..., :present]
+                near_p = np.take_along_axis(p_rel, order[..., None], axis=2)
+                near_v = np.take_along_axis(sensed.v_rel, order[..., None], axis=2)
             block = np.zeros((self.n_envs, n, k, 5))
             block[:, :, :present, 0:2] = near_p
             block[:, :, :present, 2:4] = near_v
             block[:, :, :present, 4] = 1.0
             parts.append(block.reshape(self.n_envs, n, 5 * k))
         return np.concatenate(parts, axis=-1).astype(np.float32)
+
+    def _k_nearest(self, k: int) -> np.ndarray:
+        """``(B, N, k)`` indices of each robot's k nearest others (true state), via a grid."""
+        extent = np.ptp(self.positions, axis=1).max(axis=0)
+        area = max(float(extent[0] * extent[1]), float(extent.max()) ** 2 / self.n_agents, 1e-18)
+        cell = 2.0 * float(np.sqrt(area * (k + 1) / (np.pi * self.n_agents)))  # about 4 (k + 1) robots in reach
+        grid = _compiled.grid(self.positions, cell)
+        out = np.empty((self.n_envs, self.n_agents, k), dtype=np.int64)
+        _compiled.pick("k_nearest", self.n_envs * self.n_agents * 40)(self.positions, k, cell, *grid, out)
+        return out
 
     def state(self) -> np.ndarray:
         """``(B, 4N + 1)`` float64 global state: positions (N x 2, row-major), velocities, step."""

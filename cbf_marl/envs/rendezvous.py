@@ -338,11 +338,8 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         """``min_h``: robot i's smallest ECBF value (8) over its pairs, and ``in_safe_set``
         (``min_h >= 0``): Theorem 2's invariance starts from states where every pair has h >= 0."""
         engine = self.engine
-        p_rel, v_rel = cbf.relative_states(engine.positions[0], engine.velocities[0])
-        off = ~np.eye(engine.n_agents, dtype=bool)
-        values = np.full(off.shape, np.inf)
-        values[off] = cbf.h(p_rel[off], v_rel[off], self.scenario.cbf if self.shield is None else self.shield.params)
-        self._start_h = values.min(axis=-1).tolist()
+        params = self.scenario.cbf if self.shield is None else self.shield.params
+        self._start_h = cbf.lowest_h(engine.positions[0], engine.velocities[0], params).tolist()
         for agent, lowest in zip(self.possible_agents, self._start_h, strict=True):
             if self._info_format == "nested":
                 infos[agent]["cbf"] = {"min_h": lowest, "in_safe_set": lowest >= 0.0}

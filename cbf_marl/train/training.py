@@ -127,8 +127,14 @@ def train(config: TrainConfig | None = None, **overrides) -> Path:
         model = PPO("MlpPolicy", venv, n_steps=config.n_steps, batch_size=config.batch_size, **common)
     else:
         model = SAC("MlpPolicy", venv, batch_size=config.batch_size, **common)
+    # SB3 counts whole rollouts (PPO: n_steps x slots) or whole vector steps (SAC: slots): round
+    # up to them, so that the progress bar's total is what runs
+    unit = venv.num_envs * (config.n_steps if config.algo == "ppo" else 1)
+    total = -(-config.timesteps // unit) * unit
+    if total != config.timesteps and config.progress_bar:
+        print(f"cbf-marl train: {total:,} robot-steps (timesteps rounded up to whole rollouts of {unit:,})")
     model.learn(
-        total_timesteps=config.timesteps,
+        total_timesteps=total,
         progress_bar=config.progress_bar,
         tb_log_name=f"rendezvous_v0__{config.algo}__{config.scheme}__{config.seed}",
     )
