@@ -168,3 +168,24 @@ def test_ctrl_c_exits_130_naming_resume(monkeypatch, tmp_path, capsys):
 def test_debug_shows_the_traceback():
     with pytest.raises(UnknownNameError):
         cli.main(["--debug", "evaluate", "--scenario", "paper_3d", "--episodes", "1"])
+
+
+def test_a_missing_extra_names_its_pip_install(monkeypatch, tmp_path, capsys):
+    """Without stable-baselines3, ``train`` and ``evaluate --policy model.zip`` say what to install."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_sb3(name, *args, **kwargs):
+        if name.startswith("stable_baselines3"):
+            raise ImportError(f"No module named {name!r}")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_sb3)
+    model = tmp_path / "model.zip"
+    model.write_bytes(b"")
+    for argv in (["train", "--out", str(tmp_path / "run")], ["evaluate", "--policy", str(model), "--episodes", "1"]):
+        with pytest.raises(SystemExit) as stop:
+            cli.main(argv)
+        assert stop.value.code == 2
+        assert 'pip install "cbf-marl[train]"' in capsys.readouterr().err
