@@ -30,10 +30,6 @@ def filter_schemes() -> tuple[str, ...]:
     return ("none", *schemes.names())
 
 
-FILTER_SCHEMES: tuple[str, ...] = filter_schemes()
-"""The built-in filter schemes (``"none"`` and :data:`cbf_marl.cbf.SCHEMES`)."""
-
-
 def input_limit_rows(u_max: float, sides: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Rows ``a_k . u <= b_k`` of the regular ``sides``-gon inscribed in ``|u| <= u_max``.
 
