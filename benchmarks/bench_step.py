@@ -121,10 +121,43 @@ def section_table3() -> None:
         print(f"| {compute} | {wall:.1f} | {900 * 400 * 20 / wall:,.0f} |", flush=True)
 
 
+def section_parts() -> None:
+    """Where a step of B = 1024 envs goes: the calls of ``ShieldedEngine.step``, timed one by one."""
+    from cbf_marl import cbf
+
+    print("\n## One shielded step, N = 20, B = 1024, part by part (ms, mean of 40 steps)\n")
+    scenario = make_scenario("paper_2d")
+    engine, shielded = warm_engine(scenario, 1024, "numba")
+    shield = shielded.shield
+    parts = dict.fromkeys(("nominal input", "check inputs", "sense", "shield", "centralized margin", "engine step",
+                           "statistics"), 0.0)  # fmt: skip
+    for _ in range(40):
+        marks = [time.perf_counter()]
+        u = scenario.nominal_input(engine.positions, engine.velocities)
+        marks.append(time.perf_counter())
+        u = engine.check_inputs(u)
+        marks.append(time.perf_counter())
+        sensed = engine.sense()
+        marks.append(time.perf_counter())
+        out = shield(sensed, u)
+        marks.append(time.perf_counter())
+        margin = cbf.centralized_margin(engine.positions, engine.velocities, out.u, shield.params, compute="numba")
+        marks.append(time.perf_counter())
+        result = engine.apply(out.u)
+        marks.append(time.perf_counter())
+        shielded.stats.update(out.result.feasible, out.fallback_used, margin, result.nearest_distance)
+        marks.append(time.perf_counter())
+        for name, start, stop in zip(parts, marks, marks[1:], strict=False):
+            parts[name] += (stop - start) / 40
+    print("| " + " | ".join(parts) + " | total |")
+    print("|" + "---|" * (len(parts) + 1))
+    print("| " + " | ".join(f"{1e3 * v:.3f}" for v in parts.values()) + f" | {1e3 * sum(parts.values()):.3f} |")
+
+
 def main() -> None:
     global COMPUTES
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sections", nargs="+", default=["batch", "filter", "scaling", "table3"])
+    parser.add_argument("--sections", nargs="+", default=["batch", "filter", "scaling", "table3", "parts"])
     parser.add_argument("--computes", nargs="+", default=list(COMPUTES), choices=["numba", "numpy"])  # noqa: F823
     args = parser.parse_args()
     COMPUTES = tuple(args.computes)
