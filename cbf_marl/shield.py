@@ -10,6 +10,8 @@ the SB3 VecEnv and the experiments all step through it.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from cbf_marl import _compiled, cbf, qp, schemes
@@ -50,7 +52,7 @@ class ShieldOutput:
         result: the :class:`~cbf_marl.qp.QPResult` (feasibility, violation, status, ...).
         margin: ``(B, N)`` decentralized margin ``min_j (b_ij - a_ij . u_i)`` with the applied
             input (``+inf`` for a robot with no rows).
-        correction: ``(B, N)`` ``|u - u_nom|``.
+        correction: ``(B, N)`` ``|u - u_nom|`` (computed on first use).
         fallback_used: ``(B, N)`` bool, robots whose input came from ``on_infeasible``.
         constraints: the rows the robots used (including input-limit rows); built on first
             use when the compiled path did not need them.
@@ -61,10 +63,13 @@ class ShieldOutput:
         self.u_nominal = u_nominal
         self.result = result
         self.margin = margin
-        self.correction = norm(u - u_nominal)
         self.fallback_used = fallback_used
         self._constraints = constraints
         self._build = build
+
+    @functools.cached_property
+    def correction(self) -> np.ndarray:
+        return norm(self.u - self.u_nominal)
 
     @property
     def constraints(self) -> Constraints:

@@ -179,6 +179,9 @@ class RendezvousEngine:
                 else :class:`UnsafeStateError`).
         """
         ids = np.arange(self.n_envs) if env_ids is None else np.asarray(env_ids, dtype=np.intp)
+        # copy on write: the state arrays are never changed in place but here, so what sense()
+        # handed out (and a ShieldOutput's lazy rows) keeps the state it was taken from
+        self.positions, self.velocities = self.positions.copy(), self.velocities.copy()
         if seeds is not None and len(seeds) != len(ids):
             raise InvalidArgumentError(f"seeds must have one entry per reset env ({len(ids)}), got {len(seeds)}")
         explicit = None
@@ -222,9 +225,7 @@ class RendezvousEngine:
             p_noise = v_noise = None
             if sc.position_noise or sc.velocity_noise:
                 p_noise, v_noise = self._noise(sc.position_noise), self._noise(sc.velocity_noise)
-            self._sensed = Sensed(
-                self.positions.copy(), self.velocities.copy(), p_noise, v_noise, self.goal - self.positions
-            )
+            self._sensed = Sensed(self.positions, self.velocities, p_noise, v_noise, self.goal - self.positions)
         return self._sensed
 
     def _noise(self, std: float) -> np.ndarray:
