@@ -81,7 +81,7 @@ from cbf_marl import rendezvous_v0
 from cbf_marl.policies import PDPolicy
 from cbf_marl.wrappers import SafetyFilter
 env = SafetyFilter(rendezvous_v0.parallel_env())
-pd = PDPolicy.from_scenario(env.unwrapped.scenario)
+pd = PDPolicy.from_env(env)
 rates = []
 for seed in range(4):
     obs, _ = env.reset(seed=seed)

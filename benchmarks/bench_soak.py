@@ -35,7 +35,7 @@ def main() -> None:
     parser.add_argument("--tracemalloc", action="store_true")
     args = parser.parse_args()
     env = SafetyFilter(rendezvous_v0.parallel_env(scenario=args.scenario), scheme=args.scheme)
-    pd = PDPolicy.from_scenario(env.unwrapped.scenario)
+    pd = PDPolicy.from_env(env)
     obs, _ = env.reset(seed=0)
     obs, *_ = env.step({a: pd(obs[a]) for a in env.agents})  # compiled kernels load before measuring
     if args.tracemalloc:

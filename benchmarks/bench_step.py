@@ -59,7 +59,7 @@ def section_filter() -> None:
     print("|---|---|---|")
     for compute in COMPUTES:
         env = SafetyFilter(rendezvous_v0.parallel_env(compute=compute), compute=compute)
-        pd = PDPolicy.from_scenario(env.unwrapped.scenario)
+        pd = PDPolicy.from_env(env)
         obs, _ = env.reset(seed=0)
         steps, start = 0, time.perf_counter()
         while env.agents:

@@ -16,30 +16,44 @@ from cbf_marl.scenarios import Scenario
 
 @dataclass(frozen=True)
 class PDPolicy:
-    """The paper's nominal controller (1) ``u = k (goal - p) - c v`` on an observation.
+    """The paper's nominal controller (1) ``u = k (goal - p) - c v`` on an observation, clipped
+    to the action space.
 
     Uses the observation's first four entries (``goal - p_i`` and ``v_i``), so it works for
     one robot's ``(obs_dim,)`` observation or any batch ``(..., obs_dim)``::
 
-        pd = PDPolicy.from_scenario(env.scenario)
+        pd = PDPolicy.from_env(env)
         actions = {a: pd(obs[a]) for a in env.agents}
 
     Attributes:
         k, c: gains. push, deadband: the scenario's constant push toward the goal.
+        bound: each component is clipped to ``[-bound, bound]``, as RL libraries clip to the
+            action space (robots that collide and scatter under a weak filter ask for more than
+            any fixed space holds); ``inf`` for the unclipped (1).
     """
 
     k: float
     c: float
     push: float = 0.0
     deadband: float = 0.0
+    bound: float = np.inf
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario) -> PDPolicy:
-        return cls(scenario.k, scenario.c, scenario.push, scenario.push_deadband)
+    def from_scenario(cls, scenario: Scenario, bound: float | None = None) -> PDPolicy:
+        """The scenario's gains, clipped to ``bound`` (None: its default action bound)."""
+        bound = scenario.default_action_bound if bound is None else bound
+        return cls(scenario.k, scenario.c, scenario.push, scenario.push_deadband, float(bound))
+
+    @classmethod
+    def from_env(cls, env) -> PDPolicy:
+        """The gains of a (wrapped) ``rendezvous_v0`` env's scenario, clipped to its action space."""
+        base = env.unwrapped
+        return cls.from_scenario(base.scenario, bound=base.action_bound)
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         obs = np.asarray(observation, dtype=np.float64)
-        return pd_input(obs[..., 0:2], obs[..., 2:4], k=self.k, c=self.c, push=self.push, deadband=self.deadband)
+        u = pd_input(obs[..., 0:2], obs[..., 2:4], k=self.k, c=self.c, push=self.push, deadband=self.deadband)
+        return u if self.bound == np.inf else np.clip(u, -self.bound, self.bound)
 
 
 @dataclass

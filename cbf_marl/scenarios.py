@@ -170,12 +170,14 @@ class Scenario:
 
     @property
     def default_action_bound(self) -> float:
-        """The action space's bound when the env is given none: twice the largest nominal (PD)
-        input at the unperturbed start, and at least 1 (paper_2d: 2, paper_1d and
-        robot_experiment: 1). Finite, as SB3, SuperSuit, RLlib and TorchRL expect."""
+        """The action space's bound when the env is given none: five times the largest nominal
+        (PD) input at the unperturbed start, and at least 1 (paper_2d: 5, paper_1d and
+        robot_experiment: 1). Finite, as SB3, SuperSuit, RLlib and TorchRL expect, and wide
+        enough for the PD input of robots that collide and scatter (measured in paper_2d under
+        the symmetric scheme: up to 2.1)."""
         positions, velocities = self.nominal_state()
         largest = float(np.abs(self.nominal_input(positions, velocities)).max(initial=0.0))
-        return max(1.0, 2.0 * largest)
+        return max(1.0, 5.0 * largest)
 
     def check_state(self, positions, velocities, compute: str = "auto") -> tuple[np.ndarray, np.ndarray]:
         """:func:`check_initial_state` for this scenario (its r_s, N and rail)."""

@@ -46,7 +46,7 @@ def pd_episode(env, seed=0):
     """One PD episode of a PettingZoo rendezvous env: ``(states (T + 1, 4N + 1), closest approach)``."""
     from cbf_marl.policies import PDPolicy
 
-    pd = PDPolicy.from_scenario(env.unwrapped.scenario)
+    pd = PDPolicy.from_env(env)
     obs, _ = env.reset(seed=seed)
     states, closest = [env.unwrapped.state().copy()], np.inf
     while env.agents:

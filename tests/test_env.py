@@ -314,11 +314,11 @@ def test_one_collision_definition():
 
 
 def test_the_default_action_space_is_finite_and_from_the_scenario():
-    for name, bound in (("paper_2d", 2.0), ("paper_1d", 1.0), ("robot_experiment", 1.0)):
+    for name, bound in (("paper_2d", 5.0), ("paper_1d", 1.0), ("robot_experiment", 1.0)):
         space = rendezvous_v0.parallel_env(scenario=name).action_space("robot_0")
         assert np.all(np.isfinite(space.low)) and space.high[0] == bound == make_scenario(name).default_action_bound
     wide = make_scenario("paper_2d", radius=3.0)
-    assert wide.default_action_bound == pytest.approx(2 * wide.k * 3.0)  # twice the PD input at the start
+    assert wide.default_action_bound == pytest.approx(5 * wide.k * 3.0)  # five times the PD input at the start
     assert rendezvous_v0.parallel_env(action_bound=np.inf).action_space("robot_0").high[0] == np.inf
 
 
@@ -331,3 +331,15 @@ def test_pettingzoo_make_after_import_cbf_marl():
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "20"
+
+
+def test_pd_policy_clips_to_the_action_space():
+    from cbf_marl.policies import PDPolicy
+
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", action_bound=0.5)
+    pd = PDPolicy.from_env(env)
+    far = np.zeros(34)
+    far[0:2] = [30.0, -0.2]  # goal 30 m away: the unclipped PD input is 30
+    np.testing.assert_array_equal(pd(far), [0.5, -0.2])
+    unclipped = PDPolicy.from_scenario(env.scenario, bound=np.inf)
+    np.testing.assert_array_equal(unclipped(far), [30.0, -0.2])

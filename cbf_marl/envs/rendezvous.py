@@ -98,7 +98,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     - ``n_agents``, ``max_cycles``: override the scenario's.
     - ``k_neighbors``: K, default 6.
     - ``action_bound``: bound of the action space; None (default) takes the scenario's
-      :attr:`~cbf_marl.scenarios.Scenario.default_action_bound` (paper_2d: 2, the others: 1);
+      :attr:`~cbf_marl.scenarios.Scenario.default_action_bound` (paper_2d: 5, the others: 1);
       ``np.inf`` for an unbounded space.
     - ``reward_weights``: :class:`cbf_marl.envs.RewardWeights`.
     - ``render_mode``: None, ``"rgb_array"`` or ``"human"`` (pygame window).
