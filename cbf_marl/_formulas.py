@@ -43,11 +43,6 @@ def distance(px, py):
     return np.sqrt(px * px + py * py)
 
 
-def norm(vectors):
-    """``|v|`` of every 2-vector of ``vectors (..., 2)`` (numpy only: it indexes the last axis)."""
-    return distance(vectors[..., 0], vectors[..., 1])
-
-
 def unit(px, py, d):
     """``(nx, ny) = p / d``, the unit direction of ``p`` given its length ``d > 0``."""
     return px / d, py / d

@@ -82,13 +82,15 @@ def relative_states(positions: np.ndarray, velocities: np.ndarray) -> tuple[np.n
     return p_rel, v_rel
 
 
-def _distance(p_rel: np.ndarray) -> np.ndarray:
-    return distance(p_rel[..., 0], p_rel[..., 1])
+def norm(vectors: np.ndarray) -> np.ndarray:
+    """``(...)`` the length of every 2-vector of ``vectors (..., 2)``: :func:`_formulas.distance`
+    on the last axis."""
+    return distance(vectors[..., 0], vectors[..., 1])
 
 
 def pairwise_distance(positions: np.ndarray) -> np.ndarray:
     """``(..., N, N)`` distances between the robots of ``positions (..., N, 2)``, ``+inf`` on the diagonal."""
-    dist = _distance(positions[..., None, :, :] - positions[..., :, None, :])
+    dist = norm(positions[..., None, :, :] - positions[..., :, None, :])
     n_agents = positions.shape[-2]
     dist[..., np.arange(n_agents), np.arange(n_agents)] = np.inf
     return dist
@@ -132,12 +134,12 @@ def lowest_h(positions: np.ndarray, velocities: np.ndarray, params: CBFParams, *
 
 def h0(p_rel: np.ndarray, r_s: float) -> np.ndarray:
     """Distance barrier (7): ``h0 = |p_ij| - r_s``. ``p_rel``: ``(..., 2)``; returns ``(...)``."""
-    return _distance(p_rel) - r_s
+    return norm(p_rel) - r_s
 
 
 def h(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.ndarray:
     """ECBF (8): ``h = d + T_c (v_ij . n) - r_s``. Inputs ``(..., 2)``, ``d > 0``; returns ``(...)``."""
-    d = _distance(p_rel)
+    d = norm(p_rel)
     return d + params.t_c * np.einsum("...k,...k->...", v_rel, p_rel) / d - params.r_s
 
 
@@ -148,14 +150,14 @@ def cross_term(p_rel: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
 
 def lf_h(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.ndarray:
     """Drift term (13): ``Lf_h = v_ij . n + T_c cross^2 / d^3``. Inputs ``(..., 2)``; returns ``(...)``."""
-    d = _distance(p_rel)
+    d = norm(p_rel)
     nx, ny = unit(p_rel[..., 0], p_rel[..., 1], d)
     return nx * v_rel[..., 0] + ny * v_rel[..., 1] + curvature(nx, ny, v_rel[..., 0], v_rel[..., 1], d, params.t_c)
 
 
 def lg_h(p_rel: np.ndarray, params: CBFParams) -> np.ndarray:
     """Input term (12): ``Lg_h = (T_c / m) n``. ``p_rel``: ``(..., 2)``; returns ``(..., 2)``."""
-    return (params.t_c / params.mass) * p_rel / _distance(p_rel)[..., None]
+    return (params.t_c / params.mass) * p_rel / norm(p_rel)[..., None]
 
 
 def brake_input(velocities: np.ndarray, params: CBFParams) -> np.ndarray:
@@ -177,7 +179,7 @@ def centralized_condition(
     u_rel = inputs[..., None, :, :] - inputs[..., :, None, :]
     n_agents = positions.shape[-2]
     eye = np.eye(n_agents, dtype=bool)
-    d = _distance(p_rel)
+    d = norm(p_rel)
     coincident = (d < COINCIDENT) & ~eye
     undefined = eye | coincident
     d = np.where(undefined, 1.0, d)
@@ -273,7 +275,7 @@ def rows(
     """
     spec = schemes.get(scheme)
     check_choice("on_coincident", on_coincident, ("raise", "fixed"))
-    d = _distance(p_rel)
+    d = norm(p_rel)
     coincident = mask & (d < COINCIDENT)
     if np.any(coincident) and on_coincident == "fixed":
         n_rows, n_cols = mask.shape[-2:]
@@ -293,13 +295,13 @@ def rows(
     vx, vy = np.where(mask, v_rel[..., 0], 0.0), np.where(mask, v_rel[..., 1], 0.0)
     vix, viy = v_self[..., :, None, 0], v_self[..., :, None, 1]
     b = spec.rhs(d, nx, ny, vx, vy, vix, viy, params.t_c, params.gamma, params.r_s)
-    norm = 2.0 * params.t_c / params.mass
+    scale = 2.0 * params.t_c / params.mass
     return Constraints(
-        a=norm * np.stack([nx, ny], axis=-1),
+        a=scale * np.stack([nx, ny], axis=-1),
         b=np.where(mask, b, 0.0),
         mask=mask,
         brake=brake_input(v_self, params),
-        row_norm=norm,
+        row_norm=scale,
     )
 
 

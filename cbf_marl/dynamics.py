@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cbf_marl._formulas import norm
+from cbf_marl.cbf import norm
 
 
 def step(

@@ -15,9 +15,9 @@ import functools
 import numpy as np
 
 from cbf_marl import _compiled, cbf, qp, schemes
-from cbf_marl._formulas import norm, violation
+from cbf_marl._formulas import violation
 from cbf_marl._validation import check_choice
-from cbf_marl.cbf import Constraints
+from cbf_marl.cbf import Constraints, norm
 from cbf_marl.envs.engine import RendezvousEngine, Sensed, StepResult
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams, check_positive
@@ -166,7 +166,7 @@ class CBFShield:
         elif isinstance(self.neighbors, np.ndarray):
             mask = np.broadcast_to(self.neighbors, sensed.p_rel.shape[:-1]) & ~eye
         else:
-            mask = (cbf._distance(sensed.p_rel) <= self.neighbors) & ~eye
+            mask = (cbf.norm(sensed.p_rel) <= self.neighbors) & ~eye
         rows = cbf.rows(
             sensed.p_rel,
             sensed.v_rel,
@@ -248,7 +248,7 @@ class CBFShield:
         mask = np.ones(p_rel.shape[:-1], dtype=bool)
         mask[np.arange(env_idx.size), robot_idx] = False
         if self.neighbors is not None:
-            mask &= cbf._distance(p_rel) <= float(self.neighbors)
+            mask &= cbf.norm(p_rel) <= float(self.neighbors)
         rows = cbf.rows(
             p_rel,
             v_rel,
@@ -266,13 +266,8 @@ class CBFShield:
 
 def _margin(rows: Constraints, u: np.ndarray) -> np.ndarray:
     """``min_j (b_j - a_j . u)`` over each robot's rows (``+inf`` with none)."""
-    slack = -violation_of(rows, u)
+    slack = -violation(rows.a[..., 0], rows.a[..., 1], rows.b, u[..., None, 0], u[..., None, 1])
     return np.where(rows.mask, slack, np.inf).min(axis=-1, initial=np.inf)
-
-
-def violation_of(rows: Constraints, u: np.ndarray) -> np.ndarray:
-    """``a . u - b`` of every row at the robots' inputs ``u (..., N, 2)``: ``(..., N, M)``."""
-    return violation(rows.a[..., 0], rows.a[..., 1], rows.b, u[..., None, 0], u[..., None, 1])
 
 
 class ShieldedEngine:

@@ -104,7 +104,7 @@ def test_evaluate_runs_on_the_executor_it_is_given(monkeypatch):
             ran.extend(chunks)
             return super().map(fn, chunks)
 
-    monkeypatch.setattr("cbf_marl.experiments.evaluation.make_executor", lambda name, address=None: Recording())
+    monkeypatch.setattr("cbf_marl.experiments.evaluation.make_executor", lambda name, address=None, **_: Recording())
     from cbf_marl.experiments.evaluation import evaluate
 
     rows = evaluate(["pd"], ["asymmetric"], episodes=2, executor="ray", steps=5)

@@ -12,9 +12,8 @@ from typing import NamedTuple
 import numpy as np
 
 from cbf_marl import _compiled, dynamics
-from cbf_marl._formulas import norm
 from cbf_marl._validation import as_float_array
-from cbf_marl.cbf import nearest_distance
+from cbf_marl.cbf import nearest_distance, norm
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.params import COLLISION_TOL
 from cbf_marl.scenarios import Scenario

@@ -13,9 +13,8 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from cbf_marl import cbf, qp
-from cbf_marl._formulas import norm
 from cbf_marl._validation import check_choice
-from cbf_marl.cbf import nearest_distance
+from cbf_marl.cbf import nearest_distance, norm
 from cbf_marl.envs.engine import RendezvousEngine, RewardWeights, StepResult
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 from cbf_marl.params import COLLISION_TOL

@@ -79,7 +79,7 @@ def evaluate(
                                  changes=changes, policy=str(name), run_kwargs=dict(run_kwargs))
                            for c in range(n_chunks)]  # fmt: skip
     checkpoints = None if checkpoint_dir is None else Path(checkpoint_dir)
-    runner = make_executor(executor, ray_address, **({"workers": workers} if executor == "local" else {}))
+    runner = make_executor(executor, ray_address, workers=workers)
     results = run_chunks(chunks, runner, checkpoint_dir=checkpoints, resume=resume, overwrite=overwrite)
     rows = []
     for name, scheme, gamma, tag in configs:

@@ -617,8 +617,7 @@ def reproduce(config: ReproduceConfig) -> dict:
     if _compiled.resolve(config.compute) == "numba":
         progress.say("loading the compiled kernels (a first run compiles them: a few seconds)")
         run_episodes(scenario_2d, "symmetric", seeds=[0], steps=2, compute=config.compute)  # compiles here, once
-    local = {"workers": config.workers} if config.executor == "local" else {}
-    executor = make_executor(config.executor, config.ray_address, **local)
+    executor = make_executor(config.executor, config.ray_address, workers=config.workers)
     where = f"{config.executor} executor" + (f", {executor.workers} worker(s)" if config.executor == "local" else "")
     summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()}}
     progress.say("Figs. 2-3 (paper_1d) and 10-13 (robot_experiment: sensing noise, delay, lag, saturation)")
