@@ -53,7 +53,9 @@ class PDPolicy:
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         obs = np.asarray(observation, dtype=np.float64)
         u = pd_input(obs[..., 0:2], obs[..., 2:4], k=self.k, c=self.c, push=self.push, deadband=self.deadband)
-        return u if self.bound == np.inf else np.clip(u, -self.bound, self.bound)
+        if self.bound == np.inf:
+            return u
+        return np.minimum(np.maximum(u, -self.bound), self.bound)  # np.clip's result, at half its cost
 
 
 @dataclass
