@@ -71,12 +71,18 @@ def share(part, whole):
     return (part + 0.5 * at_rest) / (whole + at_rest)
 
 
+def input_gain(nx, ny, t_c, mass):
+    """``Lg_h = (T_c / m) n`` (12): how the pair's ECBF responds to ``u_j - u_i``."""
+    return (t_c / mass) * nx, (t_c / mass) * ny
+
+
 def pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass):
     """Left side of the centralized pair condition (10), ``Lf_h + Lg_h . (u_j - u_i) + gamma h``,
     with ``(ux, uy) = u_j - u_i``; negative means the pair's safety condition is broken."""
     vrn = nx * vx + ny * vy
     drift = vrn + curvature(nx, ny, vx, vy, d, t_c)  # Lf_h (13)
-    return drift + (t_c / mass) * (nx * ux + ny * uy) + gamma * (d + t_c * vrn - r_s)
+    gx, gy = input_gain(nx, ny, t_c, mass)
+    return drift + (gx * ux + gy * uy) + gamma * (d + t_c * vrn - r_s)
 
 
 # ----------------------------------------------------------------------------- QP geometry

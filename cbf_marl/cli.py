@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
 from cbf_marl import __version__
@@ -29,6 +30,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         "overwrite": args.overwrite,
         "compute": args.compute,
     }
+    if args.cost_every is not None:
+        changes["cost_every"] = args.cost_every
     if args.trials is not None:
         changes["trials"] = args.trials
     if args.sweep_trials is not None:
@@ -74,6 +77,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         ray_address=args.ray_address,
         workers=args.workers,
         compute=args.compute,
+        cost_every=args.cost_every,
         checkpoint_dir=None if args.out is None else Path(args.out).with_suffix(".chunks"),
         resume=args.resume,
         overwrite=args.overwrite,
@@ -81,6 +85,42 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(markdown_table(rows, EVAL_COLUMNS))
     if args.out:
         print(f"wrote {args.out}")
+    return 0
+
+
+def _benchmark(args: argparse.Namespace) -> int:
+    from cbf_marl.experiments.benchmark import BENCHMARK_MD_COLUMNS, BenchmarkConfig, benchmark
+    from cbf_marl.experiments.tables import markdown_table
+
+    changes = {
+        "scenario": args.scenario, "out": Path(args.out), "seed": args.seed, "executor": args.executor,
+        "ray_address": args.ray_address, "workers": args.workers, "compute": args.compute, "resume": args.resume,
+        "overwrite": args.overwrite,
+    }  # fmt: skip
+    for name in ("n_agents", "schemes", "trials", "cost_every"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
+    if args.neighbors is not None:
+        changes["neighbors"] = None if args.neighbors == "all" else float(args.neighbors)
+    config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
+    started = time.perf_counter()
+    rows = benchmark(config, progress=not args.no_progress)
+    print(markdown_table(rows, BENCHMARK_MD_COLUMNS))
+    print(f"wrote {config.out}/benchmark_{config.scenario}.csv, .md, .png in {time.perf_counter() - started:.1f} s")
+    return 0
+
+
+def _render(args: argparse.Namespace) -> int:
+    from cbf_marl.render import render_schemes
+
+    changes = {} if args.n_agents is None else {"n_agents": args.n_agents}
+    if args.gamma is not None:
+        changes["gamma"] = args.gamma
+    path = render_schemes(
+        args.scenario, args.scheme, args.out, seed=args.seed, steps=args.steps, every=args.every, fps=args.fps,
+        compute=args.compute, **changes,
+    )  # fmt: skip
+    print(f"wrote {path}")
     return 0
 
 
@@ -127,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--sweep-trials", type=_count(1), default=None, help="trials per sensitivity cell (default 20)")
     rep.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence every chunk's seeds come from")
     rep.add_argument("--no-sweep", action="store_true", help="skip the sensitivity sweep")
+    rep.add_argument(
+        "--cost-every",
+        type=_count(0),
+        default=None,
+        help="measure the cost of decentralization every this many steps (default 4; --quick 8; 0: never)",
+    )
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_run_options(rep)
     rep.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run in OUT/chunks")
@@ -168,7 +214,49 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(ev)
     ev.add_argument("--resume", action="store_true", help="keep finished chunks in OUT.chunks/ (needs --out)")
     ev.add_argument("--overwrite", action="store_true", help="discard finished chunks in OUT.chunks/ and run all")
+    ev.add_argument(
+        "--cost-every", type=_count(0), default=0, help="measure the cost of decentralization every this many steps"
+    )
     ev.set_defaults(func=_evaluate)
+
+    from cbf_marl.scenarios import GOAL_SCENARIOS, SCENARIOS
+
+    be = sub.add_parser(
+        "benchmark",
+        help="every scheme and the centralized QP on a multi-robot benchmark scenario",
+        formatter_class=formatter,
+    )
+    be.add_argument("--scenario", choices=GOAL_SCENARIOS, default="antipodal_swap", help="benchmark scenario")
+    be.add_argument("--quick", action="store_true", help="N in {8, 20}, 3 schemes + centralized, 10 trials")
+    be.add_argument("--n-agents", nargs="+", type=_count(2), default=None, help="robot counts (default 8 20 100)")
+    be.add_argument("--schemes", nargs="+", choices=schemes, default=None, help="default: all and centralized")
+    be.add_argument("--trials", type=_count(1), default=None, help="episodes per (N, scheme) (default 100)")
+    be.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence of the episode seeds")
+    be.add_argument("--cost-every", type=_count(0), default=None, help="cost of decentralization every k steps (10)")
+    be.add_argument("--neighbors", default=None, help="sensing radius in m, or 'all' (default: the scenario's)")
+    be.add_argument("--out", default="results", help="output folder")
+    _add_run_options(be)
+    be.add_argument("--resume", action="store_true", help="keep finished chunks in OUT/chunks_SCENARIO/")
+    be.add_argument("--overwrite", action="store_true", help="discard finished chunks and run all")
+    be.add_argument("--no-progress", action="store_true", help="no progress bar")
+    be.set_defaults(func=_benchmark)
+
+    rd = sub.add_parser(
+        "render",
+        help="schemes side by side on the same initial state, to a GIF or MP4",
+        formatter_class=formatter,
+    )
+    rd.add_argument("--scenario", choices=tuple(SCENARIOS), default="paper_2d", help="scenario")
+    rd.add_argument("--scheme", nargs="+", choices=schemes, default=["symmetric", "asymmetric"], help="schemes")
+    rd.add_argument("--out", required=True, help="FILE.gif or FILE.mp4 (mp4: the video extra)")
+    rd.add_argument("--n-agents", type=_count(2), default=None, help="robots (default: the scenario's)")
+    rd.add_argument("--gamma", type=float, default=None, help="CBF gamma (default: the scenario's)")
+    rd.add_argument("--seed", type=_count(0), default=0, help="seed of the initial state")
+    rd.add_argument("--steps", type=_count(1), default=None, help="steps (default: the scenario's episode)")
+    rd.add_argument("--every", type=_count(1), default=4, help="draw every this many steps")
+    rd.add_argument("--fps", type=_count(1), default=20, help="frames per second")
+    rd.add_argument("--compute", choices=COMPUTES, default="auto", help="numpy or numba kernels")
+    rd.set_defaults(func=_render)
     return parser
 
 
@@ -212,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if getattr(args, "out", None) is not None:
             out = Path(args.out)
-            _writable_folder(out.parent if args.command == "evaluate" else out)
+            _writable_folder(out.parent if args.command in ("evaluate", "render") else out)
         return args.func(args)
     except CBFError as error:  # a user's mistake: one line, as argparse does (--debug: the traceback)
         if args.debug:

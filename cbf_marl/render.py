@@ -30,6 +30,8 @@ def draw_frame(
     trails: Sequence[np.ndarray] = (),
     size: int = 400,
     arrow_scale: float = 0.2,
+    goals: np.ndarray | None = None,
+    label: str = "",
 ) -> np.ndarray:
     """One frame as a ``(size, size, 3)`` uint8 array.
 
@@ -45,6 +47,8 @@ def draw_frame(
         flagged: ``(N,)`` bool or None.
         trails: earlier ``(N, 2)`` positions, oldest first.
         size: image side in pixels.
+        goals: ``(N, 2)`` per-robot goals, drawn as small green crosses (None: none).
+        label: text in the top-left corner (scheme, time).
     """
     from PIL import Image, ImageDraw
 
@@ -63,6 +67,10 @@ def draw_frame(
     gx, gy = pixel(centre)
     draw.line([(gx - 6, gy - 6), (gx + 6, gy + 6)], fill=COLOURS["goal"], width=2)
     draw.line([(gx - 6, gy + 6), (gx + 6, gy - 6)], fill=COLOURS["goal"], width=2)
+    for point in () if goals is None else np.asarray(goals):
+        x, y = pixel(point)
+        draw.line([(x - 3, y - 3), (x + 3, y + 3)], fill=COLOURS["goal"], width=1)
+        draw.line([(x - 3, y + 3), (x + 3, y - 3)], fill=COLOURS["goal"], width=1)
     radius = max(1.5, 0.5 * r_s * scale)
     flags = np.zeros(positions.shape[0], dtype=bool) if flagged is None else np.asarray(flagged, dtype=bool)
     for p, v, flag in zip(positions, velocities, flags, strict=True):
@@ -71,6 +79,8 @@ def draw_frame(
         draw.ellipse([x - radius, y - radius, x + radius, y + radius], fill=colour)
         tx, ty = pixel(p + arrow_scale * v)
         draw.line([(x, y), (tx, ty)], fill=COLOURS["arrow"], width=1)
+    if label:
+        draw.text((6, 4), label, fill=COLOURS["arrow"])
     return np.asarray(image, dtype=np.uint8)
 
 
@@ -103,4 +113,66 @@ def record_episode(env, policy, path: str | Path, *, seed: int | None = None, fp
     while env.agents:
         observations, *_ = env.step(policy(observations))
         frames.append(env.render())
+    return save_animation(frames, path, fps=fps)
+
+
+def render_schemes(
+    scenario,
+    schemes: Sequence[str],
+    path: str | Path,
+    *,
+    seed: int = 0,
+    steps: int | None = None,
+    every: int = 4,
+    fps: int = 20,
+    size: int = 360,
+    compute: str = "auto",
+    **changes,
+) -> Path:
+    """Run ``scenario`` under each of ``schemes`` from the same seeded initial state (PD nominal
+    inputs toward the goals) and write the runs side by side to ``path`` (``.gif``/``.mp4``).
+
+    Robots whose QP had no solution at that step are red; each panel is labelled with its
+    scheme, the time and the no-solution robot-steps so far. ``changes`` go to
+    :func:`~cbf_marl.scenarios.make_scenario` (``n_agents``, ``gamma``, ...).
+    """
+    from cbf_marl.envs.engine import RendezvousEngine
+    from cbf_marl.scenarios import make_scenario
+    from cbf_marl.shield import CBFShield, ShieldedEngine, filter_schemes
+
+    if isinstance(schemes, str) or not schemes:
+        raise InvalidArgumentError(f"schemes: need a list of one or more scheme names, got {schemes!r}")
+    known = filter_schemes()
+    for name in schemes:
+        if name not in known:
+            raise InvalidArgumentError(f"schemes: {name!r} is not one of {', '.join(map(repr, known))}")
+    if Path(path).suffix.lower() not in (".gif", ".mp4"):
+        raise InvalidArgumentError(f"path must end in .gif or .mp4, got {Path(path).name!r}")
+    sc = make_scenario(scenario, **changes)
+    steps = sc.max_cycles if steps is None else int(steps)
+    radius = getattr(sc, "sensing_radius", None)
+    runs = []
+    for name in schemes:
+        engine = RendezvousEngine(sc, 1, compute=compute)
+        shielded = ShieldedEngine(engine, CBFShield(name, sc.cbf, neighbors=radius, compute=compute))
+        shielded.reset([seed])
+        positions, velocities, flags = [engine.positions[0]], [engine.velocities[0]], [np.zeros(sc.n_agents, bool)]
+        for _ in range(steps):
+            _, out = shielded.step(sc.nominal_input(engine.positions, engine.velocities, engine.goals))
+            assert out is not None
+            positions.append(engine.positions[0])
+            velocities.append(engine.velocities[0])
+            flags.append(~out.result.feasible[0])
+        runs.append((name, np.stack(positions), np.stack(velocities), np.stack(flags), engine.goals[0]))
+    frames = []
+    for t in range(0, steps + 1, every):
+        panels = []
+        for name, positions, velocities, flags, goals in runs:
+            label = f"{name}  t = {t * sc.dt:5.2f} s  no-solution robot-steps {int(flags[: t + 1].sum())}"
+            panels.append(draw_frame(
+                positions[t], velocities[t], goal=sc.goal, r_s=sc.cbf.r_s, extent=sc.extent, flagged=flags[t],
+                trails=list(positions[max(0, t - 40) : t + 1 : 4]), size=size, label=label,
+                goals=None if sc.name in ("paper_1d", "paper_2d", "robot_experiment") else goals,
+            ))  # fmt: skip
+        frames.append(np.concatenate(panels, axis=1))
     return save_animation(frames, path, fps=fps)

@@ -168,6 +168,16 @@ class Scenario:
         """Unperturbed initial ``(positions, velocities)``, each ``(N, 2)``."""
         raise NotImplementedError
 
+    def nominal_goals(self) -> np.ndarray:
+        """``(N, 2)`` every robot's goal at the unperturbed start: :attr:`goal` for every robot
+        in the rendezvous scenarios; scenarios with per-robot goals override it."""
+        return np.broadcast_to(np.asarray(self.goal, dtype=np.float64), (self.n_agents, 2)).copy()
+
+    def draw_goals(self, rng: np.random.Generator) -> np.ndarray:
+        """``(N, 2)`` the goals of an episode, drawn after :meth:`initial_state` from the same
+        generator (default :meth:`nominal_goals`, which draws nothing)."""
+        return self.nominal_goals()
+
     @property
     def default_action_bound(self) -> float:
         """The action space's bound when the env is given none: five times the largest nominal
@@ -176,7 +186,7 @@ class Scenario:
         enough for the PD input of robots that collide and scatter (measured in paper_2d under
         the symmetric scheme: up to 2.1)."""
         positions, velocities = self.nominal_state()
-        largest = float(np.abs(self.nominal_input(positions, velocities)).max(initial=0.0))
+        largest = float(np.abs(self.nominal_input(positions, velocities, self.nominal_goals())).max(initial=0.0))
         return max(1.0, 5.0 * largest)
 
     def check_state(self, positions, velocities, compute: str = "auto") -> tuple[np.ndarray, np.ndarray]:
@@ -188,7 +198,8 @@ class Scenario:
     def extent(self) -> float:
         """Half-width of the square the robots live in, for rendering, m."""
         positions, _ = self.nominal_state()
-        span = np.abs(positions - np.asarray(self.goal)).max()
+        points = np.concatenate([positions, self.nominal_goals()])
+        span = np.abs(points - np.asarray(self.goal)).max()
         return float(max(span, self.cbf.r_s) * 1.25 + 3 * self.position_perturbation)
 
     def initial_state(self, rng: np.random.Generator, compute: str = "auto") -> tuple[np.ndarray, np.ndarray]:
@@ -220,12 +231,14 @@ class Scenario:
             f"{_RESAMPLE_TRIES} tries; reduce position_perturbation ({self.position_perturbation})"
         )
 
-    def nominal_input(self, positions: np.ndarray, velocities: np.ndarray) -> np.ndarray:
-        """The nominal (PD) input of every robot from the true state, ``(..., N, 2)``."""
+    def nominal_input(self, positions: np.ndarray, velocities: np.ndarray, goals: np.ndarray | None = None) -> np.ndarray:
+        """The nominal (PD) input of every robot from the true state, ``(..., N, 2)``, toward
+        ``goals`` (``(..., N, 2)``; default :meth:`nominal_goals`)."""
         from cbf_marl.dynamics import pd_input
 
+        goals = self.nominal_goals() if goals is None else goals
         return pd_input(
-            np.asarray(self.goal) - positions,
+            goals - positions,
             velocities,
             k=self.k,
             c=self.c,
@@ -361,15 +374,228 @@ class CustomScenario(Scenario):
         return np.array(self.positions, dtype=float), np.array(self.velocities, dtype=float)
 
 
+# ----------------------------------------------------------------------------- per-robot goals
+
+
+def jittered_grid(n_agents: int, side: float, separation: float, rng: np.random.Generator) -> np.ndarray:
+    """``(N, 2)`` points in the square ``[-side/2, side/2]^2``, every two at least ``separation``
+    apart: N distinct cells of the ``c x c`` grid (``c = ceil(sqrt(N))``, cells of side
+    ``side / c``) drawn at random, each point uniform in a box of half-width
+    ``(side / c - separation) / 2`` about its cell's centre. Exact, O(N), no rejection."""
+    cells = math.ceil(math.sqrt(n_agents))
+    width = side / cells
+    if width < separation:
+        raise InvalidArgumentError(
+            f"side: {n_agents} robots {separation:g} m apart need a square of side >= {cells * separation:g} m, "
+            f"got {side:g}"
+        )
+    chosen = rng.permutation(cells * cells)[:n_agents]
+    centres = (np.stack([chosen % cells, chosen // cells], axis=-1) + 0.5) * width - side / 2
+    half = (width - separation) / 2
+    return centres + rng.uniform(-half, half, size=(n_agents, 2))
+
+
+@dataclass(frozen=True)
+class GoalScenario(Scenario):
+    """Base of the scenarios where every robot has its own goal (multi-robot CBF benchmarks).
+
+    The nominal input is the PD input (1) toward each robot's goal, critically damped by
+    default (k = 1, c = 2); success is every robot within ``success_radius`` of its own goal
+    (default r_s) and slower than ``success_speed``. Observations carry ``goal_i - p_i``.
+    """
+
+    k: float = 1.0
+    c: float = 2.0
+    max_cycles: int = 600
+    cbf: CBFParams = field(default_factory=lambda: CBFParams(gamma=1.0, t_c=0.025, r_s=0.08))
+    position_perturbation: float = 0.01
+
+    @property
+    def goal_radius(self) -> float:
+        return self.cbf.r_s if self.success_radius is None else self.success_radius
+
+
+@dataclass(frozen=True)
+class AntipodalSwap(GoalScenario):
+    """N robots on a circle, each going to the opposite point: the standard test of multi-robot
+    CBFs and ORCA. Every straight path crosses the centre at once.
+
+    Attributes:
+        radius: circle radius, m; None means ``max(1, 1.5 N r_s / pi)`` (neighbours start about
+            3 r_s apart).
+        position_perturbation: default 0.01 m, which breaks the symmetry of the start.
+    """
+
+    name = "antipodal_swap"
+
+    n_agents: int = 8
+    radius: float | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.radius is not None:
+            check_positive("radius", self.radius)
+
+    @property
+    def circle_radius(self) -> float:
+        """The radius used, m."""
+        if self.radius is not None:
+            return float(self.radius)
+        return max(1.0, 1.5 * self.n_agents * self.cbf.r_s / math.pi)
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        angle = 2.0 * np.pi * np.arange(self.n_agents) / self.n_agents
+        positions = self.circle_radius * np.stack([np.cos(angle), np.sin(angle)], axis=-1) + np.asarray(self.goal)
+        return positions, np.zeros((self.n_agents, 2))
+
+    def nominal_goals(self) -> np.ndarray:
+        positions, _ = self.nominal_state()
+        return 2.0 * np.asarray(self.goal) - positions
+
+
+@dataclass(frozen=True)
+class RandomGoals(GoalScenario):
+    """N robots with random starts and random goals in a square, for N from 20 to 1,000.
+
+    Starts and goals are two independent :func:`jittered_grid` draws (every two starts, and
+    every two goals, at least ``separation`` apart), new in every episode. ``sensing_radius`` is
+    the neighbourhood the benchmark gives the filter (``neighbors=``); a filter made without
+    one takes every robot, as the paper.
+
+    Attributes:
+        side: side of the square, m; None means ``spacing sqrt(N)`` (about one robot per
+            ``spacing^2``).
+        spacing: default 0.5 m.
+        separation: least distance between two starts (and two goals), m; None means 2 r_s.
+        sensing_radius: default 1.0 m (about 12 neighbours at the default spacing).
+    """
+
+    name = "random_goals"
+
+    n_agents: int = 20
+    side: float | None = None
+    spacing: float = 0.5
+    separation: float | None = None
+    sensing_radius: float | None = 1.0
+    position_perturbation: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_positive("spacing", self.spacing)
+        for name in ("side", "separation", "sensing_radius"):
+            if getattr(self, name) is not None:
+                check_positive(name, getattr(self, name))
+        jittered_grid(self.n_agents, self.square_side, self.min_separation, np.random.default_rng(0))
+
+    @property
+    def square_side(self) -> float:
+        """The side used, m."""
+        return float(self.side) if self.side is not None else self.spacing * math.sqrt(self.n_agents)
+
+    @property
+    def min_separation(self) -> float:
+        """The separation used, m."""
+        return 2.0 * self.cbf.r_s if self.separation is None else float(self.separation)
+
+    def _draw(self, rng: np.random.Generator) -> np.ndarray:
+        return jittered_grid(self.n_agents, self.square_side, self.min_separation, rng) + np.asarray(self.goal)
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The layout of seed 0 (what ``extent`` and the default action bound are computed from)."""
+        return self._draw(np.random.default_rng(0)), np.zeros((self.n_agents, 2))
+
+    def nominal_goals(self) -> np.ndarray:
+        rng = np.random.default_rng(0)
+        self._draw(rng)
+        return self._draw(rng)
+
+    def initial_state(self, rng: np.random.Generator, compute: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+        return self.check_state(self._draw(rng), np.zeros((self.n_agents, 2)), compute)
+
+    def draw_goals(self, rng: np.random.Generator) -> np.ndarray:
+        return self._draw(rng)
+
+
+@dataclass(frozen=True)
+class CrossingFlows(GoalScenario):
+    """Two or four groups of robots crossing at right angles through the goal point.
+
+    Each group is a block of ``ceil(sqrt(n))`` columns ``spacing`` apart, centred ``distance``
+    from the crossing point on its side; its goals are the same block moved ``2 distance``
+    along its direction. Two groups come from the left and from below; four from all sides.
+
+    Attributes:
+        groups: 2 or 4 (robots split as evenly as possible).
+        spacing: distance between neighbours in a block, m; default 3 r_s.
+        distance: start of a block's centre from the crossing point, m; None means
+            ``max(1.5, 2 x block depth)``.
+    """
+
+    name = "crossing_flows"
+
+    n_agents: int = 20
+    groups: int = 2
+    spacing: float | None = None
+    distance: float | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.groups not in (2, 4) or isinstance(self.groups, bool):
+            raise InvalidArgumentError(f"groups must be 2 or 4, got {self.groups!r}")
+        if self.n_agents < self.groups:
+            raise InvalidArgumentError(f"n_agents must be >= groups ({self.groups}), got {self.n_agents}")
+        for name in ("spacing", "distance"):
+            if getattr(self, name) is not None:
+                check_positive(name, getattr(self, name))
+
+    def _blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        """Offsets of every robot in its block ``(N, 2)`` (x across, y along the motion) and its
+        group ``(N,)``."""
+        spacing = 3.0 * self.cbf.r_s if self.spacing is None else float(self.spacing)
+        sizes = [len(part) for part in np.array_split(np.arange(self.n_agents), self.groups)]
+        offsets, group = [], []
+        for g, size in enumerate(sizes):
+            columns = math.ceil(math.sqrt(size))
+            index = np.arange(size)
+            across = (index % columns - (columns - 1) / 2) * spacing
+            along = (index // columns - (math.ceil(size / columns) - 1) / 2) * spacing
+            offsets.append(np.stack([across, along], axis=-1))
+            group.append(np.full(size, g))
+        return np.concatenate(offsets), np.concatenate(group)
+
+    def _layout(self) -> tuple[np.ndarray, np.ndarray]:
+        offsets, group = self._blocks()
+        depth = float(np.ptp(offsets[:, 1])) if len(offsets) else 0.0
+        distance = max(1.5, 2.0 * depth) if self.distance is None else float(self.distance)
+        angle = 0.5 * np.pi * group  # direction of motion: +x, +y, -x, -y
+        heading = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+        lateral = np.stack([-heading[:, 1], heading[:, 0]], axis=-1)
+        local = offsets[:, :1] * lateral + offsets[:, 1:] * heading
+        centre = np.asarray(self.goal)
+        return centre + local - distance * heading, centre + local + distance * heading
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._layout()[0], np.zeros((self.n_agents, 2))
+
+    def nominal_goals(self) -> np.ndarray:
+        return self._layout()[1]
+
+
 SCENARIOS: dict[str, type[Scenario]] = {
     "paper_1d": Paper1D,
     "paper_2d": Paper2D,
     "robot_experiment": RobotExperiment,
+    "antipodal_swap": AntipodalSwap,
+    "random_goals": RandomGoals,
+    "crossing_flows": CrossingFlows,
 }
+GOAL_SCENARIOS: tuple[str, ...] = ("antipodal_swap", "random_goals", "crossing_flows")
+"""The scenarios with per-robot goals (``cbf-marl benchmark``)."""
 
 
 def make_scenario(scenario: str | Scenario = "paper_2d", **changes) -> Scenario:
-    """A scenario by name (``"paper_1d"``, ``"paper_2d"``, ``"robot_experiment"``) or object,
+    """A scenario by name (``"paper_1d"``, ``"paper_2d"``, ``"robot_experiment"``,
+    ``"antipodal_swap"``, ``"random_goals"``, ``"crossing_flows"``) or object,
     with fields changed by keyword (for example ``radius=2.0`` or ``gamma=5.0``; ``gamma``,
     ``t_c``, ``r_s`` and ``mass`` change the scenario's :class:`CBFParams`)."""
     if isinstance(scenario, str):

@@ -14,7 +14,7 @@ import functools
 
 import numpy as np
 
-from cbf_marl import _compiled, cbf, qp, schemes
+from cbf_marl import _compiled, cbf, centralized, qp, schemes
 from cbf_marl._formulas import violation
 from cbf_marl._validation import check_choice
 from cbf_marl.cbf import Constraints, norm
@@ -23,13 +23,24 @@ from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownName
 from cbf_marl.params import CBFParams, check_positive
 from cbf_marl.stats import ShieldStats
 
-__all__ = ["CBFShield", "ShieldOutput", "ShieldStats", "ShieldedEngine", "filter_schemes", "input_limit_rows"]
+__all__ = [
+    "CENTRALIZED",
+    "CBFShield",
+    "ShieldOutput",
+    "ShieldStats",
+    "ShieldedEngine",
+    "filter_schemes",
+    "input_limit_rows",
+]
+
+CENTRALIZED = "centralized"
+"""The scheme name of the centralized QP (:mod:`cbf_marl.centralized`): not decentralized."""
 
 
 def filter_schemes() -> tuple[str, ...]:
-    """Schemes a filter accepts: ``"none"`` (actions pass unchanged, still measured) and every
-    registered scheme."""
-    return ("none", *schemes.names())
+    """Schemes a filter accepts: ``"none"`` (actions pass unchanged, still measured), every
+    registered (decentralized) scheme and ``"centralized"`` (one QP per env, the reference)."""
+    return ("none", *schemes.names(), CENTRALIZED)
 
 
 def input_limit_rows(u_max: float, sides: int = 16) -> tuple[np.ndarray, np.ndarray]:
@@ -51,12 +62,17 @@ class ShieldOutput:
         u_nominal: ``(B, N, 2)`` the policy's actions.
         result: the :class:`~cbf_marl.qp.QPResult` (feasibility, violation, status, ...).
         margin: ``(B, N)`` decentralized margin ``min_j (b_ij - a_ij . u_i)`` with the applied
-            input (``+inf`` for a robot with no rows).
+            input (``+inf`` for a robot with no rows); under ``"centralized"``, the robot's
+            lowest (10) over its pairs.
         correction: ``(B, N)`` ``|u - u_nom|`` (computed on first use).
         fallback_used: ``(B, N)`` bool, robots whose input came from ``on_infeasible``.
         constraints: the rows the robots used (including input-limit rows); built on first
-            use when the compiled path did not need them.
+            use when the compiled path did not need them (under ``"centralized"``: the
+            ``measure_scheme`` rows, for reference).
     """
+
+    reference: centralized.CentralizedResult | None = None
+    """The centralized QP's result when the scheme is ``"centralized"``."""
 
     def __init__(self, u, u_nominal, result, margin, fallback_used, constraints=None, build=None):
         self.u = u
@@ -97,6 +113,9 @@ class CBFShield:
         u_max: input limit ``|u_i| <= u_max`` as extra rows (a 16-gon inscribed in the disc,
             see :func:`input_limit_rows`); with it no scheme is guaranteed feasible.
         measure_scheme: the rows reported under ``scheme="none"``.
+        cost_every: every this many steps of each env (from its first), solve the centralized
+            QP on the same state on the side (not applied) and record the cost of
+            decentralization (:class:`~cbf_marl.stats.ShieldStats`); 0 (default) never.
         compute: ``"auto"`` (compiled kernels when numba is installed), ``"numpy"`` (the
             reference: no compiled code at all) or ``"numba"``. With ``"numba"``, solver
             ``"exact"``, a scheme other than ``"none"`` and ``neighbors`` None or a radius, rows
@@ -115,6 +134,7 @@ class CBFShield:
         neighbors: float | np.ndarray | None = None,
         u_max: float | None = None,
         measure_scheme: str = "asymmetric",
+        cost_every: int = 0,
         compute: str = "auto",
     ):
         self.scheme = check_choice("scheme", scheme, filter_schemes())
@@ -122,9 +142,19 @@ class CBFShield:
         if not isinstance(params, CBFParams):
             raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
         self.params = params
-        if solver not in qp.solver_names():
+        if self.scheme == CENTRALIZED:
+            solver = centralized.DEFAULT_SOLVER if solver == "exact" else solver
+            if solver not in centralized.solver_names():
+                raise UnknownNameError(
+                    f"solver: scheme 'centralized' needs a sparse qpsolvers back end, one of "
+                    f"{', '.join(map(repr, centralized.solver_names()))} ('exact' means clarabel); got {solver!r}"
+                )
+        elif solver not in qp.solver_names():
             raise UnknownNameError(f"solver must be one of {', '.join(map(repr, qp.solver_names()))}; got {solver!r}")
         self.solver = solver
+        if isinstance(cost_every, bool) or not isinstance(cost_every, (int, np.integer)) or cost_every < 0:
+            raise InvalidArgumentError(f"cost_every must be an integer >= 0 (steps; 0: never), got {cost_every!r}")
+        self.cost_every = int(cost_every)
         if (
             isinstance(tol, bool)
             or not isinstance(tol, (int, float, np.integer, np.floating))
@@ -148,14 +178,33 @@ class CBFShield:
         self.fused = (
             self.compute == "numba"
             and solver == "exact"
-            and self.scheme != "none"
+            and self.scheme not in ("none", CENTRALIZED)
             and not isinstance(neighbors, np.ndarray)
         )
 
     @property
     def row_scheme(self) -> str:
-        """The scheme whose rows are built (``measure_scheme`` when ``scheme="none"``)."""
-        return self.measure_scheme if self.scheme == "none" else self.scheme
+        """The scheme whose per-robot rows are built (``measure_scheme`` when ``scheme`` is
+        ``"none"`` or ``"centralized"``)."""
+        return self.measure_scheme if self.scheme in ("none", CENTRALIZED) else self.scheme
+
+    @property
+    def radius(self) -> float | None:
+        """The sensing radius, or None (every robot, or a mask)."""
+        return None if self.neighbors is None or isinstance(self.neighbors, np.ndarray) else float(self.neighbors)
+
+    def reference(
+        self, positions: np.ndarray, velocities: np.ndarray, u_nominal: np.ndarray
+    ) -> centralized.CentralizedResult:
+        """The centralized QP of every env on the true state ``(B, N, 2)`` (what
+        ``scheme="centralized"`` applies and ``cost_every`` measures against)."""
+        if isinstance(self.neighbors, np.ndarray):
+            raise InvalidArgumentError("neighbors: the centralized QP takes a sensing radius or None, not a mask")
+        solver = self.solver if self.scheme == CENTRALIZED else centralized.DEFAULT_SOLVER
+        return centralized.solve(
+            u_nominal, positions, velocities, self.params, radius=self.radius,
+            limit_rows=self._limit_rows, solver=solver, tol=self.tol, on_infeasible=self.on_infeasible,
+        )  # fmt: skip
 
     def constraints(self, sensed: Sensed) -> Constraints:
         """Every robot's rows from what it senses, plus input-limit rows."""
@@ -187,6 +236,8 @@ class CBFShield:
 
     def __call__(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
         """Filter ``u_nominal (B, N, 2)`` given ``sensed``."""
+        if self.scheme == CENTRALIZED:
+            return self._call_centralized(sensed, u_nominal)
         if self.fused:
             return self._call_fused(sensed, u_nominal)
         rows = self.constraints(sensed)
@@ -194,6 +245,26 @@ class CBFShield:
         u = u_nominal if self.scheme == "none" else result.u
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
         return ShieldOutput(u, u_nominal, result, _margin(rows, u), fallback_used, constraints=rows)
+
+    def _call_centralized(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
+        """One QP per env; every robot of an env shares its feasibility and status. The margin
+        is each robot's lowest (10) over its pairs."""
+        ref = self.reference(sensed.positions, sensed.velocities, u_nominal)
+        shape = ref.margin.shape
+        feasible = np.broadcast_to(ref.feasible[:, None], shape).copy()
+        result = qp.QPResult(
+            u=ref.u,
+            feasible=feasible,
+            max_violation=np.broadcast_to(ref.max_violation[:, None], shape).copy(),
+            n_rows=ref.n_rows,
+            n_active=ref.n_active,
+            status=np.broadcast_to(ref.status[:, None], shape).copy(),
+            fallback=ref.fallback,
+            n_fallback=int((~feasible).sum()),
+        )
+        out = ShieldOutput(ref.u, u_nominal, result, ref.margin, ~feasible, build=lambda: self.constraints(sensed))
+        out.reference = ref
+        return out
 
     def _call_fused(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
         """The fused kernel for every robot; robots with an empty polygon go through :func:`qp.solve`."""
@@ -288,6 +359,7 @@ class ShieldedEngine:
         self.stats = ShieldStats(engine.n_envs, engine.n_agents)
         self.last: ShieldOutput | None = None
         self.last_centralized: np.ndarray | None = None
+        self.last_cost_ratio: np.ndarray | None = None  # (B,) NaN where not measured this step
 
     def reset(self, seeds=None, env_ids=None, **state) -> None:
         self.engine.reset(seeds, env_ids, **state)
@@ -299,12 +371,29 @@ class ShieldedEngine:
         if self.shield is None:
             return self.engine.step(u_nominal), None
         engine, shield = self.engine, self.shield
-        out = shield(engine.sense(), u_nominal)
-        radius = None if shield.neighbors is None or isinstance(shield.neighbors, np.ndarray) else shield.neighbors
-        centralized = cbf.centralized_margin(
-            engine.positions, engine.velocities, out.u, shield.params, compute=shield.compute, radius=radius
+        sensed = engine.sense()
+        out = shield(sensed, u_nominal)
+        if shield.cost_every:
+            self._measure_cost(sensed, u_nominal, out)
+        margin = cbf.centralized_margin(
+            engine.positions, engine.velocities, out.u, shield.params, compute=shield.compute, radius=shield.radius
         )
         result = engine.apply(out.u)
-        self.stats.update(out.result.feasible, out.fallback_used, centralized, result.nearest_distance)
-        self.last, self.last_centralized = out, centralized
+        self.stats.update(out.result.feasible, out.fallback_used, margin, result.nearest_distance, shield.tol)
+        self.last, self.last_centralized = out, margin
         return result, out
+
+    def _measure_cost(self, sensed: Sensed, u_nominal: np.ndarray, out: ShieldOutput) -> None:
+        """The cost of decentralization of the envs due this step: the scheme's total correction
+        over the centralized QP's on the same state (solved on the side, not applied)."""
+        assert self.shield is not None
+        cost = np.einsum("bnk,bnk->b", out.u - u_nominal, out.u - u_nominal)
+        due = np.flatnonzero(self.stats.steps % self.shield.cost_every == 0)
+        self.last_cost_ratio = np.full(cost.shape, np.nan)
+        if not due.size:
+            return
+        if out.reference is not None:  # the scheme is the centralized QP itself
+            reference = out.reference.correction[due]
+        else:
+            reference = self.shield.reference(sensed.positions[due], sensed.velocities[due], u_nominal[due]).correction
+        self.last_cost_ratio[due] = self.stats.record_cost(due, cost[due], reference)

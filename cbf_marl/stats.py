@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+CORRECTION_FLOOR = 1e-10
+"""Total corrections ``sum_i |u_i - u_nom_i|^2`` at most this ((m/s^2)^2) count as none: the
+centralized QP's interior-point solution is within about 1e-8 of ``u_nom`` when no row binds."""
+
 
 class ShieldStats:
     """Per-episode totals of a shielded batch, reset with the envs.
@@ -15,7 +19,18 @@ class ShieldStats:
         min_centralized_margin: ``(B,)`` lowest (10) over pairs and steps, applied inputs (every
             pair; with a sensing radius, the pairs within it).
         min_distance: ``(B,)`` closest approach of any two robots, m.
+        pair_violation_steps: ``(B,)`` steps where (10) of some pair was below ``-tol`` with the
+            applied inputs (the decentralized inputs broke the pair condition).
         steps: ``(B,)`` steps so far.
+
+    The cost of decentralization (with ``CBFShield(cost_every=k)``), on every k-th step:
+        cost_ratio: ``(B, S)`` the scheme's total correction ``sum_i |u_i - u_nom_i|^2`` over
+            the centralized QP's on the same state, in the order measured; NaN where the
+            centralized correction is at most :data:`CORRECTION_FLOOR` (nothing to compare:
+            no pair needs a correction) and past the steps measured.
+        cost_steps: ``(B,)`` steps measured.
+        needless_steps: ``(B,)`` measured steps where the centralized QP changes nothing (its
+            correction <= the floor) but the scheme does (> the floor).
     """
 
     def __init__(self, n_envs: int, n_agents: int):
@@ -25,6 +40,10 @@ class ShieldStats:
         self.min_centralized_margin = np.full(n_envs, np.inf)
         self.min_distance = np.full(n_envs, np.inf)
         self.steps = np.zeros(n_envs, dtype=np.int64)
+        self.pair_violation_steps = np.zeros(n_envs, dtype=np.int64)
+        self.cost_ratio = np.full((n_envs, 0), np.nan)
+        self.cost_steps = np.zeros(n_envs, dtype=np.int64)
+        self.needless_steps = np.zeros(n_envs, dtype=np.int64)
 
     def reset(self, env_ids: np.ndarray | None = None) -> None:
         ids = slice(None) if env_ids is None else env_ids
@@ -34,17 +53,42 @@ class ShieldStats:
         self.min_centralized_margin[ids] = np.inf
         self.min_distance[ids] = np.inf
         self.steps[ids] = 0
+        self.pair_violation_steps[ids] = 0
+        self.cost_ratio[ids] = np.nan
+        self.cost_steps[ids] = 0
+        self.needless_steps[ids] = 0
+
+    def record_cost(self, env_ids: np.ndarray, cost: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """Add one measured step of the envs ``env_ids``: the scheme's total correction ``cost``
+        and the centralized one ``reference``; returns their ratios (NaN: not comparable)."""
+        comparable = reference > CORRECTION_FLOOR
+        ratio = np.where(comparable, cost / np.where(comparable, reference, 1.0), np.nan)
+        column = self.cost_steps[env_ids]
+        if column.max(initial=-1) >= self.cost_ratio.shape[1]:  # grow in blocks of 64 samples
+            grown = np.full((self.cost_ratio.shape[0], self.cost_ratio.shape[1] + 64), np.nan)
+            grown[:, : self.cost_ratio.shape[1]] = self.cost_ratio
+            self.cost_ratio = grown
+        self.cost_ratio[env_ids, column] = ratio
+        self.cost_steps[env_ids] += 1
+        self.needless_steps[env_ids] += ~comparable & (cost > CORRECTION_FLOOR)
+        return ratio
 
     def update(
-        self, feasible: np.ndarray, fallback_used: np.ndarray, centralized: np.ndarray, nearest: np.ndarray
+        self,
+        feasible: np.ndarray,
+        fallback_used: np.ndarray,
+        centralized: np.ndarray,
+        nearest: np.ndarray,
+        tol: float = 1e-6,
     ) -> None:
-        """Add one step: ``feasible``/``fallback_used`` ``(B, N)``, ``centralized`` ``(B,)``,
-        ``nearest`` ``(B, N)`` distances after the step."""
+        """Add one step: ``feasible``/``fallback_used`` ``(B, N)``, ``centralized`` ``(B,)`` the
+        lowest (10), ``nearest`` ``(B, N)`` distances after the step, ``tol`` of the pair test."""
         infeasible = ~feasible
         first = infeasible & (self.first_no_solution_step < 0)
         self.first_no_solution_step[first] = np.broadcast_to(self.steps[:, None], first.shape)[first]
         self.no_solution_steps += infeasible
         self.fallback_count += fallback_used.sum(axis=-1)
         self.min_centralized_margin = np.minimum(self.min_centralized_margin, centralized)
+        self.pair_violation_steps += centralized < -tol
         self.min_distance = np.minimum(self.min_distance, nearest.min(axis=-1))
         self.steps += 1

@@ -12,6 +12,7 @@ EXPECTED_FILES = [
     "table3.csv", "table3.md", "fig5_7_centralized_margin.png", "fig5_7_decentralized_margin.png",
     "sensitivity.csv", "sensitivity.md", "perturbation.csv", "perturbation_fit.csv",
     "robot_experiment_effects.csv", "fig12_13_robot_effects.png", "report.md", "summary.json",
+    "cost_of_decentralization.csv", "cost_of_decentralization.md", "cost_of_decentralization.png",
 ]  # fmt: skip
 
 
@@ -48,8 +49,14 @@ def test_table3_columns_and_invariants(tiny_run):
         "collisions",
     ]:
         assert column in rows[0]
-    assert len(rows) == 3 * 6  # three gammas, the paper's three schemes and three readings of speed_ratio
+    # three gammas x (the paper's three schemes, three readings of speed_ratio, the centralized QP)
+    assert len(rows) == 3 * 7
     for row in rows:
+        if row["scheme"] == "centralized":  # not in the paper: the reference of the cost of decentralization
+            assert row["paper_no_solution_episodes"] == "" and int(row["no_solution_episodes"]) == 0
+            assert float(row["pair_violation_fraction"]) == 0.0  # it asks for (10) and gets it
+            assert float(row["cost_ratio_median"]) == float(row["cost_ratio_p90"]) == 1.0
+            continue
         key = (row["scheme"], float(row["gamma"]))
         assert int(row["paper_no_solution_episodes"]) == PAPER_TABLE3[key]
         k, n = int(row["no_solution_episodes"]), int(row["trials"])
@@ -62,6 +69,10 @@ def test_table3_columns_and_invariants(tiny_run):
             assert int(row["no_solution_episodes"]) == 0
             assert float(row["infeasible_step_fraction"]) == 0.0
             assert int(row["collisions"]) == 0
+            # its rows, added in pairs, are (10): its inputs never break (10) and never beat the optimum
+            assert float(row["pair_violation_fraction"]) == 0.0
+            assert float(row["cost_ratio_median"]) >= 1.0 - 1e-6
+        assert int(row["cost_steps"]) == n * 100  # every 4th of 400 steps
     sym5 = next(r for r in rows if r["scheme"] == "symmetric" and float(r["gamma"]) == 5.0)
     assert int(sym5["no_solution_episodes"]) > 0
 
@@ -101,10 +112,10 @@ def test_progress_says_what_runs_from_the_first_second(tmp_path, capsys):
     err = capsys.readouterr().err
     phases = [line for line in err.splitlines() if line.startswith("cbf-marl reproduce [")]
     assert float(phases[0].split("[")[1].split(" s]")[0]) < 1.0
-    expected = ["Figs. 2-3", "Table 3: 36 chunks, 36 episodes of 400 steps, on the local executor, 1 worker", "writing"]
+    expected = ["Figs. 2-3", "Table 3: 42 chunks, 42 episodes of 400 steps, on the local executor, 1 worker", "writing"]
     for phase in expected:
         assert any(phase in line for line in phases), phase
-    assert "36/36" in err  # 18 configurations x 2 episodes
+    assert "42/42" in err  # 21 configurations x 2 episodes
 
 
 def test_perturbation_and_robot_effect_tables(tiny_run):

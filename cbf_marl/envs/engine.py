@@ -135,8 +135,8 @@ class RendezvousEngine:
         self.reward_weights = reward_weights or RewardWeights()
         self.compute = _compiled.resolve(compute)
         self.max_cycles = scenario.max_cycles
-        self.goal = np.asarray(scenario.goal, dtype=np.float64)
         shape = (self.n_envs, self.n_agents, 2)
+        self.goals = np.broadcast_to(scenario.nominal_goals(), shape).copy()
         self.positions = np.zeros(shape)
         self.velocities = np.zeros(shape)
         self.steps = np.zeros(self.n_envs, dtype=np.int64)
@@ -180,7 +180,7 @@ class RendezvousEngine:
         ids = np.arange(self.n_envs) if env_ids is None else np.asarray(env_ids, dtype=np.intp)
         # copy on write: the state arrays are never changed in place but here, so what sense()
         # handed out (and a ShieldOutput's lazy rows) keeps the state it was taken from
-        self.positions, self.velocities = self.positions.copy(), self.velocities.copy()
+        self.positions, self.velocities, self.goals = self.positions.copy(), self.velocities.copy(), self.goals.copy()
         if seeds is not None and len(seeds) != len(ids):
             raise InvalidArgumentError(f"seeds must have one entry per reset env ({len(ids)}), got {len(seeds)}")
         explicit = None
@@ -208,11 +208,12 @@ class RendezvousEngine:
                 self.positions[env], self.velocities[env] = self.scenario.initial_state(self._rngs[env], self.compute)
             else:
                 self.positions[env], self.velocities[env] = explicit[slot]
+            self.goals[env] = self.scenario.draw_goals(self._rngs[env])
         self.steps[ids] = 0
         self._commands[ids] = 0.0
         self._actuator[ids] = 0.0
         self._sensed = None
-        self._goal_distance = norm(self.goal - self.positions)
+        self._goal_distance = norm(self.goals - self.positions)
 
     # ------------------------------------------------------------------ sensing
 
@@ -224,7 +225,7 @@ class RendezvousEngine:
             p_noise = v_noise = None
             if sc.position_noise or sc.velocity_noise:
                 p_noise, v_noise = self._noise(sc.position_noise), self._noise(sc.velocity_noise)
-            self._sensed = Sensed(self.positions, self.velocities, p_noise, v_noise, self.goal - self.positions)
+            self._sensed = Sensed(self.positions, self.velocities, p_noise, v_noise, self.goals - self.positions)
         return self._sensed
 
     def _noise(self, std: float) -> np.ndarray:
@@ -315,7 +316,7 @@ class RendezvousEngine:
         self.positions, self.velocities = positions, velocities
         self.steps += 1
         self._sensed = None
-        goal_distance = norm(self.goal - self.positions)
+        goal_distance = norm(self.goals - self.positions)
         nearest = nearest_distance(self.positions, compute=self.compute)
         collision = nearest < sc.cbf.r_s - COLLISION_TOL
         w = self.reward_weights
@@ -353,9 +354,9 @@ class RendezvousEngine:
         return inputs
 
     def success(self, goal_distance: np.ndarray | None = None) -> np.ndarray:
-        """``(B,)`` rendezvous reached: every robot within the success radius and slow."""
+        """``(B,)`` success: every robot within the success radius of its goal and slow."""
         if goal_distance is None:
-            goal_distance = norm(self.goal - self.positions)
+            goal_distance = norm(self.goals - self.positions)
         speed = norm(self.velocities)
         sc = self.scenario
         return np.all((goal_distance <= sc.goal_radius) & (speed <= sc.success_speed), axis=-1)

@@ -389,7 +389,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     def _infos(self, result: StepResult | None) -> dict:
         engine = self.engine
         if result is None:
-            goal = norm(engine.goal - engine.positions[0])
+            goal = norm(engine.goals[0] - engine.positions[0])
             nearest = nearest_distance(engine.positions, compute=engine.compute)[0]
             success = bool(engine.success()[0])
         else:

@@ -14,7 +14,8 @@ from cbf_marl.scenarios import make_scenario
 
 EVAL_COLUMNS = ["policy", "scheme", "gamma", "episodes", "no_solution_episodes", "infeasible_step_fraction",
                 "collisions", "min_distance", "success_rate", "time_to_rendezvous", "mean_correction",
-                "mean_return"]  # fmt: skip
+                "mean_return", "pair_violation_fraction", "cost_ratio_median", "cost_ratio_p90",
+                "needless_fraction"]  # fmt: skip
 
 
 def evaluate(
@@ -60,7 +61,11 @@ def evaluate(
         Rows with :data:`EVAL_COLUMNS`: episodes with any no-solution, the fraction of
         infeasible robot-steps, collisions (pairs closer than r_s - 1e-6 m), the minimum
         distance, the rendezvous success rate, the mean time to rendezvous of successful
-        episodes (NaN if none), the mean correction ``|u - u_nom|`` and the mean return per robot.
+        episodes (NaN if none), the mean correction ``|u - u_nom|``, the mean return per robot,
+        the fraction of steps whose inputs broke (10) for some pair, and with
+        ``cost_every=k`` in ``run_kwargs`` the cost of decentralization (median and 90th
+        percentile of the scheme's total correction over the centralized QP's on every k-th
+        step, and the fraction of those steps where only the scheme corrected; NaN without).
     """
     if backend is not None:
         warnings.warn("evaluate(backend=...) is now evaluate(executor=...)", DeprecationWarning, stacklevel=2)
@@ -94,6 +99,9 @@ def evaluate(
             "time_to_rendezvous": float(reached.mean()) if reached.size else float("nan"),
             "mean_correction": float(batch.mean_correction.mean()),
             "mean_return": float(batch.returns.mean()),
+            "pair_violation_fraction": batch.pair_violation_fraction,
+            "cost_ratio_median": batch.cost_quantile(0.5), "cost_ratio_p90": batch.cost_quantile(0.9),
+            "needless_fraction": batch.needless_fraction,
         })  # fmt: skip
     if out is not None:
         write_csv(out, rows, EVAL_COLUMNS)

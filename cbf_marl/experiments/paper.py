@@ -26,7 +26,7 @@ from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.experiments.tables import markdown_table, wilson_interval, write_csv
 from cbf_marl.params import COLLISION_TOL
 from cbf_marl.scenarios import PERTURBATIONS, Scenario, make_scenario
-from cbf_marl.shield import CBFShield, ShieldedEngine
+from cbf_marl.shield import CENTRALIZED, CBFShield, ShieldedEngine
 
 VARIANTS = ("speed_ratio_sum2", "speed_ratio_own", "speed_ratio_own_sum2")
 """Readings of the paper's speed-ratio scheme besides (45) as printed (see :mod:`cbf_marl.schemes`)."""
@@ -39,7 +39,9 @@ PAPER_TABLE3 = {
 """Table 3 of the paper: episodes with any no-solution out of 100 (each speed-ratio reading is
 compared with the paper's speed-ratio column)."""
 
-SCHEMES = ("asymmetric", "speed_ratio", "symmetric", *VARIANTS)
+SCHEMES = ("asymmetric", "speed_ratio", "symmetric", *VARIANTS, CENTRALIZED)
+"""Table 3's columns: the paper's three schemes, the speed-ratio readings and the centralized QP
+(the reference of the cost of decentralization; not in the paper)."""
 PERTURBATION_SIZES = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02)
 """Initial perturbation stds (m and m/s) of the sweep for the symmetric column."""
 ROBOT_EFFECTS: tuple[dict[str, float], ...] = (
@@ -54,12 +56,16 @@ NOISE_LEVELS = (0.0, 0.01, 0.03, 0.1)
 GAMMAS = (0.5, 1.0, 5.0)
 TABLE3_MD_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "no_solution_95",
                      "paper_no_solution_episodes", "paper_outside_95", "infeasible_step_fraction", "min_distance",
-                     "collisions", "success_rate"]  # fmt: skip
+                     "collisions", "success_rate", "pair_violation_fraction", "cost_ratio_median",
+                     "cost_ratio_p90"]  # fmt: skip
 TABLE3_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "no_solution_low", "no_solution_high",
                   "paper_no_solution_episodes", "paper_outside_95", "infeasible_step_fraction", "min_distance",
                   "collisions", "collision_episodes", "collision_episodes_low", "collision_episodes_high",
                   "min_centralized_margin", "min_decentralized_margin", "success_rate", "success_low", "success_high",
-                  "seeds"]  # fmt: skip
+                  "pair_violation_fraction", "cost_ratio_median", "cost_ratio_p90", "needless_fraction",
+                  "cost_steps", "seeds"]  # fmt: skip
+COST_COLUMNS = ["scheme", "gamma", "trials", "cost_steps", "comparable_steps", "cost_ratio_median", "cost_ratio_p90",
+                "needless_fraction", "pair_violation_fraction"]  # fmt: skip
 """Counts come with 95 % Wilson intervals (``_low``/``_high``, in episodes; success as a rate)."""
 
 
@@ -87,6 +93,8 @@ class ReproduceConfig:
             start one locally). workers: processes of the local executor (None: every CPU this
             process may use; 1: in this process).
         compute: ``"auto"``, ``"numpy"`` or ``"numba"`` (see :data:`cbf_marl.COMPUTES`).
+        cost_every: Table 3 measures the cost of decentralization on every this many steps of
+            each episode (from its first; 0: never): the centralized QP solved on the side.
         resume: keep the chunks already in ``out/chunks`` from an interrupted run of the same
             configuration and run only the rest.
         overwrite: discard the chunks already in ``out/chunks`` (without it, or ``resume``, a
@@ -111,13 +119,15 @@ class ReproduceConfig:
     ray_address: str | None = None
     workers: int | None = None
     compute: str = "auto"
+    cost_every: int = 4
     resume: bool = False
     overwrite: bool = False
 
     @classmethod
     def quick(cls, **changes) -> ReproduceConfig:
-        """The README's quick setting: 10 trials, 3 per sweep cell, 5 per perturbation cell."""
-        return cls(**{"trials": 10, "sweep_trials": 3, "perturbation_trials": 5, **changes})
+        """The README's quick setting: 10 trials, 3 per sweep cell, 5 per perturbation cell, the
+        cost of decentralization on every 8th step."""
+        return cls(**{"trials": 10, "sweep_trials": 3, "perturbation_trials": 5, "cost_every": 8, **changes})
 
 
 @dataclass
@@ -173,7 +183,7 @@ def bounds_run(
     shielded.reset([seed])
     record: dict[str, list] = {k: [] for k in ("time", "lower", "upper", "feasible", "u", "x", "gap")}
     for t in range(scenario.max_cycles):
-        u_nom = scenario.nominal_input(engine.positions, engine.velocities)
+        u_nom = scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
         record["time"].append(t * scenario.dt)
         record["x"].append(engine.positions[0, :, 0].copy())
         _, out = shielded.step(u_nom)
@@ -353,6 +363,11 @@ def _table_row(batch: EpisodeBatch, seeds: str) -> dict:
         "success_rate": successes / n,
         "success_low": success_low,
         "success_high": success_high,
+        "pair_violation_fraction": batch.pair_violation_fraction,
+        "cost_ratio_median": batch.cost_quantile(0.5),
+        "cost_ratio_p90": batch.cost_quantile(0.9),
+        "needless_fraction": batch.needless_fraction,
+        "cost_steps": int(batch.cost_steps.sum()),
         "seeds": seeds,
     }
 
@@ -362,16 +377,18 @@ def table3_chunks(config: ReproduceConfig) -> list[Chunk]:
     seeds = episode_chunks(config.seed, config.trials, config.chunk_size)
     return [
         Chunk(key=f"table3__{scheme}__gamma{float(gamma):g}__{c:03d}", scenario="paper_2d", scheme=scheme,
-              seeds=tuple(seeds[c]), changes={"gamma": float(gamma)}, run_kwargs={"compute": config.compute})
+              seeds=tuple(seeds[c]), changes={"gamma": float(gamma)},
+              run_kwargs={"compute": config.compute, "cost_every": config.cost_every})
         for gamma in config.gammas for scheme in config.schemes for c in range(len(seeds))
     ]  # fmt: skip
 
 
 def table3(config: ReproduceConfig, results: dict) -> tuple[list[dict], dict]:
     """Table 3 and the per-step margins of Figs. 5-7 (``{"centralized" | "decentralized":
-    {(scheme, gamma): (episodes, steps)}}``), from the chunks' results."""
+    {(scheme, gamma): (episodes, steps)}}``, and ``"cost"``: ``{(scheme, gamma): ratios}``, the
+    comparable cost-of-decentralization samples), from the chunks' results."""
     rows: list[dict] = []
-    margins: dict[str, dict] = {"centralized": {}, "decentralized": {}}
+    margins: dict[str, dict] = {"centralized": {}, "decentralized": {}, "cost": {}}
     chunks = table3_chunks(config)
     for gamma in config.gammas:
         for scheme in config.schemes:
@@ -382,7 +399,45 @@ def table3(config: ReproduceConfig, results: dict) -> tuple[list[dict], dict]:
             )
             margins["centralized"][(scheme, float(gamma))] = batch.centralized_margin
             margins["decentralized"][(scheme, float(gamma))] = batch.decentralized_margin
+            margins["cost"][(scheme, float(gamma))] = batch.cost_ratio[np.isfinite(batch.cost_ratio)]
     return rows, margins
+
+
+def cost_table(rows: list[dict], margins: dict) -> list[dict]:
+    """The cost of decentralization of every Table 3 column (:data:`COST_COLUMNS`)."""
+    return [
+        {**{key: row[key] for key in COST_COLUMNS if key in row},
+         "comparable_steps": int(margins["cost"][(row["scheme"], float(row["gamma"]))].size)}
+        for row in rows
+    ]  # fmt: skip
+
+
+def _plot_cost(samples: dict, path: Path, every: int) -> None:
+    """Per gamma, the distribution of the cost ratio of every scheme (empirical CDFs, log x)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gammas = sorted({g for _, g in samples})
+    schemes = [s for s in SCHEMES if any((s, g) in samples for g in gammas)]
+    fig, axes = plt.subplots(1, len(gammas), figsize=(4.4 * len(gammas), 3.6), squeeze=False, sharey=True)
+    for ax, gamma in zip(axes[0], gammas, strict=True):
+        for scheme in schemes:
+            values = np.sort(samples.get((scheme, gamma), np.empty(0)))
+            if values.size:
+                ax.step(values, np.arange(1, values.size + 1) / values.size, where="post", label=scheme, lw=1.2)
+        ax.set_xscale("log")
+        ax.axvline(1.0, color="black", lw=0.8)
+        ax.set_title(f"gamma = {gamma:g}", fontsize=10)
+        ax.set_xlabel("correction of the scheme / centralized")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("fraction of steps")
+    axes[0, -1].legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"Cost of decentralization, paper_2d, every {every}th step of every Table 3 episode")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def below_zero(margins: dict, dt: float, tol: float = 1e-9) -> list[dict]:
@@ -645,6 +700,12 @@ def reproduce(config: ReproduceConfig) -> dict:
     _plot_margins(margins["decentralized"], out / "fig5_7_decentralized_margin.png", scenario_2d.dt, "decentralized")
     summary["table3"] = rows
     summary["decentralized_below_zero"] = below_zero(margins["decentralized"], scenario_2d.dt)
+    if config.cost_every:
+        costs = cost_table(rows, margins)
+        write_csv(out / "cost_of_decentralization.csv", costs, COST_COLUMNS)
+        (out / "cost_of_decentralization.md").write_text(markdown_table(costs, COST_COLUMNS) + "\n")
+        _plot_cost(margins["cost"], out / "cost_of_decentralization.png", config.cost_every)
+        summary["cost_of_decentralization"] = costs
     if config.sweep:
         sweep_rows = sensitivity(config, results)
         write_csv(out / "sensitivity.csv", sweep_rows, list(sweep_rows[0]))

@@ -35,6 +35,13 @@ class EpisodeBatch:
         returns: ``(B, N)`` summed rewards.
         mean_correction: ``(B,)`` mean ``|u - u_nom|`` over robots and steps.
         fallback_count: ``(B,)`` robot-steps whose input came from ``on_infeasible``.
+        pair_violation_steps: ``(B,)`` steps where the applied inputs broke (10) for some pair
+            (lowest (10) below ``-tol``).
+        cost_ratio: ``(B, S)`` the cost of decentralization on every ``cost_every``-th step
+            (see :class:`~cbf_marl.stats.ShieldStats`; NaN where not comparable; ``S = 0``
+            without ``cost_every``).
+        cost_steps: ``(B,)`` steps measured. needless_steps: ``(B,)`` measured steps where the
+            scheme corrected the input and the centralized QP did not.
         dt: step length, s.
         r_s: safe distance, m.
     """
@@ -54,6 +61,10 @@ class EpisodeBatch:
     returns: np.ndarray
     mean_correction: np.ndarray
     fallback_count: np.ndarray
+    pair_violation_steps: np.ndarray
+    cost_ratio: np.ndarray
+    cost_steps: np.ndarray
+    needless_steps: np.ndarray
     dt: float
     r_s: float
 
@@ -75,6 +86,24 @@ class EpisodeBatch:
     def min_distance(self) -> float:
         return float(self.min_distance_per_step.min())
 
+    @property
+    def pair_violation_fraction(self) -> float:
+        """Fraction of steps where the applied inputs broke (10) for some pair."""
+        return float(self.pair_violation_steps.sum() / self.infeasible_per_step.size)
+
+    def cost_quantile(self, q: float) -> float:
+        """Quantile ``q`` of the cost of decentralization over every comparable measured step of
+        every episode (NaN if none)."""
+        values = self.cost_ratio[np.isfinite(self.cost_ratio)]
+        return float(np.quantile(values, q)) if values.size else float("nan")
+
+    @property
+    def needless_fraction(self) -> float:
+        """Fraction of measured steps where the scheme corrected and the centralized QP did not
+        (NaN if none measured)."""
+        measured = int(self.cost_steps.sum())
+        return float(self.needless_steps.sum() / measured) if measured else float("nan")
+
 
 def run_episodes(
     scenario: Scenario,
@@ -88,6 +117,7 @@ def run_episodes(
     neighbors: float | None = None,
     u_max: float | None = None,
     tol: float = 1e-6,
+    cost_every: int = 0,
     compute: str = "auto",
     steps: int | None = None,
     progress: Callable[[int], None] | None = None,
@@ -103,7 +133,7 @@ def run_episodes(
             does, without building observations.
         initial_states: optional ``(B, N, 2)`` positions and velocities instead of the
             scenario's (for sweeps that batch several scenarios' states).
-        solver, on_infeasible, neighbors, u_max, tol, compute: see :class:`CBFShield`
+        solver, on_infeasible, neighbors, u_max, tol, cost_every, compute: see :class:`CBFShield`
             (``compute`` also runs the per-step statistics).
         steps: episode length (default the scenario's ``max_cycles``).
         progress: called with 1 after every step (for progress bars).
@@ -120,6 +150,7 @@ def run_episodes(
         on_infeasible=on_infeasible,
         neighbors=neighbors,
         u_max=u_max,
+        cost_every=cost_every,
         compute=compute,
     )
     shielded = ShieldedEngine(engine, shield)
@@ -138,7 +169,7 @@ def run_episodes(
     reached = np.full(n_envs, -1, dtype=np.int64)
     for t in range(steps):
         if policy is None:
-            u_nominal = scenario.nominal_input(engine.positions, engine.velocities)
+            u_nominal = scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
         else:
             u_nominal = policy(engine.observations())
         result, out = shielded.step(u_nominal)
@@ -172,6 +203,18 @@ def run_episodes(
         returns=returns,
         mean_correction=correction / steps,
         fallback_count=stats.fallback_count.copy(),
+        pair_violation_steps=stats.pair_violation_steps.copy(),
+        cost_ratio=_columns(stats.cost_ratio, -(-steps // cost_every) if cost_every else 0),
+        cost_steps=stats.cost_steps.copy(),
+        needless_steps=stats.needless_steps.copy(),
         dt=scenario.dt,
         r_s=scenario.cbf.r_s,
     )
+
+
+def _columns(samples: np.ndarray, width: int) -> np.ndarray:
+    """``samples`` cut or NaN-padded to ``width`` columns (every chunk of a run alike)."""
+    out = np.full((samples.shape[0], width), np.nan)
+    keep = min(width, samples.shape[1])
+    out[:, :keep] = samples[:, :keep]
+    return out

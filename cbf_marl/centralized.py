@@ -1,0 +1,276 @@
+"""The centralized CBF-QP: one QP over every robot's input, the reference of decentralization.
+
+Per env, ``minimize sum_i 1/2 |u_i - u_nom_i|^2`` over all ``2N`` inputs subject to the pair
+condition (10) of every pair ``i < j`` (with a sensing radius, of every pair closer than it),
+written as ``Lg_h . (u_i - u_j) <= Lf_h + gamma h`` with ``Lg_h = (T_c / m) n`` (12), plus the
+input-limit rows of each robot when given. It needs every robot's state and input in one place,
+so it is **not decentralized**: it is what the decentralized schemes are measured against
+(their rows, added in pairs, imply (10); this QP asks for (10) and nothing more).
+
+Solved through qpsolvers with a sparse back end (``"clarabel"`` by default, interior point,
+exact to its tolerance, 1e-8), one env at a time: the envs are a loop, the robots never are.
+Theorem 2's brake input ``-m (gamma + 1/T_c) v_i`` satisfies every asymmetric row and so (10)
+for every pair at distance >= r_s: without input limits the QP is feasible wherever every
+pair is at least r_s apart.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from cbf_marl._formulas import ACTIVE, COINCIDENT, distance, input_gain, pair_condition, unit
+from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
+from cbf_marl.params import CBFParams
+
+__all__ = ["CentralizedResult", "PairRows", "pair_rows", "solve", "solver_names"]
+
+DEFAULT_SOLVER = "clarabel"
+RELAX_WEIGHT = 1e6
+"""Penalty weight on squared (unit-scaled) row violations of the ``"relax"`` fallback."""
+FALLBACKS: tuple[str, ...] = ("relax", "brake", "nominal", "raise")
+
+
+@cache
+def solver_names() -> tuple[str, ...]:
+    """The sparse qpsolvers back ends installed here (clarabel always; osqp, piqp, proxqp, ...)."""
+    import qpsolvers
+
+    return tuple(sorted(set(qpsolvers.sparse_solvers) & set(qpsolvers.available_solvers)))
+
+
+@dataclass(frozen=True)
+class PairRows:
+    """The pair condition (10) of the pairs of one env as rows ``gain . (u_i - u_j) <= bound``.
+
+    Attributes:
+        first, second: ``(P,)`` robot indices ``i < j`` of each pair.
+        gain: ``(P, 2)`` ``Lg_h = (T_c / m) n`` with ``n`` from i to j (12).
+        bound: ``(P,)`` (10) at zero inputs, ``Lf_h + gamma h``.
+    """
+
+    first: np.ndarray
+    second: np.ndarray
+    gain: np.ndarray
+    bound: np.ndarray
+
+    def value(self, u: np.ndarray) -> np.ndarray:
+        """``(P,)`` the left side of (10) with inputs ``u (N, 2)``: ``bound - gain . (u_i - u_j)``."""
+        du = u[self.first] - u[self.second]
+        return self.bound - (self.gain[:, 0] * du[:, 0] + self.gain[:, 1] * du[:, 1])
+
+
+def pair_rows(positions: np.ndarray, velocities: np.ndarray, params: CBFParams, radius: float | None = None) -> PairRows:
+    """(10) of every pair ``i < j`` of one env (``(N, 2)`` true state), or of the pairs closer
+    than ``radius``. Coincident robots (closer than 1e-12 m) get ``n = (1, 0)``, as the
+    decentralized rows' ``on_coincident="fixed"``."""
+    first, second = np.triu_indices(positions.shape[0], 1)
+    p = positions[second] - positions[first]
+    v = velocities[second] - velocities[first]
+    d = distance(p[:, 0], p[:, 1])
+    if radius is not None:
+        keep = d <= radius
+        first, second, p, v, d = first[keep], second[keep], p[keep], v[keep], d[keep]
+    coincident = d < COINCIDENT
+    d = np.where(coincident, COINCIDENT, d)
+    nx, ny = unit(p[:, 0], p[:, 1], d)
+    nx, ny = np.where(coincident, 1.0, nx), np.where(coincident, 0.0, ny)
+    t_c, mass = params.t_c, params.mass
+    bound = pair_condition(d, nx, ny, v[:, 0], v[:, 1], 0.0, 0.0, t_c, params.gamma, params.r_s, mass)
+    gx, gy = input_gain(nx, ny, t_c, mass)
+    return PairRows(first, second, np.stack([gx, gy], axis=-1), bound)
+
+
+@dataclass(frozen=True)
+class CentralizedResult:
+    """The centralized QP of every env.
+
+    Attributes:
+        u: ``(B, N, 2)`` the solution where ``feasible``, else the fallback's input.
+        feasible: ``(B,)`` the back end found a solution within ``tol`` of every row.
+        status: ``(B,)`` int8 :class:`cbf_marl.qp.Status` codes (``INFEASIBLE``: the back end
+            certified the rows empty; ``NOT_FOUND``: it stopped without a solution or a
+            certificate; ``SOLVER_ERROR``: it raised).
+        solver_status: ``(B,)`` the back end's own status words (clarabel: ``"Solved"``, ...).
+        max_violation: ``(B,)`` largest unit-scaled row violation at ``u`` (0 if none).
+        correction: ``(B,)`` ``sum_i |u_i - u_nom_i|^2`` at ``u``.
+        margin: ``(B, N)`` each robot's lowest (10) over its pairs at ``u`` (``+inf`` with none).
+        n_rows: ``(B, N)`` pairs (rows) each robot is in.
+        n_active: ``(B, N)`` of those, the ones active at ``u`` (to ``ACTIVE (1 + |bound|)``).
+        fallback: name of the fallback used, or None. n_fallback: envs that needed it.
+    """
+
+    u: np.ndarray
+    feasible: np.ndarray
+    status: np.ndarray
+    solver_status: tuple[str, ...]
+    max_violation: np.ndarray
+    correction: np.ndarray
+    margin: np.ndarray
+    n_rows: np.ndarray
+    n_active: np.ndarray
+    fallback: str | None
+    n_fallback: int
+
+
+def _matrix(rows: PairRows, n_agents: int, limit_rows: tuple[np.ndarray, np.ndarray] | None):
+    """``G x <= h`` in ``x = u.reshape(2N)``, rows scaled to unit norm, as a sparse matrix."""
+    import scipy.sparse as sp
+
+    n_pairs = rows.bound.size
+    scale = np.sqrt(2.0) * distance(rows.gain[:, 0], rows.gain[:, 1])
+    g = rows.gain / scale[:, None]
+    cols = np.stack([2 * rows.first, 2 * rows.first + 1, 2 * rows.second, 2 * rows.second + 1], axis=-1)
+    vals = np.stack([g[:, 0], g[:, 1], -g[:, 0], -g[:, 1]], axis=-1)
+    index = np.repeat(np.arange(n_pairs), 4)
+    h = rows.bound / scale
+    if limit_rows is not None:  # robot i's k-th limit row on x[2i], x[2i + 1]
+        a, b = limit_rows
+        robot = np.repeat(np.arange(n_agents), len(b))
+        side = np.tile(np.arange(len(b)), n_agents)
+        limit_index = n_pairs + np.arange(robot.size)
+        index = np.concatenate([index, np.repeat(limit_index, 2)])
+        cols = np.concatenate([cols.ravel(), np.stack([2 * robot, 2 * robot + 1], axis=-1).ravel()])
+        vals = np.concatenate([vals.ravel(), a[side].ravel()])
+        h = np.concatenate([h, b[side]])
+    shape = (h.size, 2 * n_agents)
+    return sp.csc_matrix((np.ravel(vals), (index, np.ravel(cols))), shape=shape), h
+
+
+def _qp(P, q, G, h, solver: str, options: dict):
+    """One sparse QP through qpsolvers: ``(x or None, status word, certified infeasible)``."""
+    import qpsolvers
+
+    with warnings.catch_warnings():  # back ends warn on every infeasible problem
+        warnings.simplefilter("ignore")
+        solution = qpsolvers.solve_problem(qpsolvers.Problem(P, q, G, h), solver=solver, **options)
+    word = str((solution.extras or {}).get("status", "found" if solution.found else "not found"))
+    x = solution.x if solution.found and solution.x is not None and np.all(np.isfinite(solution.x)) else None
+    return x, word, "Infeasible" in word
+
+
+def _relaxed(u0: np.ndarray, G, h: np.ndarray, solver: str, options: dict, weight: float):
+    """``min 1/2 |u - u0|^2 + weight/2 |s|^2  s.t.  G u - s <= h``: the least-violation input."""
+    import scipy.sparse as sp
+
+    n_rows, n_vars = G.shape
+    P = sp.block_diag([sp.eye(n_vars), weight * sp.eye(n_rows)], format="csc")
+    q = np.concatenate([-u0, np.zeros(n_rows)])
+    A = sp.hstack([G, -sp.eye(n_rows)], format="csc")
+    x, _, _ = _qp(P, q, A, h, solver, options)
+    return None if x is None else x[:n_vars]
+
+
+def solve(
+    u_nominal: np.ndarray,
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    params: CBFParams,
+    *,
+    radius: float | None = None,
+    limit_rows: tuple[np.ndarray, np.ndarray] | None = None,
+    solver: str = DEFAULT_SOLVER,
+    tol: float = 1e-6,
+    on_infeasible: str = "relax",
+    solver_options: dict | None = None,
+) -> CentralizedResult:
+    """Solve the centralized QP of every env. Arguments are ``(B, N, 2)`` (true state).
+
+    Args:
+        u_nominal: the nominal inputs (the policy's actions).
+        positions, velocities: the true state.
+        params: the CBF parameters.
+        radius: None (every pair, as the paper) or a sensing radius: the pairs closer than it.
+        limit_rows: per-robot input rows ``(a (K, 2), b (K,))`` (see
+            :func:`cbf_marl.shield.input_limit_rows`), or None.
+        solver: a sparse qpsolvers back end (:func:`solver_names`; default clarabel).
+        tol: an env is feasible when the returned input violates no unit-scaled row by more.
+        on_infeasible: input of an env without a solution: ``"relax"`` (the least-violation
+            QP, penalty :data:`RELAX_WEIGHT` on squared scaled violations), ``"brake"``
+            (Theorem 2's ``-m (gamma + 1/T_c) v_i`` for every robot), ``"nominal"`` or
+            ``"raise"`` (:class:`~cbf_marl.errors.InfeasibleQPError`).
+        solver_options: keyword arguments for the back end.
+    """
+    import scipy.sparse as sp
+
+    from cbf_marl.qp import Status
+
+    if solver not in solver_names():
+        raise UnknownNameError(
+            f"solver: the centralized QP needs a sparse qpsolvers back end, one of "
+            f"{', '.join(map(repr, solver_names()))}; got {solver!r}"
+        )
+    if on_infeasible not in FALLBACKS:
+        raise UnknownNameError(f"on_infeasible must be one of {', '.join(map(repr, FALLBACKS))}; got {on_infeasible!r}")
+    u_nominal = np.asarray(u_nominal, dtype=np.float64)
+    if u_nominal.ndim != 3 or u_nominal.shape != np.shape(positions) or u_nominal.shape != np.shape(velocities):
+        raise InvalidArgumentError(
+            "u_nominal, positions, velocities must all have shape (B, N, 2), got "
+            f"{u_nominal.shape}, {np.shape(positions)}, {np.shape(velocities)}"
+        )
+    options = dict(solver_options or {})
+    n_envs, n_agents = u_nominal.shape[:2]
+    u = u_nominal.copy()
+    status = np.zeros(n_envs, dtype=np.int8)
+    words: list[str] = []
+    worst = np.zeros(n_envs)
+    margin = np.full((n_envs, n_agents), np.inf)
+    n_rows = np.zeros((n_envs, n_agents), dtype=np.int64)
+    n_active = np.zeros((n_envs, n_agents), dtype=np.int64)
+    failed: list[int] = []
+    eye = sp.eye(2 * n_agents, format="csc")
+    brake = -params.mass * (params.gamma + 1.0 / params.t_c) * np.asarray(velocities)
+    for env in range(n_envs):  # one sparse QP per env; inside it, every robot at once
+        rows = pair_rows(positions[env], velocities[env], params, radius)
+        n_rows[env] = np.bincount(rows.first, minlength=n_agents) + np.bincount(rows.second, minlength=n_agents)
+        u0 = u_nominal[env].reshape(-1)
+        G, h = _matrix(rows, n_agents, limit_rows)
+        if h.size == 0:
+            words.append("no rows")
+            continue
+        try:
+            x, word, certified = _qp(eye, -u0, G, h, solver, options)
+        except Exception as error:  # a failing back end is a status, never a crash
+            x, word, certified = None, f"error: {type(error).__name__}", False
+        words.append(word)
+        if x is not None and float(np.max(G @ x - h)) <= tol:
+            u[env] = x.reshape(n_agents, 2)
+        else:
+            status[env] = Status.INFEASIBLE if certified else Status.SOLVER_ERROR if word.startswith("error") else Status.NOT_FOUND
+            failed.append(env)
+            if on_infeasible == "relax":
+                x = _relaxed(u0, G, h, solver, options, RELAX_WEIGHT)
+                u[env] = u_nominal[env] if x is None else x.reshape(n_agents, 2)
+            elif on_infeasible == "brake":
+                u[env] = brake[env]
+        worst[env] = max(0.0, float(np.max(G @ u[env].reshape(-1) - h)))
+        value = rows.value(u[env])
+        np.minimum.at(margin[env], rows.first, value)
+        np.minimum.at(margin[env], rows.second, value)
+        active = np.abs(value) <= ACTIVE * (1.0 + np.abs(rows.bound))
+        n_active[env] = np.bincount(rows.first[active], minlength=n_agents) + np.bincount(
+            rows.second[active], minlength=n_agents
+        )
+    if failed and on_infeasible == "raise":
+        raise InfeasibleQPError(
+            f"the centralized QP of {len(failed)} env(s) {failed[:10]} has no solution "
+            f"(back end: {', '.join(sorted({words[e] for e in failed}))})",
+            [(e,) for e in failed],
+        )
+    correction = np.einsum("bnk,bnk->b", u - u_nominal, u - u_nominal)
+    return CentralizedResult(
+        u=u,
+        feasible=status == Status.OPTIMAL,
+        status=status,
+        solver_status=tuple(words),
+        max_violation=worst,
+        correction=correction,
+        margin=margin,
+        n_rows=n_rows,
+        n_active=n_active,
+        fallback=on_infeasible if failed else None,
+        n_fallback=len(failed),
+    )

@@ -1,0 +1,190 @@
+"""The standard multi-robot CBF benchmarks: ``cbf-marl benchmark --scenario NAME``.
+
+Every scheme, the centralized QP included, on a scenario with per-robot goals
+(``antipodal_swap``, ``random_goals``, ``crossing_flows``) for several robot counts, with the
+same seeded episodes for every scheme: no-solution episodes, collisions, the closest approach,
+success (every robot at its goal), the time to goal and the cost of decentralization.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cbf_marl.experiments.executors import Chunk, concatenate, episode_chunks, make_executor, run_chunks
+from cbf_marl.experiments.tables import markdown_table, wilson_interval, write_csv
+from cbf_marl.scenarios import GOAL_SCENARIOS, make_scenario
+from cbf_marl.shield import CENTRALIZED, filter_schemes
+
+BENCHMARK_COLUMNS = ["scenario", "n_agents", "scheme", "trials", "no_solution_episodes", "collisions",
+                     "collision_episodes", "min_distance", "success_rate", "success_low", "success_high",
+                     "time_to_goal", "pair_violation_fraction", "cost_ratio_median", "cost_ratio_p90",
+                     "needless_fraction", "mean_correction"]  # fmt: skip
+BENCHMARK_MD_COLUMNS = ["n_agents", "scheme", "trials", "no_solution_episodes", "collisions", "min_distance",
+                        "success_rate", "time_to_goal", "cost_ratio_median", "cost_ratio_p90"]  # fmt: skip
+QUICK_SCHEMES = ("asymmetric", "speed_ratio", "symmetric", CENTRALIZED)
+
+
+@dataclass
+class BenchmarkConfig:
+    """What :func:`benchmark` runs.
+
+    Attributes:
+        scenario: one of :data:`~cbf_marl.scenarios.GOAL_SCENARIOS` (or any scenario name).
+        out: output folder (``benchmark_<scenario>.csv``, ``.md``, ``.png``, ``.json``).
+        n_agents: robot counts.
+        schemes: filter schemes (default every registered one and ``"centralized"``).
+        trials: episodes per (N, scheme), the same seeds for every scheme.
+        seed: seed of the ``SeedSequence`` the episode seeds come from.
+        cost_every: measure the cost of decentralization on every this many steps (0: never).
+        neighbors: the filters' sensing radius: ``"scenario"`` (the scenario's
+            ``sensing_radius`` if it has one, else every robot), None (every robot) or metres.
+        chunk_size, executor, ray_address, workers, compute, resume, overwrite: as in
+            :class:`~cbf_marl.experiments.paper.ReproduceConfig`.
+    """
+
+    scenario: str = "antipodal_swap"
+    out: Path = Path("results")
+    n_agents: Sequence[int] = (8, 20, 100)
+    schemes: Sequence[str] = field(default_factory=lambda: (*filter_schemes()[1:],))
+    trials: int = 100
+    seed: int = 0
+    cost_every: int = 10
+    neighbors: str | float | None = "scenario"
+    chunk_size: int = 25
+    executor: str = "local"
+    ray_address: str | None = None
+    workers: int | None = None
+    compute: str = "auto"
+    resume: bool = False
+    overwrite: bool = False
+
+    @classmethod
+    def quick(cls, **changes) -> BenchmarkConfig:
+        """The quick setting: N in {8, 20}, the paper's three schemes and the centralized QP,
+        10 trials."""
+        return cls(**{"n_agents": (8, 20), "schemes": QUICK_SCHEMES, "trials": 10, **changes})
+
+
+def _radius(config: BenchmarkConfig, n_agents: int) -> float | None:
+    if config.neighbors != "scenario":
+        return None if config.neighbors is None else float(config.neighbors)
+    return getattr(make_scenario(config.scenario, n_agents=n_agents), "sensing_radius", None)
+
+
+def benchmark_chunks(config: BenchmarkConfig) -> list[Chunk]:
+    """Every (N, scheme) in chunks of ``chunk_size`` episodes, the same seeds for every scheme."""
+    seeds = episode_chunks(config.seed, config.trials, config.chunk_size)
+    chunks = []
+    for n in config.n_agents:
+        run_kwargs = {"compute": config.compute, "cost_every": config.cost_every, "neighbors": _radius(config, n)}
+        chunks += [Chunk(key=f"bench__{config.scenario}__n{n}__{scheme}__{c:03d}", scenario=config.scenario,
+                         scheme=scheme, seeds=tuple(seeds[c]), changes={"n_agents": int(n)}, run_kwargs=run_kwargs)
+                   for scheme in config.schemes for c in range(len(seeds))]  # fmt: skip
+    return chunks
+
+
+def _row(config: BenchmarkConfig, n_agents: int, scheme: str, batch) -> dict:
+    trials = batch.episodes
+    successes = int(batch.success.sum())
+    low, high = wilson_interval(successes, trials)
+    reached = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]
+    return {
+        "scenario": config.scenario, "n_agents": int(n_agents), "scheme": scheme, "trials": trials,
+        "no_solution_episodes": batch.no_solution_episodes, "collisions": int(batch.collisions.sum()),
+        "collision_episodes": int((batch.collisions > 0).sum()), "min_distance": batch.min_distance,
+        "success_rate": successes / trials, "success_low": low, "success_high": high,
+        "time_to_goal": float(reached.mean()) if reached.size else float("nan"),
+        "pair_violation_fraction": batch.pair_violation_fraction,
+        "cost_ratio_median": batch.cost_quantile(0.5), "cost_ratio_p90": batch.cost_quantile(0.9),
+        "needless_fraction": batch.needless_fraction, "mean_correction": float(batch.mean_correction.mean()),
+    }  # fmt: skip
+
+
+def _plot(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    schemes = list(dict.fromkeys(r["scheme"] for r in rows))
+    panels = [("no_solution_episodes", "episodes with no-solution (fraction)", True),
+              ("success_rate", "success rate", False), ("cost_ratio_median", "cost of decentralization (median)", False)]  # fmt: skip
+    fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.8))
+    for ax, (key, label, per_trial) in zip(axes, panels, strict=True):
+        for scheme in schemes:
+            mine = [r for r in rows if r["scheme"] == scheme]
+            x = [r["n_agents"] for r in mine]
+            y = [r[key] / r["trials"] if per_trial else r[key] for r in mine]
+            ax.plot(x, y, marker="o", label=scheme)
+        ax.set_xscale("log")
+        ax.set_xlabel("robots N")
+        ax.set_title(label, fontsize=10)
+        ax.grid(alpha=0.3)
+        if key == "cost_ratio_median":
+            ax.set_yscale("log")
+    axes[-1].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
+    """Run the benchmark and write ``benchmark_<scenario>.{csv,md,png,json}`` into ``config.out``.
+    Returns the rows (:data:`BENCHMARK_COLUMNS`)."""
+    import sys
+
+    started = time.perf_counter()
+    for scheme in config.schemes:
+        if scheme not in filter_schemes():
+            from cbf_marl.errors import UnknownNameError
+
+            raise UnknownNameError(f"schemes: {scheme!r} is not one of {', '.join(map(repr, filter_schemes()))}")
+    for n in config.n_agents:
+        make_scenario(config.scenario, n_agents=int(n))  # a bad name or N fails before any work
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    chunks = benchmark_chunks(config)
+    executor = make_executor(config.executor, config.ray_address, workers=config.workers)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        print(f"cbf-marl benchmark: {config.scenario}, N in {list(config.n_agents)}, {len(config.schemes)} schemes, "
+              f"{config.trials} trials: {len(chunks)} chunks", file=sys.stderr, flush=True)  # fmt: skip
+        bar = tqdm(total=sum(len(c.seeds) * c.changes["n_agents"] for c in chunks), unit="robot-episode",
+                   mininterval=1.0, file=sys.stderr)  # fmt: skip
+
+    def advance(chunk: Chunk) -> None:
+        if bar is not None:
+            bar.update(len(chunk.seeds) * chunk.changes["n_agents"])
+
+    try:
+        results = run_chunks(chunks, executor, checkpoint_dir=out / f"chunks_{config.scenario}", resume=config.resume,
+                             overwrite=config.overwrite, on_result=advance)  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+    rows = []
+    for n in config.n_agents:
+        for scheme in config.schemes:
+            prefix = f"bench__{config.scenario}__n{n}__{scheme}__"
+            batch = concatenate([results[c.key] for c in chunks if c.key.startswith(prefix)])  # type: ignore[misc]
+            rows.append(_row(config, n, scheme, batch))
+    stem = out / f"benchmark_{config.scenario}"
+    write_csv(stem.with_suffix(".csv"), rows, BENCHMARK_COLUMNS)
+    stem.with_suffix(".md").write_text(markdown_table(rows, BENCHMARK_MD_COLUMNS) + "\n")
+    _plot(rows, stem.with_suffix(".png"), f"{config.scenario}: {config.trials} trials per point, seed {config.seed}")
+    meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()},
+            "run_time_s": time.perf_counter() - started, "rows": rows}  # fmt: skip
+    stem.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
+    return rows
+
+
+__all__ = ["BENCHMARK_COLUMNS", "GOAL_SCENARIOS", "BenchmarkConfig", "benchmark", "benchmark_chunks"]
