@@ -8,7 +8,7 @@ so it is **not decentralized**: it is what the decentralized schemes are measure
 (their rows, added in pairs, imply (10); this QP asks for (10) and nothing more).
 
 Solved through qpsolvers with a sparse back end (``"clarabel"`` by default, interior point,
-exact to its tolerance, 1e-8), one env at a time: the envs are a loop, the robots never are.
+exact to its tolerance, here 1e-9: :data:`SOLVER_OPTIONS`), one env at a time: the envs are a loop, the robots never are.
 Theorem 2's brake input ``-m (gamma + 1/T_c) v_i`` satisfies every asymmetric row and so (10)
 for every pair at distance >= r_s: without input limits the QP is feasible wherever every
 pair is at least r_s apart.
@@ -29,6 +29,9 @@ from cbf_marl.params import CBFParams
 __all__ = ["CentralizedResult", "PairRows", "pair_rows", "solve", "solver_names"]
 
 DEFAULT_SOLVER = "clarabel"
+SOLVER_OPTIONS: dict[str, dict] = {"clarabel": {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9}}
+"""Back-end options used when none are given: clarabel's gaps and feasibility to 1e-9 (its
+defaults, 1e-8 relative, leave 3e-6 in inputs of size 20; measured against a KKT solve)."""
 RELAX_WEIGHT = 1e6
 """Penalty weight on squared (unit-scaled) row violations of the ``"relax"`` fallback."""
 FALLBACKS: tuple[str, ...] = ("relax", "brake", "nominal", "raise")
@@ -192,7 +195,7 @@ def solve(
             QP, penalty :data:`RELAX_WEIGHT` on squared scaled violations), ``"brake"``
             (Theorem 2's ``-m (gamma + 1/T_c) v_i`` for every robot), ``"nominal"`` or
             ``"raise"`` (:class:`~cbf_marl.errors.InfeasibleQPError`).
-        solver_options: keyword arguments for the back end.
+        solver_options: keyword arguments for the back end (None: :data:`SOLVER_OPTIONS`).
     """
     import scipy.sparse as sp
 
@@ -211,7 +214,7 @@ def solve(
             "u_nominal, positions, velocities must all have shape (B, N, 2), got "
             f"{u_nominal.shape}, {np.shape(positions)}, {np.shape(velocities)}"
         )
-    options = dict(solver_options or {})
+    options = dict(SOLVER_OPTIONS.get(solver, {}) if solver_options is None else solver_options)
     n_envs, n_agents = u_nominal.shape[:2]
     u = u_nominal.copy()
     status = np.zeros(n_envs, dtype=np.int8)

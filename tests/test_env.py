@@ -10,7 +10,7 @@ from cbf_marl.envs import RendezvousEngine
 from cbf_marl.policies import PDPolicy
 from cbf_marl.scenarios import CustomScenario, make_scenario
 
-SCENARIOS = ["paper_2d", "paper_1d", "robot_experiment"]
+SCENARIOS = ["paper_2d", "paper_1d", "robot_experiment", "antipodal_swap", "random_goals", "crossing_flows"]
 
 
 @pytest.mark.parametrize("scenario", SCENARIOS)

@@ -167,6 +167,7 @@ class RendezvousEngine:
         *,
         positions: np.ndarray | None = None,
         velocities: np.ndarray | None = None,
+        goals: np.ndarray | None = None,
     ) -> None:
         """Reset some envs (all by default) to seeded initial states or to a given state.
 
@@ -176,6 +177,8 @@ class RendezvousEngine:
             positions, velocities: explicit initial state, ``(N, 2)`` for every reset env or
                 ``(len(env_ids), N, 2)`` one per env (validated: finite, every distance >= r_s,
                 else :class:`UnsafeStateError`).
+            goals: explicit per-robot goals, ``(N, 2)`` or ``(len(env_ids), N, 2)`` (default: the
+                scenario's, drawn after the state from the env's generator).
         """
         ids = np.arange(self.n_envs) if env_ids is None else np.asarray(env_ids, dtype=np.intp)
         # copy on write: the state arrays are never changed in place but here, so what sense()
@@ -201,6 +204,13 @@ class RendezvousEngine:
                 explicit = [self.scenario.check_state(p, v, self.compute) for p, v in pairs]
             else:
                 explicit = [self.scenario.check_state(positions, velocities, self.compute)] * len(ids)
+        if goals is not None:
+            goals = as_float_array("goals", goals, last_dims=(2,), min_ndim=2)
+            if goals.shape not in ((self.n_agents, 2), (len(ids), self.n_agents, 2)):
+                raise InvalidArgumentError(
+                    f"goals must have shape ({self.n_agents}, 2) or ({len(ids)}, {self.n_agents}, 2), got {goals.shape}"
+                )
+            goals = np.broadcast_to(goals, (len(ids), self.n_agents, 2))
         for slot, env in enumerate(ids):  # resets are rare; each env keeps its own generator
             if seeds is not None and seeds[slot] is not None:
                 self._rngs[env] = np.random.default_rng(seeds[slot])
@@ -208,7 +218,7 @@ class RendezvousEngine:
                 self.positions[env], self.velocities[env] = self.scenario.initial_state(self._rngs[env], self.compute)
             else:
                 self.positions[env], self.velocities[env] = explicit[slot]
-            self.goals[env] = self.scenario.draw_goals(self._rngs[env])
+            self.goals[env] = self.scenario.draw_goals(self._rngs[env]) if goals is None else goals[slot]
         self.steps[ids] = 0
         self._commands[ids] = 0.0
         self._actuator[ids] = 0.0

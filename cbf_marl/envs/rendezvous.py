@@ -27,7 +27,8 @@ INFO_FORMATS = ("nested", "flat")
 _FLAT_AT_RESET = {  # "flat" infos before the first step: the values of a robot with nothing to do
     "cbf_feasible": True, "cbf_max_violation": 0.0, "cbf_n_rows": 0, "cbf_n_active": 0, "cbf_correction": 0.0,
     "cbf_margin": math.inf, "cbf_fallback_used": False, "cbf_status": 0, "cbf_centralized_margin": math.inf,
-    "cbf_no_solution_steps": 0, "cbf_first_no_solution_time": math.nan,
+    "cbf_no_solution_steps": 0, "cbf_first_no_solution_time": math.nan, "cbf_pair_condition_broken": False,
+    "cbf_cost_ratio": math.nan,
 }  # fmt: skip
 
 
@@ -82,7 +83,9 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     The scenario's initial state with seeded Gaussian perturbations (perturbed states with two
     robots closer than r_s are resampled). ``reset(options={"positions": (N, 2),
     "velocities": (N, 2)})`` sets an explicit state; one with robots closer than r_s raises
-    :class:`cbf_marl.UnsafeStateError`.
+    :class:`cbf_marl.UnsafeStateError`. ``"goals": (N, 2)`` sets every robot's goal (the
+    scenarios with per-robot goals, ``antipodal_swap``, ``random_goals`` and
+    ``crossing_flows``, draw or place them otherwise; the paper's share one goal).
 
     ## Episode End
 
@@ -259,17 +262,19 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         if options is not None and not isinstance(options, dict):
             raise InvalidArgumentError(f"options must be a dict or None, got {type(options).__name__}")
         options = options or {}
-        unknown = sorted(set(options) - {"positions", "velocities"})
+        unknown = sorted(set(options) - {"positions", "velocities", "goals"})
         if unknown:  # PettingZoo's API test passes an unknown option: warn, as gymnasium does, never ignore silently
             warnings.warn(
-                f"options: unknown key(s) {unknown} ignored; known: 'positions', 'velocities'",
+                f"options: unknown key(s) {unknown} ignored; known: 'positions', 'velocities', 'goals'",
                 UserWarning,
                 stacklevel=2,
             )
         if seed is None and not self._seeded:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
         self._seeded = True
-        self._shielded.reset([seed], positions=options.get("positions"), velocities=options.get("velocities"))
+        self._shielded.reset(
+            [seed], positions=options.get("positions"), velocities=options.get("velocities"), goals=options.get("goals")
+        )
         self.agents = list(self.possible_agents)
         self.flagged[:] = False
         self._trail = [self.engine.positions[0].copy()]
@@ -349,6 +354,10 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         res, stats = out.result, self.stats
         assert self._shielded.last_centralized is not None  # set by the step that made ``out``
         centralized = float(self._shielded.last_centralized[0])
+        assert self._shielded.shield is not None
+        broken = centralized < -self._shielded.shield.tol
+        ratios = self._shielded.last_cost_ratio
+        ratio = math.nan if ratios is None else float(ratios[0])
         dt = self.scenario.dt
         columns = zip(
             res.feasible[0].tolist(), res.max_violation[0].tolist(), res.n_rows[0].tolist(),
@@ -365,7 +374,8 @@ class RendezvousEnv(ParallelEnv, EzPickle):
                     "cbf_n_active": active, "cbf_correction": correction, "cbf_margin": margin,
                     "cbf_fallback_used": fell, "cbf_status": status, "cbf_centralized_margin": centralized,
                     "cbf_no_solution_steps": steps, "cbf_first_no_solution_time": math.nan if first < 0 else first * dt,
-                    "cbf_min_h": h, "cbf_in_safe_set": h >= 0.0,
+                    "cbf_min_h": h, "cbf_in_safe_set": h >= 0.0, "cbf_pair_condition_broken": broken,
+                    "cbf_cost_ratio": ratio,
                 })  # fmt: skip
                 continue
             infos[agent]["cbf"] = {
@@ -380,6 +390,8 @@ class RendezvousEnv(ParallelEnv, EzPickle):
                 "centralized_margin": centralized,
                 "no_solution_steps": steps,
                 "first_no_solution_time": None if first < 0 else first * dt,
+                "pair_condition_broken": broken,
+                "cost_ratio": None if math.isnan(ratio) else ratio,
             }
 
     def _observations(self) -> dict:

@@ -45,6 +45,8 @@ class SafetyFilter(BaseParallelWrapper):
             reset and step (``fallback`` becomes ``cbf_fallback_used``, ``status`` its
             :class:`~cbf_marl.qp.Status` code, a missing time NaN, and ``min_h`` / ``in_safe_set``
             those of the episode's start), for clients that make tensors of infos (TorchRL).
+        cost_every: every this many steps, solve the centralized QP on the same state on the side
+            and report the cost of decentralization (``cost_ratio`` below; 0: never).
 
     ``infos[agent]["cbf"]`` every step (plain Python types):
 
@@ -60,6 +62,8 @@ class SafetyFilter(BaseParallelWrapper):
     | centralized_margin | min over pairs of (10) with the applied inputs, this step |
     | no_solution_steps | this robot's no-solution steps so far this episode |
     | first_no_solution_time | time (s) of its first no-solution step, or None |
+    | pair_condition_broken | the applied inputs broke (10) of some pair this step (below ``-tol``) |
+    | cost_ratio | with ``cost_every=k``, on every k-th step: the total correction of every robot over the centralized QP's on the same state (None on other steps and when the centralized QP corrects nothing) |
 
     After ``reset`` it holds ``min_h``, robot i's smallest ECBF value (8) over its pairs, and
     ``in_safe_set`` (``min_h >= 0``): Theorem 2's invariance starts from states where every
@@ -79,6 +83,7 @@ class SafetyFilter(BaseParallelWrapper):
         tol: float = 1e-6,
         compute: str = "auto",
         infos: str = "nested",
+        cost_every: int = 0,
     ):
         if not isinstance(env, ParallelEnv):
             raise InvalidArgumentError(
@@ -102,6 +107,7 @@ class SafetyFilter(BaseParallelWrapper):
             on_infeasible=on_infeasible,
             neighbors=neighbors,
             u_max=u_max,
+            cost_every=cost_every,
             compute=compute,
         )
         super().__init__(env)
