@@ -8,7 +8,8 @@ so it is **not decentralized**: it is what the decentralized schemes are measure
 (their rows, added in pairs, imply (10); this QP asks for (10) and nothing more).
 
 Solved through qpsolvers with a sparse back end (``"clarabel"`` by default, interior point,
-exact to its tolerance, here 1e-9: :data:`SOLVER_OPTIONS`), one env at a time: the envs are a loop, the robots never are.
+then polished onto its active set by one dense KKT solve, exact to round-off), one env at a
+time: the envs are a loop, the robots never are.
 Theorem 2's brake input ``-m (gamma + 1/T_c) v_i`` satisfies every asymmetric row and so (10)
 for every pair at distance >= r_s: without input limits the QP is feasible wherever every
 pair is at least r_s apart.
@@ -29,9 +30,9 @@ from cbf_marl.params import CBFParams
 __all__ = ["CentralizedResult", "PairRows", "pair_rows", "solve", "solver_names"]
 
 DEFAULT_SOLVER = "clarabel"
-SOLVER_OPTIONS: dict[str, dict] = {"clarabel": {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9}}
-"""Back-end options used when none are given: clarabel's gaps and feasibility to 1e-9 (its
-defaults, 1e-8 relative, leave 3e-6 in inputs of size 20; measured against a KKT solve)."""
+SOLVER_OPTIONS: dict[str, dict] = {}
+"""Back-end options used when none are given (none: the back end's defaults; the solution is
+polished onto its active set, :func:`_polish`)."""
 RELAX_WEIGHT = 1e6
 """Penalty weight on squared (unit-scaled) row violations of the ``"relax"`` fallback."""
 FALLBACKS: tuple[str, ...] = ("relax", "brake", "nominal", "raise")
@@ -66,7 +67,9 @@ class PairRows:
         return self.bound - (self.gain[:, 0] * du[:, 0] + self.gain[:, 1] * du[:, 1])
 
 
-def pair_rows(positions: np.ndarray, velocities: np.ndarray, params: CBFParams, radius: float | None = None) -> PairRows:
+def pair_rows(
+    positions: np.ndarray, velocities: np.ndarray, params: CBFParams, radius: float | None = None
+) -> PairRows:
     """(10) of every pair ``i < j`` of one env (``(N, 2)`` true state), or of the pairs closer
     than ``radius``. Coincident robots (closer than 1e-12 m) get ``n = (1, 0)``, as the
     decentralized rows' ``on_coincident="fixed"``."""
@@ -144,7 +147,8 @@ def _matrix(rows: PairRows, n_agents: int, limit_rows: tuple[np.ndarray, np.ndar
 
 
 def _qp(P, q, G, h, solver: str, options: dict):
-    """One sparse QP through qpsolvers: ``(x or None, status word, certified infeasible)``."""
+    """One sparse QP through qpsolvers: ``(x or None, status word, certified infeasible)``;
+    ``x`` polished onto its active set (:func:`_polish`)."""
     import qpsolvers
 
     with warnings.catch_warnings():  # back ends warn on every infeasible problem
@@ -152,7 +156,73 @@ def _qp(P, q, G, h, solver: str, options: dict):
         solution = qpsolvers.solve_problem(qpsolvers.Problem(P, q, G, h), solver=solver, **options)
     word = str((solution.extras or {}).get("status", "found" if solution.found else "not found"))
     x = solution.x if solution.found and solution.x is not None and np.all(np.isfinite(solution.x)) else None
+    if x is not None and solution.z is not None:
+        x = _polish(x, -q, G, h, np.asarray(solution.z))
     return x, word, "Infeasible" in word
+
+
+POLISH_TOL = 1e-9
+"""A polished solution may violate a unit-scaled row, or have a multiplier below zero, by this."""
+
+
+def _polish(x: np.ndarray, x0: np.ndarray, G, h: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The exact solution on the active set of an interior-point solution ``x`` (duals ``z``).
+
+    An interior-point method stops at a duality gap, which leaves ``x`` about the square root of
+    the gap from the optimum (measured: 1e-5 at N = 40 with clarabel's defaults). With ``P = I``
+    the optimum on a set ``A`` of rows held with equality is ``x0 - A^T lambda`` with
+    ``(A A^T) lambda = A x0 - h_A``: one small dense solve. Starting from the rows the duals
+    mark, rows with ``lambda < 0`` leave and violated rows join, one at a time, until the KKT
+    conditions hold (every row satisfied and ``lambda >= 0``, to :data:`POLISH_TOL`): then that
+    is the QP's solution. If they do not within ``2N`` changes, ``x`` is returned unchanged.
+    """
+    active = list(np.flatnonzero(z > 1e-3 * max(1e-12, float(z.max(initial=0.0)))))
+    rows = G.toarray() if G.shape[0] <= 4 * G.shape[1] else None
+    for _ in range(2 * G.shape[1]):
+        if not active or len(active) > G.shape[1]:
+            return x
+        A = rows[active] if rows is not None else G[active].toarray()
+        lam, *_ = np.linalg.lstsq(A @ A.T, A @ x0 - h[active], rcond=None)
+        polished = x0 - A.T @ lam
+        if lam.min() < -POLISH_TOL:
+            active.pop(int(np.argmin(lam)))
+            continue
+        excess = G @ polished - h
+        worst = int(np.argmax(excess))
+        if excess[worst] <= POLISH_TOL:
+            return polished
+        active.append(worst)
+    return x
+
+
+WORKING_SET_MIN_ROWS = 200
+"""Problems with more rows than this are solved by constraint generation (:func:`_working_set_qp`)."""
+
+
+def _working_set_qp(P, u0: np.ndarray, G, h: np.ndarray, solver: str, options: dict, tol: float):
+    """The QP ``min 1/2 |x - u0|^2 s.t. G x <= h`` by constraint generation, exactly.
+
+    Start from the rows within ``2 max(0, max violation at u0) + 1e-3`` of binding at ``u0``,
+    solve, add every row the solution violates (by more than ``tol / 10``), repeat. The final
+    solution is optimal for a subset of the rows and satisfies all of them, so it is optimal for
+    the full QP (whose feasible set is the smaller one); a subset that is empty certifies the
+    full QP empty. Most pairs of a large swarm are far apart: N = 100 has 4,950 pair rows, of
+    which a few hundred can bind. Below :data:`WORKING_SET_MIN_ROWS` rows, one solve of all.
+    """
+    if h.size <= WORKING_SET_MIN_ROWS:
+        return _qp(P, -u0, G, h, solver, options)
+    slack = h - G @ u0
+    working = slack <= 2.0 * max(0.0, -float(slack.min())) + 1e-3
+    while True:
+        if not working.any():
+            return u0.copy(), "Solved", False
+        x, word, certified = _qp(P, -u0, G[working], h[working], solver, options)
+        if x is None:
+            return x, word, certified
+        violated = (G @ x - h > 0.1 * tol) & ~working
+        if not violated.any():
+            return x, word, certified
+        working |= violated
 
 
 def _relaxed(u0: np.ndarray, G, h: np.ndarray, solver: str, options: dict, weight: float):
@@ -235,14 +305,20 @@ def solve(
             words.append("no rows")
             continue
         try:
-            x, word, certified = _qp(eye, -u0, G, h, solver, options)
+            x, word, certified = _working_set_qp(eye, u0, G, h, solver, options, tol)
         except Exception as error:  # a failing back end is a status, never a crash
             x, word, certified = None, f"error: {type(error).__name__}", False
         words.append(word)
         if x is not None and float(np.max(G @ x - h)) <= tol:
             u[env] = x.reshape(n_agents, 2)
         else:
-            status[env] = Status.INFEASIBLE if certified else Status.SOLVER_ERROR if word.startswith("error") else Status.NOT_FOUND
+            status[env] = (
+                Status.INFEASIBLE
+                if certified
+                else Status.SOLVER_ERROR
+                if word.startswith("error")
+                else Status.NOT_FOUND
+            )
             failed.append(env)
             if on_infeasible == "relax":
                 x = _relaxed(u0, G, h, solver, options, RELAX_WEIGHT)

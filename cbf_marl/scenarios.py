@@ -231,7 +231,9 @@ class Scenario:
             f"{_RESAMPLE_TRIES} tries; reduce position_perturbation ({self.position_perturbation})"
         )
 
-    def nominal_input(self, positions: np.ndarray, velocities: np.ndarray, goals: np.ndarray | None = None) -> np.ndarray:
+    def nominal_input(
+        self, positions: np.ndarray, velocities: np.ndarray, goals: np.ndarray | None = None
+    ) -> np.ndarray:
         """The nominal (PD) input of every robot from the true state, ``(..., N, 2)``, toward
         ``goals`` (``(..., N, 2)``; default :meth:`nominal_goals`)."""
         from cbf_marl.dynamics import pd_input

@@ -83,7 +83,7 @@ def test_matches_an_independent_kkt_solve(n_agents):
         result = centralized.solve(u_nom[None], p[None], v[None], PARAMS)
         expected = kkt_by_enumeration(p, v, u_nom, PARAMS)
         assert bool(result.feasible[0]) and result.status[0] == Status.OPTIMAL
-        np.testing.assert_allclose(result.u[0], expected, atol=1e-6)
+        np.testing.assert_allclose(result.u[0], expected, atol=1e-9)  # polished: exact, not 1e-6
         assert result.correction[0] == pytest.approx(np.sum((expected - u_nom) ** 2), rel=1e-6, abs=1e-9)
         assert pair_condition_direct(p, v, result.u[0], PARAMS).min() >= -1e-6
         active_seen += int(result.n_active[0].sum() > 0)
@@ -196,3 +196,21 @@ def test_safety_filter_infos_report_the_centralized_status_and_cost():
         _, _, _, _, infos = plain.step({a: np.zeros(2, dtype=np.float32) for a in plain.agents})
         ratios.append(infos["robot_0"]["cbf"]["cost_ratio"])
     assert ratios[1::2] == [None] * 20  # measured on every second step only
+
+
+def test_constraint_generation_is_the_full_qp(monkeypatch):
+    """Above WORKING_SET_MIN_ROWS rows the QP is solved on a working set grown by the violated
+    rows; its solution must be the one of all rows at once (to the back end's tolerance)."""
+    scenario = make_scenario("antipodal_swap", n_agents=40, gamma=2.0)
+    engine = RendezvousEngine(scenario, 4)
+    shielded = ShieldedEngine(engine, CBFShield("asymmetric", scenario.cbf))
+    shielded.reset([0, 1, 2, 3])
+    for _ in range(120):  # into the crowd at the centre
+        shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
+    u_nom = 3.0 * scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
+    grown = centralized.solve(u_nom, engine.positions, engine.velocities, scenario.cbf)
+    monkeypatch.setattr(centralized, "WORKING_SET_MIN_ROWS", 10**9)
+    full = centralized.solve(u_nom, engine.positions, engine.velocities, scenario.cbf)
+    assert grown.feasible.all() and full.feasible.all() and (full.n_active.sum(axis=-1) > 0).all()
+    np.testing.assert_allclose(grown.u, full.u, atol=1e-9)
+    np.testing.assert_allclose(grown.correction, full.correction, rtol=1e-7)
