@@ -176,7 +176,7 @@ def _polish(x: np.ndarray, x0: np.ndarray, G, h: np.ndarray, z: np.ndarray) -> n
     conditions hold (every row satisfied and ``lambda >= 0``, to :data:`POLISH_TOL`): then that
     is the QP's solution. If they do not within ``2N`` changes, ``x`` is returned unchanged.
     """
-    active = list(np.flatnonzero(z > 1e-3 * max(1e-12, float(z.max(initial=0.0)))))
+    active = [int(i) for i in np.flatnonzero(z > 1e-3 * max(1e-12, float(z.max(initial=0.0))))]
     rows = G.toarray() if G.shape[0] <= 4 * G.shape[1] else None
     for _ in range(2 * G.shape[1]):
         if not active or len(active) > G.shape[1]:

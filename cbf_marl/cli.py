@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time
 from pathlib import Path
@@ -97,11 +98,11 @@ def _benchmark(args: argparse.Namespace) -> int:
         "ray_address": args.ray_address, "workers": args.workers, "compute": args.compute, "resume": args.resume,
         "overwrite": args.overwrite,
     }  # fmt: skip
-    for name in ("n_agents", "schemes", "trials", "cost_every"):
+    for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     if args.neighbors is not None:
-        changes["neighbors"] = None if args.neighbors == "all" else float(args.neighbors)
+        changes["neighbors"] = None if args.neighbors == "all" else args.neighbors
     config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
     started = time.perf_counter()
     rows = benchmark(config, progress=not args.no_progress)
@@ -231,9 +232,12 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--n-agents", nargs="+", type=_count(2), default=None, help="robot counts (default 8 20 100)")
     be.add_argument("--schemes", nargs="+", choices=schemes, default=None, help="default: all and centralized")
     be.add_argument("--trials", type=_count(1), default=None, help="episodes per (N, scheme) (default 100)")
+    be.add_argument("--max-cycles", type=_count(1), default=None, help="steps per episode (default the scenario's)")
     be.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence of the episode seeds")
     be.add_argument("--cost-every", type=_count(0), default=None, help="cost of decentralization every k steps (10)")
-    be.add_argument("--neighbors", default=None, help="sensing radius in m, or 'all' (default: the scenario's)")
+    be.add_argument(
+        "--neighbors", type=_radius_or_all, default=None, help="sensing radius in m, or 'all' (default: the scenario's)"
+    )
     be.add_argument("--out", default="results", help="output folder")
     _add_run_options(be)
     be.add_argument("--resume", action="store_true", help="keep finished chunks in OUT/chunks_SCENARIO/")
@@ -258,6 +262,19 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--compute", choices=COMPUTES, default="auto", help="numpy or numba kernels")
     rd.set_defaults(func=_render)
     return parser
+
+
+def _radius_or_all(text: str) -> str | float:
+    """An argparse type: ``all`` or a sensing radius > 0 in metres."""
+    if text == "all":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected 'all' or a radius > 0 in m, got {text!r}")
+    return value
 
 
 def _count(minimum: int):

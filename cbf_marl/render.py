@@ -130,11 +130,35 @@ def render_schemes(
     **changes,
 ) -> Path:
     """Run ``scenario`` under each of ``schemes`` from the same seeded initial state (PD nominal
-    inputs toward the goals) and write the runs side by side to ``path`` (``.gif``/``.mp4``).
+    inputs toward the goals) and write the runs side by side to ``path`` (``.gif``/``.mp4``):
+    :func:`scheme_frames`, then :func:`save_animation`. ``cbf-marl render`` calls it."""
+    if Path(path).suffix.lower() not in (".gif", ".mp4"):
+        raise InvalidArgumentError(f"path must end in .gif or .mp4, got {Path(path).name!r}")
+    frames = scheme_frames(
+        scenario, schemes, seed=seed, steps=steps, every=every, size=size, compute=compute, **changes
+    )
+    return save_animation(frames, path, fps=fps)
+
+
+def scheme_frames(
+    scenario,
+    schemes: Sequence[str],
+    *,
+    seed: int = 0,
+    steps: int | None = None,
+    every: int = 4,
+    size: int = 360,
+    compute: str = "auto",
+    **changes,
+) -> list[np.ndarray]:
+    """Frames ``(size, k (size + 2) - 2, 3)`` of ``scenario`` under each of the ``k`` schemes,
+    side by side, every ``every`` steps from one seeded initial state (the scenario's sensing
+    radius, if it has one, for every filter).
 
     Robots whose QP had no solution at that step are red; each panel is labelled with its
-    scheme, the time and the no-solution robot-steps so far. ``changes`` go to
-    :func:`~cbf_marl.scenarios.make_scenario` (``n_agents``, ``gamma``, ...).
+    scheme, the time and the no-solution robot-steps so far; per-robot goals are small green
+    crosses. ``changes`` go to :func:`~cbf_marl.scenarios.make_scenario` (``n_agents``,
+    ``gamma``, ...).
     """
     from cbf_marl.envs.engine import RendezvousEngine
     from cbf_marl.scenarios import make_scenario
@@ -146,8 +170,6 @@ def render_schemes(
     for name in schemes:
         if name not in known:
             raise InvalidArgumentError(f"schemes: {name!r} is not one of {', '.join(map(repr, known))}")
-    if Path(path).suffix.lower() not in (".gif", ".mp4"):
-        raise InvalidArgumentError(f"path must end in .gif or .mp4, got {Path(path).name!r}")
     sc = make_scenario(scenario, **changes)
     steps = sc.max_cycles if steps is None else int(steps)
     radius = getattr(sc, "sensing_radius", None)
@@ -164,15 +186,17 @@ def render_schemes(
             velocities.append(engine.velocities[0])
             flags.append(~out.result.feasible[0])
         runs.append((name, np.stack(positions), np.stack(velocities), np.stack(flags), engine.goals[0]))
+    shared_goal = sc.name in ("paper_1d", "paper_2d", "robot_experiment")
     frames = []
     for t in range(0, steps + 1, every):
         panels = []
-        for name, positions, velocities, flags, goals in runs:
-            label = f"{name}  t = {t * sc.dt:5.2f} s  no-solution robot-steps {int(flags[: t + 1].sum())}"
+        for name, path_p, path_v, path_flags, goals in runs:
+            label = f"{name} | t = {t * sc.dt:.2f} s | no-solution robot-steps: {int(path_flags[: t + 1].sum())}"
             panels.append(draw_frame(
-                positions[t], velocities[t], goal=sc.goal, r_s=sc.cbf.r_s, extent=sc.extent, flagged=flags[t],
-                trails=list(positions[max(0, t - 40) : t + 1 : 4]), size=size, label=label,
-                goals=None if sc.name in ("paper_1d", "paper_2d", "robot_experiment") else goals,
+                path_p[t], path_v[t], goal=sc.goal, r_s=sc.cbf.r_s, extent=sc.extent, flagged=path_flags[t],
+                trails=list(path_p[max(0, t - 40) : t + 1 : 4]), size=size, label=label,
+                goals=None if shared_goal else goals,
             ))  # fmt: skip
-        frames.append(np.concatenate(panels, axis=1))
-    return save_animation(frames, path, fps=fps)
+        rule = np.full((size, 2, 3), 160, dtype=np.uint8)  # a grey line between panels
+        frames.append(np.concatenate([part for panel in panels for part in (rule, panel)][1:], axis=1))
+    return frames

@@ -18,6 +18,8 @@ TARGETS = {  # subcommand -> the function its handler calls, as imported there
     "reproduce": "cbf_marl.experiments.paper.reproduce",
     "train": "cbf_marl.train.train",
     "evaluate": "cbf_marl.experiments.evaluation.evaluate",
+    "benchmark": "cbf_marl.experiments.benchmark.benchmark",
+    "render": "cbf_marl.render.render_schemes",
 }
 
 
@@ -41,6 +43,8 @@ def other_value(action: argparse.Action, tmp_path):
         return []
     if action.dest == "out":
         return [str(tmp_path / "elsewhere")]
+    if action.dest == "neighbors":
+        return ["0.7"]
     if action.choices:
         choice = next(c for c in action.choices if c not in (action.default, [action.default], "auto"))
         return [choice] if action.nargs == "+" else [str(choice)]
@@ -59,7 +63,8 @@ def options(command):
 
 @pytest.mark.parametrize("command", list(TARGETS))
 def test_every_option_changes_what_runs(monkeypatch, tmp_path, command):
-    base = [command, "--out", str(tmp_path / "out.csv")] if command == "evaluate" else [command]
+    files = {"evaluate": "out.csv", "render": "out.gif"}
+    base = [command, "--out", str(tmp_path / files[command])] if command in files else [command]
     monkeypatch.chdir(tmp_path)  # default output folders land here
     default = capture(monkeypatch, base)
     checked = []
@@ -70,7 +75,7 @@ def test_every_option_changes_what_runs(monkeypatch, tmp_path, command):
         assert changed != default, f"{command} {flag} {values} is parsed and dropped"
         checked.append(flag)
     assert "--compute" in checked and len(checked) >= 8
-    if command != "train":
+    if command not in ("train", "render"):
         assert "--resume" in checked and "--overwrite" in checked
 
 

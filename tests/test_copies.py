@@ -67,9 +67,10 @@ def test_the_copy_keeps_every_option():
         u_max=3.0,
         tol=1e-5,
         compute="numpy",
+        cost_every=3,
     )
     shield = copy.deepcopy(env).shield
-    for name in ("scheme", "on_infeasible", "neighbors", "u_max", "tol", "compute", "solver"):
+    for name in ("scheme", "on_infeasible", "neighbors", "u_max", "tol", "compute", "solver", "cost_every"):
         assert getattr(shield, name) == getattr(env.shield, name), name
     assert shield.params == env.shield.params
     assert copy.deepcopy(env).unwrapped.scenario == env.unwrapped.scenario
@@ -189,3 +190,21 @@ def test_sb3_ppo_through_supersuit_keeps_the_shield(num_cpus):
         venv.close()
     assert Closest.steps >= 3 * 64
     assert Closest.closest >= R_S - DIP
+
+
+@pytest.mark.parametrize("how", list(COPIES))
+def test_a_copied_centralized_filter_and_goal_scenario_still_filter(how):
+    """The centralized scheme and a scenario with per-robot goals travel with the copy; under
+    the centralized QP (10) holds at every step (pairs dip below r_s only by the hold's amount)."""
+    env = SafetyFilter(
+        rendezvous_v0.parallel_env(scenario="crossing_flows", n_agents=12, max_cycles=200),
+        scheme="centralized",
+        cost_every=5,
+    )
+    copied = COPIES[how](env)
+    assert copied.shield.scheme == "centralized" and copied.shield.cost_every == 5
+    reference, closest_reference = pd_episode(env)
+    states, closest = pd_episode(copied)
+    np.testing.assert_array_equal(states, reference)
+    assert closest == closest_reference >= 0.08 - 1e-4
+    assert copied.stats.pair_violation_steps.sum() == 0 and copied.stats.cost_steps[0] == 40

@@ -343,3 +343,24 @@ def test_pd_policy_clips_to_the_action_space():
     np.testing.assert_array_equal(pd(far), [0.5, -0.2])
     unclipped = PDPolicy.from_scenario(env.scenario, bound=np.inf)
     np.testing.assert_array_equal(unclipped(far), [30.0, -0.2])
+
+
+def test_render_schemes_side_by_side_flags_what_has_no_solution(tmp_path):
+    """`cbf-marl render`'s frames: one panel per scheme on the same start; red robots only where
+    the QP had no solution (symmetric at gamma = 5), none under the asymmetric scheme."""
+    from cbf_marl.render import COLOURS, render_schemes, scheme_frames
+
+    frames = scheme_frames("paper_2d", ["symmetric", "asymmetric"], gamma=5.0, steps=240, every=8, size=200)
+    assert len(frames) == 31 and frames[0].shape == (200, 402, 3)
+    red = [np.all(f == COLOURS["flagged"], axis=-1) for f in frames]
+    assert any(r[:, :200].any() for r in red) and not any(r[:, 202:].any() for r in red)
+    # both panels start from the same state: the first frames are pixel-identical below the label
+    np.testing.assert_array_equal(frames[0][20:, :200], frames[0][20:, 202:])
+    path = render_schemes("antipodal_swap", ["centralized"], tmp_path / "swap.gif", n_agents=6, steps=20, every=5)
+    from PIL import Image
+
+    assert Image.open(path).n_frames == 5
+    with pytest.raises(InvalidArgumentError, match="path must end in .gif or .mp4"):
+        render_schemes("paper_2d", ["asymmetric"], tmp_path / "x.png")
+    with pytest.raises(InvalidArgumentError, match="schemes: 'magic'"):
+        scheme_frames("paper_2d", ["magic"])

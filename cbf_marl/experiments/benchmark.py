@@ -40,6 +40,7 @@ class BenchmarkConfig:
         n_agents: robot counts.
         schemes: filter schemes (default every registered one and ``"centralized"``).
         trials: episodes per (N, scheme), the same seeds for every scheme.
+        max_cycles: steps per episode (None: the scenario's, 600).
         seed: seed of the ``SeedSequence`` the episode seeds come from.
         cost_every: measure the cost of decentralization on every this many steps (0: never).
         neighbors: the filters' sensing radius: ``"scenario"`` (the scenario's
@@ -53,6 +54,7 @@ class BenchmarkConfig:
     n_agents: Sequence[int] = (8, 20, 100)
     schemes: Sequence[str] = field(default_factory=lambda: (*filter_schemes()[1:],))
     trials: int = 100
+    max_cycles: int | None = None
     seed: int = 0
     cost_every: int = 10
     neighbors: str | float | None = "scenario"
@@ -83,8 +85,9 @@ def benchmark_chunks(config: BenchmarkConfig) -> list[Chunk]:
     chunks = []
     for n in config.n_agents:
         run_kwargs = {"compute": config.compute, "cost_every": config.cost_every, "neighbors": _radius(config, n)}
+        changes = {"n_agents": int(n), **({} if config.max_cycles is None else {"max_cycles": int(config.max_cycles)})}
         chunks += [Chunk(key=f"bench__{config.scenario}__n{n}__{scheme}__{c:03d}", scenario=config.scenario,
-                         scheme=scheme, seeds=tuple(seeds[c]), changes={"n_agents": int(n)}, run_kwargs=run_kwargs)
+                         scheme=scheme, seeds=tuple(seeds[c]), changes=changes, run_kwargs=run_kwargs)
                    for scheme in config.schemes for c in range(len(seeds))]  # fmt: skip
     return chunks
 
@@ -114,7 +117,8 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
 
     schemes = list(dict.fromkeys(r["scheme"] for r in rows))
     panels = [("no_solution_episodes", "episodes with no-solution (fraction)", True),
-              ("success_rate", "success rate", False), ("cost_ratio_median", "cost of decentralization (median)", False)]  # fmt: skip
+              ("success_rate", "success rate", False),
+              ("cost_ratio_median", "cost of decentralization (median)", False)]  # fmt: skip
     fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.8))
     for ax, (key, label, per_trial) in zip(axes, panels, strict=True):
         for scheme in schemes:

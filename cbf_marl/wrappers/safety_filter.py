@@ -63,7 +63,7 @@ class SafetyFilter(BaseParallelWrapper):
     | no_solution_steps | this robot's no-solution steps so far this episode |
     | first_no_solution_time | time (s) of its first no-solution step, or None |
     | pair_condition_broken | the applied inputs broke (10) of some pair this step (below ``-tol``) |
-    | cost_ratio | with ``cost_every=k``, on every k-th step: the total correction of every robot over the centralized QP's on the same state (None on other steps and when the centralized QP corrects nothing) |
+    | cost_ratio | with ``cost_every=k``, every k-th step: total correction over the centralized QP's (else None) |
 
     After ``reset`` it holds ``min_h``, robot i's smallest ECBF value (8) over its pairs, and
     ``in_safe_set`` (``min_h >= 0``): Theorem 2's invariance starts from states where every
