@@ -44,7 +44,8 @@ def test_benchmark_cli_refuses_a_scenario_without_goals(capsys):
 
 def test_benchmark_cli_writes_the_table(tmp_path, capsys):
     argv = ["benchmark", "--scenario", "crossing_flows", "--n-agents", "4", "--trials", "2", "--max-cycles", "60",
-            "--schemes", "asymmetric", "centralized", "--workers", "1", "--out", str(tmp_path), "--no-progress"]  # fmt: skip
+            "--schemes", "asymmetric", "centralized", "--workers", "1", "--out", str(tmp_path),
+            "--no-progress"]  # fmt: skip
     assert cli.main(argv) == 0
     out = capsys.readouterr().out
     assert "| 4 | asymmetric | 2 |" in out and "| 4 | centralized | 2 |" in out
