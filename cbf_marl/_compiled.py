@@ -14,6 +14,7 @@ parallel one only for work large enough to pay for a thread pool (see :data:`PAR
 from __future__ import annotations
 
 import ast
+import contextlib
 import hashlib
 import importlib.util
 import inspect
@@ -185,6 +186,24 @@ def use_one_thread() -> None:
     """Run this process's kernels single-threaded (worker processes: workers x threads <= CPUs)."""
     if HAVE_NUMBA:
         numba.set_num_threads(1)
+
+
+ONE_THREAD_ENV = {"NUMBA_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+"""What a worker process starts with (unless the user set it): one thread for numba and for the
+BLAS under numpy and scipy. Measured: beside two busy workers, a 100 x 100 least-squares solve
+with OpenBLAS's default threads took 147 ms; alone, 1.1 ms."""
+
+
+@contextlib.contextmanager
+def one_thread_environment():
+    """Within it, processes started inherit :data:`ONE_THREAD_ENV` (a variable the user set is kept)."""
+    added = {key: value for key, value in ONE_THREAD_ENV.items() if key not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for key in added:
+            os.environ.pop(key, None)
 
 
 def pick(name: str, work: int):

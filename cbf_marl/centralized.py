@@ -182,7 +182,10 @@ def _polish(x: np.ndarray, x0: np.ndarray, G, h: np.ndarray, z: np.ndarray) -> n
         if not active or len(active) > G.shape[1]:
             return x
         A = rows[active] if rows is not None else G[active].toarray()
-        lam, *_ = np.linalg.lstsq(A @ A.T, A @ x0 - h[active], rcond=None)
+        try:
+            lam = np.linalg.solve(A @ A.T, A @ x0 - h[active])
+        except np.linalg.LinAlgError:  # dependent rows: the least-squares multipliers
+            lam = np.linalg.lstsq(A @ A.T, A @ x0 - h[active], rcond=None)[0]
         polished = x0 - A.T @ lam
         if lam.min() < -POLISH_TOL:
             active.pop(int(np.argmin(lam)))

@@ -190,3 +190,20 @@ def test_wilson_interval_against_scipy(k, n):
 
     ref = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
     assert wilson_interval(k, n) == pytest.approx((ref.low, ref.high), abs=1e-12)
+
+
+def _thread_settings(chunk):
+    """What a worker process sees (module level: it must pickle for the spawn pool)."""
+    return {key: os.environ.get(key) for key in ("NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+
+
+def test_local_workers_start_with_one_thread_each(monkeypatch):
+    """workers x threads <= CPUs: numba and the BLAS under numpy start single-threaded in every
+    worker; a value the user set is kept, and the parent's environment is left as it was."""
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("NUMBA_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    chunks = [Chunk(key=f"c{i}", scenario="paper_2d", scheme="asymmetric", seeds=(i,)) for i in range(2)]
+    seen = [result for _, result in LocalExecutor(workers=2).map(_thread_settings, chunks)]
+    assert seen == [{"NUMBA_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "3"}] * 2
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"

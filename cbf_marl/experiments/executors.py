@@ -120,7 +120,8 @@ class LocalExecutor:
         context = multiprocessing.get_context("spawn")  # no fork of a process with threads
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
         try:
-            pending = {pool.submit(_one_thread_call, fn, chunk): chunk for chunk in chunks}
+            with _compiled.one_thread_environment():  # the workers start here: one thread each
+                pending = {pool.submit(_one_thread_call, fn, chunk): chunk for chunk in chunks}
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
@@ -138,7 +139,8 @@ class RayExecutor:
         num_cpus: CPUs of a local instance (None: all).
         max_retries: retries of a task whose worker died.
         runtime_env: Ray runtime environment of the workers (e.g. ``{"env_vars": {...}}``);
-            ``NUMBA_NUM_THREADS=1`` is added unless it sets it, and every task runs its
+            :data:`~cbf_marl._compiled.ONE_THREAD_ENV` (numba and BLAS threads 1) is added unless
+            it sets them, and every task runs its
             kernels single-threaded, so workers x threads never exceeds the CPUs.
     """
 
@@ -161,7 +163,7 @@ class RayExecutor:
         if not ray.is_initialized():
             kwargs = {"address": address} if address else {"num_cpus": num_cpus, "include_dashboard": False}
             env = dict(runtime_env or {})
-            env["env_vars"] = {"NUMBA_NUM_THREADS": "1", **env.get("env_vars", {})}
+            env["env_vars"] = {**_compiled.ONE_THREAD_ENV, **env.get("env_vars", {})}
             ray.init(log_to_driver=False, runtime_env=env, **kwargs)
 
     def map(self, fn: Callable, chunks: Sequence[Chunk]) -> Iterator[tuple[Chunk, object]]:
