@@ -134,5 +134,6 @@ def test_perturbation_and_robot_effect_tables(tiny_run):
     )
     report = (out / "report.md").read_text()
     headings = ["Which reading of the speed-ratio scheme", "Uncertainty", "The perturbation the paper did not state"]
+    headings.append("The cost of decentralization (not in the paper)")
     for heading in [*headings, "What real robots add", "fig5_7_decentralized_margin.png"]:
         assert heading in report

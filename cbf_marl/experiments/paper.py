@@ -801,6 +801,7 @@ def _report(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
         "",
         "![decentralized margins](fig5_7_decentralized_margin.png)",
         "",
+        *_cost_section(summary, config),
         "## robot_experiment (Figs. 10-13)",
         "",
         f"r_s = {rex.cbf.r_s} m, T_c = {rex.cbf.t_c}, gamma = {rex.cbf.gamma}, dt = {rex.dt} s, outer robots "
@@ -848,6 +849,30 @@ _READING_WEIGHTS = {  # w2_ij of each reading, in Markdown (escaped bars)
     "speed_ratio_own": r"\|v_i\| / (\|v_i\| + \|v_j\|), sum 1",
     "speed_ratio_own_sum2": r"2 \|v_i\| / (\|v_i\| + \|v_j\|), sum 2",
 }
+
+
+def _cost_section(summary: dict, config: ReproduceConfig) -> list[str]:
+    """The cost of decentralization over the Table 3 episodes (not in the paper)."""
+    costs = summary.get("cost_of_decentralization")
+    if not costs:
+        return []
+    return [
+        "## The cost of decentralization (not in the paper)",
+        "",
+        f"On every {config.cost_every}th step of every Table 3 episode the centralized QP (one QP over all 40 "
+        "inputs, subject to (10) for every pair: not decentralized) was solved on the state the scheme had "
+        "reached, and the scheme's total correction `sum_i |u_i - u_nom_i|^2` divided by the centralized one. "
+        "`comparable_steps` are the steps where the centralized QP corrects anything (else the ratio has no "
+        "denominator; `needless_fraction`: steps where only the scheme corrected). A scheme whose inputs keep "
+        "(10) for every pair costs at least the optimum (ratio >= 1); `pair_violation_fraction` is the "
+        "fraction of steps where the applied inputs broke (10) for some pair. The `centralized` row is the "
+        "reference itself.",
+        "",
+        markdown_table(costs, COST_COLUMNS),
+        "",
+        "![cost of decentralization](cost_of_decentralization.png)",
+        "",
+    ]
 
 
 def _table3_findings(summary: dict, rows: list[dict]) -> list[str]:
