@@ -271,18 +271,69 @@ _TRIPLE_BUDGET = 1_000_000  # (robot, triple) pairs per chunk of the dual enumer
 _ENUMERATE_MAX_ROWS = 40  # above this many rows the least violation comes from HiGHS instead
 
 
-def _least_violation_lp(a_hat, b_hat, mask):
-    """``min_u max_k (a_k . u - b_k)`` by an LP (scipy's HiGHS), robot by robot: for robots with
-    more rows than the O(M^3) enumeration should take. Exact to HiGHS's 1e-9 tolerances."""
+_LP_FLOOR = -1e12  # t >= this in the block LP, so a robot whose worst violation is unbounded below cannot
+# make the whole LP unbounded; such a robot's value is -inf
+_LP_START_ROWS = 12  # rows per robot in the first working set of the least-violation LP
+
+
+def _block_lp(a_hat, b_hat, mask):
+    """One HiGHS LP for every robot: ``(t (R,), u (R, 2))`` or None if HiGHS fails."""
+    import scipy.sparse as sp
     from scipy.optimize import linprog
 
-    out = np.full(a_hat.shape[0], -np.inf)
-    for r in range(a_hat.shape[0]):
+    n_robots = a_hat.shape[0]
+    robot, row = np.nonzero(mask)
+    index = np.arange(robot.size)
+    a_ub = sp.csr_matrix(
+        (np.stack([a_hat[robot, row, 0], a_hat[robot, row, 1], -np.ones(robot.size)], axis=-1).ravel(),
+         (np.repeat(index, 3), (3 * robot[:, None] + np.arange(3)).ravel())),
+        shape=(robot.size, 3 * n_robots),
+    )  # fmt: skip
+    cost = np.tile([0.0, 0.0, 1.0], n_robots)
+    bounds = np.tile([[-np.inf, np.inf], [-np.inf, np.inf], [_LP_FLOOR, np.inf]], (n_robots, 1))
+    lp = linprog(cost, A_ub=a_ub, b_ub=b_hat[robot, row], bounds=bounds, method="highs")
+    if lp.status != 0:
+        return None
+    x = lp.x.reshape(n_robots, 3)
+    return x[:, 2], x[:, :2]
+
+
+def _least_violation_lp(a_hat, b_hat, mask):
+    """``min_u max_k (a_k . u - b_k)`` by LP (scipy's HiGHS) for all robots at once: for robots
+    with more rows than the O(M^3) enumeration should take. Exact to HiGHS's 1e-9 tolerances.
+
+    One block-diagonal LP (variables ``(u_x, u_y, t)`` per robot, objective ``sum t``: its optimum
+    is every robot's own), one call instead of one per robot (HiGHS's set-up is about 1 ms a
+    call), by constraint generation: each robot starts from its rows of smallest ``b`` (the ones
+    that can bind), and rows that the solution violates by more than 1e-12 join until none
+    does. The value on a subset of rows never exceeds the full one, and a ``u`` that keeps every
+    row within it attains it, so the result is the full LP's.
+    """
+    n_robots = a_hat.shape[0]
+    out = np.full(n_robots, -np.inf)
+    if not mask.any():
+        return out
+    keyed = np.where(mask, b_hat, np.inf)
+    rank = np.argsort(np.argsort(keyed, axis=-1, kind="stable"), axis=-1, kind="stable")
+    working = mask & (rank < _LP_START_ROWS)
+    for _ in range(mask.shape[1]):
+        solved = _block_lp(a_hat, b_hat, working)
+        if solved is None:  # not expected: the LP is bounded and feasible
+            break
+        t, u = solved
+        excess = a_hat[..., 0] * u[:, None, 0] + a_hat[..., 1] * u[:, None, 1] - b_hat - t[:, None]
+        violated = mask & ~working & (excess > 1e-12 * (1.0 + np.abs(t[:, None])))
+        if not violated.any():
+            return np.where(mask.any(axis=-1) & (t > 0.5 * _LP_FLOOR), t, -np.inf)
+        working |= violated
+    from scipy.optimize import linprog
+
+    for r in range(n_robots):  # the fallback: robot by robot on every row
         rows = mask[r]
-        a_ub = np.concatenate([a_hat[r][rows], -np.ones((int(rows.sum()), 1))], axis=1)
-        lp = linprog([0.0, 0.0, 1.0], A_ub=a_ub, b_ub=b_hat[r][rows], bounds=[(None, None)] * 3, method="highs")
-        if lp.status == 0:
-            out[r] = lp.fun
+        single = np.concatenate([a_hat[r][rows], -np.ones((int(rows.sum()), 1))], axis=1)
+        one = linprog([0.0, 0.0, 1.0], A_ub=single, b_ub=b_hat[r][rows], bounds=[(None, None)] * 3, method="highs")
+        if one.status == 0:
+            out[r] = one.fun
     return out
 
 
@@ -380,13 +431,21 @@ def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
         grad = 2.0 * (u_t - u0_t) + 2.0 * np.einsum("rm,rm,rmi->ri", w, viol, a_t)
         hess = 2.0 * (eye + np.einsum("rm,rmi,rmj->rij", w, a_t, a_t))
         direction = -np.linalg.solve(hess, grad[..., None])[..., 0]
-        trial = u_t[:, None, :] + _STEP_SIZES[None, :, None] * direction[:, None, :]
-        f_trial = _relax_objective(trial, u0_t, a_t, b_t, m_t, weight)
         f_now = _relax_objective(u_t[:, None, :], u0_t, a_t, b_t, m_t, weight)[:, 0]
         slope = np.einsum("rk,rk->r", grad, direction)
-        accept = f_trial <= f_now[:, None] + 1e-4 * _STEP_SIZES[None, :] * slope[:, None]
-        first = np.where(accept.any(axis=-1), accept.argmax(axis=-1), len(_STEP_SIZES) - 1)
-        u[todo] = trial[np.arange(todo.size), first]
+        # the full step first (almost always taken); the shorter ones only where it is not
+        full = u_t + _STEP_SIZES[0] * direction
+        first = np.zeros(todo.size, dtype=np.intp)
+        short = np.flatnonzero(
+            _relax_objective(full[:, None, :], u0_t, a_t, b_t, m_t, weight)[:, 0]
+            > f_now + 1e-4 * _STEP_SIZES[0] * slope
+        )
+        if short.size:
+            trial = u_t[short, None, :] + _STEP_SIZES[None, :, None] * direction[short, None, :]
+            f_trial = _relax_objective(trial, u0_t[short], a_t[short], b_t[short], m_t[short], weight)
+            accept = f_trial <= f_now[short, None] + 1e-4 * _STEP_SIZES[None, :] * slope[short, None]
+            first[short] = np.where(accept.any(axis=-1), accept.argmax(axis=-1), len(_STEP_SIZES) - 1)
+        u[todo] = u_t + _STEP_SIZES[first][:, None] * direction
         new_viol = np.where(m_t, _violation(u[todo], a_t, b_t, m_t), 0.0)
         same = ((new_viol > 0) == (viol > 0)).all(axis=-1) & (first == 0)
         tiny = np.abs(direction).max(axis=-1) <= 1e-15 * (1.0 + np.abs(u_t).max(axis=-1))

@@ -221,3 +221,22 @@ def test_relax_fallback_is_the_minimiser_of_its_objective(problems):
         assert np.linalg.norm(grad) <= 1e-6 * (1 + np.linalg.norm(u - u_nom[i, 0])), i
         checked += 1
     assert checked > 500
+
+
+def test_least_violation_lp_of_many_robots_is_each_robots_own():
+    """Above 40 rows the least violation is one block LP by constraint generation: every robot's
+    value must be the one HiGHS gives for that robot alone on all of its rows."""
+    from cbf_marl.qp import _least_violation_lp
+
+    rng = np.random.default_rng(11)
+    n_robots, n_rows = 30, 99
+    angle = rng.uniform(0, 2 * np.pi, (n_robots, n_rows))
+    a = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    b = rng.normal(0.2, 0.5, (n_robots, n_rows)) * rng.uniform(0.1, 5.0, (n_robots, n_rows))
+    mask = rng.random((n_robots, n_rows)) < 0.9
+    mask[0] = False  # a robot with no rows: -inf
+    mask[1, 1:] = False  # one row: unbounded below, -inf
+    values = _least_violation_lp(a, b, mask)
+    assert values[0] == -np.inf and values[1] == -np.inf
+    for r in range(2, n_robots):
+        assert values[r] == pytest.approx(least_violation_lp(a[r][mask[r]], b[r][mask[r]]), abs=1e-9)
