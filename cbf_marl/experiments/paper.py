@@ -423,17 +423,20 @@ def _plot_cost(samples: dict, path: Path, every: int) -> None:
     schemes = [s for s in SCHEMES if any((s, g) in samples for g in gammas)]
     fig, axes = plt.subplots(1, len(gammas), figsize=(4.4 * len(gammas), 3.6), squeeze=False, sharey=True)
     for ax, gamma in zip(axes[0], gammas, strict=True):
-        for scheme in schemes:
+        for colour, scheme in enumerate(schemes):  # one colour per scheme in every panel
             values = np.sort(samples.get((scheme, gamma), np.empty(0)))
             if values.size:
-                ax.step(values, np.arange(1, values.size + 1) / values.size, where="post", label=scheme, lw=1.2)
+                ax.step(values, np.arange(1, values.size + 1) / values.size, where="post", label=scheme, lw=1.2,
+                        color=f"C{colour}")  # fmt: skip
         ax.set_xscale("log")
         ax.axvline(1.0, color="black", lw=0.8)
         ax.set_title(f"gamma = {gamma:g}", fontsize=10)
         ax.set_xlabel("correction of the scheme / centralized")
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("fraction of steps")
-    axes[0, -1].legend(fontsize=7, loc="lower right")
+    handles = {h.get_label(): h for ax in axes[0] for h in ax.get_lines() if not h.get_label().startswith("_")}
+    order = [s for s in schemes if s in handles]
+    axes[0, -1].legend([handles[s] for s in order], order, fontsize=7, loc="lower right")
     fig.suptitle(f"Cost of decentralization, paper_2d, every {every}th step of every Table 3 episode")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
