@@ -214,3 +214,22 @@ def test_constraint_generation_is_the_full_qp(monkeypatch):
     assert grown.feasible.all() and full.feasible.all() and (full.n_active.sum(axis=-1) > 0).all()
     np.testing.assert_allclose(grown.u, full.u, atol=1e-9)
     np.testing.assert_allclose(grown.correction, full.correction, rtol=1e-7)
+
+
+@pytest.mark.skipif("osqp" not in centralized.solver_names(), reason="osqp not installed")
+def test_a_second_sparse_back_end_gives_the_same_inputs():
+    """clarabel (interior point) and osqp (ADMM) stop at different approximations; polished onto
+    the active set, both give the QP's exact solution."""
+    scenario = make_scenario("paper_2d", n_agents=12, gamma=1.0)
+    engine = RendezvousEngine(scenario, 4)
+    shielded = ShieldedEngine(engine, CBFShield("asymmetric", scenario.cbf))
+    shielded.reset([0, 1, 2, 3])
+    for _ in range(200):
+        shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
+    u_nom = 5.0 * scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
+    results = {
+        solver: centralized.solve(u_nom, engine.positions, engine.velocities, scenario.cbf, solver=solver)
+        for solver in ("clarabel", "osqp")
+    }
+    assert all(r.feasible.all() for r in results.values()) and (results["clarabel"].n_active.sum(axis=-1) > 0).all()
+    np.testing.assert_allclose(results["osqp"].u, results["clarabel"].u, atol=1e-9)
