@@ -12,9 +12,9 @@ decentralized asymmetric shield on the same states for scale. Prints a table; as
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+from bench_qp import best_of  # this folder is on the path when a benchmark runs as a script
 
 from cbf_marl import centralized
 from cbf_marl.envs import RendezvousEngine
@@ -32,15 +32,6 @@ def crowded(name: str, n_agents: int, envs: int, steps: int):
         shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
     u_nom = scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
     return scenario, radius, engine, shielded, u_nom
-
-
-def best_of(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def main() -> None:

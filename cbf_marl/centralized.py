@@ -24,8 +24,11 @@ from functools import cache
 import numpy as np
 
 from cbf_marl._formulas import ACTIVE, COINCIDENT, distance, input_gain, pair_condition, unit
+from cbf_marl._validation import check_choice
+from cbf_marl.cbf import brake_input
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams
+from cbf_marl.qp import FALLBACKS, RELAX_WEIGHT, Status
 
 __all__ = ["CentralizedResult", "PairRows", "pair_rows", "solve", "solver_names"]
 
@@ -33,9 +36,6 @@ DEFAULT_SOLVER = "clarabel"
 SOLVER_OPTIONS: dict[str, dict] = {}
 """Back-end options used when none are given (none: the back end's defaults; the solution is
 polished onto its active set, :func:`_polish`)."""
-RELAX_WEIGHT = 1e6
-"""Penalty weight on squared (unit-scaled) row violations of the ``"relax"`` fallback."""
-FALLBACKS: tuple[str, ...] = ("relax", "brake", "nominal", "raise")
 
 
 @cache
@@ -265,22 +265,20 @@ def solve(
         solver: a sparse qpsolvers back end (:func:`solver_names`; default clarabel).
         tol: an env is feasible when the returned input violates no unit-scaled row by more.
         on_infeasible: input of an env without a solution: ``"relax"`` (the least-violation
-            QP, penalty :data:`RELAX_WEIGHT` on squared scaled violations), ``"brake"``
+            QP, penalty :data:`cbf_marl.qp.RELAX_WEIGHT` on squared scaled violations, as the
+            decentralized schemes' fallback), ``"brake"``
             (Theorem 2's ``-m (gamma + 1/T_c) v_i`` for every robot), ``"nominal"`` or
             ``"raise"`` (:class:`~cbf_marl.errors.InfeasibleQPError`).
         solver_options: keyword arguments for the back end (None: :data:`SOLVER_OPTIONS`).
     """
     import scipy.sparse as sp
 
-    from cbf_marl.qp import Status
-
     if solver not in solver_names():
         raise UnknownNameError(
             f"solver: the centralized QP needs a sparse qpsolvers back end, one of "
             f"{', '.join(map(repr, solver_names()))}; got {solver!r}"
         )
-    if on_infeasible not in FALLBACKS:
-        raise UnknownNameError(f"on_infeasible must be one of {', '.join(map(repr, FALLBACKS))}; got {on_infeasible!r}")
+    check_choice("on_infeasible", on_infeasible, FALLBACKS)
     u_nominal = np.asarray(u_nominal, dtype=np.float64)
     if u_nominal.ndim != 3 or u_nominal.shape != np.shape(positions) or u_nominal.shape != np.shape(velocities):
         raise InvalidArgumentError(
@@ -298,7 +296,6 @@ def solve(
     n_active = np.zeros((n_envs, n_agents), dtype=np.int64)
     failed: list[int] = []
     eye = sp.eye(2 * n_agents, format="csc")
-    brake = -params.mass * (params.gamma + 1.0 / params.t_c) * np.asarray(velocities)
     for env in range(n_envs):  # one sparse QP per env; inside it, every robot at once
         rows = pair_rows(positions[env], velocities[env], params, radius)
         n_rows[env] = np.bincount(rows.first, minlength=n_agents) + np.bincount(rows.second, minlength=n_agents)
@@ -327,7 +324,7 @@ def solve(
                 x = _relaxed(u0, G, h, solver, options, RELAX_WEIGHT)
                 u[env] = u_nominal[env] if x is None else x.reshape(n_agents, 2)
             elif on_infeasible == "brake":
-                u[env] = brake[env]
+                u[env] = brake_input(velocities[env], params)
         worst[env] = max(0.0, float(np.max(G @ u[env].reshape(-1) - h)))
         value = rows.value(u[env])
         np.minimum.at(margin[env], rows.first, value)

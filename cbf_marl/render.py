@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cbf_marl._validation import check_choice
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 
 COLOURS = {
@@ -166,10 +167,8 @@ def scheme_frames(
 
     if isinstance(schemes, str) or not schemes:
         raise InvalidArgumentError(f"schemes: need a list of one or more scheme names, got {schemes!r}")
-    known = filter_schemes()
     for name in schemes:
-        if name not in known:
-            raise InvalidArgumentError(f"schemes: {name!r} is not one of {', '.join(map(repr, known))}")
+        check_choice("schemes", name, filter_schemes())
     sc = make_scenario(scenario, **changes)
     steps = sc.max_cycles if steps is None else int(steps)
     radius = getattr(sc, "sensing_radius", None)

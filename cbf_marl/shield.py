@@ -387,13 +387,14 @@ class ShieldedEngine:
         """The cost of decentralization of the envs due this step: the scheme's total correction
         over the centralized QP's on the same state (solved on the side, not applied)."""
         assert self.shield is not None
-        cost = np.einsum("bnk,bnk->b", out.u - u_nominal, out.u - u_nominal)
         due = np.flatnonzero(self.stats.steps % self.shield.cost_every == 0)
-        self.last_cost_ratio = np.full(cost.shape, np.nan)
+        self.last_cost_ratio = np.full(u_nominal.shape[0], np.nan)
         if not due.size:
             return
+        step = out.u[due] - u_nominal[due]
+        cost = np.einsum("bnk,bnk->b", step, step)
         if out.reference is not None:  # the scheme is the centralized QP itself
             reference = out.reference.correction[due]
         else:
             reference = self.shield.reference(sensed.positions[due], sensed.velocities[due], u_nominal[due]).correction
-        self.last_cost_ratio[due] = self.stats.record_cost(due, cost[due], reference)
+        self.last_cost_ratio[due] = self.stats.record_cost(due, cost, reference)

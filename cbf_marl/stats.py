@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 CORRECTION_FLOOR = 1e-10
-"""Total corrections ``sum_i |u_i - u_nom_i|^2`` at most this ((m/s^2)^2) count as none: the
-centralized QP's interior-point solution is within about 1e-8 of ``u_nom`` when no row binds."""
+"""Total corrections ``sum_i |u_i - u_nom_i|^2`` at most this ((m/s^2)^2) count as none (round-off,
+and the back end's tolerance where its solution could not be polished)."""
 
 
 class ShieldStats:

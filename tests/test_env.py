@@ -362,5 +362,5 @@ def test_render_schemes_side_by_side_flags_what_has_no_solution(tmp_path):
     assert Image.open(path).n_frames == 5
     with pytest.raises(InvalidArgumentError, match="path must end in .gif or .mp4"):
         render_schemes("paper_2d", ["asymmetric"], tmp_path / "x.png")
-    with pytest.raises(InvalidArgumentError, match="schemes: 'magic'"):
+    with pytest.raises(UnknownNameError, match="schemes must be one of .*; got 'magic'"):
         scheme_frames("paper_2d", ["magic"])

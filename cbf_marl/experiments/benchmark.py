@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cbf_marl._validation import check_choice
 from cbf_marl.experiments.executors import Chunk, concatenate, episode_chunks, make_executor, run_chunks
 from cbf_marl.experiments.tables import markdown_table, wilson_interval, write_csv
 from cbf_marl.scenarios import GOAL_SCENARIOS, make_scenario
@@ -146,10 +147,7 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
 
     started = time.perf_counter()
     for scheme in config.schemes:
-        if scheme not in filter_schemes():
-            from cbf_marl.errors import UnknownNameError
-
-            raise UnknownNameError(f"schemes: {scheme!r} is not one of {', '.join(map(repr, filter_schemes()))}")
+        check_choice("schemes", scheme, filter_schemes())
     for n in config.n_agents:
         make_scenario(config.scenario, n_agents=int(n))  # a bad name or N fails before any work
     out = Path(config.out)
