@@ -108,6 +108,14 @@ def _module_source(registered: tuple[schemes.Scheme, ...]) -> str:
     dispatch += [f"    if code == {s.code}:\n        return scheme_{s.code}({args})" for s in registered]
     dispatch.append("    return np.nan  # unreachable: codes come from the registry")
     parts.append("\n".join(dispatch))
+    # the same dispatch around a loop over arrays: a branch per call, not per element, so the
+    # compiler vectorizes the loop (a per-element dispatch keeps it scalar)
+    arrays = "d[c], nx[c], ny[c], vx[c], vy[c], vix, viy, t_c, gamma, r_s"
+    dispatch = ["def scheme_rows(code, n, d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s, out):"]
+    for s in registered:
+        loop = f"        for c in range(n):\n            out[c] = scheme_{s.code}({arrays})"
+        dispatch.append(f"    if code == {s.code}:\n{loop}")
+    parts.append("\n".join(dispatch))
     loops = inspect.getsource(_kernel_source).split(_MARKER, 1)[1]
     parts.append(loops)
     tree = ast.parse(loops)
@@ -117,7 +125,7 @@ def _module_source(registered: tuple[schemes.Scheme, ...]) -> str:
             text = ast.get_source_segment(loops, node)
             assert text is not None
             parts.append(text.replace(f"def {node.name}(", f"def {node.name}__parallel(", 1))
-    helpers = _helper_names(formulas) + [f"scheme_{s.code}" for s in registered] + ["scheme_rhs"]
+    helpers = _helper_names(formulas) + [f"scheme_{s.code}" for s in registered] + ["scheme_rhs", "scheme_rows"]
     helpers += [node.name for node in defined if node.name not in KERNELS]
     jit = [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in helpers]
     jit += [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in KERNELS]

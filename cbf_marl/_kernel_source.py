@@ -28,6 +28,19 @@ def cell_range(sorted_keys, cells, n_y, e, i, q):
     return np.searchsorted(sorted_keys[e], low, side="left"), np.searchsorted(sorted_keys[e], low + 2, side="right")
 
 
+def smallest(values, n):
+    """``min(values[:n])`` (``inf`` for n = 0) with two running minima: half the dependency
+    chain of one (a float minimum does not vectorize without fast-math)."""
+    low0 = np.inf
+    low1 = np.inf
+    for k in range(0, n - 1, 2):
+        low0 = min(low0, values[k])
+        low1 = min(low1, values[k + 1])
+    if n % 2:
+        low0 = min(low0, values[n - 1])
+    return min(low0, low1)
+
+
 def pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass):
     """``(d, value)``: the distance of the pair (i, j) of env e and its (10) with the applied
     inputs (``-inf`` for coincident robots)."""
@@ -51,9 +64,13 @@ def gap(positions, e, i, j):
     return distance(positions[e, j, 0] - positions[e, i, 0], positions[e, j, 1] - positions[e, i, 1])
 
 
-def project(ax, ay, bb, m, u0x, u0y, taken):
+def project(ax, ay, bb, m, u0x, u0y, taken, excess):
     """Greedy Seidel projection of ``u0`` onto ``{a_k . u <= b_k, k < m}`` (unit rows), as
-    :func:`cbf_marl.qp._project_incremental`. Returns ``(ux, uy, found)``."""
+    :func:`cbf_marl.qp._project_incremental`. Returns ``(ux, uy, found)``. ``taken`` and
+    ``excess`` are scratch of length >= m.
+
+    Each pass first counts the rows violated at ``u`` in a loop without branches (it
+    vectorizes; most passes find none), and only then looks for the most violated one."""
     largest = 0.0
     for j in range(m):
         largest = max(largest, abs(bb[j]))
@@ -61,15 +78,18 @@ def project(ax, ay, bb, m, u0x, u0y, taken):
     ux, uy = u0x, u0y
     n_taken = 0
     for _ in range(m):
+        n_over = 0
+        for j in range(m):
+            excess[j] = violation(ax[j], ay[j], bb[j], ux, uy)
+            n_over += excess[j] > slack
+        if n_over == 0:
+            return ux, uy, True
         worst = slack
         k = -1
         for j in range(m):
-            excess = violation(ax[j], ay[j], bb[j], ux, uy)
-            if excess > worst:
-                worst = excess
+            if excess[j] > worst:
+                worst = excess[j]
                 k = j
-        if k < 0:
-            return ux, uy, True
         fx, fy = foot(ax[k], ay[k], bb[k], u0x, u0y)
         tx = -ay[k]
         ty = ax[k]
@@ -120,12 +140,24 @@ def shield(
         ay = np.empty(size)
         bb = np.empty(size)
         taken = np.empty(size, dtype=np.int64)
+        excess = np.empty(size)
+        # robot i's candidates j, then their pair terms: one branch-free loop the compiler vectorizes
+        cj = np.empty(n_agents, dtype=np.int64)
+        cpx = np.empty(n_agents)
+        cpy = np.empty(n_agents)
+        cvx = np.empty(n_agents)
+        cvy = np.empty(n_agents)
+        cd = np.empty(n_agents)
+        cdd = np.empty(n_agents)
+        cnx = np.empty(n_agents)
+        cny = np.empty(n_agents)
+        cb = np.empty(n_agents)
         for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
             e = r // n_agents
             i = r - e * n_agents
             vix = velocities[e, i, 0]
             viy = velocities[e, i, 1]
-            m = 0
+            n_c = 0
             for q in range(3 if use_grid else 1):
                 if use_grid:
                     start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
@@ -133,29 +165,33 @@ def shield(
                     start, stop = 0, n_agents
                 for s in range(start, stop):
                     j = order[e, s] if use_grid else s
-                    if j == i:
-                        continue
-                    px = positions[e, j, 0] - positions[e, i, 0]
-                    py = positions[e, j, 1] - positions[e, i, 1]
-                    vx = velocities[e, j, 0] - vix
-                    vy = velocities[e, j, 1] - viy
-                    if noisy:
-                        px += p_noise[e, i, j, 0]
-                        py += p_noise[e, i, j, 1]
-                        vx += v_noise[e, i, j, 0]
-                        vy += v_noise[e, i, j, 1]
-                    d = distance(px, py)
-                    if d > radius:
-                        continue
-                    if d < COINCIDENT:  # as cbf.rows(on_coincident="fixed")
-                        nx = 1.0 if j > i else -1.0
-                        ny = 0.0
-                        d = COINCIDENT
-                    else:
-                        nx, ny = unit(px, py, d)
-                    ax[m] = nx
-                    ay[m] = ny
-                    bb[m] = scheme_rhs(scheme, d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s) / norm
+                    cj[n_c] = j
+                    cpx[n_c] = positions[e, j, 0] - positions[e, i, 0]
+                    cpy[n_c] = positions[e, j, 1] - positions[e, i, 1]
+                    cvx[n_c] = velocities[e, j, 0] - vix
+                    cvy[n_c] = velocities[e, j, 1] - viy
+                    n_c += 1
+            if noisy:
+                for c in range(n_c):
+                    cpx[c] += p_noise[e, i, cj[c], 0]
+                    cpy[c] += p_noise[e, i, cj[c], 1]
+                    cvx[c] += v_noise[e, i, cj[c], 0]
+                    cvy[c] += v_noise[e, i, cj[c], 1]
+            for c in range(n_c):  # no branches: the compiler vectorizes this loop
+                d = distance(cpx[c], cpy[c])
+                tiny = d < COINCIDENT  # as cbf.rows(on_coincident="fixed"): n = +-x, d = COINCIDENT
+                cd[c] = d
+                cdd[c] = COINCIDENT if tiny else d
+                nx, ny = unit(cpx[c], cpy[c], cdd[c])
+                cnx[c] = (1.0 if cj[c] > i else -1.0) if tiny else nx
+                cny[c] = 0.0 if tiny else ny
+            scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, t_c, gamma, r_s, cb)
+            m = 0
+            for c in range(n_c):
+                if cj[c] != i and cd[c] <= radius:
+                    ax[m] = cnx[c]
+                    ay[m] = cny[c]
+                    bb[m] = cb[c] / norm
                     m += 1
             n_cbf = m
             for q in range(n_lim):
@@ -163,20 +199,17 @@ def shield(
                 ay[m] = lim_a[q, 1]
                 bb[m] = lim_b[q]
                 m += 1
-            ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken)
+            ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken, excess)
             u_out[e, i, 0] = ux
             u_out[e, i, 1] = uy
             empty[e, i] = not found
-            lowest = np.inf
             active = 0
-            for k in range(m):
-                if is_active(ax[k], ay[k], bb[k], ux, uy):
-                    active += 1
-                slack = -violation(ax[k], ay[k], bb[k], ux, uy)
-                lowest = min(lowest, slack * norm if k < n_cbf else slack)
+            for k in range(m):  # the slack of each row, unscaled: excess is free scratch now
+                active += is_active(ax[k], ay[k], bb[k], ux, uy)
+                excess[k] = -violation(ax[k], ay[k], bb[k], ux, uy) * (norm if k < n_cbf else 1.0)
             n_rows[e, i] = m
             n_active[e, i] = active
-            margin[e, i] = lowest
+            margin[e, i] = smallest(excess, m)
 
 
 def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
@@ -188,6 +221,7 @@ def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
         ay = np.empty(n_cols)
         bb = np.empty(n_cols)
         taken = np.empty(n_cols, dtype=np.int64)
+        excess = np.empty(n_cols)
         for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
             m = 0
             for k in range(n_cols):
@@ -196,7 +230,7 @@ def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
                     ay[m] = a[r, k, 1] / scale
                     bb[m] = b[r, k] / scale
                     m += 1
-            ux, uy, ok = project(ax, ay, bb, m, u0[r, 0], u0[r, 1], taken)
+            ux, uy, ok = project(ax, ay, bb, m, u0[r, 0], u0[r, 1], taken, excess)
             u_out[r, 0] = ux
             u_out[r, 1] = uy
             found[r] = ok
@@ -364,12 +398,16 @@ def _keep_nearest(positions, e, i, j, best, index):
 
 
 def nearest(positions, out):
-    """Distance from each robot to its nearest other robot, ``(B, N)``."""
+    """Distance from each robot to its nearest other robot, ``(B, N)``: each pair's distance
+    once (``j > i``), for both robots. Parallel over envs."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
-    for r in prange(n_envs * n_agents):
-        e = r // n_agents
-        i = r - e * n_agents
-        best = np.inf
-        for j in range(n_agents):
-            best = min(best, gap(positions, e, i, j))
-        out[e, i] = best
+    for e in prange(n_envs):
+        for i in range(n_agents):
+            out[e, i] = np.inf
+        for i in range(n_agents):
+            best = out[e, i]
+            for j in range(i + 1, n_agents):
+                d = gap(positions, e, i, j)
+                best = min(best, d)
+                out[e, j] = min(out[e, j], d)
+            out[e, i] = best
