@@ -60,6 +60,7 @@ KERNELS = (
     "nearest",
     "nearest_near",
     "k_nearest",
+    "advance",
 )
 """The loops of :mod:`cbf_marl._kernel_source` that are compiled serial and parallel."""
 

@@ -85,6 +85,23 @@ def pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass):
     return drift + (gx * ux + gy * uy) + gamma * (d + t_c * vrn - r_s)
 
 
+# ----------------------------------------------------------------------------- the robots and the task
+
+
+def double_integrator(p, v, u, mass, dt):
+    """One step ``dt`` of ``m p'' = u`` (1) with ``u`` held constant, exact for the hold, per
+    coordinate: ``(p + v dt + (u/m) dt^2 / 2, v + (u/m) dt)``."""
+    acceleration = u / mass
+    return p + v * dt + acceleration * (0.5 * dt * dt), v + acceleration * dt
+
+
+def step_reward(before, after, ux, uy, collided, progress, effort, collision, dt):
+    """The dense rendezvous reward of one robot for one step: ``progress`` times the distance
+    to the goal it made up (``before - after``), less ``effort |u|^2 dt``, less ``collision``
+    while it collides (``collided`` 1 or 0)."""
+    return progress * (before - after) - effort * (ux * ux + uy * uy) * dt - collision * collided
+
+
 # ----------------------------------------------------------------------------- QP geometry
 
 

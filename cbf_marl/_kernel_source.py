@@ -397,6 +397,31 @@ def _keep_nearest(positions, e, i, j, best, index):
     index[m] = j
 
 
+def advance(positions, velocities, inputs, goals, mass, dt, goal_radius, success_speed,
+            new_p, new_v, goal_distance, success, finite):  # fmt: skip
+    """One step of every env's robots (:func:`double_integrator`), as
+    :meth:`cbf_marl.envs.RendezvousEngine.apply` in numpy: the new state, each robot's distance
+    to its goal, ``success (B,)`` (every robot within ``goal_radius`` of its goal and not faster
+    than ``success_speed``) and ``finite (B,)`` (the new state is finite). Parallel over envs."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    for e in prange(n_envs):
+        done = True
+        ok = True
+        for i in range(n_agents):
+            px, vx = double_integrator(positions[e, i, 0], velocities[e, i, 0], inputs[e, i, 0], mass, dt)
+            py, vy = double_integrator(positions[e, i, 1], velocities[e, i, 1], inputs[e, i, 1], mass, dt)
+            new_p[e, i, 0] = px
+            new_p[e, i, 1] = py
+            new_v[e, i, 0] = vx
+            new_v[e, i, 1] = vy
+            g = distance(goals[e, i, 0] - px, goals[e, i, 1] - py)
+            goal_distance[e, i] = g
+            done = done and g <= goal_radius and distance(vx, vy) <= success_speed
+            ok = ok and np.isfinite(px) and np.isfinite(py) and np.isfinite(vx) and np.isfinite(vy)
+        success[e] = done
+        finite[e] = ok
+
+
 def nearest(positions, out):
     """Distance from each robot to its nearest other robot, ``(B, N)``: each pair's distance
     once (``j > i``), for both robots. Parallel over envs."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cbf_marl._formulas import double_integrator
 from cbf_marl.cbf import norm
 
 
@@ -22,8 +23,7 @@ def step(
     Returns:
         The new ``(positions, velocities)``.
     """
-    acceleration = inputs / mass
-    return positions + velocities * dt + acceleration * (0.5 * dt * dt), velocities + acceleration * dt
+    return double_integrator(positions, velocities, inputs, mass, dt)
 
 
 def pd_input(

@@ -12,6 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cbf_marl import _compiled, dynamics
+from cbf_marl._formulas import step_reward
 from cbf_marl._validation import as_float_array
 from cbf_marl.cbf import nearest_distance, norm
 from cbf_marl.errors import InvalidArgumentError
@@ -316,9 +317,9 @@ class RendezvousEngine:
         if sc.rail:
             inputs = inputs.copy()
             inputs[..., 1] = 0.0
-        positions, velocities = dynamics.step(self.positions, self.velocities, inputs, mass=sc.cbf.mass, dt=sc.dt)
-        if not (np.isfinite(positions).all() and np.isfinite(velocities).all()):
-            envs = sorted({int(e) for e in np.argwhere(~np.isfinite(positions + velocities))[:, 0]})
+        positions, velocities, goal_distance, success, finite = self._advance(inputs)
+        if not finite.all():
+            envs = np.flatnonzero(~finite).tolist()
             raise InvalidArgumentError(
                 f"actions: the inputs (largest |u| = {float(np.abs(inputs).max()):.3g}) drove the state of "
                 f"env(s) {envs[:10]} to infinity at step {int(self.steps.max()) + 1}; the step was not taken"
@@ -326,25 +327,42 @@ class RendezvousEngine:
         self.positions, self.velocities = positions, velocities
         self.steps += 1
         self._sensed = None
-        goal_distance = norm(self.goals - self.positions)
         nearest = nearest_distance(self.positions, compute=self.compute)
         collision = nearest < sc.cbf.r_s - COLLISION_TOL
         w = self.reward_weights
-        rewards = (
-            w.progress * (self._goal_distance - goal_distance)
-            - w.effort * np.einsum("bnk,bnk->bn", inputs, inputs) * sc.dt
-            - w.collision * collision
-        )
+        rewards = step_reward(
+            self._goal_distance, goal_distance, inputs[..., 0], inputs[..., 1], collision,
+            w.progress, w.effort, w.collision, sc.dt,
+        )  # fmt: skip
         self._goal_distance = goal_distance
         return StepResult(
             rewards=rewards,
             goal_distance=goal_distance,
             nearest_distance=nearest,
             collision=collision,
-            success=self.success(goal_distance),
+            success=success,
             truncated=self.steps >= self.max_cycles,
             applied=inputs,
         )
+
+    def _advance(self, inputs: np.ndarray):
+        """The state after one step with ``inputs`` (as the robots receive them), each robot's
+        goal distance, ``success (B,)`` and whether each env's new state is finite ``(B,)``."""
+        sc = self.scenario
+        if self.compute == "numpy":
+            positions, velocities = dynamics.step(self.positions, self.velocities, inputs, mass=sc.cbf.mass, dt=sc.dt)
+            finite = np.isfinite(positions).all(axis=(1, 2)) & np.isfinite(velocities).all(axis=(1, 2))
+            goal_distance = norm(self.goals - positions)
+            return positions, velocities, goal_distance, self._success(goal_distance, velocities), finite
+        positions, velocities = np.empty_like(self.positions), np.empty_like(self.velocities)
+        goal_distance = np.empty(positions.shape[:2])
+        success, finite = np.empty(self.n_envs, dtype=np.bool_), np.empty(self.n_envs, dtype=np.bool_)
+        kernel = _compiled.pick("advance", self.n_envs * self.n_agents)  # a robot: about a pair evaluation's work
+        kernel(
+            *(np.ascontiguousarray(x, dtype=np.float64) for x in (self.positions, self.velocities, inputs, self.goals)),
+            sc.cbf.mass, sc.dt, sc.goal_radius, sc.success_speed, positions, velocities, goal_distance, success, finite,
+        )  # fmt: skip
+        return positions, velocities, goal_distance, success, finite
 
     def _actuate(self, commands: np.ndarray) -> np.ndarray:
         """What the robots receive for ``commands``: delayed by ``control_delay`` steps, through
@@ -367,6 +385,8 @@ class RendezvousEngine:
         """``(B,)`` success: every robot within the success radius of its goal and slow."""
         if goal_distance is None:
             goal_distance = norm(self.goals - self.positions)
-        speed = norm(self.velocities)
+        return self._success(goal_distance, self.velocities)
+
+    def _success(self, goal_distance: np.ndarray, velocities: np.ndarray) -> np.ndarray:
         sc = self.scenario
-        return np.all((goal_distance <= sc.goal_radius) & (speed <= sc.success_speed), axis=-1)
+        return np.all((goal_distance <= sc.goal_radius) & (norm(velocities) <= sc.success_speed), axis=-1)
