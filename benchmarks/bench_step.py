@@ -1,6 +1,6 @@
 """Filtered stepping speed: batched engine, PettingZoo SafetyFilter, scaling in N, Table 3 protocol.
 
-    python benchmarks/bench_step.py [--sections batch filter scaling table3]
+    python benchmarks/bench_step.py [--sections batch threads filter scaling table3 parts]
 
 Prints tables; asserts nothing about time. "numba" rows use the compiled kernels (the default
 when numba is installed), "numpy" rows the reference implementation (``compute="numpy"``).
@@ -9,6 +9,7 @@ when numba is installed), "numpy" rows the reference implementation (``compute="
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 import tracemalloc
 
@@ -51,6 +52,31 @@ def section_batch() -> None:
             engine, shielded = warm_engine(scenario, batch, compute)
             per_step = time_steps(engine, shielded, scenario, 40)
             print(f"| {compute} | {batch} | {1e3 * per_step:.3f} | {batch * 20 / per_step:,.0f} |")
+
+
+def section_threads() -> None:
+    """Two-core scaling: the same warm batch (a fresh copy each repeat) stepped with one thread
+    and with all, interleaved, so both see the same host; medians of 7 repeats of 20 steps."""
+    if not _compiled.HAVE_NUMBA:
+        return
+    import numba
+
+    threads = numba.get_num_threads()
+    print(f"\n## Threads, asymmetric, N = 20 (paper_2d, gamma = 1, steps 60-80): 1 vs {threads} threads\n")
+    print(f"| batch | ms/step, 1 thread | ms/step, {threads} threads | robot-steps/s, {threads} threads | speed-up |")
+    print("|---|---|---|---|---|")
+    scenario = make_scenario("paper_2d")
+    for batch in (64, 1024):
+        warm = warm_engine(scenario, batch, "numba")
+        times: dict[int, list[float]] = {1: [], threads: []}
+        for _ in range(7):
+            for count in times:
+                numba.set_num_threads(count)
+                engine, shielded = copy.deepcopy(warm)
+                times[count].append(time_steps(engine, shielded, scenario, 20))
+        numba.set_num_threads(threads)
+        one, all_ = float(np.median(times[1])), float(np.median(times[threads]))
+        print(f"| {batch} | {1e3 * one:.3f} | {1e3 * all_:.3f} | {batch * 20 / all_:,.0f} | {one / all_:.2f}x |")
 
 
 def section_filter() -> None:
@@ -141,7 +167,9 @@ def section_parts() -> None:
         marks.append(time.perf_counter())
         out = shield(sensed, u)
         marks.append(time.perf_counter())
-        margin = cbf.centralized_margin(engine.positions, engine.velocities, out.u, shield.params, compute="numba")
+        margin = out.centralized_margin  # the shield's kernel computes it with the inputs, up to 64 robots
+        if margin is None:
+            margin = cbf.centralized_margin(engine.positions, engine.velocities, out.u, shield.params, compute="numba")
         marks.append(time.perf_counter())
         result = engine.apply(out.u)
         marks.append(time.perf_counter())
@@ -157,7 +185,7 @@ def section_parts() -> None:
 def main() -> None:
     global COMPUTES
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sections", nargs="+", default=["batch", "filter", "scaling", "table3", "parts"])
+    parser.add_argument("--sections", nargs="+", default=["batch", "threads", "filter", "scaling", "table3", "parts"])
     parser.add_argument("--computes", nargs="+", default=list(COMPUTES), choices=["numba", "numpy"])  # noqa: F823
     args = parser.parse_args()
     COMPUTES = tuple(args.computes)

@@ -243,11 +243,15 @@ GRID_MIN_AGENTS = 64
 
 
 def shield_step(positions, velocities, p_noise, v_noise, u_nominal, *, code, params, radius, limit_rows):
-    """Rows of scheme ``code`` and every robot's QP, fused: ``(u, empty, n_rows, n_active, margin)``.
+    """Rows of scheme ``code`` and every robot's QP, fused: ``(u, empty, n_rows, n_active,
+    margin, env_margin)``.
 
     Arguments are ``(B, N, 2)`` arrays (noise ``(B, N, N, 2)`` or None), ``radius`` a sensing
     radius or ``inf``, ``limit_rows`` ``(a (K, 2), b (K,))`` or None. Robots with ``empty``
     True have an empty polygon: their ``u`` is not a solution, the caller solves them exactly.
+    ``env_margin`` ``(B,)``: each env's lowest (10) over its pairs within ``radius`` with ``u``
+    on the true state, as :func:`cbf_marl.cbf.centralized_margin` (not valid for an env with
+    an empty polygon, whose ``u`` the caller replaces); None above ``BLOCK`` robots.
     """
     n_envs, n_agents = u_nominal.shape[:2]
     none = np.zeros((0, 0, 0, 2))
@@ -257,6 +261,7 @@ def shield_step(positions, velocities, p_noise, v_noise, u_nominal, *, code, par
     n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
     n_active = np.empty((n_envs, n_agents), dtype=np.int64)
     margin = np.empty((n_envs, n_agents))
+    env_margin = np.empty(n_envs if n_agents <= _kernel_source.BLOCK else 0)
     no_grid = np.zeros((0, 0), dtype=np.int64)
     order, keys, cells, n_y = no_grid, no_grid, np.zeros((0, 0, 2), dtype=np.int64), 1
     candidates = n_agents
@@ -269,6 +274,6 @@ def shield_step(positions, velocities, p_noise, v_noise, u_nominal, *, code, par
         none if p_noise is None else p_noise, none if v_noise is None else v_noise,
         np.ascontiguousarray(u_nominal, dtype=np.float64), code, params.t_c, params.gamma,
         params.r_s, params.mass, float(radius), lim_a, lim_b, order, keys, cells, n_y,
-        u, empty, n_rows, n_active, margin,
+        u, empty, n_rows, n_active, margin, env_margin,
     )  # fmt: skip
-    return u, empty, n_rows, n_active, margin
+    return u, empty, n_rows, n_active, margin, env_margin if env_margin.size else None

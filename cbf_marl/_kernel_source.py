@@ -117,7 +117,7 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
 
 def shield(
     positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, gamma, r_s, mass, radius,
-    lim_a, lim_b, order, sorted_keys, cells, n_y, u_out, empty, n_rows, n_active, margin,
+    lim_a, lim_b, order, sorted_keys, cells, n_y, u_out, empty, n_rows, n_active, margin, env_margin,
 ):  # fmt: skip
     """Rows and QP of every robot of every env, fused (no ``(B, N, N)`` temporaries).
 
@@ -126,7 +126,10 @@ def shield(
     ``order``/``sorted_keys``/``cells`` are a uniform grid of cell size >= radius: robot i
     looks only at the 3 x 3 cells around its own; ``(0, 0)`` arrays mean every robot.
     Outputs: ``u_out``, ``empty`` (polygon empty: left to the caller), ``n_rows``,
-    ``n_active``, ``margin`` (``min_k (b_k - a_k . u)`` in unscaled units).
+    ``n_active``, ``margin`` (``min_k (b_k - a_k . u)`` in unscaled units), and, when
+    ``env_margin`` has length B (N <= BLOCK: a block holds whole envs), each env's lowest (10)
+    on the true state with ``u_out`` (:func:`env_centralized_margin`), in the same parallel
+    region (one thread wake-up per step fewer).
     """
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     n_lim = lim_b.shape[0]
@@ -135,7 +138,9 @@ def shield(
     noisy = p_noise.shape[0] > 0
     use_grid = order.shape[0] > 0
     n_robots = n_envs * n_agents
-    for block in prange((n_robots + BLOCK - 1) // BLOCK):
+    with_margin = env_margin.shape[0] > 0
+    per_block = (BLOCK // n_agents) * n_agents if n_agents <= BLOCK else BLOCK  # whole envs when they fit
+    for block in prange((n_robots + per_block - 1) // per_block):
         ax = np.empty(size)
         ay = np.empty(size)
         bb = np.empty(size)
@@ -152,7 +157,7 @@ def shield(
         cnx = np.empty(n_agents)
         cny = np.empty(n_agents)
         cb = np.empty(n_agents)
-        for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+        for r in range(block * per_block, min(n_robots, (block + 1) * per_block)):
             e = r // n_agents
             i = r - e * n_agents
             vix = velocities[e, i, 0]
@@ -210,6 +215,10 @@ def shield(
             n_rows[e, i] = m
             n_active[e, i] = active
             margin[e, i] = smallest(excess, m)
+            if with_margin and i == n_agents - 1:  # env e is done
+                env_margin[e] = env_centralized_margin(
+                    positions, velocities, u_out, e, t_c, gamma, r_s, mass, radius
+                )  # fmt: skip
 
 
 def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
@@ -342,16 +351,24 @@ def nearest_near(positions, cell, order, sorted_keys, cells, n_y, out):
         out[e, i] = best
 
 
+def env_centralized_margin(positions, velocities, inputs, e, t_c, gamma, r_s, mass, radius):
+    """Min of (10) over the pairs of env e closer than ``radius`` (``inf``: every pair), each
+    pair once, with the applied inputs (``-inf`` for coincident robots)."""
+    n_agents = positions.shape[1]
+    lowest = np.inf
+    for i in range(n_agents):
+        for j in range(i + 1, n_agents):
+            d, value = pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass)
+            if d <= radius:
+                lowest = min(lowest, value)
+    return lowest
+
+
 def centralized_margin(positions, velocities, inputs, t_c, gamma, r_s, mass, out):
     """Min over pairs of (10) with the applied inputs, per env, as
     :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots). Parallel over envs."""
-    n_envs, n_agents = positions.shape[0], positions.shape[1]
-    for e in prange(n_envs):
-        lowest = np.inf
-        for i in range(n_agents):
-            for j in range(i + 1, n_agents):
-                lowest = min(lowest, pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass)[1])
-        out[e] = lowest
+    for e in prange(positions.shape[0]):
+        out[e] = env_centralized_margin(positions, velocities, inputs, e, t_c, gamma, r_s, mass, np.inf)
 
 
 def k_nearest(positions, k, cell, order, sorted_keys, cells, n_y, out):
@@ -397,13 +414,19 @@ def _keep_nearest(positions, e, i, j, best, index):
     index[m] = j
 
 
-def advance(positions, velocities, inputs, goals, mass, dt, goal_radius, success_speed,
-            new_p, new_v, goal_distance, success, finite):  # fmt: skip
+def advance(
+    positions, velocities, inputs, goals, before, mass, dt, goal_radius, success_speed, collide_below, progress,
+    effort, collision, new_p, new_v, goal_distance, nearest, collided, rewards, success, finite,
+):  # fmt: skip
     """One step of every env's robots (:func:`double_integrator`), as
     :meth:`cbf_marl.envs.RendezvousEngine.apply` in numpy: the new state, each robot's distance
     to its goal, ``success (B,)`` (every robot within ``goal_radius`` of its goal and not faster
-    than ``success_speed``) and ``finite (B,)`` (the new state is finite). Parallel over envs."""
+    than ``success_speed``) and ``finite (B,)`` (the new state is finite). When ``nearest`` is
+    ``(B, N)`` (not ``(0, 0)``), also each robot's nearest distance (:func:`env_nearest`), whether
+    it is below ``collide_below`` and its :func:`step_reward` (``before``: goal distances before
+    the step), all in one parallel region over envs."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
+    with_pairs = nearest.shape[0] > 0
     for e in prange(n_envs):
         done = True
         ok = True
@@ -420,19 +443,32 @@ def advance(positions, velocities, inputs, goals, mass, dt, goal_radius, success
             ok = ok and np.isfinite(px) and np.isfinite(py) and np.isfinite(vx) and np.isfinite(vy)
         success[e] = done
         finite[e] = ok
+        if with_pairs:
+            env_nearest(new_p, e, nearest)
+            for i in range(n_agents):
+                collided[e, i] = nearest[e, i] < collide_below
+                rewards[e, i] = step_reward(
+                    before[e, i], goal_distance[e, i], inputs[e, i, 0], inputs[e, i, 1], np.float64(collided[e, i]),
+                    progress, effort, collision, dt,
+                )  # fmt: skip
+
+
+def env_nearest(positions, e, out):
+    """``out[e, i]``: the distance from robot i of env e to its nearest other robot, each pair's
+    distance once (``j > i``), for both robots."""
+    n_agents = positions.shape[1]
+    for i in range(n_agents):
+        out[e, i] = np.inf
+    for i in range(n_agents):
+        best = out[e, i]
+        for j in range(i + 1, n_agents):
+            d = gap(positions, e, i, j)
+            best = min(best, d)
+            out[e, j] = min(out[e, j], d)
+        out[e, i] = best
 
 
 def nearest(positions, out):
-    """Distance from each robot to its nearest other robot, ``(B, N)``: each pair's distance
-    once (``j > i``), for both robots. Parallel over envs."""
-    n_envs, n_agents = positions.shape[0], positions.shape[1]
-    for e in prange(n_envs):
-        for i in range(n_agents):
-            out[e, i] = np.inf
-        for i in range(n_agents):
-            best = out[e, i]
-            for j in range(i + 1, n_agents):
-                d = gap(positions, e, i, j)
-                best = min(best, d)
-                out[e, j] = min(out[e, j], d)
-            out[e, i] = best
+    """Distance from each robot to its nearest other robot, ``(B, N)``. Parallel over envs."""
+    for e in prange(positions.shape[0]):
+        env_nearest(positions, e, out)

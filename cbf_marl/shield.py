@@ -73,6 +73,10 @@ class ShieldOutput:
 
     reference: centralized.CentralizedResult | None = None
     """The centralized QP's result when the scheme is ``"centralized"``."""
+    centralized_margin: np.ndarray | None = None
+    """``(B,)`` each env's lowest (10) over its pairs (within the sensing radius) with ``u`` on
+    the true state, when the compiled shield computed it with the inputs (at most 64 robots);
+    else None, and :class:`ShieldedEngine` computes it."""
 
     def __init__(self, u, u_nominal, result, margin, fallback_used, constraints=None, build=None):
         self.u = u
@@ -270,7 +274,7 @@ class CBFShield:
         """The fused kernel for every robot; robots with an empty polygon go through :func:`qp.solve`."""
         n_envs, n_agents = u_nominal.shape[:2]
         radius = np.inf if self.neighbors is None else float(self.neighbors)
-        u, empty, n_rows, n_active, margin = _compiled.shield_step(
+        u, empty, n_rows, n_active, margin, env_margin = _compiled.shield_step(
             sensed.positions, sensed.velocities, sensed.p_noise, sensed.v_noise, u_nominal,
             code=schemes.get(self.scheme).code, params=self.params, radius=radius, limit_rows=self._limit_rows,
         )  # fmt: skip
@@ -295,6 +299,12 @@ class CBFShield:
             status[env_idx, robot_idx] = sub.status
             margin[env_idx, robot_idx] = _margin(rows, sub.u)
             fallback, n_fallback = sub.fallback, sub.n_fallback
+            if env_margin is not None:  # these envs' inputs changed: their (10) again
+                envs = np.unique(env_idx)
+                env_margin[envs] = cbf.centralized_margin(
+                    sensed.positions[envs], sensed.velocities[envs], u[envs], self.params,
+                    compute=self.compute, radius=self.radius,
+                )  # fmt: skip
         result = qp.QPResult(
             u=u,
             feasible=feasible,
@@ -305,7 +315,9 @@ class CBFShield:
             fallback=fallback,
             n_fallback=n_fallback,
         )
-        return ShieldOutput(u, u_nominal, result, margin, ~feasible, build=lambda: self.constraints(sensed))
+        out = ShieldOutput(u, u_nominal, result, margin, ~feasible, build=lambda: self.constraints(sensed))
+        out.centralized_margin = env_margin
+        return out
 
     def _subset_rows(self, sensed: Sensed, env_idx: np.ndarray, robot_idx: np.ndarray) -> Constraints:
         """Rows of the robots ``(env_idx[r], robot_idx[r])`` only, ``(R, N)`` candidates each."""
@@ -375,9 +387,11 @@ class ShieldedEngine:
         out = shield(sensed, u_nominal)
         if shield.cost_every:
             self._measure_cost(sensed, u_nominal, out)
-        margin = cbf.centralized_margin(
-            engine.positions, engine.velocities, out.u, shield.params, compute=shield.compute, radius=shield.radius
-        )
+        margin = out.centralized_margin
+        if margin is None:
+            margin = cbf.centralized_margin(
+                engine.positions, engine.velocities, out.u, shield.params, compute=shield.compute, radius=shield.radius
+            )
         result = engine.apply(out.u)
         self.stats.update(out.result.feasible, out.fallback_used, margin, result.nearest_distance, shield.tol)
         self.last, self.last_centralized = out, margin

@@ -83,11 +83,13 @@ class ShieldStats:
     ) -> None:
         """Add one step: ``feasible``/``fallback_used`` ``(B, N)``, ``centralized`` ``(B,)`` the
         lowest (10), ``nearest`` ``(B, N)`` distances after the step, ``tol`` of the pair test."""
-        infeasible = ~feasible
-        first = infeasible & (self.first_no_solution_step < 0)
-        self.first_no_solution_step[first] = np.broadcast_to(self.steps[:, None], first.shape)[first]
-        self.no_solution_steps += infeasible
-        self.fallback_count += fallback_used.sum(axis=-1)
+        if not feasible.all():  # most steps of a shield that works: nothing to count
+            infeasible = ~feasible
+            first = infeasible & (self.first_no_solution_step < 0)
+            self.first_no_solution_step[first] = np.broadcast_to(self.steps[:, None], first.shape)[first]
+            self.no_solution_steps += infeasible
+        if fallback_used.any():
+            self.fallback_count += fallback_used.sum(axis=-1)
         self.min_centralized_margin = np.minimum(self.min_centralized_margin, centralized)
         self.pair_violation_steps += centralized < -tol
         self.min_distance = np.minimum(self.min_distance, nearest.min(axis=-1))

@@ -8,7 +8,7 @@ from cbf_marl.cbf import nearest_distance, pairwise_distance
 from cbf_marl.envs import RendezvousEngine
 from cbf_marl.errors import UnknownNameError, UnsafeStateError
 from cbf_marl.scenarios import make_scenario
-from cbf_marl.shield import CBFShield
+from cbf_marl.shield import CBFShield, ShieldedEngine
 
 pytestmark = pytest.mark.skipif(not _compiled.HAVE_NUMBA, reason="numba is not installed")
 
@@ -201,3 +201,48 @@ def test_grid_statistics_equal_the_dense_reference(n_agents):
         dense = cbf.centralized_condition(p, v, u, params)
         assert np.all(ref >= dense.min(axis=(-2, -1)))  # a subset of the pairs
         np.testing.assert_allclose(cbf.centralized_margin(p, v, u, params, compute="numba", radius=radius), ref)
+
+
+@pytest.mark.parametrize("scheme, radius", [("symmetric", None), ("symmetric", 0.3), ("asymmetric", None)])
+def test_shield_kernel_margin_equals_the_reference(scheme, radius):
+    """The fused kernel's (10) per env (computed with the inputs, in the shield's parallel
+    region) equals the numpy reference on the true state, also in envs whose inputs the
+    fallback replaced after the kernel (symmetric: no-solution robots)."""
+    sc = make_scenario("paper_2d", gamma=5.0)
+    engine = RendezvousEngine(sc, 8, compute="numba")
+    shielded = ShieldedEngine(engine, CBFShield(scheme, sc.cbf, compute="numba", neighbors=radius))
+    shielded.reset(list(range(8)))
+    fallback_envs = 0
+    for _ in range(150):
+        p, v = engine.positions, engine.velocities
+        shielded.step(sc.nominal_input(p, v))
+        out = shielded.last
+        assert out.centralized_margin is not None
+        ref = cbf.centralized_margin(p, v, out.u, sc.cbf, compute="numpy", radius=radius)
+        np.testing.assert_array_equal(out.centralized_margin, ref)
+        fallback_envs += int(out.fallback_used.any(axis=-1).sum())
+    if scheme == "symmetric":
+        assert fallback_envs > 0
+
+
+@pytest.mark.parametrize(
+    "scenario, kwargs",
+    [("paper_1d", {}), ("paper_2d", {}), ("robot_experiment", {}), ("antipodal_swap", {}), ("random_goals", {}),
+     ("antipodal_swap", {"n_agents": 70}), ("random_goals", {"n_agents": 70})],
+)  # fmt: skip
+def test_compiled_engine_step_equals_numpy(scenario, kwargs):
+    """The compiled pass of a step (dynamics, goal distance, success, and below 64 robots the
+    nearest distance, collisions and rewards; 70 robots: a grid for the nearest distance)
+    gives the numpy path's results bit for bit."""
+    sc = make_scenario(scenario, **kwargs)
+    rng = np.random.default_rng(1)
+    engines = {c: RendezvousEngine(sc, 3, compute=c) for c in ("numpy", "numba")}
+    for engine in engines.values():
+        engine.reset([4, 5, 6])
+    for _ in range(40):
+        u = rng.normal(size=(3, sc.n_agents, 2))
+        ref, fast = (engines[c].step(u) for c in ("numpy", "numba"))
+        for name, a, b in zip(ref._fields, ref, fast, strict=True):
+            np.testing.assert_array_equal(np.asarray(b), np.asarray(a), err_msg=name)
+        np.testing.assert_array_equal(engines["numba"].positions, engines["numpy"].positions)
+        np.testing.assert_array_equal(engines["numba"].velocities, engines["numpy"].velocities)

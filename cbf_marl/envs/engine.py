@@ -317,7 +317,7 @@ class RendezvousEngine:
         if sc.rail:
             inputs = inputs.copy()
             inputs[..., 1] = 0.0
-        positions, velocities, goal_distance, success, finite = self._advance(inputs)
+        positions, velocities, goal_distance, success, finite, pairs = self._advance(inputs)
         if not finite.all():
             envs = np.flatnonzero(~finite).tolist()
             raise InvalidArgumentError(
@@ -327,13 +327,16 @@ class RendezvousEngine:
         self.positions, self.velocities = positions, velocities
         self.steps += 1
         self._sensed = None
-        nearest = nearest_distance(self.positions, compute=self.compute)
-        collision = nearest < sc.cbf.r_s - COLLISION_TOL
-        w = self.reward_weights
-        rewards = step_reward(
-            self._goal_distance, goal_distance, inputs[..., 0], inputs[..., 1], collision,
-            w.progress, w.effort, w.collision, sc.dt,
-        )  # fmt: skip
+        if pairs is None:
+            nearest = nearest_distance(self.positions, compute=self.compute)
+            collision = nearest < sc.cbf.r_s - COLLISION_TOL
+            w = self.reward_weights
+            rewards = step_reward(
+                self._goal_distance, goal_distance, inputs[..., 0], inputs[..., 1], collision,
+                w.progress, w.effort, w.collision, sc.dt,
+            )  # fmt: skip
+        else:
+            nearest, collision, rewards = pairs
         self._goal_distance = goal_distance
         return StepResult(
             rewards=rewards,
@@ -347,22 +350,31 @@ class RendezvousEngine:
 
     def _advance(self, inputs: np.ndarray):
         """The state after one step with ``inputs`` (as the robots receive them), each robot's
-        goal distance, ``success (B,)`` and whether each env's new state is finite ``(B,)``."""
+        goal distance, ``success (B,)``, whether each env's new state is finite ``(B,)``, and
+        ``(nearest, collision, rewards)`` when the compiled pass computed them (below
+        ``GRID_MIN_AGENTS`` robots, where every pair is looked at), else None."""
         sc = self.scenario
         if self.compute == "numpy":
             positions, velocities = dynamics.step(self.positions, self.velocities, inputs, mass=sc.cbf.mass, dt=sc.dt)
             finite = np.isfinite(positions).all(axis=(1, 2)) & np.isfinite(velocities).all(axis=(1, 2))
             goal_distance = norm(self.goals - positions)
-            return positions, velocities, goal_distance, self._success(goal_distance, velocities), finite
+            return positions, velocities, goal_distance, self._success(goal_distance, velocities), finite, None
+        shape = (self.n_envs, self.n_agents)
         positions, velocities = np.empty_like(self.positions), np.empty_like(self.velocities)
-        goal_distance = np.empty(positions.shape[:2])
+        goal_distance = np.empty(shape)
         success, finite = np.empty(self.n_envs, dtype=np.bool_), np.empty(self.n_envs, dtype=np.bool_)
-        kernel = _compiled.pick("advance", self.n_envs * self.n_agents)  # a robot: about a pair evaluation's work
+        pairs = self.n_agents < _compiled.GRID_MIN_AGENTS
+        size = shape if pairs else (0, 0)
+        nearest, collision, rewards = np.empty(size), np.empty(size, dtype=np.bool_), np.empty(size)
+        w = self.reward_weights
+        kernel = _compiled.pick("advance", self.n_envs * self.n_agents * (self.n_agents if pairs else 1))
         kernel(
             *(np.ascontiguousarray(x, dtype=np.float64) for x in (self.positions, self.velocities, inputs, self.goals)),
-            sc.cbf.mass, sc.dt, sc.goal_radius, sc.success_speed, positions, velocities, goal_distance, success, finite,
+            self._goal_distance, sc.cbf.mass, sc.dt, sc.goal_radius, sc.success_speed, sc.cbf.r_s - COLLISION_TOL,
+            w.progress, w.effort, w.collision,
+            positions, velocities, goal_distance, nearest, collision, rewards, success, finite,
         )  # fmt: skip
-        return positions, velocities, goal_distance, success, finite
+        return positions, velocities, goal_distance, success, finite, (nearest, collision, rewards) if pairs else None
 
     def _actuate(self, commands: np.ndarray) -> np.ndarray:
         """What the robots receive for ``commands``: delayed by ``control_delay`` steps, through
