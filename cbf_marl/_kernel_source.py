@@ -139,6 +139,9 @@ def shield(
     use_grid = order.shape[0] > 0
     n_robots = n_envs * n_agents
     with_margin = env_margin.shape[0] > 0
+    # the rows' pair terms are the true state's without noise, every robot a candidate: (10) can reuse them
+    reuse = with_margin and not noisy and not use_grid
+    n_pairs = n_agents * (n_agents - 1) // 2 if reuse else 0
     per_block = (BLOCK // n_agents) * n_agents if n_agents <= BLOCK else BLOCK  # whole envs when they fit
     for block in prange((n_robots + per_block - 1) // per_block):
         ax = np.empty(size)
@@ -157,25 +160,34 @@ def shield(
         cnx = np.empty(n_agents)
         cny = np.empty(n_agents)
         cb = np.empty(n_agents)
+        pairs = np.empty((6, n_pairs))  # pair (i, j > i) of the env at hand: d, d used, n, v_ij
         for r in range(block * per_block, min(n_robots, (block + 1) * per_block)):
             e = r // n_agents
             i = r - e * n_agents
             vix = velocities[e, i, 0]
             viy = velocities[e, i, 1]
+            pix = positions[e, i, 0]
+            piy = positions[e, i, 1]
             n_c = 0
-            for q in range(3 if use_grid else 1):
-                if use_grid:
+            if use_grid:
+                for q in range(3):
                     start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
-                else:
-                    start, stop = 0, n_agents
-                for s in range(start, stop):
-                    j = order[e, s] if use_grid else s
-                    cj[n_c] = j
-                    cpx[n_c] = positions[e, j, 0] - positions[e, i, 0]
-                    cpy[n_c] = positions[e, j, 1] - positions[e, i, 1]
-                    cvx[n_c] = velocities[e, j, 0] - vix
-                    cvy[n_c] = velocities[e, j, 1] - viy
-                    n_c += 1
+                    for s in range(start, stop):
+                        j = order[e, s]
+                        cj[n_c] = j
+                        cpx[n_c] = positions[e, j, 0] - pix
+                        cpy[n_c] = positions[e, j, 1] - piy
+                        cvx[n_c] = velocities[e, j, 0] - vix
+                        cvy[n_c] = velocities[e, j, 1] - viy
+                        n_c += 1
+            else:  # every robot a candidate, in order: a loop the compiler vectorizes
+                for j in range(n_agents):
+                    cj[j] = j
+                    cpx[j] = positions[e, j, 0] - pix
+                    cpy[j] = positions[e, j, 1] - piy
+                    cvx[j] = velocities[e, j, 0] - vix
+                    cvy[j] = velocities[e, j, 1] - viy
+                n_c = n_agents
             if noisy:
                 for c in range(n_c):
                     cpx[c] += p_noise[e, i, cj[c], 0]
@@ -191,6 +203,15 @@ def shield(
                 cnx[c] = (1.0 if cj[c] > i else -1.0) if tiny else nx
                 cny[c] = 0.0 if tiny else ny
             scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, t_c, gamma, r_s, cb)
+            if reuse:
+                start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
+                for j in range(i + 1, n_agents):
+                    pairs[0, start + j] = cd[j]
+                    pairs[1, start + j] = cdd[j]
+                    pairs[2, start + j] = cnx[j]
+                    pairs[3, start + j] = cny[j]
+                    pairs[4, start + j] = cvx[j]
+                    pairs[5, start + j] = cvy[j]
             m = 0
             for c in range(n_c):
                 if cj[c] != i and cd[c] <= radius:
@@ -216,9 +237,32 @@ def shield(
             n_active[e, i] = active
             margin[e, i] = smallest(excess, m)
             if with_margin and i == n_agents - 1:  # env e is done
-                env_margin[e] = env_centralized_margin(
-                    positions, velocities, u_out, e, t_c, gamma, r_s, mass, radius
+                if reuse:
+                    lowest = kept_pairs_margin(pairs, u_out, e, t_c, gamma, r_s, mass, radius)
+                else:
+                    lowest = env_centralized_margin(positions, velocities, u_out, e, t_c, gamma, r_s, mass, radius)
+                env_margin[e] = lowest
+
+
+def kept_pairs_margin(pairs, inputs, e, t_c, gamma, r_s, mass, radius):
+    """:func:`env_centralized_margin` of env e from the pair terms the rows were built from
+    (``pairs``: distance, distance used, n and v_ij of each pair ``i < j`` in order, on the true
+    state): the same values, without a second square root and direction per pair."""
+    n_agents = inputs.shape[1]
+    lowest = np.inf
+    k = 0
+    for i in range(n_agents):
+        uix = inputs[e, i, 0]
+        uiy = inputs[e, i, 1]
+        for j in range(i + 1, n_agents):
+            if pairs[0, k] <= radius:
+                value = pair_condition(
+                    pairs[1, k], pairs[2, k], pairs[3, k], pairs[4, k], pairs[5, k], inputs[e, j, 0] - uix,
+                    inputs[e, j, 1] - uiy, t_c, gamma, r_s, mass,
                 )  # fmt: skip
+                lowest = min(lowest, -np.inf if pairs[0, k] < COINCIDENT else value)
+            k += 1
+    return lowest
 
 
 def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
