@@ -86,6 +86,9 @@ def section_filter() -> None:
     for compute in COMPUTES:
         env = SafetyFilter(rendezvous_v0.parallel_env(compute=compute), compute=compute)
         pd = PDPolicy.from_env(env)
+        obs, _ = env.reset(seed=1)
+        for _ in range(5):  # compiles (or loads) the kernels for one env before the clock starts
+            obs, *_ = env.step({a: pd(obs[a]) for a in env.agents})
         obs, _ = env.reset(seed=0)
         steps, start = 0, time.perf_counter()
         while env.agents:
