@@ -73,7 +73,7 @@ def main() -> None:
 
             shield = CBFShield("asymmetric", scenario.cbf, compute="numba")
             for batch in (1, args.batch):
-                sensed = Sensed(p[:batch], v[:batch], None, None, -p[:batch])
+                sensed = Sensed(p[:batch], v[:batch], None, None, np.zeros_like(p[:batch]))
                 seconds = best_of(lambda sensed=sensed, u=u_nom[:batch], f=shield: f(sensed, u), args.repeats)
                 results[("rows+exact (shield)", batch)] = seconds / batch
         one = cbf.constraints(p[:1], v[:1], scheme="asymmetric", params=scenario.cbf)

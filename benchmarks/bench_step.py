@@ -56,27 +56,34 @@ def section_batch() -> None:
 
 def section_threads() -> None:
     """Two-core scaling: the same warm batch (a fresh copy each repeat) stepped with one thread
-    and with all, interleaved, so both see the same host; medians of 7 repeats of 20 steps."""
+    and with all, interleaved, so both see the same host; 9 repeats of 20 steps each. The best
+    repeat is the machine's idle speed (a busy host only adds time), the median what a run got."""
     if not _compiled.HAVE_NUMBA:
         return
     import numba
 
     threads = numba.get_num_threads()
     print(f"\n## Threads, asymmetric, N = 20 (paper_2d, gamma = 1, steps 60-80): 1 vs {threads} threads\n")
-    print(f"| batch | ms/step, 1 thread | ms/step, {threads} threads | robot-steps/s, {threads} threads | speed-up |")
+    print(f"| batch | ms/step, 1 thread: best, median | {threads} threads: best, median | "
+          f"robot-steps/s, {threads} threads: best, median | speed-up: best, median |")  # fmt: skip
     print("|---|---|---|---|---|")
     scenario = make_scenario("paper_2d")
     for batch in (64, 1024):
         warm = warm_engine(scenario, batch, "numba")
         times: dict[int, list[float]] = {1: [], threads: []}
-        for _ in range(7):
+        for _ in range(9):
             for count in times:
                 numba.set_num_threads(count)
                 engine, shielded = copy.deepcopy(warm)
                 times[count].append(time_steps(engine, shielded, scenario, 20))
         numba.set_num_threads(threads)
-        one, all_ = float(np.median(times[1])), float(np.median(times[threads]))
-        print(f"| {batch} | {1e3 * one:.3f} | {1e3 * all_:.3f} | {batch * 20 / all_:,.0f} | {one / all_:.2f}x |")
+        one = (min(times[1]), float(np.median(times[1])))
+        all_ = (min(times[threads]), float(np.median(times[threads])))
+        print(
+            f"| {batch} | {1e3 * one[0]:.3f}, {1e3 * one[1]:.3f} | {1e3 * all_[0]:.3f}, {1e3 * all_[1]:.3f} | "
+            f"{batch * 20 / all_[0]:,.0f}, {batch * 20 / all_[1]:,.0f} | "
+            f"{one[0] / all_[0]:.2f}x, {one[1] / all_[1]:.2f}x |"
+        )
 
 
 def section_filter() -> None:

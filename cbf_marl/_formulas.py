@@ -38,9 +38,15 @@ BARYCENTRIC = -1e-15
 # ----------------------------------------------------------------------------- pair terms
 
 
+def squared_distance(px, py):
+    """``|p|^2`` of the vector ``(px, py)``."""
+    return px * px + py * py
+
+
 def distance(px, py):
-    """``|p|`` of the vector ``(px, py)``."""
-    return np.sqrt(px * px + py * py)
+    """``|p|`` of the vector ``(px, py)`` (the square root is monotone and correctly rounded, so
+    the smallest of several distances is the root of the smallest :func:`squared_distance`)."""
+    return np.sqrt(squared_distance(px, py))
 
 
 def unit(px, py, d):

@@ -498,18 +498,19 @@ def advance(
 
 
 def env_nearest(positions, e, out):
-    """``out[e, i]``: the distance from robot i of env e to its nearest other robot, each pair's
-    distance once (``j > i``), for both robots."""
+    """``out[e, i]``: the distance from robot i of env e to its nearest other robot, each pair
+    once (``j > i``), for both robots: the smallest squared distance, then one square root per
+    robot (the same value as the smallest distance, see :func:`distance`)."""
     n_agents = positions.shape[1]
     for i in range(n_agents):
         out[e, i] = np.inf
     for i in range(n_agents):
         best = out[e, i]
         for j in range(i + 1, n_agents):
-            d = gap(positions, e, i, j)
-            best = min(best, d)
-            out[e, j] = min(out[e, j], d)
-        out[e, i] = best
+            d2 = squared_distance(positions[e, j, 0] - positions[e, i, 0], positions[e, j, 1] - positions[e, i, 1])
+            best = min(best, d2)
+            out[e, j] = min(out[e, j], d2)
+        out[e, i] = np.sqrt(best)
 
 
 def nearest(positions, out):

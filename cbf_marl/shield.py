@@ -282,7 +282,7 @@ class CBFShield:
         max_violation = np.zeros((n_envs, n_agents))
         status = np.zeros((n_envs, n_agents), dtype=np.int8)
         fallback, n_fallback = None, 0
-        env_idx, robot_idx = np.nonzero(empty)
+        env_idx, robot_idx = np.nonzero(empty) if empty.any() else (np.zeros(0, dtype=np.intp),) * 2
         if env_idx.size:  # empty polygons: exact least violation and fallback
             rows = self._subset_rows(sensed, env_idx, robot_idx)
             try:

@@ -51,21 +51,29 @@ class Sensed:
         p_noise, v_noise: ``(B, N, N, 2)`` sensing noise on robot i's measurement of robot j,
             or None without noise.
         v_self: ``(B, N, 2)`` each robot's own velocity (from its encoders, exact).
-        goal_offset: ``(B, N, 2)`` ``goal - p_i``.
+        goals: ``(B, N, 2)`` each robot's goal.
+        goal_offset: ``(B, N, 2)`` ``goal - p_i``, computed on first use.
         p_rel: ``(B, N, N, 2)`` ``p_j - p_i`` as robot i measures it (exact 0 on the diagonal),
             computed on first use.
         v_rel: ``(B, N, N, 2)`` ``v_j - v_i`` as robot i measures it, computed on first use.
     """
 
-    def __init__(self, positions, velocities, p_noise, v_noise, goal_offset):
+    def __init__(self, positions, velocities, p_noise, v_noise, goals):
         self.positions = positions
         self.velocities = velocities
         self.p_noise = p_noise
         self.v_noise = v_noise
         self.v_self = velocities
-        self.goal_offset = goal_offset
+        self.goals = goals
+        self._goal_offset = None
         self._p_rel = None
         self._v_rel = None
+
+    @property
+    def goal_offset(self) -> np.ndarray:
+        if self._goal_offset is None:
+            self._goal_offset = self.goals - self.positions
+        return self._goal_offset
 
     @property
     def p_rel(self) -> np.ndarray:
@@ -236,7 +244,7 @@ class RendezvousEngine:
             p_noise = v_noise = None
             if sc.position_noise or sc.velocity_noise:
                 p_noise, v_noise = self._noise(sc.position_noise), self._noise(sc.velocity_noise)
-            self._sensed = Sensed(self.positions, self.velocities, p_noise, v_noise, self.goals - self.positions)
+            self._sensed = Sensed(self.positions, self.velocities, p_noise, v_noise, self.goals)
         return self._sensed
 
     def _noise(self, std: float) -> np.ndarray:
