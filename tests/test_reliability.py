@@ -147,3 +147,28 @@ def test_many_rows_use_the_lp_path_and_agree():
     res = qp.solve(u, Constraints(a, b, np.ones(b.shape, dtype=bool)))
     for i, (ai, bi, _) in enumerate(problems):
         assert res.max_violation[i, 0] == pytest.approx(max(least_violation_lp(ai, bi), 0.0), abs=1e-8)
+
+
+def test_colliding_pairs_equal_every_pair_checked():
+    """The runner's collision count looks only at robots whose nearest distance is below the
+    limit: on random crowded states it finds exactly the pairs a check of every pair finds."""
+    from cbf_marl.cbf import nearest_distance, pairwise_distance
+    from cbf_marl.experiments.runner import _colliding_pairs
+
+    rng = np.random.default_rng(3)
+    found = 0
+    for n_agents in (2, 7, 40):
+        positions = rng.uniform(0.0, 0.15 * np.sqrt(n_agents), size=(5, n_agents, 2))
+        limit = 0.08
+        pairs = _colliding_pairs(positions, nearest_distance(positions) < limit, limit)
+        env, i, j = np.nonzero(pairwise_distance(positions) < limit)
+        assert pairs == {(e, a, b) for e, a, b in zip(env.tolist(), i.tolist(), j.tolist(), strict=True) if a < b}
+        found += len(pairs)
+    assert found > 0
+
+
+def test_without_a_filter_every_pair_meets():
+    """With ``scheme="none"`` the 20 PD robots of paper_2d all reach the goal: every one of the
+    190 pairs collides once, counted once."""
+    batch = run_episodes(make_scenario("paper_2d"), "none", seeds=[0, 1])
+    np.testing.assert_array_equal(batch.collisions, [190, 190])

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_marl.cbf import pairwise_distance
+from cbf_marl.cbf import norm
 from cbf_marl.envs.engine import RendezvousEngine
 from cbf_marl.params import COLLISION_TOL
 from cbf_marl.scenarios import Scenario
@@ -163,7 +163,7 @@ def run_episodes(
     centralized = np.zeros((n_envs, steps))
     decentralized = np.zeros((n_envs, steps))
     closest = np.zeros((n_envs, steps))
-    pair_min = np.full((n_envs, n, n), np.inf)
+    collided: set[tuple[int, int, int]] = set()  # (env, i, j), i < j: pairs that came closer than the limit
     returns = np.zeros((n_envs, n))
     correction = np.zeros(n_envs)
     reached = np.full(n_envs, -1, dtype=np.int64)
@@ -178,14 +178,14 @@ def run_episodes(
         centralized[:, t] = shielded.last_centralized
         decentralized[:, t] = out.margin.min(axis=-1)
         closest[:, t] = result.nearest_distance.min(axis=-1)
-        np.minimum(pair_min, pairwise_distance(engine.positions), out=pair_min)
+        if result.collision.any():
+            collided |= _colliding_pairs(engine.positions, result.collision, scenario.cbf.r_s - COLLISION_TOL)
         returns += result.rewards
         correction += out.correction.mean(axis=-1)
         reached[(reached < 0) & result.success] = t + 1
         if progress is not None:
             progress(1)
-    upper = np.triu(np.ones((n, n), dtype=bool), 1)
-    collisions = ((pair_min < scenario.cbf.r_s - COLLISION_TOL) & upper).sum(axis=(-2, -1))
+    collisions = np.bincount(np.array([e for e, _, _ in collided], dtype=np.intp), minlength=n_envs)
     stats = shielded.stats
     return EpisodeBatch(
         scheme=scheme,
@@ -210,6 +210,20 @@ def run_episodes(
         dt=scenario.dt,
         r_s=scenario.cbf.r_s,
     )
+
+
+def _colliding_pairs(positions: np.ndarray, colliding: np.ndarray, limit: float) -> set[tuple[int, int, int]]:
+    """``(env, i, j)`` with ``i < j`` of every pair closer than ``limit`` now. Only the robots
+    in ``colliding (B, N)`` (nearest distance below ``limit``) can be in one, so only their
+    distances to the others are computed: memory O(colliding robots x N), not O(B N^2)."""
+    env_idx, robot_idx = np.nonzero(colliding)
+    rows = np.arange(env_idx.size)
+    own = positions[env_idx, robot_idx]
+    distance = norm(positions[env_idx] - own[:, None, :])
+    distance[rows, robot_idx] = np.inf
+    hit, other = np.nonzero(distance < limit)
+    first, second = np.minimum(robot_idx[hit], other), np.maximum(robot_idx[hit], other)
+    return set(zip(env_idx[hit].tolist(), first.tolist(), second.tolist(), strict=True))
 
 
 def _columns(samples: np.ndarray, width: int) -> np.ndarray:
