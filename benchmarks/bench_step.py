@@ -56,14 +56,15 @@ def section_batch() -> None:
 
 def section_threads() -> None:
     """Two-core scaling: the same warm batch (a fresh copy each repeat) stepped with one thread
-    and with all, interleaved, so both see the same host; 9 repeats of 20 steps each. The best
-    repeat is the machine's idle speed (a busy host only adds time), the median what a run got."""
+    and with all, interleaved, so both see the same host; 9 repeats of steps 60-100 (as the
+    batch section). The best repeat is the machine's idle speed (a busy host only adds time),
+    the median what a run got."""
     if not _compiled.HAVE_NUMBA:
         return
     import numba
 
     threads = numba.get_num_threads()
-    print(f"\n## Threads, asymmetric, N = 20 (paper_2d, gamma = 1, steps 60-80): 1 vs {threads} threads\n")
+    print(f"\n## Threads, asymmetric, N = 20 (paper_2d, gamma = 1, steps 60-100): 1 vs {threads} threads\n")
     print(f"| batch | ms/step, 1 thread: best, median | {threads} threads: best, median | "
           f"robot-steps/s, {threads} threads: best, median | speed-up: best, median |")  # fmt: skip
     print("|---|---|---|---|---|")
@@ -75,7 +76,7 @@ def section_threads() -> None:
             for count in times:
                 numba.set_num_threads(count)
                 engine, shielded = copy.deepcopy(warm)
-                times[count].append(time_steps(engine, shielded, scenario, 20))
+                times[count].append(time_steps(engine, shielded, scenario, 40))
         numba.set_num_threads(threads)
         one = (min(times[1]), float(np.median(times[1])))
         all_ = (min(times[threads]), float(np.median(times[threads])))
