@@ -163,6 +163,11 @@ class RendezvousEngine:
         return 4 + 5 * self.k_neighbors
 
     @property
+    def collision_limit(self) -> float:
+        """Robots closer than this (m) collide: ``r_s - COLLISION_TOL``, the one definition."""
+        return self.scenario.cbf.r_s - COLLISION_TOL
+
+    @property
     def state_dim(self) -> int:
         """Length of :meth:`state`: positions (N x 2), velocities (N x 2), then the step count."""
         return 4 * self.n_agents + 1
@@ -337,7 +342,7 @@ class RendezvousEngine:
         self._sensed = None
         if pairs is None:
             nearest = nearest_distance(self.positions, compute=self.compute)
-            collision = nearest < sc.cbf.r_s - COLLISION_TOL
+            collision = nearest < self.collision_limit
             w = self.reward_weights
             rewards = step_reward(
                 self._goal_distance, goal_distance, inputs[..., 0], inputs[..., 1], collision,
@@ -378,7 +383,7 @@ class RendezvousEngine:
         kernel = _compiled.pick("advance", self.n_envs * self.n_agents * (self.n_agents if pairs else 1))
         kernel(
             *(np.ascontiguousarray(x, dtype=np.float64) for x in (self.positions, self.velocities, inputs, self.goals)),
-            self._goal_distance, sc.cbf.mass, sc.dt, sc.goal_radius, sc.success_speed, sc.cbf.r_s - COLLISION_TOL,
+            self._goal_distance, sc.cbf.mass, sc.dt, sc.goal_radius, sc.success_speed, self.collision_limit,
             w.progress, w.effort, w.collision,
             positions, velocities, goal_distance, nearest, collision, rewards, success, finite,
         )  # fmt: skip

@@ -17,7 +17,6 @@ from cbf_marl._validation import check_choice
 from cbf_marl.cbf import nearest_distance, norm
 from cbf_marl.envs.engine import RendezvousEngine, RewardWeights, StepResult
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
-from cbf_marl.params import COLLISION_TOL
 from cbf_marl.scenarios import Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine, ShieldOutput
 
@@ -406,7 +405,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             success = bool(engine.success()[0])
         else:
             goal, nearest, success = result.goal_distance[0], result.nearest_distance[0], bool(result.success[0])
-        limit = self.scenario.cbf.r_s - COLLISION_TOL  # the one collision definition
+        limit = engine.collision_limit
         step = int(engine.steps[0])
         return {
             a: {

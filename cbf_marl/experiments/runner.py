@@ -9,7 +9,6 @@ import numpy as np
 
 from cbf_marl.cbf import norm
 from cbf_marl.envs.engine import RendezvousEngine
-from cbf_marl.params import COLLISION_TOL
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
@@ -179,7 +178,7 @@ def run_episodes(
         decentralized[:, t] = out.margin.min(axis=-1)
         closest[:, t] = result.nearest_distance.min(axis=-1)
         if result.collision.any():
-            collided |= _colliding_pairs(engine.positions, result.collision, scenario.cbf.r_s - COLLISION_TOL)
+            collided |= _colliding_pairs(engine.positions, result.collision, engine.collision_limit)
         returns += result.rewards
         correction += out.correction.mean(axis=-1)
         reached[(reached < 0) & result.success] = t + 1
