@@ -17,7 +17,7 @@ import numpy as np
 from bench_qp import best_of  # this folder is on the path when a benchmark runs as a script
 
 from cbf_marl import centralized
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 

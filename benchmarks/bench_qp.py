@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from cbf_marl import _compiled, cbf, qp
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
@@ -69,7 +69,7 @@ def main() -> None:
 
                 results[(f"rows+exact (public, {compute})", batch)] = best_of(public, args.repeats) / batch
         if _compiled.HAVE_NUMBA:
-            from cbf_marl.envs.engine import Sensed
+            from cbf_marl.engine import Sensed
 
             shield = CBFShield("asymmetric", scenario.cbf, compute="numba")
             for batch in (1, args.batch):

@@ -16,7 +16,7 @@ import tracemalloc
 import numpy as np
 
 from cbf_marl import _compiled, rendezvous_v0
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.experiments import run_episodes
 from cbf_marl.policies import PDPolicy
 from cbf_marl.scenarios import CustomScenario, make_scenario

@@ -9,8 +9,8 @@ Systems", with a batched exact QP solver, a PettingZoo rendezvous environment an
 from __future__ import annotations
 
 from cbf_marl import cbf, centralized, qp, schemes
-from cbf_marl._compiled import COMPUTES
 from cbf_marl._registration import register_with_pettingzoo
+from cbf_marl.backends import COMPUTES
 from cbf_marl.errors import (
     CBFError,
     InfeasibleQPError,

@@ -7,8 +7,10 @@ scheme in :mod:`cbf_marl.schemes` (renamed ``scheme_<code>``), a generated
 text, so numba's on-disk cache can never serve code compiled from an older formula, and a
 scheme registered at run time gets kernels of its own. Nothing here restates a formula.
 
-Each kernel exists serial and parallel (``<name>__parallel``); :func:`pick` takes the
-parallel one only for work large enough to pay for a thread pool (see :data:`PARALLEL_MIN_WORK`).
+Each kernel (a loop marked ``@kernel`` in :mod:`cbf_marl._kernel_source`) exists serial and
+parallel (``<name>__parallel``); :func:`pick` takes the parallel one only for work large enough
+to pay for a thread pool (see :data:`PARALLEL_MIN_WORK`). Only the numba back end
+(:mod:`cbf_marl.backends.numba`) calls kernels.
 """
 
 from __future__ import annotations
@@ -29,7 +31,6 @@ from types import ModuleType
 import numpy as np
 
 from cbf_marl import _formulas, _kernel_source, schemes
-from cbf_marl._validation import check_choice
 from cbf_marl.errors import MissingDependencyError
 
 # Idle OpenMP threads sleep instead of spinning: on a busy machine a spinning worker takes a
@@ -46,23 +47,8 @@ except ImportError:  # pragma: no cover - exercised where numba is missing
     numba = None  # type: ignore[assignment]
     HAVE_NUMBA = False
 
-COMPUTES: tuple[str, ...] = ("auto", "numpy", "numba")
-"""Values of every ``compute=`` option: ``"numpy"`` (the reference, no compiled code at all),
-``"numba"`` (compiled kernels; needs the ``fast`` extra) or ``"auto"`` (numba when installed)."""
-
-KERNELS = (
-    "shield",
-    "solve_rows",
-    "dense_rows",
-    "least_violation",
-    "centralized_margin",
-    "centralized_margin_near",
-    "nearest",
-    "nearest_near",
-    "k_nearest",
-    "advance",
-)
-"""The loops of :mod:`cbf_marl._kernel_source` that are compiled serial and parallel."""
+BLOCK = _kernel_source.BLOCK
+"""Robots per block of a parallel kernel loop; the shield kernel's blocks hold whole envs up to it."""
 
 PARALLEL_MIN_WORK = 100_000
 """Pair evaluations per call from which a kernel runs parallel (when numba has > 1 thread).
@@ -70,24 +56,11 @@ Below it a thread pool's start and wake-up cost more than the loop (measured in
 ``benchmarks/bench_step.py``); a batch of one 20-robot env is 400, 256 of them 102,400."""
 
 _MARKER = "# ----- compiled source starts below this line -----"
-_HEADER = "import numpy as np\nimport numba\n\nprange = numba.prange\n\n"
+_HEADER = (
+    "import numpy as np\nimport numba\n\nprange = numba.prange\n\n\ndef kernel(function):\n    return function\n\n"
+)
 _lock = threading.Lock()
 _modules: dict[tuple[str, ...], ModuleType] = {}
-
-
-def resolve(compute: str) -> str:
-    """``"numpy"`` or ``"numba"`` for a ``compute=`` value (``"auto"``: numba when installed).
-
-    Raises:
-        UnknownNameError: ``compute`` is not one of :data:`COMPUTES`.
-        MissingDependencyError: ``"numba"`` without numba installed.
-    """
-    check_choice("compute", compute, COMPUTES)
-    if compute == "numpy" or (compute == "auto" and not HAVE_NUMBA):
-        return "numpy"
-    if not HAVE_NUMBA:
-        raise MissingDependencyError("compute='numba' needs numba", extra="fast")
-    return "numba"
 
 
 def _function_source(function, name: str) -> str:
@@ -121,19 +94,30 @@ def _module_source(registered: tuple[schemes.Scheme, ...]) -> str:
     parts.append(loops)
     tree = ast.parse(loops)
     defined = [node for node in tree.body if isinstance(node, ast.FunctionDef)]
+    kernels = kernel_names(loops)
     for node in defined:  # each kernel again, renamed, to be compiled parallel
-        if node.name in KERNELS:
+        if node.name in kernels:
             text = ast.get_source_segment(loops, node)
             assert text is not None
             parts.append(text.replace(f"def {node.name}(", f"def {node.name}__parallel(", 1))
     helpers = _helper_names(formulas) + [f"scheme_{s.code}" for s in registered] + ["scheme_rhs", "scheme_rows"]
-    helpers += [node.name for node in defined if node.name not in KERNELS]
+    helpers += [node.name for node in defined if node.name not in kernels]
     jit = [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in helpers]
-    jit += [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in KERNELS]
+    jit += [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in kernels]
     parallel = "numba.njit(parallel=True, cache=True, error_model='numpy')"
-    jit += [f"{n}__parallel = {parallel}({n}__parallel)" for n in KERNELS]
+    jit += [f"{n}__parallel = {parallel}({n}__parallel)" for n in kernels]
     parts.append("\n".join(jit))
     return "\n\n".join(parts) + "\n"
+
+
+def kernel_names(source: str | None = None) -> tuple[str, ...]:
+    """The loops of :mod:`cbf_marl._kernel_source` marked ``@kernel`` (compiled serial and
+    parallel), in source order: derived from the marks, never a list kept by hand."""
+    if source is None:
+        source = inspect.getsource(_kernel_source).split(_MARKER, 1)[1]
+    functions = [node for node in ast.parse(source).body if isinstance(node, ast.FunctionDef)]
+    marked = [f for f in functions if any(isinstance(d, ast.Name) and d.id == "kernel" for d in f.decorator_list)]
+    return tuple(f.name for f in marked)
 
 
 def _helper_names(source: str) -> list[str]:
@@ -240,40 +224,3 @@ def grid(positions: np.ndarray, cell: float):
 
 GRID_MIN_AGENTS = 64
 """With a sensing radius, a neighbour grid pays off from about this many robots."""
-
-
-def shield_step(positions, velocities, p_noise, v_noise, u_nominal, *, code, params, radius, limit_rows):
-    """Rows of scheme ``code`` and every robot's QP, fused: ``(u, empty, n_rows, n_active,
-    margin, env_margin)``.
-
-    Arguments are ``(B, N, 2)`` arrays (noise ``(B, N, N, 2)`` or None), ``radius`` a sensing
-    radius or ``inf``, ``limit_rows`` ``(a (K, 2), b (K,))`` or None. Robots with ``empty``
-    True have an empty polygon: their ``u`` is not a solution, the caller solves them exactly.
-    ``env_margin`` ``(B,)``: each env's lowest (10) over its pairs within ``radius`` with ``u``
-    on the true state, as :func:`cbf_marl.cbf.centralized_margin` (not valid for an env with
-    an empty polygon, whose ``u`` the caller replaces); None above ``BLOCK`` robots.
-    """
-    n_envs, n_agents = u_nominal.shape[:2]
-    none = np.zeros((0, 0, 0, 2))
-    lim_a, lim_b = limit_rows if limit_rows is not None else (np.zeros((0, 2)), np.zeros(0))
-    u = np.empty((n_envs, n_agents, 2))
-    empty = np.empty((n_envs, n_agents), dtype=np.bool_)
-    n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
-    n_active = np.empty((n_envs, n_agents), dtype=np.int64)
-    margin = np.empty((n_envs, n_agents))
-    env_margin = np.empty(n_envs if n_agents <= _kernel_source.BLOCK else 0)
-    no_grid = np.zeros((0, 0), dtype=np.int64)
-    order, keys, cells, n_y = no_grid, no_grid, np.zeros((0, 0, 2), dtype=np.int64), 1
-    candidates = n_agents
-    if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
-        order, keys, cells, n_y = grid(positions, radius)
-        candidates = min(n_agents, 32)  # about the neighbours in 3 x 3 cells
-    kernel = pick("shield", n_envs * n_agents * candidates)
-    kernel(
-        np.ascontiguousarray(positions), np.ascontiguousarray(velocities),
-        none if p_noise is None else p_noise, none if v_noise is None else v_noise,
-        np.ascontiguousarray(u_nominal, dtype=np.float64), code, params.t_c, params.gamma,
-        params.r_s, params.mass, float(radius), lim_a, lim_b, order, keys, cells, n_y,
-        u, empty, n_rows, n_active, margin, env_margin,
-    )  # fmt: skip
-    return u, empty, n_rows, n_active, margin, env_margin if env_margin.size else None

@@ -5,7 +5,8 @@ line after the source of :mod:`cbf_marl._formulas` and of every registered schem
 compiles the result. The functions hold only loops, indexing and bookkeeping; every formula
 they evaluate is a call into those modules, so there is no second copy of the math here.
 ``scheme_rhs(code, ...)`` is generated from the scheme registry. Each kernel is compiled
-twice: serial (``prange`` is ``range``) and parallel (``<name>__parallel``).
+twice, serial (``prange`` is ``range``) and parallel (``<name>__parallel``), when marked
+``@kernel``.
 """
 
 # ruff: noqa: F821 (names come from _formulas and the generated scheme dispatch)
@@ -15,6 +16,14 @@ from __future__ import annotations
 import numpy as np
 
 prange = range
+
+
+def kernel(function):
+    """Marks a loop as a kernel: :mod:`cbf_marl._compiled` compiles it serial and parallel
+    (``<name>__parallel``) and the back end calls it; unmarked functions are helpers, compiled
+    serial and inlined by the callers. (The mark is the list: nothing else names the kernels.)"""
+    return function
+
 
 # ----- compiled source starts below this line -----
 
@@ -115,6 +124,7 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
     return ux, uy, True
 
 
+@kernel
 def shield(
     positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, gamma, r_s, mass, radius,
     lim_a, lim_b, order, sorted_keys, cells, n_y, u_out, empty, n_rows, n_active, margin, env_margin,
@@ -265,6 +275,7 @@ def kept_pairs_margin(pairs, inputs, e, t_c, gamma, r_s, mass, radius):
     return lowest
 
 
+@kernel
 def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
     """:func:`project` for each robot of flat rows ``(R, M, 2)``, ``(R, M)``, ``mask (R, M)``
     whose norm is ``scale`` (1 for unit rows; divided as read), and the rows active at the result."""
@@ -294,6 +305,7 @@ def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
             n_active[r] = active
 
 
+@kernel
 def dense_rows(positions, velocities, mask, scheme, t_c, gamma, r_s, mass, a, b, coincident):
     """Rows of scheme ``scheme`` (a registry code) for every pair where ``mask (B, N, N)``, as
     :func:`cbf_marl.cbf.rows` on the true state: ``a (B, N, N, 2)``, ``b (B, N, N)`` (zero where
@@ -326,6 +338,7 @@ def dense_rows(positions, velocities, mask, scheme, t_c, gamma, r_s, mass, a, b,
             b[e, i, j] = scheme_rhs(scheme, d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s)
 
 
+@kernel
 def least_violation(a_hat, b_hat, mask, out):
     """Exact ``min_u max_k (a_k . u - b_k)`` per robot from the dual LP's vertices, as
     :func:`cbf_marl.qp._least_violation_chunk` (``-inf`` where unbounded)."""
@@ -355,6 +368,7 @@ def least_violation(a_hat, b_hat, mask, out):
         out[r] = best
 
 
+@kernel
 def centralized_margin_near(
     positions, velocities, inputs, t_c, gamma, r_s, mass, radius, order, sorted_keys, cells, n_y, per_robot
 ):  # fmt: skip
@@ -376,6 +390,7 @@ def centralized_margin_near(
         per_robot[e, i] = lowest
 
 
+@kernel
 def nearest_near(positions, cell, order, sorted_keys, cells, n_y, out):
     """:func:`nearest` through a grid of cell size ``cell``: exact, since a robot outside the
     3 x 3 cells around robot i is at least ``cell`` away; robots whose nearest found is
@@ -408,6 +423,7 @@ def env_centralized_margin(positions, velocities, inputs, e, t_c, gamma, r_s, ma
     return lowest
 
 
+@kernel
 def centralized_margin(positions, velocities, inputs, t_c, gamma, r_s, mass, out):
     """Min over pairs of (10) with the applied inputs, per env, as
     :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots). Parallel over envs."""
@@ -415,6 +431,7 @@ def centralized_margin(positions, velocities, inputs, t_c, gamma, r_s, mass, out
         out[e] = env_centralized_margin(positions, velocities, inputs, e, t_c, gamma, r_s, mass, np.inf)
 
 
+@kernel
 def k_nearest(positions, k, cell, order, sorted_keys, cells, n_y, out):
     """Indices ``out (B, N, k)`` of each robot's ``k`` nearest others, nearest first (ties by
     index, as a stable sort of the distances), -1 past the ``N - 1`` that exist; through a grid
@@ -458,17 +475,17 @@ def _keep_nearest(positions, e, i, j, best, index):
     index[m] = j
 
 
+@kernel
 def advance(
-    positions, velocities, inputs, goals, before, mass, dt, goal_radius, success_speed, collide_below, progress,
-    effort, collision, new_p, new_v, goal_distance, nearest, collided, rewards, success, finite,
+    positions, velocities, inputs, goals, mass, dt, goal_radius, success_speed,
+    new_p, new_v, goal_distance, nearest, success, finite,
 ):  # fmt: skip
     """One step of every env's robots (:func:`double_integrator`), as
-    :meth:`cbf_marl.envs.RendezvousEngine.apply` in numpy: the new state, each robot's distance
+    :meth:`cbf_marl.backends.numpy.NumpyBackend.advance`: the new state, each robot's distance
     to its goal, ``success (B,)`` (every robot within ``goal_radius`` of its goal and not faster
     than ``success_speed``) and ``finite (B,)`` (the new state is finite). When ``nearest`` is
-    ``(B, N)`` (not ``(0, 0)``), also each robot's nearest distance (:func:`env_nearest`), whether
-    it is below ``collide_below`` and its :func:`step_reward` (``before``: goal distances before
-    the step), all in one parallel region over envs."""
+    ``(B, N)`` (not ``(0, 0)``), also each robot's nearest distance after the step
+    (:func:`env_nearest`), in the same parallel region over envs."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     with_pairs = nearest.shape[0] > 0
     for e in prange(n_envs):
@@ -489,12 +506,6 @@ def advance(
         finite[e] = ok
         if with_pairs:
             env_nearest(new_p, e, nearest)
-            for i in range(n_agents):
-                collided[e, i] = nearest[e, i] < collide_below
-                rewards[e, i] = step_reward(
-                    before[e, i], goal_distance[e, i], inputs[e, i, 0], inputs[e, i, 1], np.float64(collided[e, i]),
-                    progress, effort, collision, dt,
-                )  # fmt: skip
 
 
 def env_nearest(positions, e, out):
@@ -513,6 +524,7 @@ def env_nearest(positions, e, out):
         out[e, i] = np.sqrt(best)
 
 
+@kernel
 def nearest(positions, out):
     """Distance from each robot to its nearest other robot, ``(B, N)``. Parallel over envs."""
     for e in prange(positions.shape[0]):

@@ -19,9 +19,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_marl import _compiled, schemes
-from cbf_marl._formulas import COINCIDENT, curvature, distance, pair_condition, unit
+from cbf_marl import backends, schemes
+from cbf_marl._formulas import COINCIDENT, curvature, unit
 from cbf_marl._validation import as_float_array, check_choice
+from cbf_marl.backends import Backend
+from cbf_marl.backends.numpy import centralized_condition as centralized_condition  # the array helpers, re-exported
+from cbf_marl.backends.numpy import norm as norm
+from cbf_marl.backends.numpy import pairwise_distance as pairwise_distance
+from cbf_marl.backends.numpy import relative_states as relative_states
+from cbf_marl.backends.numpy import scheme_rows
 from cbf_marl.errors import InvalidArgumentError, UnsafeStateError
 from cbf_marl.params import CBFParams
 
@@ -67,53 +73,14 @@ class Constraints:
 # ----------------------------------------------------------------------------- pair terms
 
 
-def relative_states(positions: np.ndarray, velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All pairs' relative positions and velocities.
-
-    Args:
-        positions: ``(..., N, 2)`` positions, m.
-        velocities: ``(..., N, 2)`` velocities, m/s.
-
-    Returns:
-        ``p_rel, v_rel``, each ``(..., N, N, 2)`` with ``p_rel[..., i, j] = p_j - p_i``.
-    """
-    p_rel = positions[..., None, :, :] - positions[..., :, None, :]
-    v_rel = velocities[..., None, :, :] - velocities[..., :, None, :]
-    return p_rel, v_rel
-
-
-def norm(vectors: np.ndarray) -> np.ndarray:
-    """``(...)`` the length of every 2-vector of ``vectors (..., 2)``: :func:`_formulas.distance`
-    on the last axis."""
-    return distance(vectors[..., 0], vectors[..., 1])
-
-
-def pairwise_distance(positions: np.ndarray) -> np.ndarray:
-    """``(..., N, N)`` distances between the robots of ``positions (..., N, 2)``, ``+inf`` on the diagonal."""
-    dist = norm(positions[..., None, :, :] - positions[..., :, None, :])
-    n_agents = positions.shape[-2]
-    dist[..., np.arange(n_agents), np.arange(n_agents)] = np.inf
-    return dist
-
-
-def nearest_distance(positions: np.ndarray, *, compute: str = "auto") -> np.ndarray:
+def nearest_distance(positions: np.ndarray, *, compute: str | Backend = "auto") -> np.ndarray:
     """``(..., N)`` distance from each robot of ``positions (..., N, 2)`` to its nearest other robot.
 
-    ``compute``: ``"auto"``, ``"numpy"`` or ``"numba"`` (see :data:`cbf_marl.COMPUTES`).
+    ``compute``: ``"auto"``, ``"numpy"``, ``"numba"`` or a back end (see :data:`cbf_marl.COMPUTES`).
     """
-    if _compiled.resolve(compute) == "numpy":
-        return pairwise_distance(positions).min(axis=-1)
-    flat = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, *positions.shape[-2:])
-    n_envs, n_agents = flat.shape[:2]
-    out = np.empty((n_envs, n_agents))
-    if n_agents < _compiled.GRID_MIN_AGENTS:
-        _compiled.pick("nearest", n_envs * n_agents**2)(flat, out)
-    else:  # a grid with about four robots per cell: exact (see the kernel), O(N) for a swarm
-        extent = np.ptp(flat, axis=1).max(axis=0)
-        cell = 2.0 * max(float(np.sqrt(extent[0] * extent[1] / n_agents)), float(extent.max()) / n_agents, 1e-9)
-        grid = _compiled.grid(flat, cell)
-        _compiled.pick("nearest_near", n_envs * n_agents * 40)(flat, cell, *grid, out)
-    return out.reshape(positions.shape[:-1])
+    positions = np.asarray(positions, dtype=np.float64)
+    flat = positions.reshape(-1, *positions.shape[-2:])
+    return backends.resolve(compute).nearest_distance(flat).reshape(positions.shape[:-1])
 
 
 def lowest_h(positions: np.ndarray, velocities: np.ndarray, params: CBFParams, *, block: int = 64) -> np.ndarray:
@@ -166,39 +133,13 @@ def brake_input(velocities: np.ndarray, params: CBFParams) -> np.ndarray:
     return -params.brake_gain * np.asarray(velocities, dtype=np.float64)
 
 
-def centralized_condition(
-    positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams
-) -> np.ndarray:
-    """Left side of the centralized pair condition (10) with the applied inputs of both robots.
-
-    ``Lf_h + Lg_h . (u_j - u_i) + gamma h``; negative means the pair's safety condition is
-    broken. Arguments are ``(..., N, 2)``; returns ``(..., N, N)``, symmetric, with ``+inf`` on
-    the diagonal (and for coincident robots, where (10) is undefined, ``-inf``).
-    """
-    p_rel, v_rel = relative_states(positions, velocities)
-    u_rel = inputs[..., None, :, :] - inputs[..., :, None, :]
-    n_agents = positions.shape[-2]
-    eye = np.eye(n_agents, dtype=bool)
-    d = norm(p_rel)
-    coincident = (d < COINCIDENT) & ~eye
-    undefined = eye | coincident
-    d = np.where(undefined, 1.0, d)
-    nx, ny = unit(np.where(undefined, 1.0, p_rel[..., 0]), np.where(undefined, 0.0, p_rel[..., 1]), d)
-    value = pair_condition(
-        d, nx, ny, v_rel[..., 0], v_rel[..., 1], u_rel[..., 0], u_rel[..., 1],
-        params.t_c, params.gamma, params.r_s, params.mass,
-    )  # fmt: skip
-    value = np.where(coincident, -np.inf, value)
-    return np.where(eye, np.inf, value)
-
-
 def centralized_margin(
     positions: np.ndarray,
     velocities: np.ndarray,
     inputs: np.ndarray,
     params: CBFParams,
     *,
-    compute: str = "auto",
+    compute: str | Backend = "auto",
     radius: float | None = None,
 ) -> np.ndarray:
     """Minimum over pairs ``i != j`` of (10) with the applied inputs: what Figs. 5-7 plot.
@@ -208,25 +149,12 @@ def centralized_margin(
     paper), or a sensing radius: only pairs closer than it count, the pairs that have rows
     (O(N k) through a grid instead of O(N^2)).
     """
-    if _compiled.resolve(compute) == "numpy":
-        condition = centralized_condition(positions, velocities, inputs, params)
-        if radius is not None:
-            condition = np.where(pairwise_distance(positions) <= radius, condition, np.inf)
-        return condition.min(axis=(-2, -1))
     shape = positions.shape[:-2]
-    flat = [np.ascontiguousarray(x, dtype=np.float64).reshape(-1, *positions.shape[-2:])
-            for x in (positions, velocities, inputs)]  # fmt: skip
-    n_envs, n_agents = flat[0].shape[:2]
-    if radius is not None:
-        per_robot = np.empty((n_envs, n_agents))
-        grid = _compiled.grid(flat[0], float(radius))
-        kernel = _compiled.pick("centralized_margin_near", n_envs * n_agents * 40)
-        kernel(*flat, params.t_c, params.gamma, params.r_s, params.mass, float(radius), *grid, per_robot)
-        return per_robot.min(axis=-1).reshape(shape)
-    out = np.empty(n_envs)
-    kernel = _compiled.pick("centralized_margin", n_envs * n_agents**2 // 2 if n_envs > 1 else 0)
-    kernel(*flat, params.t_c, params.gamma, params.r_s, params.mass, out)
-    return out.reshape(shape)
+    p, v, u = (
+        np.asarray(x, dtype=np.float64).reshape(-1, *positions.shape[-2:]) for x in (positions, velocities, inputs)
+    )
+    margin = backends.resolve(compute).centralized_margin(p, v, u, params, None if radius is None else float(radius))
+    return margin.reshape(shape)
 
 
 # ----------------------------------------------------------------------------- rows
@@ -290,19 +218,8 @@ def rows(
             f"positions: robots coincide (distance {d[where]:.3g} m < {COINCIDENT} m) at pair "
             f"index {where}; the CBF direction n is undefined"
         )
-    d = np.where(mask, d, 1.0)
-    nx, ny = unit(np.where(mask, p_rel[..., 0], 0.0), np.where(mask, p_rel[..., 1], 0.0), d)
-    vx, vy = np.where(mask, v_rel[..., 0], 0.0), np.where(mask, v_rel[..., 1], 0.0)
-    vix, viy = v_self[..., :, None, 0], v_self[..., :, None, 1]
-    b = spec.rhs(d, nx, ny, vx, vy, vix, viy, params.t_c, params.gamma, params.r_s)
-    scale = 2.0 * params.t_c / params.mass
-    return Constraints(
-        a=scale * np.stack([nx, ny], axis=-1),
-        b=np.where(mask, b, 0.0),
-        mask=mask,
-        brake=brake_input(v_self, params),
-        row_norm=scale,
-    )
+    a, b = scheme_rows(p_rel, v_rel, v_self, mask, spec, params)
+    return Constraints(a=a, b=b, mask=mask, brake=brake_input(v_self, params), row_norm=2.0 * params.t_c / params.mass)
 
 
 def neighbor_mask(positions: np.ndarray, neighbors: float | np.ndarray | None) -> np.ndarray:
@@ -343,7 +260,7 @@ def constraints(
     scheme: str,
     params: CBFParams,
     neighbors: float | np.ndarray | None = None,
-    compute: str = "auto",
+    compute: str | Backend = "auto",
 ) -> Constraints:
     """Every robot's decentralized CBF rows from the true state (dense layout, ``M = N``).
 
@@ -372,26 +289,11 @@ def constraints(
         raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
     spec = schemes.get(scheme)
     mask = neighbor_mask(positions, neighbors)
-    if _compiled.resolve(compute) == "numba":
-        return _constraints_compiled(positions, velocities, mask, spec, params)
-    p_rel, v_rel = relative_states(positions, velocities)
-    return rows(p_rel, v_rel, velocities, mask, scheme=scheme, params=params)
-
-
-def _constraints_compiled(positions, velocities, mask, spec: schemes.Scheme, params: CBFParams) -> Constraints:
-    """:func:`constraints` by the compiled loop over the same scheme function."""
     n_agents = positions.shape[-2]
-    shape = positions.shape[:-2]
-    p = np.ascontiguousarray(positions).reshape(-1, n_agents, 2)
-    v = np.ascontiguousarray(velocities).reshape(-1, n_agents, 2)
-    full = (*shape, n_agents, n_agents)
+    full = (*positions.shape[:-2], n_agents, n_agents)
     flat_mask = np.ascontiguousarray(np.broadcast_to(mask, full)).reshape(-1, n_agents, n_agents)
-    a = np.empty((*p.shape[:2], n_agents, 2))
-    b = np.empty(flat_mask.shape)
-    coincident = np.empty(flat_mask.shape, dtype=bool)
-    _compiled.pick("dense_rows", flat_mask.size)(
-        p, v, flat_mask, spec.code, params.t_c, params.gamma, params.r_s, params.mass, a, b, coincident
-    )
+    flat_p, flat_v = (x.reshape(-1, n_agents, 2) for x in (positions, velocities))
+    a, b, coincident = backends.resolve(compute).dense_rows(flat_p, flat_v, flat_mask, spec, params)
     if coincident.any():
         where = tuple(int(i) for i in np.unravel_index(int(np.argmax(coincident)), full))
         raise UnsafeStateError(

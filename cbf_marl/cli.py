@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from cbf_marl import __version__
-from cbf_marl._compiled import COMPUTES
+from cbf_marl.backends import COMPUTES
 from cbf_marl.errors import CBFError, InvalidArgumentError
 from cbf_marl.experiments.executors import EXECUTORS
 

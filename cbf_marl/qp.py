@@ -23,25 +23,16 @@ cross-checks, and for users who want a particular back end).
 from __future__ import annotations
 
 import enum
-import itertools
 from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
 
-from cbf_marl import _compiled
-from cbf_marl._formulas import (
-    PARALLEL,
-    clip_to_interval,
-    foot,
-    is_active,
-    line_cut,
-    opposite_support,
-    round_off,
-    triple_support,
-    violation,
-)
+from cbf_marl import backends
+from cbf_marl._formulas import is_active, violation
 from cbf_marl._validation import as_float_array, check_choice
+from cbf_marl.backends import Backend
+from cbf_marl.backends.numpy import CHUNK, row_violation
 from cbf_marl.cbf import Constraints
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 
@@ -50,8 +41,6 @@ FALLBACKS: tuple[str, ...] = ("relax", "brake", "nominal", "raise")
 
 RELAX_WEIGHT = 1e6
 """Penalty weight on squared (unit-scaled) row violations of the ``"relax"`` fallback."""
-
-_CHUNK = 4096  # robots per chunk in the O(M^2) and O(M^3) stages, bounding memory
 
 
 class Status(enum.IntEnum):
@@ -135,272 +124,10 @@ class _UnitRows:
         return self._full
 
 
-def _violation(u: np.ndarray, a_hat: np.ndarray, b_hat: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """``(R, M)`` scaled violation ``a . u - b`` of each row at ``u (R, 2)``, -inf where masked."""
-    excess = violation(a_hat[..., 0], a_hat[..., 1], b_hat, u[:, None, 0], u[:, None, 1])
-    return np.where(mask, excess, -np.inf)
-
-
-def _line_interval(foot, tangent, a_hat, b_hat, mask, slack):
-    """Interval ``[t_lo, t_hi]`` of ``foot + t tangent`` that rows ``a_hat . u <= b_hat`` leave.
-
-    ``foot, tangent``: ``(R, K, 2)`` lines; rows ``(R, L, ...)``. Returns ``t_lo, t_hi, ok``
-    with ``ok`` False where the interval is empty (a parallel row cuts the whole line off, or
-    the bounds cross by more than ``slack``).
-    """
-    alpha, beta = line_cut(  # (R, K, L): row l on line k
-        a_hat[:, None, :, 0], a_hat[:, None, :, 1], b_hat[:, None, :],
-        foot[..., 0, None], foot[..., 1, None], tangent[..., 0, None], tangent[..., 1, None],
-    )  # fmt: skip
-    rows_l = mask[:, None, :]
-    parallel = np.abs(alpha) <= PARALLEL
-    ratio = np.divide(beta, alpha, out=np.zeros_like(beta), where=~parallel)
-    t_hi = np.where(rows_l & (alpha > PARALLEL), ratio, np.inf).min(axis=-1, initial=np.inf)
-    t_lo = np.where(rows_l & (alpha < -PARALLEL), ratio, -np.inf).max(axis=-1, initial=-np.inf)
-    blocked = (rows_l & parallel & (beta < -slack[:, None, None])).any(axis=-1)
-    return t_lo, t_hi, ~blocked & (t_lo <= t_hi + slack[:, None])
-
-
-def _slack(u0, b_hat, mask):
-    return round_off(u0[:, 0], u0[:, 1], np.where(mask, np.abs(b_hat), 0.0).max(axis=-1, initial=0.0))
-
-
-def _foot(a_hat, b_hat, u0):
-    """Feet ``(..., 2)`` of ``u0 (R, 2)`` on the lines of rows ``(R, ..., 2)`` and their tangents."""
-    shape = (u0.shape[0],) + (1,) * (b_hat.ndim - 1)
-    fx, fy = foot(a_hat[..., 0], a_hat[..., 1], b_hat, u0[:, 0].reshape(shape), u0[:, 1].reshape(shape))
-    return np.stack([fx, fy], axis=-1), np.stack([-a_hat[..., 1], a_hat[..., 0]], axis=-1)
-
-
-def _project_enumerate(u0, a_hat, b_hat, mask):
-    """Reference exact projection of ``u0 (R, 2)`` onto each polygon ``{a_hat . u <= b_hat}``.
-
-    For every row that ``u0`` violates, project ``u0`` onto its line and clip to the interval
-    all rows leave there; the nearest such point is the projection (O(M^2) per robot).
-    Returns ``(u (R, 2), found (R,))``; ``found`` is False where the polygon is empty.
-    """
-    slack = _slack(u0, b_hat, mask)
-    lines = _violation(u0, a_hat, b_hat, mask) > 0  # only violated rows' lines can hold the solution
-    feet, tangent = _foot(a_hat, b_hat, u0)  # (R, K, 2) projection onto line k
-    t_lo, t_hi, ok = _line_interval(feet, tangent, a_hat, b_hat, mask, slack)
-    ok &= lines
-    t = np.where(ok, clip_to_interval(t_lo, t_hi), 0.0)
-    candidate = feet + t[..., None] * tangent
-    step = candidate - u0[:, None]
-    dist = np.where(ok, np.einsum("rkj,rkj->rk", step, step), np.inf)
-    best = np.argmin(dist, axis=-1)
-    u = np.take_along_axis(candidate, best[:, None, None], axis=1)[:, 0]
-    return u, np.isfinite(dist.min(axis=-1))
-
-
-def _project_incremental(u0, a_hat, b_hat, mask):
-    """Exact projection as :func:`_project_enumerate`, usually in a few O(M) passes per robot.
-
-    Seidel's incremental method with a greedy order: keep the projection ``u`` of ``u0`` onto
-    the polygon of the rows taken so far; while some row is violated at ``u``, take the most
-    violated one. The new projection lies on that row's line (``u`` was optimal for the rows
-    taken, and violates the new one), so it is ``u0`` projected onto the line and clipped to
-    the interval the rows taken leave there; an empty interval means an empty polygon. When
-    no row is violated, ``u`` is feasible and optimal for a superset of the polygon, hence
-    optimal. Each pass takes a new row, so at most M passes; robots that are done drop out.
-    """
-    slack = _slack(u0, b_hat, mask)
-    u = u0.copy()
-    alive = np.ones(u0.shape[0], dtype=bool)
-    taken = np.zeros(mask.shape, dtype=bool)
-    todo = np.arange(u0.shape[0])
-    for _ in range(mask.shape[1]):
-        if todo.size == u0.shape[0]:  # first pass: no gathering
-            viol = _violation(u, a_hat, b_hat, mask)
-        else:
-            viol = _violation(u[todo], a_hat[todo], b_hat[todo], mask[todo])
-        k = np.argmax(viol, axis=-1)
-        going = viol[np.arange(todo.size), k] > slack[todo]
-        todo, k = todo[going], k[going]
-        if todo.size == 0:
-            break
-        feet, tangent = _foot(a_hat[todo, k], b_hat[todo, k], u0[todo])
-        t_lo, t_hi, ok = _line_interval(
-            feet[:, None], tangent[:, None], a_hat[todo], b_hat[todo], taken[todo], slack[todo]
-        )
-        t = clip_to_interval(t_lo[:, 0], t_hi[:, 0])
-        u[todo] = feet + t[:, None] * tangent
-        taken[todo, k] = True
-        dead = ~ok[:, 0]
-        alive[todo[dead]] = False
-        todo = todo[~dead]
-    return u, alive
-
-
-@cache
-def _supports(n_rows: int) -> tuple[np.ndarray, np.ndarray]:
-    pairs = np.array(list(itertools.combinations(range(n_rows), 2)), dtype=np.intp).reshape(-1, 2)
-    triples = np.array(list(itertools.combinations(range(n_rows), 3)), dtype=np.intp).reshape(-1, 3)
-    return pairs, triples
-
-
-def _least_violation_chunk(a_hat, b_hat, mask):
-    """Exact ``min_u max_k (a_hat_k . u - b_hat_k)`` for each robot, via the dual LP.
-
-    ``max -lambda . b  s.t.  sum lambda a = 0, sum lambda = 1, lambda >= 0``: its vertices
-    are two antiparallel rows (lambda = 1/2, 1/2) or three rows whose normals surround the
-    origin (barycentric lambda). Returns ``(R,)``; ``-inf`` where the polygon is unbounded.
-    """
-    n_rows = a_hat.shape[1]
-    best = np.full(a_hat.shape[0], -np.inf)
-    pairs, triples = _supports(n_rows)
-    if len(pairs):
-        ak, al = a_hat[:, pairs[:, 0]], a_hat[:, pairs[:, 1]]
-        opposite, value = opposite_support(
-            ak[..., 0], ak[..., 1], al[..., 0], al[..., 1], b_hat[:, pairs[:, 0]], b_hat[:, pairs[:, 1]]
-        )
-        opposite &= mask[:, pairs[:, 0]] & mask[:, pairs[:, 1]]
-        best = np.maximum(best, np.where(opposite, value, -np.inf).max(axis=-1))
-    if len(triples):
-        a0, a1, a2 = (a_hat[:, triples[:, c]] for c in range(3))
-        b0, b1, b2 = (b_hat[:, triples[:, c]] for c in range(3))
-        valid, value = triple_support(
-            a0[..., 0], a0[..., 1], a1[..., 0], a1[..., 1], a2[..., 0], a2[..., 1], b0, b1, b2
-        )
-        valid &= mask[:, triples].all(axis=-1)
-        best = np.maximum(best, np.where(valid, value, -np.inf).max(axis=-1))
-    return best
-
-
-_TRIPLE_BUDGET = 1_000_000  # (robot, triple) pairs per chunk of the dual enumeration
-_ENUMERATE_MAX_ROWS = 40  # above this many rows the least violation comes from HiGHS instead
-
-
-_LP_FLOOR = -1e12  # t >= this in the block LP, so a robot whose worst violation is unbounded below cannot
-# make the whole LP unbounded; such a robot's value is -inf
-_LP_START_ROWS = 12  # rows per robot in the first working set of the least-violation LP
-
-
-def _block_lp(a_hat, b_hat, mask):
-    """One HiGHS LP for every robot: ``(t (R,), u (R, 2))`` or None if HiGHS fails."""
-    import scipy.sparse as sp
-    from scipy.optimize import linprog
-
-    n_robots = a_hat.shape[0]
-    robot, row = np.nonzero(mask)
-    index = np.arange(robot.size)
-    a_ub = sp.csr_matrix(
-        (np.stack([a_hat[robot, row, 0], a_hat[robot, row, 1], -np.ones(robot.size)], axis=-1).ravel(),
-         (np.repeat(index, 3), (3 * robot[:, None] + np.arange(3)).ravel())),
-        shape=(robot.size, 3 * n_robots),
-    )  # fmt: skip
-    cost = np.tile([0.0, 0.0, 1.0], n_robots)
-    bounds = np.tile([[-np.inf, np.inf], [-np.inf, np.inf], [_LP_FLOOR, np.inf]], (n_robots, 1))
-    lp = linprog(cost, A_ub=a_ub, b_ub=b_hat[robot, row], bounds=bounds, method="highs")
-    if lp.status != 0:
-        return None
-    x = lp.x.reshape(n_robots, 3)
-    return x[:, 2], x[:, :2]
-
-
-def _least_violation_lp(a_hat, b_hat, mask):
-    """``min_u max_k (a_k . u - b_k)`` by LP (scipy's HiGHS) for all robots at once: for robots
-    with more rows than the O(M^3) enumeration should take. Exact to HiGHS's 1e-9 tolerances.
-
-    One block-diagonal LP (variables ``(u_x, u_y, t)`` per robot, objective ``sum t``: its optimum
-    is every robot's own), one call instead of one per robot (HiGHS's set-up is about 1 ms a
-    call), by constraint generation: each robot starts from its rows of smallest ``b`` (the ones
-    that can bind), and rows that the solution violates by more than 1e-12 join until none
-    does. The value on a subset of rows never exceeds the full one, and a ``u`` that keeps every
-    row within it attains it, so the result is the full LP's.
-    """
-    n_robots = a_hat.shape[0]
-    out = np.full(n_robots, -np.inf)
-    if not mask.any():
-        return out
-    keyed = np.where(mask, b_hat, np.inf)
-    rank = np.argsort(np.argsort(keyed, axis=-1, kind="stable"), axis=-1, kind="stable")
-    working = mask & (rank < _LP_START_ROWS)
-    for _ in range(mask.shape[1]):
-        solved = _block_lp(a_hat, b_hat, working)
-        if solved is None:  # not expected: the LP is bounded and feasible
-            break
-        t, u = solved
-        excess = a_hat[..., 0] * u[:, None, 0] + a_hat[..., 1] * u[:, None, 1] - b_hat - t[:, None]
-        violated = mask & ~working & (excess > 1e-12 * (1.0 + np.abs(t[:, None])))
-        if not violated.any():
-            return np.where(mask.any(axis=-1) & (t > 0.5 * _LP_FLOOR), t, -np.inf)
-        working |= violated
-    from scipy.optimize import linprog
-
-    for r in range(n_robots):  # the fallback: robot by robot on every row
-        rows = mask[r]
-        single = np.concatenate([a_hat[r][rows], -np.ones((int(rows.sum()), 1))], axis=1)
-        one = linprog([0.0, 0.0, 1.0], A_ub=single, b_ub=b_hat[r][rows], bounds=[(None, None)] * 3, method="highs")
-        if one.status == 0:
-            out[r] = one.fun
-    return out
-
-
-def _least_violation(a_hat, b_hat, mask, compute: str = "numpy"):
-    """Exact least worst violation per robot (``compute``: ``"numpy"`` or ``"numba"``)."""
-    if compute == "numpy" or a_hat.shape[0] == 0:
-        return _least_violation_numpy(a_hat, b_hat, mask)
-    out = np.full(a_hat.shape[0], -np.inf)
-    many = mask.sum(axis=-1) > _ENUMERATE_MAX_ROWS
-    if many.any():
-        out[many] = _least_violation_lp(a_hat[many], b_hat[many], mask[many])
-    few = ~many
-    if few.any():
-        result = np.empty(int(few.sum()))
-        work = int(few.sum()) * mask.shape[1] ** 3 // 6
-        _compiled.pick("least_violation", work)(
-            np.ascontiguousarray(a_hat[few]), np.ascontiguousarray(b_hat[few]), np.ascontiguousarray(mask[few]), result
-        )
-        out[few] = result
-    return out
-
-
-def _solve_compiled(u0, a, b, mask, scale: float = 1.0):
-    """:func:`_project_incremental` by the compiled loop (same formulas, robot by robot) on rows
-    of norm ``scale``, with the rows active at the result: ``(u, found, n_active)``."""
-    u = np.empty_like(u0)
-    found = np.empty(u0.shape[0], dtype=bool)
-    n_active = np.empty(u0.shape[0], dtype=np.int64)
-    _compiled.pick("solve_rows", u0.shape[0] * mask.shape[1])(
-        np.ascontiguousarray(a), np.ascontiguousarray(b), np.ascontiguousarray(mask), scale,
-        np.ascontiguousarray(u0), u, found, n_active,
-    )  # fmt: skip
-    return u, found, n_active
-
-
 def _count_active(u, a_hat, b_hat, mask):
     """``(R,)`` rows active at ``u (R, 2)``."""
     active = is_active(a_hat[..., 0], a_hat[..., 1], b_hat, u[:, None, 0], u[:, None, 1])
     return (mask & active).sum(axis=-1)
-
-
-def _least_violation_numpy(a_hat, b_hat, mask):
-    """:func:`_least_violation_chunk` for ``(R, M)`` rows, in chunks of robots with similar row
-    counts, each trimmed to its own rows, so memory stays bounded for up to hundreds of rows."""
-    n_robots = a_hat.shape[0]
-    out = np.full(n_robots, -np.inf)
-    if n_robots == 0:
-        return out
-    order = np.argsort(~mask, axis=-1, kind="stable")  # each robot's applying rows first
-    a_hat = np.take_along_axis(a_hat, order[..., None], axis=1)
-    b_hat = np.take_along_axis(b_hat, order, axis=1)
-    mask = np.take_along_axis(mask, order, axis=1)
-    counts = mask.sum(axis=-1)
-    many = np.flatnonzero(counts > _ENUMERATE_MAX_ROWS)
-    if many.size:
-        out[many] = _least_violation_lp(a_hat[many], b_hat[many], mask[many])
-    by_count = np.argsort(-counts, kind="stable")  # most rows first: a chunk's first is its largest
-    by_count = by_count[counts[by_count] <= _ENUMERATE_MAX_ROWS]
-    start = 0
-    while start < by_count.size:
-        m = int(counts[by_count[start]])
-        per_robot = max(1, m * (m - 1) * (m - 2) // 6 + m * (m - 1) // 2)
-        stop = start + max(1, _TRIPLE_BUDGET // per_robot)
-        idx = by_count[start:stop]
-        out[idx] = _least_violation_chunk(a_hat[idx, :m], b_hat[idx, :m], mask[idx, :m])
-        start = stop
-    return out
 
 
 _STEP_SIZES = 0.5 ** np.arange(30)
@@ -426,7 +153,7 @@ def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
     eye = np.eye(2)
     for _ in range(100):
         a_t, b_t, m_t, u0_t, u_t = a_hat[todo], b_hat[todo], mask[todo], u0[todo], u[todo]
-        viol = np.where(m_t, _violation(u_t, a_t, b_t, m_t), 0.0)
+        viol = np.where(m_t, row_violation(u_t, a_t, b_t, m_t), 0.0)
         w = weight * (viol > 0)
         grad = 2.0 * (u_t - u0_t) + 2.0 * np.einsum("rm,rm,rmi->ri", w, viol, a_t)
         hess = 2.0 * (eye + np.einsum("rm,rmi,rmj->rij", w, a_t, a_t))
@@ -446,7 +173,7 @@ def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
             accept = f_trial <= f_now[short, None] + 1e-4 * _STEP_SIZES[None, :] * slope[short, None]
             first[short] = np.where(accept.any(axis=-1), accept.argmax(axis=-1), len(_STEP_SIZES) - 1)
         u[todo] = u_t + _STEP_SIZES[first][:, None] * direction
-        new_viol = np.where(m_t, _violation(u[todo], a_t, b_t, m_t), 0.0)
+        new_viol = np.where(m_t, row_violation(u[todo], a_t, b_t, m_t), 0.0)
         same = ((new_viol > 0) == (viol > 0)).all(axis=-1) & (first == 0)
         tiny = np.abs(direction).max(axis=-1) <= 1e-15 * (1.0 + np.abs(u_t).max(axis=-1))
         todo = todo[~(same | tiny)]
@@ -456,43 +183,27 @@ def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
 
 
 def _chunks(n: int):
-    for start in range(0, n, _CHUNK):
-        yield slice(start, min(n, start + _CHUNK))
+    for start in range(0, n, CHUNK):
+        yield slice(start, min(n, start + CHUNK))
 
 
-def _solve_exact(u0, rows: _UnitRows, tol, compute: str = "numpy", project=None):
+def _solve_exact(u0, rows: _UnitRows, tol, backend: Backend):
     """Flat ``(R, ...)`` exact solve: ``u, feasible, max_violation, n_active`` (``n_active`` None
-    when not counted yet). ``project`` overrides the projection (tests compare the reference)."""
+    when the back end did not count it)."""
     n_robots = u0.shape[0]
     feasible = np.ones(n_robots, dtype=bool)
     least = np.zeros(n_robots)
-    if compute == "numba" and project is None:  # one compiled pass over every robot
-        u, found, n_active = _solve_compiled(u0, rows.a, rows.b, rows.mask, rows.scale)
-        empty_idx = np.flatnonzero(~found)
-    else:
-        project = project or _project_incremental
-        a_hat, b_hat, mask = rows.full()
-        u, n_active = u0.copy(), None
-        outside = np.flatnonzero((_violation(u0, a_hat, b_hat, mask) > 0).any(axis=-1))
-        empty = [np.zeros(0, dtype=np.intp)]
-        for part in _chunks(outside.size):
-            idx = outside[part]
-            u_part, found = project(u0[idx], a_hat[idx], b_hat[idx], mask[idx])
-            u[idx] = u_part
-            empty.append(idx[~found])
-        empty_idx = np.concatenate(empty)
+    u, found, n_active = backend.project(u0, rows.a, rows.b, rows.mask, rows.scale)
+    empty_idx = np.flatnonzero(~found)
     if empty_idx.size == 0:
         return u, feasible, least, n_active
     a_hat, b_hat, mask = rows.take(empty_idx)
-    least[empty_idx] = np.maximum(_least_violation(a_hat, b_hat, mask, compute), 0.0)
+    least[empty_idx] = np.maximum(backend.least_violation(a_hat, b_hat, mask), 0.0)
     near = least[empty_idx] <= tol
     within = empty_idx[near]
     if within.size:  # empty by at most tol: feasible, projected onto the tol-relaxed polygon
         a_w, b_w, mask_w = a_hat[near], b_hat[near], mask[near]
-        if project is None:
-            u[within] = _solve_compiled(u0[within], a_w, b_w + tol, mask_w)[0]
-        else:
-            u[within] = project(u0[within], a_w, b_w + tol, mask_w)[0]
+        u[within] = backend.project(u0[within], a_w, b_w + tol, mask_w, 1.0)[0]
         if n_active is not None:
             n_active[within] = _count_active(u[within], a_w, b_w, mask_w)
     feasible[empty_idx] = least[empty_idx] <= tol
@@ -554,7 +265,7 @@ def solve(
     on_infeasible: str = "relax",
     relax_weight: float = RELAX_WEIGHT,
     solver_options: dict | None = None,
-    compute: str = "auto",
+    compute: str | Backend = "auto",
 ) -> QPResult:
     """Solve every robot's CBF QP ``min 1/2 |u - u_nom|^2 s.t. a . u <= b``.
 
@@ -588,7 +299,7 @@ def solve(
     if solver not in names:
         raise UnknownNameError(f"solver must be one of {', '.join(map(repr, names))}; got {solver!r}")
     check_choice("on_infeasible", on_infeasible, FALLBACKS)
-    compute = _compiled.resolve(compute)
+    backend = backends.resolve(compute)
     if not (np.isfinite(tol) and tol >= 0):
         raise InvalidArgumentError(f"tol must be finite and >= 0, got {tol!r}")
     if on_infeasible == "brake" and constraints.brake is None:
@@ -602,15 +313,15 @@ def solve(
     rows = _UnitRows(a, b, mask, constraints.row_norm)
 
     if solver == "exact":
-        u, feasible, least, n_active = _solve_exact(u0, rows, tol, compute)
+        u, feasible, least, n_active = _solve_exact(u0, rows, tol, backend)
         status = np.where(feasible, Status.OPTIMAL, Status.INFEASIBLE).astype(np.int8)
     else:
         u, feasible, status = _solve_qpsolvers(u0, a, b, mask, solver, dict(solver_options or {}))
         n_active = None
         a_hat, b_hat, mask = rows.full()
-        least = np.maximum(_violation(u, a_hat, b_hat, mask).max(axis=-1, initial=-np.inf), 0.0)
+        least = np.maximum(row_violation(u, a_hat, b_hat, mask).max(axis=-1, initial=-np.inf), 0.0)
         missing = np.flatnonzero(~feasible)
-        least[missing] = np.maximum(_least_violation(a_hat[missing], b_hat[missing], mask[missing], compute), 0.0)
+        least[missing] = np.maximum(backend.least_violation(a_hat[missing], b_hat[missing], mask[missing]), 0.0)
         least = np.where(np.isfinite(least), least, 0.0)
 
     failed = np.flatnonzero(~feasible)

@@ -161,7 +161,7 @@ def scheme_frames(
     crosses. ``changes`` go to :func:`~cbf_marl.scenarios.make_scenario` (``n_agents``,
     ``gamma``, ...).
     """
-    from cbf_marl.envs.engine import RendezvousEngine
+    from cbf_marl.engine import RendezvousEngine
     from cbf_marl.scenarios import make_scenario
     from cbf_marl.shield import CBFShield, ShieldedEngine, filter_schemes
 

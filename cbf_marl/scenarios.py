@@ -11,11 +11,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
+from cbf_marl._formulas import step_reward
 from cbf_marl._validation import as_float_array, check_choice
-from cbf_marl.cbf import nearest_distance
+from cbf_marl.backends import Backend
+from cbf_marl.cbf import nearest_distance, norm
 from cbf_marl.errors import InvalidArgumentError, UnknownNameError, UnsafeStateError
 from cbf_marl.params import CBFParams, check_positive
 
@@ -24,7 +27,56 @@ PERTURBATIONS = ("gaussian", "box", "position_box")
 """Distributions of the initial perturbation (:attr:`Scenario.perturbation`)."""
 
 
-def _closest(positions: np.ndarray, compute: str) -> float:
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the default dense reward (:meth:`Scenario.reward`) of robot i at each step:
+
+    ``progress * (|g - p_i|_before - |g - p_i|_after) - effort * |u_i|^2 dt - collision * c_i``
+
+    where ``c_i`` is 1 while another robot is closer than ``r_s - COLLISION_TOL`` to robot i
+    (:data:`cbf_marl.params.COLLISION_TOL`, the definition every count uses). Weights are finite.
+    """
+
+    progress: float = 1.0
+    effort: float = 0.01
+    collision: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("progress", "effort", "collision"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise InvalidArgumentError(f"RewardWeights.{name} must be a finite number, got {value!r}")
+            if not np.isfinite(value):
+                raise InvalidArgumentError(f"RewardWeights.{name} must be a finite number, got {value!r}")
+
+
+class Transition(NamedTuple):
+    """One step of every env, what a task's :meth:`Scenario.reward` is computed from.
+    Arrays are ``(B, N, ...)``.
+
+    Attributes:
+        positions_before, velocities_before: ``(B, N, 2)`` the state before the step.
+        positions, velocities: ``(B, N, 2)`` the state after it.
+        inputs: ``(B, N, 2)`` the inputs the robots received (after delay, lag, saturation).
+        goals: ``(B, N, 2)`` each robot's goal.
+        goal_distance_before, goal_distance: ``(B, N)`` each robot's distance to its goal.
+        collision: ``(B, N)`` bool, robots closer than ``r_s - COLLISION_TOL`` to another after the step.
+        dt: the step length, s.
+    """
+
+    positions_before: np.ndarray
+    velocities_before: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    inputs: np.ndarray
+    goals: np.ndarray
+    goal_distance_before: np.ndarray
+    goal_distance: np.ndarray
+    collision: np.ndarray
+    dt: float
+
+
+def _closest(positions: np.ndarray, compute: str | Backend) -> float:
     """The smallest pair distance; dense numpy for a few robots, the grid kernel for many."""
     return float(nearest_distance(positions, compute="numpy" if len(positions) < 64 else compute).min())
 
@@ -35,7 +87,7 @@ def check_initial_state(
     r_s: float,
     n_agents: int,
     rail_y: float | None = None,
-    compute: str = "auto",
+    compute: str | Backend = "auto",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Validate an explicit initial state: shapes ``(N, 2)``, finite, every distance >= r_s, and
     for robots on a rail at ``y = rail_y``, every robot on it and moving along it."""
@@ -189,7 +241,7 @@ class Scenario:
         largest = float(np.abs(self.nominal_input(positions, velocities, self.nominal_goals())).max(initial=0.0))
         return max(1.0, 5.0 * largest)
 
-    def check_state(self, positions, velocities, compute: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    def check_state(self, positions, velocities, compute: str | Backend = "auto") -> tuple[np.ndarray, np.ndarray]:
         """:func:`check_initial_state` for this scenario (its r_s, N and rail)."""
         rail_y = self.goal[1] if self.rail else None
         return check_initial_state(positions, velocities, self.cbf.r_s, self.n_agents, rail_y, compute)
@@ -202,7 +254,7 @@ class Scenario:
         span = np.abs(points - np.asarray(self.goal)).max()
         return float(max(span, self.cbf.r_s) * 1.25 + 3 * self.position_perturbation)
 
-    def initial_state(self, rng: np.random.Generator, compute: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    def initial_state(self, rng: np.random.Generator, compute: str | Backend = "auto") -> tuple[np.ndarray, np.ndarray]:
         """A seeded initial state: :meth:`nominal_state` plus the perturbations.
 
         Perturbed states with two robots closer than r_s are resampled (up to 1000 times);
@@ -247,6 +299,48 @@ class Scenario:
             push=self.push,
             deadband=self.push_deadband,
         )
+
+    # ------------------------------------------------------------------ the task: what robots see and are paid for
+
+    def observation_dim(self, k_neighbors: int) -> int:
+        """Length of one robot's :meth:`observation` with ``k_neighbors`` neighbours."""
+        return 4 + 5 * k_neighbors
+
+    def observation(
+        self, goal_offset: np.ndarray, v_self: np.ndarray, near_p: np.ndarray, near_v: np.ndarray, k_neighbors: int
+    ) -> np.ndarray:
+        """``(B, N, observation_dim(K))`` float32 observations from what each robot senses.
+
+        Default: ``goal - p_i`` (2), ``v_i`` (2), then for each of its K nearest sensed
+        neighbours ``p_j - p_i`` (2), ``v_j - v_i`` (2) and a presence flag (1); rows past the
+        ``N - 1`` neighbours that exist are zeros. ``near_p``, ``near_v``: ``(B, N, k, 2)`` of
+        the ``k = min(K, N - 1)`` nearest, nearest first (the engine finds them).
+        """
+        parts = [goal_offset, v_self]
+        if k_neighbors:
+            n_envs, n_agents, present = near_p.shape[:3]
+            block = np.zeros((n_envs, n_agents, k_neighbors, 5))
+            block[:, :, :present, 0:2] = near_p
+            block[:, :, :present, 2:4] = near_v
+            block[:, :, :present, 4] = 1.0
+            parts.append(block.reshape(n_envs, n_agents, 5 * k_neighbors))
+        return np.concatenate(parts, axis=-1).astype(np.float32)
+
+    def reward(self, step: Transition, weights: RewardWeights) -> np.ndarray:
+        """``(B, N)`` each robot's reward for one step (default: the dense rendezvous reward of
+        :class:`RewardWeights`, :func:`cbf_marl._formulas.step_reward`). Override it for a task
+        of your own; ``weights`` are the env's ``reward_weights``."""
+        return step_reward(
+            step.goal_distance_before, step.goal_distance, step.inputs[..., 0], step.inputs[..., 1], step.collision,
+            weights.progress, weights.effort, weights.collision, step.dt,
+        )  # fmt: skip
+
+    def success(self, goal_distance: np.ndarray, velocities: np.ndarray) -> np.ndarray:
+        """``(B,)`` the task is done: every robot within :attr:`goal_radius` of its goal and not
+        faster than :attr:`success_speed`. The engine's back end computes this default with the
+        step; a scenario that overrides it is called instead."""
+        near = (goal_distance <= self.goal_radius) & (norm(velocities) <= self.success_speed)
+        return np.all(near, axis=-1)
 
 
 def line_state(n_agents: int, half_width: float, speed: float, goal) -> tuple[np.ndarray, np.ndarray]:
@@ -511,7 +605,7 @@ class RandomGoals(GoalScenario):
         self._draw(rng)
         return self._draw(rng)
 
-    def initial_state(self, rng: np.random.Generator, compute: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    def initial_state(self, rng: np.random.Generator, compute: str | Backend = "auto") -> tuple[np.ndarray, np.ndarray]:
         return self.check_state(self._draw(rng), np.zeros((self.n_agents, 2)), compute)
 
     def draw_goals(self, rng: np.random.Generator) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 :class:`CBFShield` maps what the robots sense and the policy's actions (``u_nom``) to safe
 inputs for every robot of every env at once. :class:`ShieldedEngine` couples it to a
-:class:`~cbf_marl.envs.RendezvousEngine` and keeps episode statistics
+:class:`~cbf_marl.engine.RendezvousEngine` and keeps episode statistics
 (:class:`~cbf_marl.stats.ShieldStats`); its :meth:`~ShieldedEngine.step` is the only place a
 shielded step happens. The PettingZoo env (and so :class:`~cbf_marl.wrappers.SafetyFilter`),
 the SB3 VecEnv and the experiments all step through it.
@@ -14,13 +14,14 @@ import functools
 
 import numpy as np
 
-from cbf_marl import _compiled, cbf, centralized, qp, schemes
+from cbf_marl import backends, cbf, centralized, qp, schemes
 from cbf_marl._formulas import violation
 from cbf_marl._validation import check_choice
 from cbf_marl.cbf import Constraints, norm
-from cbf_marl.envs.engine import RendezvousEngine, Sensed, StepResult
+from cbf_marl.engine import RendezvousEngine, Sensed, StepResult
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams, check_positive
+from cbf_marl.report import ShieldReport, fallback_codes
 from cbf_marl.stats import ShieldStats
 
 __all__ = [
@@ -178,12 +179,10 @@ class CBFShield:
         self.neighbors = neighbors
         self.u_max = None if u_max is None else check_positive("u_max", u_max)
         self._limit_rows = None if self.u_max is None else input_limit_rows(self.u_max)
-        self.compute = _compiled.resolve(compute)
-        self.fused = (
-            self.compute == "numba"
-            and solver == "exact"
-            and self.scheme not in ("none", CENTRALIZED)
-            and not isinstance(neighbors, np.ndarray)
+        self.backend = backends.resolve(compute)
+        self.compute = self.backend.name
+        self.fused = (  # rows and QP in one pass of the back end, where it has one
+            solver == "exact" and self.scheme not in ("none", CENTRALIZED) and not isinstance(neighbors, np.ndarray)
         )
 
     @property
@@ -235,7 +234,7 @@ class CBFShield:
 
     def _solve(self, u_nominal: np.ndarray, rows: Constraints) -> qp.QPResult:
         return qp.solve(
-            u_nominal, rows, solver=self.solver, tol=self.tol, on_infeasible=self.on_infeasible, compute=self.compute
+            u_nominal, rows, solver=self.solver, tol=self.tol, on_infeasible=self.on_infeasible, compute=self.backend
         )
 
     def __call__(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
@@ -243,7 +242,9 @@ class CBFShield:
         if self.scheme == CENTRALIZED:
             return self._call_centralized(sensed, u_nominal)
         if self.fused:
-            return self._call_fused(sensed, u_nominal)
+            fused = self._call_fused(sensed, u_nominal)
+            if fused is not None:
+                return fused
         rows = self.constraints(sensed)
         result = self._solve(u_nominal, rows)
         u = u_nominal if self.scheme == "none" else result.u
@@ -270,14 +271,18 @@ class CBFShield:
         out.reference = ref
         return out
 
-    def _call_fused(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
-        """The fused kernel for every robot; robots with an empty polygon go through :func:`qp.solve`."""
+    def _call_fused(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput | None:
+        """The back end's fused step for every robot (None if it has none); robots with an
+        empty polygon go through :func:`qp.solve`."""
         n_envs, n_agents = u_nominal.shape[:2]
         radius = np.inf if self.neighbors is None else float(self.neighbors)
-        u, empty, n_rows, n_active, margin, env_margin = _compiled.shield_step(
+        step = self.backend.shield_step(
             sensed.positions, sensed.velocities, sensed.p_noise, sensed.v_noise, u_nominal,
-            code=schemes.get(self.scheme).code, params=self.params, radius=radius, limit_rows=self._limit_rows,
+            scheme=schemes.get(self.scheme), params=self.params, radius=radius, limit_rows=self._limit_rows,
         )  # fmt: skip
+        if step is None:
+            return None
+        u, empty, n_rows, n_active, margin, env_margin = step
         feasible = np.ones((n_envs, n_agents), dtype=bool)
         max_violation = np.zeros((n_envs, n_agents))
         status = np.zeros((n_envs, n_agents), dtype=np.int8)
@@ -303,7 +308,7 @@ class CBFShield:
                 envs = np.unique(env_idx)
                 env_margin[envs] = cbf.centralized_margin(
                     sensed.positions[envs], sensed.velocities[envs], u[envs], self.params,
-                    compute=self.compute, radius=self.radius,
+                    compute=self.backend, radius=self.radius,
                 )  # fmt: skip
         result = qp.QPResult(
             u=u,
@@ -390,12 +395,31 @@ class ShieldedEngine:
         margin = out.centralized_margin
         if margin is None:
             margin = cbf.centralized_margin(
-                engine.positions, engine.velocities, out.u, shield.params, compute=shield.compute, radius=shield.radius
+                engine.positions, engine.velocities, out.u, shield.params, compute=shield.backend, radius=shield.radius
             )
         result = engine.apply(out.u)
         self.stats.update(out.result.feasible, out.fallback_used, margin, result.nearest_distance, shield.tol)
         self.last, self.last_centralized = out, margin
         return result, out
+
+    def report(self, start_h: np.ndarray) -> ShieldReport:
+        """The last step's :class:`~cbf_marl.report.ShieldReport` of every robot, with each
+        robot's smallest ECBF at the episode's start ``start_h (B, N)``."""
+        out, shield = self.last, self.shield
+        assert out is not None and shield is not None and self.last_centralized is not None, "no shielded step yet"
+        res, stats = out.result, self.stats
+        shape = res.feasible.shape
+        centralized = np.broadcast_to(self.last_centralized[:, None], shape)
+        ratio = np.full(shape[0], np.nan) if self.last_cost_ratio is None else self.last_cost_ratio
+        first = stats.first_no_solution_step
+        return ShieldReport(
+            feasible=res.feasible, max_violation=res.max_violation, n_rows=res.n_rows, n_active=res.n_active,
+            correction=out.correction, margin=out.margin, fallback=fallback_codes(out.fallback_used, res.fallback),
+            status=res.status, centralized_margin=centralized, pair_condition_broken=centralized < -shield.tol,
+            no_solution_steps=stats.no_solution_steps,
+            first_no_solution_time=np.where(first < 0, np.nan, first * self.engine.scenario.dt),
+            cost_ratio=np.broadcast_to(ratio[:, None], shape), min_h=start_h, in_safe_set=start_h >= 0.0,
+        )  # fmt: skip
 
     def _measure_cost(self, sensed: Sensed, u_nominal: np.ndarray, out: ShieldOutput) -> None:
         """The cost of decentralization of the envs due this step: the scheme's total correction

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cbf_marl import CBFParams, InvalidArgumentError, UnknownNameError, centralized, rendezvous_v0
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.errors import InfeasibleQPError
 from cbf_marl.experiments import run_episodes
 from cbf_marl.qp import Status

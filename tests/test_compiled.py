@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from cbf_marl import _compiled, cbf
+from cbf_marl import _compiled, backends, cbf
+from cbf_marl.backends.numpy import least_violation_enumerate
 from cbf_marl.cbf import nearest_distance, pairwise_distance
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.errors import UnknownNameError, UnsafeStateError
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
@@ -80,8 +81,6 @@ def test_compiled_constraints_are_built_on_demand():
 def test_least_violation_kernel_equals_numpy():
     from helpers import random_problem
 
-    from cbf_marl import qp
-
     rng = np.random.default_rng(5)
     problems = [random_problem(rng, int(rng.integers(2, 30)), degenerate=i % 3 == 0) for i in range(2000)]
     m = max(len(p[1]) for p in problems)
@@ -91,8 +90,8 @@ def test_least_violation_kernel_equals_numpy():
     for i, (ai, bi, _) in enumerate(problems):
         norm = np.linalg.norm(ai, axis=1)
         a[i, : len(bi)], b[i, : len(bi)], mask[i, : len(bi)] = ai / norm[:, None], bi / norm, True
-    fast = qp._least_violation(a, b, mask, "numba")
-    ref = qp._least_violation_numpy(a, b, mask)
+    fast = backends.resolve("numba").least_violation(a, b, mask)
+    ref = least_violation_enumerate(a, b, mask)
     np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
     assert np.isfinite(ref).sum() > 500
 

@@ -15,7 +15,7 @@ from helpers import pd_episode
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from cbf_marl import InvalidArgumentError, rendezvous_v0
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 from cbf_marl.wrappers import SafetyFilter

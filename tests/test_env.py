@@ -6,7 +6,7 @@ import pytest
 from pettingzoo.test import max_cycles_test, parallel_api_test, parallel_seed_test, render_test
 
 from cbf_marl import InvalidArgumentError, UnknownNameError, UnsafeStateError, rendezvous_v0
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.policies import PDPolicy
 from cbf_marl.scenarios import CustomScenario, make_scenario
 
@@ -266,7 +266,7 @@ def test_initial_perturbation_distributions(distribution):
 
 
 def test_mistakes_fail_up_front_with_the_argument_named():
-    from cbf_marl.envs import RewardWeights
+    from cbf_marl.engine import RewardWeights
     from cbf_marl.wrappers import SafetyFilter
 
     env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=3, action_bound=np.inf)

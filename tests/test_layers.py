@@ -1,6 +1,7 @@
 """The package's layers point one way: every import, at the top of a module or inside a function."""
 
 import ast
+import re
 from pathlib import Path
 
 import cbf_marl
@@ -18,8 +19,9 @@ LAYERS = [
         "cbf_marl._registration",
     ],  # fmt: skip
     ["cbf_marl.schemes", "cbf_marl._compiled"],
+    ["cbf_marl.backends"],
     ["cbf_marl.cbf", "cbf_marl.qp", "cbf_marl.dynamics", "cbf_marl.centralized"],
-    ["cbf_marl.scenarios", "cbf_marl.stats", "cbf_marl.envs.engine"],
+    ["cbf_marl.scenarios", "cbf_marl.stats", "cbf_marl.engine", "cbf_marl.report"],
     ["cbf_marl.shield"],
     ["cbf_marl.envs", "cbf_marl.render", "cbf_marl.wrappers", "cbf_marl.rendezvous_v0", "cbf_marl.policies"],
     ["cbf_marl.experiments"],
@@ -35,7 +37,7 @@ def module_name(path: Path) -> str:
 
 def layer(module: str) -> int:
     if module == "cbf_marl":
-        return 2  # the package's own __init__ re-exports the math (cbf, qp) and the errors
+        return 3  # the package's own __init__ re-exports the math (cbf, qp) and the errors
     best = None
     for rank, prefixes in enumerate(LAYERS):
         for prefix in prefixes:
@@ -90,3 +92,31 @@ def test_no_import_cycles():
         if module not in state:
             visit(module, [module])
     assert len(state) > 20
+
+
+COMPARES_A_COMPUTE_NAME = re.compile(
+    r"""(==|!=|\bin)\s*[(\[{]?\s*["'](numpy|numba)["']|["'](numpy|numba)["']\s*(==|!=)|compute\s*(==|!=|\bin\b)"""
+)
+
+
+def test_only_the_back_ends_compare_compute_names():
+    """Every branch on ``compute`` is a method call on a back end object: no module outside
+    ``cbf_marl/backends/`` compares a compute name (``compute == "numba"``, ``in ("numpy", ...)``)."""
+    found = [
+        f"{path.relative_to(PACKAGE.parent)}:{number}: {line.strip()}"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        if "backends" not in path.relative_to(PACKAGE).parts
+        for number, line in enumerate(path.read_text().splitlines(), 1)
+        if COMPARES_A_COMPUTE_NAME.search(line.split("#")[0])
+    ]
+    assert not found, "\n".join(found)
+
+
+def test_the_pattern_finds_a_comparison():
+    assert COMPARES_A_COMPUTE_NAME.search('if self.compute == "numba":')
+    assert COMPARES_A_COMPUTE_NAME.search("if compute in ('numpy', 'auto'):")
+    assert not COMPARES_A_COMPUTE_NAME.search('backend = backends.resolve("numba")')
+
+
+def test_the_engine_sits_below_the_shield_and_the_env_above_it():
+    assert layer("cbf_marl.engine") < layer("cbf_marl.shield") < layer("cbf_marl.envs")

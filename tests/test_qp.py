@@ -5,7 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import nnls
 
-from cbf_marl import InfeasibleQPError, InvalidArgumentError, UnknownNameError, _compiled, qp
+from cbf_marl import InfeasibleQPError, InvalidArgumentError, UnknownNameError, _compiled, backends, qp
+from cbf_marl.backends.numpy import NumpyBackend, project_enumerate, project_incremental
 from cbf_marl.cbf import Constraints
 
 CLARABEL_TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10}
@@ -72,10 +73,10 @@ def test_incremental_equals_enumeration_reference(problems, fast):
     u, cons = pack(problems[:3000])
     rows = qp._UnitRows(cons.a[:, 0], cons.b[:, 0], cons.mask[:, 0], None)
     if fast == "compiled":
-        got = qp._solve_exact(u[:, 0], rows, 1e-6, compute="numba")
+        got = qp._solve_exact(u[:, 0], rows, 1e-6, backends.resolve("numba"))
     else:
-        got = qp._solve_exact(u[:, 0], rows, 1e-6, project=qp._project_incremental)
-    ref = qp._solve_exact(u[:, 0], rows, 1e-6, project=qp._project_enumerate)
+        got = qp._solve_exact(u[:, 0], rows, 1e-6, NumpyBackend(projection=project_incremental))
+    ref = qp._solve_exact(u[:, 0], rows, 1e-6, NumpyBackend(projection=project_enumerate))
     np.testing.assert_array_equal(got[1], ref[1])
     np.testing.assert_allclose(got[0][ref[1]], ref[0][ref[1]], atol=1e-9)
     np.testing.assert_allclose(got[2], ref[2], atol=1e-12)
@@ -226,7 +227,7 @@ def test_relax_fallback_is_the_minimiser_of_its_objective(problems):
 def test_least_violation_lp_of_many_robots_is_each_robots_own():
     """Above 40 rows the least violation is one block LP by constraint generation: every robot's
     value must be the one HiGHS gives for that robot alone on all of its rows."""
-    from cbf_marl.qp import _least_violation_lp
+    from cbf_marl.backends.numpy import least_violation_lp as block_lp
 
     rng = np.random.default_rng(11)
     n_robots, n_rows = 30, 99
@@ -236,7 +237,7 @@ def test_least_violation_lp_of_many_robots_is_each_robots_own():
     mask = rng.random((n_robots, n_rows)) < 0.9
     mask[0] = False  # a robot with no rows: -inf
     mask[1, 1:] = False  # one row: unbounded below, -inf
-    values = _least_violation_lp(a, b, mask)
+    values = block_lp(a, b, mask)
     assert values[0] == -np.inf and values[1] == -np.inf
     for r in range(2, n_robots):
         assert values[r] == pytest.approx(least_violation_lp(a[r][mask[r]], b[r][mask[r]]), abs=1e-9)

@@ -5,7 +5,7 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from cbf_marl import InfeasibleQPError, InvalidArgumentError, UnknownNameError, cbf, rendezvous_v0
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 from cbf_marl.wrappers import SafetyFilter

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cbf_marl import InvalidArgumentError, cbf, rendezvous_v0
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.experiments import run_episodes
 from cbf_marl.policies import PDPolicy
 from cbf_marl.scenarios import GOAL_SCENARIOS, jittered_grid, make_scenario

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cbf_marl import _compiled, _formulas, cbf, rendezvous_v0, schemes
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.errors import UnknownNameError
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, filter_schemes

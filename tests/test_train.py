@@ -36,7 +36,7 @@ def test_vec_env_shapes_autoreset_and_monitor():
         assert info["TimeLimit.truncated"] is True
         assert info["terminal_observation"].shape == obs[slot].shape
         assert info["episode"]["l"] == 5 and info["episode"]["r"] == pytest.approx(totals[slot], rel=1e-5)
-        assert info["no_solution_steps"] == 0
+        assert info["cbf_no_solution_steps"] == 0
     # after the automatic reset, the observation is the new episode's first one
     assert not np.array_equal(obs, np.stack([i["terminal_observation"] for i in infos]))
     assert inner.engine.steps.tolist() == [0, 0, 0]

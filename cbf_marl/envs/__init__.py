@@ -1,5 +1,5 @@
-"""The batched rendezvous engine and its PettingZoo view."""
+"""The PettingZoo environment: the batch-of-one view of :class:`cbf_marl.engine.RendezvousEngine`."""
 
-from cbf_marl.envs.engine import RendezvousEngine, RewardWeights, Sensed, StepResult
+from cbf_marl.envs.rendezvous import RendezvousEnv
 
-__all__ = ["RendezvousEngine", "RewardWeights", "Sensed", "StepResult"]
+__all__ = ["RendezvousEnv"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import warnings
 from typing import Any
 
@@ -12,23 +11,18 @@ from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
-from cbf_marl import cbf, qp
+from cbf_marl import cbf
 from cbf_marl._validation import check_choice
 from cbf_marl.cbf import nearest_distance, norm
-from cbf_marl.envs.engine import RendezvousEngine, RewardWeights, StepResult
+from cbf_marl.engine import RendezvousEngine, RewardWeights, StepResult
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
+from cbf_marl.report import ShieldReport
 from cbf_marl.scenarios import Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine, ShieldOutput
 
-_STATUS_NAMES = {int(status): status.name.lower() for status in qp.Status}
 INFO_FORMATS = ("nested", "flat")
 """How a shielded env reports (:meth:`RendezvousEnv.install_shield`)."""
-_FLAT_AT_RESET = {  # "flat" infos before the first step: the values of a robot with nothing to do
-    "cbf_feasible": True, "cbf_max_violation": 0.0, "cbf_n_rows": 0, "cbf_n_active": 0, "cbf_correction": 0.0,
-    "cbf_margin": math.inf, "cbf_fallback_used": False, "cbf_status": 0, "cbf_centralized_margin": math.inf,
-    "cbf_no_solution_steps": 0, "cbf_first_no_solution_time": math.nan, "cbf_pair_condition_broken": False,
-    "cbf_cost_ratio": math.nan,
-}  # fmt: skip
+# fmt: skip
 
 
 class RendezvousEnv(ParallelEnv, EzPickle):
@@ -101,7 +95,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     - ``action_bound``: bound of the action space; None (default) takes the scenario's
       :attr:`~cbf_marl.scenarios.Scenario.default_action_bound` (paper_2d: 5, the others: 1);
       ``np.inf`` for an unbounded space.
-    - ``reward_weights``: :class:`cbf_marl.envs.RewardWeights`.
+    - ``reward_weights``: :class:`cbf_marl.engine.RewardWeights`.
     - ``render_mode``: None, ``"rgb_array"`` or ``"human"`` (pygame window).
     - ``compute``: ``"auto"`` (default), ``"numpy"`` or ``"numba"`` (see :data:`cbf_marl.COMPUTES`).
     - any scenario field by keyword, e.g. ``radius=2.0``, ``gamma=5.0``, ``position_noise=0.02``.
@@ -178,7 +172,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         )
         self._shielded = ShieldedEngine(self.engine, None)
         self._info_format = "nested"
-        self._start_h: list[float] = [math.inf] * self.scenario.n_agents
+        self._start_h = np.full((1, self.scenario.n_agents), np.inf)
         self.possible_agents = [f"robot_{i}" for i in range(self.scenario.n_agents)]
         self.agents: list[str] = []
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
@@ -338,60 +332,24 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         return observations, rewards, terminations, truncations, infos
 
     def _add_reset_cbf_infos(self, infos: dict) -> None:
-        """``min_h``: robot i's smallest ECBF value (8) over its pairs, and ``in_safe_set``
-        (``min_h >= 0``): Theorem 2's invariance starts from states where every pair has h >= 0."""
+        """The report of a robot with nothing to do yet, with ``min_h``: robot i's smallest ECBF
+        value (8) over its pairs, and ``in_safe_set`` (``min_h >= 0``): Theorem 2's invariance
+        starts from states where every pair has h >= 0."""
         engine = self.engine
         params = self.scenario.cbf if self.shield is None else self.shield.params
-        self._start_h = cbf.lowest_h(engine.positions[0], engine.velocities[0], params).tolist()
-        for agent, lowest in zip(self.possible_agents, self._start_h, strict=True):
-            if self._info_format == "nested":
-                infos[agent]["cbf"] = {"min_h": lowest, "in_safe_set": lowest >= 0.0}
-            else:
-                infos[agent].update(_FLAT_AT_RESET, cbf_min_h=lowest, cbf_in_safe_set=lowest >= 0.0)
+        self._start_h = cbf.lowest_h(engine.positions[0], engine.velocities[0], params)[None]
+        self._add_cbf_infos(infos, ShieldReport.at_reset(self._start_h))
 
     def _add_step_cbf_infos(self, infos: dict, out: ShieldOutput) -> None:
-        res, stats = out.result, self.stats
-        assert self._shielded.last_centralized is not None  # set by the step that made ``out``
-        centralized = float(self._shielded.last_centralized[0])
-        assert self._shielded.shield is not None
-        broken = centralized < -self._shielded.shield.tol
-        ratios = self._shielded.last_cost_ratio
-        ratio = math.nan if ratios is None else float(ratios[0])
-        dt = self.scenario.dt
-        columns = zip(
-            res.feasible[0].tolist(), res.max_violation[0].tolist(), res.n_rows[0].tolist(),
-            res.n_active[0].tolist(), out.correction[0].tolist(), out.margin[0].tolist(),
-            out.fallback_used[0].tolist(), res.status[0].tolist(), stats.no_solution_steps[0].tolist(),
-            stats.first_no_solution_step[0].tolist(), strict=True,
-        )  # fmt: skip
-        for agent, (feasible, violation, rows, active, correction, margin, fell, status, steps, first), h in zip(
-            self.possible_agents, columns, self._start_h, strict=True
-        ):
-            if self._info_format == "flat":
-                infos[agent].update({
-                    "cbf_feasible": feasible, "cbf_max_violation": violation, "cbf_n_rows": rows,
-                    "cbf_n_active": active, "cbf_correction": correction, "cbf_margin": margin,
-                    "cbf_fallback_used": fell, "cbf_status": status, "cbf_centralized_margin": centralized,
-                    "cbf_no_solution_steps": steps, "cbf_first_no_solution_time": math.nan if first < 0 else first * dt,
-                    "cbf_min_h": h, "cbf_in_safe_set": h >= 0.0, "cbf_pair_condition_broken": broken,
-                    "cbf_cost_ratio": ratio,
-                })  # fmt: skip
-                continue
-            infos[agent]["cbf"] = {
-                "feasible": feasible,
-                "max_violation": violation,
-                "n_rows": rows,
-                "n_active": active,
-                "correction": correction,
-                "margin": margin,
-                "fallback": res.fallback if fell else None,
-                "status": _STATUS_NAMES[status],
-                "centralized_margin": centralized,
-                "no_solution_steps": steps,
-                "first_no_solution_time": None if first < 0 else first * dt,
-                "pair_condition_broken": broken,
-                "cost_ratio": None if math.isnan(ratio) else ratio,
-            }
+        self._add_cbf_infos(infos, self._shielded.report(self._start_h))
+
+    def _add_cbf_infos(self, infos: dict, report: ShieldReport) -> None:
+        if self._info_format == "flat":
+            for agent, record in zip(self.possible_agents, report.flat(0), strict=True):
+                infos[agent].update(record)
+        else:
+            for agent, record in zip(self.possible_agents, report.nested(0), strict=True):
+                infos[agent]["cbf"] = record
 
     def _observations(self) -> dict:
         obs = self.engine.observations()[0]
@@ -401,7 +359,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         engine = self.engine
         if result is None:
             goal = norm(engine.goals[0] - engine.positions[0])
-            nearest = nearest_distance(engine.positions, compute=engine.compute)[0]
+            nearest = nearest_distance(engine.positions, compute=engine.backend)[0]
             success = bool(engine.success()[0])
         else:
             goal, nearest, success = result.goal_distance[0], result.nearest_distance[0], bool(result.success[0])

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from cbf_marl import _compiled, cbf
-from cbf_marl.envs import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.experiments.executors import Chunk, chunk_seeds, concatenate, episode_chunks, make_executor, run_chunks
 from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.experiments.tables import markdown_table, wilson_interval, write_csv
@@ -641,9 +641,8 @@ def robot_effects(out: Path, seed: int = 0, compute: str = "auto") -> list[dict]
 
 def _versions() -> dict[str, str]:
     versions = {"python": platform.python_version(), "platform": platform.platform()}
-    from cbf_marl import _compiled
 
-    versions["compute"] = "numba kernels" if _compiled.HAVE_NUMBA else "numpy"
+    versions["compute"] = "numba kernels" if _compiled.HAVE_NUMBA else "numpy"  # what "auto" runs here
     for name in (
         "cbf-marl",
         "numpy",
@@ -672,9 +671,8 @@ def reproduce(config: ReproduceConfig) -> dict:
     chunks = table3_chunks(config)
     if config.sweep:
         chunks += sensitivity_chunks(config) + perturbation_chunks(config)
-    if _compiled.resolve(config.compute) == "numba":
-        progress.say("loading the compiled kernels (a first run compiles them: a few seconds)")
-        run_episodes(scenario_2d, "symmetric", seeds=[0], steps=2, compute=config.compute)  # compiles here, once
+    progress.say("warming up the compute back end (numba compiles its kernels on a first run: a few seconds)")
+    run_episodes(scenario_2d, "symmetric", seeds=[0], steps=2, compute=config.compute)  # compiles here, once
     executor = make_executor(config.executor, config.ray_address, workers=config.workers)
     where = f"{config.executor} executor" + (f", {executor.workers} worker(s)" if config.executor == "local" else "")
     summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()}}

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbf_marl.cbf import norm
-from cbf_marl.envs.engine import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 

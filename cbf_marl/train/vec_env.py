@@ -5,6 +5,9 @@ slot ``e * N + i`` is robot ``i`` of env ``e``. Actions are the nominal inputs `
 shield filters them before the engine steps. Episodes end by truncation at ``max_cycles`` for
 all robots of an env together; the env then resets automatically, and each of its slots'
 ``infos`` carries ``terminal_observation`` and ``TimeLimit.truncated = True`` as SB3 expects.
+Every slot's info is the shield's flat report (:meth:`cbf_marl.report.ShieldReport.flat`: the
+``cbf_*`` keys of ``SafetyFilter(infos="flat")``) plus ``collision``; at an episode's end also
+``success``.
 """
 
 from __future__ import annotations
@@ -15,7 +18,8 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from cbf_marl.envs import RendezvousEngine, RewardWeights
+from cbf_marl.cbf import lowest_h
+from cbf_marl.engine import RendezvousEngine, RewardWeights
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
@@ -66,12 +70,20 @@ class RendezvousVecEnv(VecEnv):
         super().__init__(n_envs * scenario.n_agents, obs_space, act_space)
         self._actions: np.ndarray | None = None
         self._needs_reset = True
+        self._start_h = np.full((n_envs, scenario.n_agents), np.inf)
 
     def _env_seeds(self) -> list[int | None]:
         return [self._seeds[e * self.n_agents] for e in range(self.n_envs_inner)]
 
+    def _reset_envs(self, env_ids: np.ndarray | None = None, seeds: list[int | None] | None = None) -> None:
+        """Reset envs (all by default) and record each robot's smallest ECBF at the start."""
+        self.shielded.reset(seeds, env_ids)
+        engine, params = self.engine, self.shielded.shield.params  # type: ignore[union-attr]
+        for e in range(self.n_envs_inner) if env_ids is None else env_ids:
+            self._start_h[e] = lowest_h(engine.positions[e], engine.velocities[e], params)
+
     def reset(self) -> np.ndarray:
-        self.shielded.reset(self._env_seeds())
+        self._reset_envs(seeds=self._env_seeds())
         self._reset_seeds()
         self._needs_reset = False
         return self.engine.observations().reshape(self.num_envs, -1)
@@ -91,27 +103,17 @@ class RendezvousVecEnv(VecEnv):
         rewards = result.rewards.astype(np.float32)
         obs = self.engine.observations()
         done_envs = np.flatnonzero(result.truncated)
-        infos: list[dict[str, Any]] = []
-        feasible = out.result.feasible
-        for e in range(self.n_envs_inner):  # one info dict per slot, as SB3's API requires
-            for i in range(self.n_agents):
-                infos.append(
-                    {
-                        "cbf_feasible": bool(feasible[e, i]),
-                        "correction": float(out.correction[e, i]),
-                        "collision": bool(result.collision[e, i]),
-                    }
-                )
+        infos: list[dict[str, Any]] = self.shielded.report(self._start_h).flat_slots()  # one per slot, as SB3 asks
+        for slot, collided in zip(infos, result.collision.ravel().tolist(), strict=True):
+            slot["collision"] = collided
         if done_envs.size:
-            stats = self.shielded.stats
             for e in done_envs:
                 for i in range(self.n_agents):
                     slot = infos[e * self.n_agents + i]
                     slot["terminal_observation"] = obs[e, i].copy()
                     slot["TimeLimit.truncated"] = True
                     slot["success"] = bool(result.success[e])
-                    slot["no_solution_steps"] = int(stats.no_solution_steps[e, i])
-            self.shielded.reset(None, done_envs)
+            self._reset_envs(done_envs)
             obs = self.engine.observations()
         dones = np.repeat(result.truncated, self.n_agents)
         return obs.reshape(self.num_envs, -1), rewards.reshape(-1), dones, infos

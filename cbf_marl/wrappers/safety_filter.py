@@ -40,11 +40,12 @@ class SafetyFilter(BaseParallelWrapper):
         u_max: input limit ``|u| <= u_max`` as extra rows (16-gon), or None.
         tol: no-solution threshold on the least worst violation of unit-scaled rows (>= 0).
         compute: ``"auto"`` (default), ``"numpy"`` or ``"numba"``.
-        infos: ``"nested"`` (default: ``infos[agent]["cbf"]`` below) or ``"flat"``: the same values
-            as ``cbf_<key>`` entries of ``infos[agent]``, all numbers or bools and the same keys at
-            reset and step (``fallback`` becomes ``cbf_fallback_used``, ``status`` its
-            :class:`~cbf_marl.qp.Status` code, a missing time NaN, and ``min_h`` / ``in_safe_set``
-            those of the episode's start), for clients that make tensors of infos (TorchRL).
+        infos: ``"nested"`` (default: ``infos[agent]["cbf"]`` below) or ``"flat"``: the same keys
+            and values as ``cbf_<key>`` entries of ``infos[agent]``, all numbers or bools (``status``
+            its :class:`~cbf_marl.qp.Status` code, ``fallback`` its index in
+            :data:`cbf_marl.qp.FALLBACKS` or -1, a missing number NaN), for clients that make
+            tensors of infos (TorchRL). Both are views of one :class:`cbf_marl.report.ShieldReport`,
+            as are the SB3 VecEnv's infos.
         cost_every: every this many steps, solve the centralized QP on the same state on the side
             and report the cost of decentralization (``cost_ratio`` below; 0: never).
 
@@ -64,11 +65,13 @@ class SafetyFilter(BaseParallelWrapper):
     | first_no_solution_time | time (s) of its first no-solution step, or None |
     | pair_condition_broken | the applied inputs broke (10) of some pair this step (below ``-tol``) |
     | cost_ratio | with ``cost_every=k``, every k-th step: total correction over the centralized QP's (else None) |
+    | min_h | robot i's smallest ECBF value (8) over its pairs at the episode's start |
+    | in_safe_set | ``min_h >= 0``: Theorem 2's invariance starts from states where every pair has ``h >= 0`` |
 
-    After ``reset`` it holds ``min_h``, robot i's smallest ECBF value (8) over its pairs, and
-    ``in_safe_set`` (``min_h >= 0``): Theorem 2's invariance starts from states where every
-    pair has ``h >= 0``; from others robots may still dip below r_s. The same totals for the
-    whole episode are in :attr:`stats` (a :class:`~cbf_marl.stats.ShieldStats`).
+    After ``reset`` the same keys hold the values of a robot with nothing to do yet (feasible,
+    no rows, no correction) and the start's ``min_h``; from states outside the safe set robots
+    may still dip below r_s. The same totals for the whole episode are in :attr:`stats` (a
+    :class:`~cbf_marl.stats.ShieldStats`).
     """
 
     def __init__(

@@ -6,41 +6,16 @@ view of this engine, so dynamics, observations, rewards and infos have one imple
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
-from cbf_marl import _compiled, dynamics
-from cbf_marl._formulas import step_reward
+from cbf_marl import backends
 from cbf_marl._validation import as_float_array
 from cbf_marl.cbf import nearest_distance, norm
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.params import COLLISION_TOL
-from cbf_marl.scenarios import Scenario
-
-
-@dataclass(frozen=True)
-class RewardWeights:
-    """Weights of the dense rendezvous reward of robot i at each step:
-
-    ``progress * (|g - p_i|_before - |g - p_i|_after) - effort * |u_i|^2 dt - collision * c_i``
-
-    where ``c_i`` is 1 while another robot is closer than ``r_s - COLLISION_TOL`` to robot i
-    (:data:`cbf_marl.params.COLLISION_TOL`, the definition every count uses). Weights are finite.
-    """
-
-    progress: float = 1.0
-    effort: float = 0.01
-    collision: float = 1.0
-
-    def __post_init__(self) -> None:
-        for name in ("progress", "effort", "collision"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-                raise InvalidArgumentError(f"RewardWeights.{name} must be a finite number, got {value!r}")
-            if not np.isfinite(value):
-                raise InvalidArgumentError(f"RewardWeights.{name} must be a finite number, got {value!r}")
+from cbf_marl.scenarios import RewardWeights, Scenario, Transition
 
 
 class Sensed:
@@ -142,7 +117,8 @@ class RendezvousEngine:
                 f"reward_weights must be a RewardWeights or None, got {type(reward_weights).__name__}"
             )
         self.reward_weights = reward_weights or RewardWeights()
-        self.compute = _compiled.resolve(compute)
+        self.backend = backends.resolve(compute)
+        self.compute = self.backend.name
         self.max_cycles = scenario.max_cycles
         shape = (self.n_envs, self.n_agents, 2)
         self.goals = np.broadcast_to(scenario.nominal_goals(), shape).copy()
@@ -160,7 +136,7 @@ class RendezvousEngine:
     @property
     def obs_dim(self) -> int:
         """Length of one robot's observation."""
-        return 4 + 5 * self.k_neighbors
+        return self.scenario.observation_dim(self.k_neighbors)
 
     @property
     def collision_limit(self) -> float:
@@ -215,9 +191,9 @@ class RendezvousEngine:
                         f"{len(ids)} reset envs, got {positions.shape} and {velocities.shape}"
                     )
                 pairs = zip(positions, velocities, strict=True)
-                explicit = [self.scenario.check_state(p, v, self.compute) for p, v in pairs]
+                explicit = [self.scenario.check_state(p, v, self.backend) for p, v in pairs]
             else:
-                explicit = [self.scenario.check_state(positions, velocities, self.compute)] * len(ids)
+                explicit = [self.scenario.check_state(positions, velocities, self.backend)] * len(ids)
         if goals is not None:
             goals = as_float_array("goals", goals, last_dims=(2,), min_ndim=2)
             if goals.shape not in ((self.n_agents, 2), (len(ids), self.n_agents, 2)):
@@ -229,7 +205,7 @@ class RendezvousEngine:
             if seeds is not None and seeds[slot] is not None:
                 self._rngs[env] = np.random.default_rng(seeds[slot])
             if explicit is None:
-                self.positions[env], self.velocities[env] = self.scenario.initial_state(self._rngs[env], self.compute)
+                self.positions[env], self.velocities[env] = self.scenario.initial_state(self._rngs[env], self.backend)
             else:
                 self.positions[env], self.velocities[env] = explicit[slot]
             self.goals[env] = self.scenario.draw_goals(self._rngs[env]) if goals is None else goals[slot]
@@ -263,41 +239,28 @@ class RendezvousEngine:
         return noise
 
     def observations(self) -> np.ndarray:
-        """``(B, N, 4 + 5K)`` float32 observations (see the class docstring)."""
+        """``(B, N, obs_dim)`` float32 observations: the scenario's
+        :meth:`~cbf_marl.scenarios.Scenario.observation` of what each robot senses, with its
+        ``K`` nearest sensed neighbours found here."""
         sensed = self.sense()
-        parts = [sensed.goal_offset, sensed.v_self]
         k = self.k_neighbors
-        if k:
+        present = min(k, self.n_agents - 1)
+        order = self.backend.k_nearest(self.positions, present) if k and sensed.p_noise is None else None
+        if order is not None:  # O(N k) memory: no (B, N, N) arrays
+            rows = np.arange(self.n_envs)[:, None, None]
+            near_p = self.positions[rows, order] - self.positions[:, :, None, :]
+            near_v = self.velocities[rows, order] - self.velocities[:, :, None, :]
+        elif k:
             n = self.n_agents
-            present = min(k, n - 1)
-            if self.compute == "numba" and sensed.p_noise is None and n >= _compiled.GRID_MIN_AGENTS:
-                order = self._k_nearest(present)  # O(N k) memory: no (B, N, N) arrays
-                rows = np.arange(self.n_envs)[:, None, None]
-                near_p = self.positions[rows, order] - self.positions[:, :, None, :]
-                near_v = self.velocities[rows, order] - self.velocities[:, :, None, :]
-            else:
-                p_rel = sensed.p_rel
-                dist = p_rel[..., 0] * p_rel[..., 0] + p_rel[..., 1] * p_rel[..., 1]
-                dist[:, np.arange(n), np.arange(n)] = np.inf
-                order = np.argsort(dist, axis=-1, kind="stable")[..., :present]
-                near_p = np.take_along_axis(p_rel, order[..., None], axis=2)
-                near_v = np.take_along_axis(sensed.v_rel, order[..., None], axis=2)
-            block = np.zeros((self.n_envs, n, k, 5))
-            block[:, :, :present, 0:2] = near_p
-            block[:, :, :present, 2:4] = near_v
-            block[:, :, :present, 4] = 1.0
-            parts.append(block.reshape(self.n_envs, n, 5 * k))
-        return np.concatenate(parts, axis=-1).astype(np.float32)
-
-    def _k_nearest(self, k: int) -> np.ndarray:
-        """``(B, N, k)`` indices of each robot's k nearest others (true state), via a grid."""
-        extent = np.ptp(self.positions, axis=1).max(axis=0)
-        area = max(float(extent[0] * extent[1]), float(extent.max()) ** 2 / self.n_agents, 1e-18)
-        cell = 2.0 * float(np.sqrt(area * (k + 1) / (np.pi * self.n_agents)))  # about 4 (k + 1) robots in reach
-        grid = _compiled.grid(self.positions, cell)
-        out = np.empty((self.n_envs, self.n_agents, k), dtype=np.int64)
-        _compiled.pick("k_nearest", self.n_envs * self.n_agents * 40)(self.positions, k, cell, *grid, out)
-        return out
+            p_rel = sensed.p_rel
+            dist = p_rel[..., 0] * p_rel[..., 0] + p_rel[..., 1] * p_rel[..., 1]
+            dist[:, np.arange(n), np.arange(n)] = np.inf
+            order = np.argsort(dist, axis=-1, kind="stable")[..., :present]
+            near_p = np.take_along_axis(p_rel, order[..., None], axis=2)
+            near_v = np.take_along_axis(sensed.v_rel, order[..., None], axis=2)
+        else:
+            near_p = near_v = np.zeros((self.n_envs, self.n_agents, 0, 2))
+        return self.scenario.observation(sensed.goal_offset, sensed.v_self, near_p, near_v, k)
 
     def state(self) -> np.ndarray:
         """``(B, 4N + 1)`` float64 global state: positions (N x 2, row-major), velocities, step."""
@@ -324,36 +287,44 @@ class RendezvousEngine:
         return self.apply(self.check_inputs(inputs))
 
     def apply(self, inputs: np.ndarray) -> StepResult:
-        """:meth:`step` with inputs already checked (float64, ``(B, N, 2)``, finite): the shield's."""
+        """:meth:`step` with inputs already checked (float64, ``(B, N, 2)``, finite): the shield's.
+
+        The engine steps the physics (the back end's :meth:`~cbf_marl.backends.base.Backend.advance`)
+        and measures distances and collisions; the scenario (the task) computes the rewards and
+        success (:meth:`~cbf_marl.scenarios.Scenario.reward`, :meth:`~cbf_marl.scenarios.Scenario.success`).
+        """
         sc = self.scenario
         inputs = self._actuate(inputs)
         if sc.rail:
             inputs = inputs.copy()
             inputs[..., 1] = 0.0
-        positions, velocities, goal_distance, success, finite, pairs = self._advance(inputs)
-        if not finite.all():
-            envs = np.flatnonzero(~finite).tolist()
+        after = self.backend.advance(
+            self.positions, self.velocities, inputs, self.goals,
+            mass=sc.cbf.mass, dt=sc.dt, goal_radius=sc.goal_radius, success_speed=sc.success_speed,
+        )  # fmt: skip
+        if not after.finite.all():
+            envs = np.flatnonzero(~after.finite).tolist()
             raise InvalidArgumentError(
                 f"actions: the inputs (largest |u| = {float(np.abs(inputs).max()):.3g}) drove the state of "
                 f"env(s) {envs[:10]} to infinity at step {int(self.steps.max()) + 1}; the step was not taken"
             )
-        self.positions, self.velocities = positions, velocities
+        before = self.positions, self.velocities, self._goal_distance
+        self.positions, self.velocities = after.positions, after.velocities
         self.steps += 1
         self._sensed = None
-        if pairs is None:
-            nearest = nearest_distance(self.positions, compute=self.compute)
-            collision = nearest < self.collision_limit
-            w = self.reward_weights
-            rewards = step_reward(
-                self._goal_distance, goal_distance, inputs[..., 0], inputs[..., 1], collision,
-                w.progress, w.effort, w.collision, sc.dt,
-            )  # fmt: skip
-        else:
-            nearest, collision, rewards = pairs
-        self._goal_distance = goal_distance
+        nearest = after.nearest
+        if nearest is None:
+            nearest = nearest_distance(self.positions, compute=self.backend)
+        collision = nearest < self.collision_limit
+        transition = Transition(
+            before[0], before[1], after.positions, after.velocities, inputs, self.goals,
+            before[2], after.goal_distance, collision, sc.dt,
+        )  # fmt: skip
+        success = after.success if self._default_success else sc.success(after.goal_distance, after.velocities)
+        self._goal_distance = after.goal_distance
         return StepResult(
-            rewards=rewards,
-            goal_distance=goal_distance,
+            rewards=sc.reward(transition, self.reward_weights),
+            goal_distance=after.goal_distance,
             nearest_distance=nearest,
             collision=collision,
             success=success,
@@ -361,33 +332,10 @@ class RendezvousEngine:
             applied=inputs,
         )
 
-    def _advance(self, inputs: np.ndarray):
-        """The state after one step with ``inputs`` (as the robots receive them), each robot's
-        goal distance, ``success (B,)``, whether each env's new state is finite ``(B,)``, and
-        ``(nearest, collision, rewards)`` when the compiled pass computed them (below
-        ``GRID_MIN_AGENTS`` robots, where every pair is looked at), else None."""
-        sc = self.scenario
-        if self.compute == "numpy":
-            positions, velocities = dynamics.step(self.positions, self.velocities, inputs, mass=sc.cbf.mass, dt=sc.dt)
-            finite = np.isfinite(positions).all(axis=(1, 2)) & np.isfinite(velocities).all(axis=(1, 2))
-            goal_distance = norm(self.goals - positions)
-            return positions, velocities, goal_distance, self._success(goal_distance, velocities), finite, None
-        shape = (self.n_envs, self.n_agents)
-        positions, velocities = np.empty_like(self.positions), np.empty_like(self.velocities)
-        goal_distance = np.empty(shape)
-        success, finite = np.empty(self.n_envs, dtype=np.bool_), np.empty(self.n_envs, dtype=np.bool_)
-        pairs = self.n_agents < _compiled.GRID_MIN_AGENTS
-        size = shape if pairs else (0, 0)
-        nearest, collision, rewards = np.empty(size), np.empty(size, dtype=np.bool_), np.empty(size)
-        w = self.reward_weights
-        kernel = _compiled.pick("advance", self.n_envs * self.n_agents * (self.n_agents if pairs else 1))
-        kernel(
-            *(np.ascontiguousarray(x, dtype=np.float64) for x in (self.positions, self.velocities, inputs, self.goals)),
-            self._goal_distance, sc.cbf.mass, sc.dt, sc.goal_radius, sc.success_speed, self.collision_limit,
-            w.progress, w.effort, w.collision,
-            positions, velocities, goal_distance, nearest, collision, rewards, success, finite,
-        )  # fmt: skip
-        return positions, velocities, goal_distance, success, finite, (nearest, collision, rewards) if pairs else None
+    @property
+    def _default_success(self) -> bool:
+        """The scenario keeps :meth:`Scenario.success`, which the back end computes with the step."""
+        return type(self.scenario).success is Scenario.success
 
     def _actuate(self, commands: np.ndarray) -> np.ndarray:
         """What the robots receive for ``commands``: delayed by ``control_delay`` steps, through
@@ -407,11 +355,7 @@ class RendezvousEngine:
         return inputs
 
     def success(self, goal_distance: np.ndarray | None = None) -> np.ndarray:
-        """``(B,)`` success: every robot within the success radius of its goal and slow."""
+        """``(B,)`` the scenario's success on the current state (every robot at its goal and slow)."""
         if goal_distance is None:
             goal_distance = norm(self.goals - self.positions)
-        return self._success(goal_distance, self.velocities)
-
-    def _success(self, goal_distance: np.ndarray, velocities: np.ndarray) -> np.ndarray:
-        sc = self.scenario
-        return np.all((goal_distance <= sc.goal_radius) & (norm(velocities) <= sc.success_speed), axis=-1)
+        return self.scenario.success(goal_distance, self.velocities)

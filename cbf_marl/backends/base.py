@@ -1,0 +1,151 @@
+"""The compute back-end protocol: what a shielded step asks of the arithmetic, array in, array out.
+
+A back end runs the library's formulas (:mod:`cbf_marl._formulas`, :mod:`cbf_marl.schemes`) on
+plain arrays. Everything above it (:mod:`cbf_marl.cbf`, :mod:`cbf_marl.qp`, the shield, the
+engine) holds a back end object and calls its methods; none compares a ``compute=`` name.
+Arrays are float64 numpy arrays with a leading env axis ``B`` unless said otherwise; ``params``
+is a :class:`~cbf_marl.params.CBFParams` and ``scheme`` a :class:`~cbf_marl.schemes.Scheme`.
+
+Two back ends ship: :class:`~cbf_marl.backends.numpy.NumpyBackend` (the reference, no compiled
+code) and :class:`~cbf_marl.backends.numba.NumbaBackend` (the kernels of
+:mod:`cbf_marl._kernel_source`, compiled from the same formulas). A new one (torch, say) is a
+module with a class implementing :class:`Backend` and one entry in
+:data:`cbf_marl.backends.BACKENDS`; docs/architecture.md has the recipe.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
+
+from cbf_marl.params import CBFParams
+from cbf_marl.schemes import Scheme
+
+
+class FusedStep(NamedTuple):
+    """What :meth:`Backend.shield_step` returns for every robot of every env.
+
+    Attributes:
+        u: ``(B, N, 2)`` each robot's QP solution (not a solution where ``empty``).
+        empty: ``(B, N)`` bool, the robot's polygon is empty: the caller solves it exactly.
+        n_rows: ``(B, N)`` rows of each robot (CBF rows within the radius, then limit rows).
+        n_active: ``(B, N)`` rows active at ``u`` (within :data:`cbf_marl._formulas.ACTIVE`).
+        margin: ``(B, N)`` ``min_k (b_k - a_k . u)`` in the rows' own units (``inf`` with none).
+        env_margin: ``(B,)`` each env's lowest (10) with ``u`` on the true state (pairs within
+            the radius), or None when the back end did not compute it with the step.
+    """
+
+    u: np.ndarray
+    empty: np.ndarray
+    n_rows: np.ndarray
+    n_active: np.ndarray
+    margin: np.ndarray
+    env_margin: np.ndarray | None
+
+
+class Advanced(NamedTuple):
+    """What :meth:`Backend.advance` returns: one step of the double integrator (1).
+
+    Attributes:
+        positions, velocities: ``(B, N, 2)`` the state after the step.
+        goal_distance: ``(B, N)`` each robot's distance to its goal after the step.
+        success: ``(B,)`` every robot within ``goal_radius`` of its goal and not faster than
+            ``success_speed``.
+        finite: ``(B,)`` the new state is finite.
+        nearest: ``(B, N)`` each robot's distance to its nearest other robot after the step,
+            or None when the back end left it to :meth:`Backend.nearest_distance`.
+    """
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    goal_distance: np.ndarray
+    success: np.ndarray
+    finite: np.ndarray
+    nearest: np.ndarray | None
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """The arithmetic a shielded step needs. Every method takes and returns numpy arrays.
+
+    Attributes:
+        name: the ``compute=`` name this back end answers to (``"numpy"``, ``"numba"``, ...).
+    """
+
+    name: str
+
+    def dense_rows(
+        self, positions: np.ndarray, velocities: np.ndarray, mask: np.ndarray, scheme: Scheme, params: CBFParams
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows of ``scheme`` from the true state ``(B, N, 2)`` where ``mask (B, N, N)``:
+        ``a (B, N, N, 2)`` (``2 (T_c / m) n``), ``b (B, N, N)`` (zero where masked) and
+        ``coincident (B, N, N)`` bool, masked pairs closer than :data:`~cbf_marl._formulas.COINCIDENT`."""
+        ...
+
+    def project(
+        self, u0: np.ndarray, a: np.ndarray, b: np.ndarray, mask: np.ndarray, scale: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Each robot's exact projection of ``u0 (R, 2)`` onto ``{a . u <= b}`` (rows
+        ``(R, M, 2)``, ``(R, M)``, ``mask (R, M)``, each applying row of norm ``scale``):
+        ``(u (R, 2), found (R,), n_active (R,) or None)``; ``found`` False: the polygon is empty."""
+        ...
+
+    def least_violation(self, a_hat: np.ndarray, b_hat: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """``(R,)`` exact ``min_u max_k (a_k . u - b_k)`` of unit rows (``-inf``: unbounded)."""
+        ...
+
+    def shield_step(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        p_noise: np.ndarray | None,
+        v_noise: np.ndarray | None,
+        u_nominal: np.ndarray,
+        *,
+        scheme: Scheme,
+        params: CBFParams,
+        radius: float,
+        limit_rows: tuple[np.ndarray, np.ndarray] | None,
+    ) -> FusedStep | None:
+        """Rows of ``scheme`` and every robot's QP in one pass, from the state ``(B, N, 2)`` with
+        sensing noise ``(B, N, N, 2)`` (or None), a sensing ``radius`` (``inf``: every robot) and
+        input-limit rows ``(a (K, 2), b (K,))``; None if this back end has no fused step (the
+        caller then builds the rows and calls :meth:`project`)."""
+        ...
+
+    def nearest_distance(self, positions: np.ndarray) -> np.ndarray:
+        """``(B, N)`` each robot's distance to its nearest other robot, from ``(B, N, 2)``."""
+        ...
+
+    def centralized_margin(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        inputs: np.ndarray,
+        params: CBFParams,
+        radius: float | None,
+    ) -> np.ndarray:
+        """``(B,)`` each env's lowest (10) over its pairs (within ``radius``; None: every pair)
+        with the applied ``inputs``; ``+inf`` where no pair counts."""
+        ...
+
+    def k_nearest(self, positions: np.ndarray, k: int) -> np.ndarray | None:
+        """``(B, N, k)`` indices of each robot's ``k`` nearest others on the true state, nearest
+        first, ties by index; None if this back end leaves it to a sort of the sensed distances."""
+        ...
+
+    def advance(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        inputs: np.ndarray,
+        goals: np.ndarray,
+        *,
+        mass: float,
+        dt: float,
+        goal_radius: float,
+        success_speed: float,
+    ) -> Advanced:
+        """One step ``dt`` of every robot with ``inputs`` held (the double integrator (1))."""
+        ...

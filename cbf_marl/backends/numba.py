@@ -1,0 +1,169 @@
+"""The numba back end: the kernels of :mod:`cbf_marl._kernel_source`, compiled from the formulas.
+
+:mod:`cbf_marl._compiled` writes and loads the compiled module; this class is the one place
+that calls its kernels, each through :meth:`NumbaBackend._kernel` (serial, or parallel from
+:data:`~cbf_marl._compiled.PARALLEL_MIN_WORK` pair evaluations). Results agree with
+:class:`~cbf_marl.backends.numpy.NumpyBackend` bit for bit where the tests say so
+(``tests/test_compiled.py``), to round-off elsewhere.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cbf_marl import _compiled
+from cbf_marl._compiled import GRID_MIN_AGENTS, grid
+from cbf_marl.backends.base import Advanced, FusedStep
+from cbf_marl.backends.numpy import ENUMERATE_MAX_ROWS, least_violation_lp
+from cbf_marl.params import CBFParams
+from cbf_marl.schemes import Scheme
+
+_NO_NOISE = np.zeros((0, 0, 0, 2))
+_NO_GRID = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 2), dtype=np.int64), 1)
+_NO_LIMITS = (np.zeros((0, 2)), np.zeros(0))
+
+
+def _flat(*arrays: np.ndarray) -> list[np.ndarray]:
+    """C-contiguous float64 ``(B, N, 2)`` copies (views where they already are)."""
+    return [np.ascontiguousarray(x, dtype=np.float64).reshape(-1, *x.shape[-2:]) for x in arrays]
+
+
+class NumbaBackend:
+    """Compiled kernels (the ``fast`` extra); see :class:`~cbf_marl.backends.base.Backend`."""
+
+    name = "numba"
+
+    def __init__(self) -> None:
+        if not _compiled.HAVE_NUMBA:
+            from cbf_marl.errors import MissingDependencyError
+
+            raise MissingDependencyError("compute='numba' needs numba", extra="fast")
+
+    @staticmethod
+    def _kernel(name: str, work: int):
+        return _compiled.pick(name, work)
+
+    def dense_rows(self, positions, velocities, mask, scheme: Scheme, params: CBFParams):
+        p, v = _flat(positions, velocities)
+        a = np.empty((*mask.shape, 2))
+        b = np.empty(mask.shape)
+        coincident = np.empty(mask.shape, dtype=bool)
+        self._kernel("dense_rows", mask.size)(
+            p, v, np.ascontiguousarray(mask), scheme.code, params.t_c, params.gamma, params.r_s, params.mass,
+            a, b, coincident,
+        )  # fmt: skip
+        return a, b, coincident
+
+    def project(self, u0, a, b, mask, scale):
+        u = np.empty_like(u0)
+        found = np.empty(u0.shape[0], dtype=bool)
+        n_active = np.empty(u0.shape[0], dtype=np.int64)
+        self._kernel("solve_rows", u0.shape[0] * mask.shape[1])(
+            np.ascontiguousarray(a), np.ascontiguousarray(b), np.ascontiguousarray(mask), scale,
+            np.ascontiguousarray(u0), u, found, n_active,
+        )  # fmt: skip
+        return u, found, n_active
+
+    def least_violation(self, a_hat, b_hat, mask):
+        out = np.full(a_hat.shape[0], -np.inf)
+        if a_hat.shape[0] == 0:
+            return out
+        many = mask.sum(axis=-1) > ENUMERATE_MAX_ROWS
+        if many.any():
+            out[many] = least_violation_lp(a_hat[many], b_hat[many], mask[many])
+        few = ~many
+        if few.any():
+            result = np.empty(int(few.sum()))
+            work = int(few.sum()) * mask.shape[1] ** 3 // 6
+            self._kernel("least_violation", work)(
+                np.ascontiguousarray(a_hat[few]), np.ascontiguousarray(b_hat[few]), np.ascontiguousarray(mask[few]),
+                result,
+            )  # fmt: skip
+            out[few] = result
+        return out
+
+    def shield_step(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        p_noise: np.ndarray | None,
+        v_noise: np.ndarray | None,
+        u_nominal: np.ndarray,
+        *,
+        scheme: Scheme,
+        params: CBFParams,
+        radius: float,
+        limit_rows: tuple[np.ndarray, np.ndarray] | None,
+    ) -> FusedStep:
+        """The ``shield`` kernel. With a finite radius, no noise and at least
+        :data:`~cbf_marl._compiled.GRID_MIN_AGENTS` robots, each robot looks up its candidates in
+        a uniform grid of cell size ``radius``; the env margin comes with the step up to
+        ``_kernel_source.BLOCK`` robots (a block holds whole envs)."""
+        n_envs, n_agents = u_nominal.shape[:2]
+        u = np.empty((n_envs, n_agents, 2))
+        empty = np.empty((n_envs, n_agents), dtype=np.bool_)
+        n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
+        n_active = np.empty((n_envs, n_agents), dtype=np.int64)
+        margin = np.empty((n_envs, n_agents))
+        env_margin = np.empty(n_envs if n_agents <= _compiled.BLOCK else 0)
+        cells, candidates = _NO_GRID, n_agents
+        if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
+            cells, candidates = grid(positions, radius), min(n_agents, 32)  # about the neighbours in 3 x 3 cells
+        self._kernel("shield", n_envs * n_agents * candidates)(
+            np.ascontiguousarray(positions), np.ascontiguousarray(velocities),
+            _NO_NOISE if p_noise is None else p_noise, _NO_NOISE if v_noise is None else v_noise,
+            np.ascontiguousarray(u_nominal, dtype=np.float64), scheme.code, params.t_c, params.gamma,
+            params.r_s, params.mass, float(radius), *(limit_rows or _NO_LIMITS), *cells,
+            u, empty, n_rows, n_active, margin, env_margin,
+        )  # fmt: skip
+        return FusedStep(u, empty, n_rows, n_active, margin, env_margin if env_margin.size else None)
+
+    def nearest_distance(self, positions):
+        (flat,) = _flat(positions)
+        n_envs, n_agents = flat.shape[:2]
+        out = np.empty((n_envs, n_agents))
+        if n_agents < GRID_MIN_AGENTS:
+            self._kernel("nearest", n_envs * n_agents**2)(flat, out)
+        else:  # a grid with about four robots per cell: exact (see the kernel), O(N) for a swarm
+            extent = np.ptp(flat, axis=1).max(axis=0)
+            cell = 2.0 * max(float(np.sqrt(extent[0] * extent[1] / n_agents)), float(extent.max()) / n_agents, 1e-9)
+            self._kernel("nearest_near", n_envs * n_agents * 40)(flat, cell, *grid(flat, cell), out)
+        return out.reshape(positions.shape[:-1])
+
+    def centralized_margin(self, positions, velocities, inputs, params, radius):
+        shape = positions.shape[:-2]
+        flat = _flat(positions, velocities, inputs)
+        n_envs, n_agents = flat[0].shape[:2]
+        terms = (params.t_c, params.gamma, params.r_s, params.mass)
+        if radius is not None:
+            per_robot = np.empty((n_envs, n_agents))
+            kernel = self._kernel("centralized_margin_near", n_envs * n_agents * 40)
+            kernel(*flat, *terms, float(radius), *grid(flat[0], float(radius)), per_robot)
+            return per_robot.min(axis=-1).reshape(shape)
+        out = np.empty(n_envs)
+        self._kernel("centralized_margin", n_envs * n_agents**2 // 2 if n_envs > 1 else 0)(*flat, *terms, out)
+        return out.reshape(shape)
+
+    def k_nearest(self, positions, k):
+        n_envs, n_agents = positions.shape[:2]
+        if n_agents < GRID_MIN_AGENTS:
+            return None  # a sort of the (B, N, N) distances is as fast here
+        extent = np.ptp(positions, axis=1).max(axis=0)
+        area = max(float(extent[0] * extent[1]), float(extent.max()) ** 2 / n_agents, 1e-18)
+        cell = 2.0 * float(np.sqrt(area * (k + 1) / (np.pi * n_agents)))  # about 4 (k + 1) robots in reach
+        out = np.empty((n_envs, n_agents, k), dtype=np.int64)
+        self._kernel("k_nearest", n_envs * n_agents * 40)(positions, k, cell, *grid(positions, cell), out)
+        return out
+
+    def advance(self, positions, velocities, inputs, goals, *, mass, dt, goal_radius, success_speed):
+        n_envs, n_agents = positions.shape[:2]
+        new_p, new_v = np.empty_like(positions), np.empty_like(velocities)
+        goal_distance = np.empty((n_envs, n_agents))
+        success, finite = np.empty(n_envs, dtype=np.bool_), np.empty(n_envs, dtype=np.bool_)
+        pairs = n_agents < GRID_MIN_AGENTS  # below it the nearest distances come with the step
+        nearest = np.empty((n_envs, n_agents) if pairs else (0, 0))
+        self._kernel("advance", n_envs * n_agents * (n_agents if pairs else 1))(
+            *_flat(positions, velocities, inputs, goals), mass, dt, goal_radius, success_speed,
+            new_p, new_v, goal_distance, nearest, success, finite,
+        )  # fmt: skip
+        return Advanced(new_p, new_v, goal_distance, success, finite, nearest if pairs else None)

@@ -1,0 +1,402 @@
+"""The numpy back end: the reference execution of every formula, on whole arrays, no compiled code.
+
+Each method vectorizes over robots and envs and calls the formulas of :mod:`cbf_marl._formulas`
+and :mod:`cbf_marl.schemes` on arrays; the exact QP's loop structure (Seidel's incremental
+projection, the least-violation dual LP) lives here, robot-parallel. :mod:`cbf_marl.cbf` and
+:mod:`cbf_marl.qp` build on the array helpers below (``norm``, ``relative_states``, ...).
+"""
+
+from __future__ import annotations
+
+import itertools
+from functools import cache
+
+import numpy as np
+
+from cbf_marl._formulas import (
+    COINCIDENT,
+    PARALLEL,
+    clip_to_interval,
+    distance,
+    double_integrator,
+    foot,
+    line_cut,
+    opposite_support,
+    pair_condition,
+    round_off,
+    triple_support,
+    unit,
+    violation,
+)
+from cbf_marl.backends.base import Advanced
+from cbf_marl.params import CBFParams
+from cbf_marl.schemes import Scheme
+
+CHUNK = 4096
+"""Robots per chunk in the O(M^2) and O(M^3) stages, bounding memory."""
+
+
+# ----------------------------------------------------------------------------- arrays of pairs
+
+
+def norm(vectors: np.ndarray) -> np.ndarray:
+    """``(...)`` the length of every 2-vector of ``vectors (..., 2)``: :func:`_formulas.distance`
+    on the last axis."""
+    return distance(vectors[..., 0], vectors[..., 1])
+
+
+def relative_states(positions: np.ndarray, velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs' relative positions and velocities.
+
+    Args:
+        positions: ``(..., N, 2)`` positions, m.
+        velocities: ``(..., N, 2)`` velocities, m/s.
+
+    Returns:
+        ``p_rel, v_rel``, each ``(..., N, N, 2)`` with ``p_rel[..., i, j] = p_j - p_i``.
+    """
+    p_rel = positions[..., None, :, :] - positions[..., :, None, :]
+    v_rel = velocities[..., None, :, :] - velocities[..., :, None, :]
+    return p_rel, v_rel
+
+
+def pairwise_distance(positions: np.ndarray) -> np.ndarray:
+    """``(..., N, N)`` distances between the robots of ``positions (..., N, 2)``, ``+inf`` on the diagonal."""
+    dist = norm(positions[..., None, :, :] - positions[..., :, None, :])
+    n_agents = positions.shape[-2]
+    dist[..., np.arange(n_agents), np.arange(n_agents)] = np.inf
+    return dist
+
+
+def scheme_rows(
+    p_rel: np.ndarray, v_rel: np.ndarray, v_self: np.ndarray, mask: np.ndarray, scheme: Scheme, params: CBFParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(a (..., N, M, 2), b (..., N, M))`` of ``scheme`` from relative states ``(..., N, M, 2)``
+    with no coincident pair where ``mask``; ``b`` zero where masked (see :func:`cbf_marl.cbf.rows`)."""
+    d = np.where(mask, norm(p_rel), 1.0)
+    nx, ny = unit(np.where(mask, p_rel[..., 0], 0.0), np.where(mask, p_rel[..., 1], 0.0), d)
+    vx, vy = np.where(mask, v_rel[..., 0], 0.0), np.where(mask, v_rel[..., 1], 0.0)
+    vix, viy = v_self[..., :, None, 0], v_self[..., :, None, 1]
+    b = scheme.rhs(d, nx, ny, vx, vy, vix, viy, params.t_c, params.gamma, params.r_s)
+    scale = 2.0 * params.t_c / params.mass
+    return scale * np.stack([nx, ny], axis=-1), np.where(mask, b, 0.0)
+
+
+def centralized_condition(
+    positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams
+) -> np.ndarray:
+    """Left side of the centralized pair condition (10) with the applied inputs of both robots.
+
+    ``Lf_h + Lg_h . (u_j - u_i) + gamma h``; negative means the pair's safety condition is
+    broken. Arguments are ``(..., N, 2)``; returns ``(..., N, N)``, symmetric, with ``+inf`` on
+    the diagonal (and for coincident robots, where (10) is undefined, ``-inf``).
+    """
+    p_rel, v_rel = relative_states(positions, velocities)
+    u_rel = inputs[..., None, :, :] - inputs[..., :, None, :]
+    n_agents = positions.shape[-2]
+    eye = np.eye(n_agents, dtype=bool)
+    d = norm(p_rel)
+    coincident = (d < COINCIDENT) & ~eye
+    undefined = eye | coincident
+    d = np.where(undefined, 1.0, d)
+    nx, ny = unit(np.where(undefined, 1.0, p_rel[..., 0]), np.where(undefined, 0.0, p_rel[..., 1]), d)
+    value = pair_condition(
+        d, nx, ny, v_rel[..., 0], v_rel[..., 1], u_rel[..., 0], u_rel[..., 1],
+        params.t_c, params.gamma, params.r_s, params.mass,
+    )  # fmt: skip
+    value = np.where(coincident, -np.inf, value)
+    return np.where(eye, np.inf, value)
+
+
+# ----------------------------------------------------------------------------- the exact QP, robot-parallel
+
+
+def row_violation(u: np.ndarray, a_hat: np.ndarray, b_hat: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``(R, M)`` scaled violation ``a . u - b`` of each row at ``u (R, 2)``, -inf where masked."""
+    excess = violation(a_hat[..., 0], a_hat[..., 1], b_hat, u[:, None, 0], u[:, None, 1])
+    return np.where(mask, excess, -np.inf)
+
+
+def _line_interval(foot, tangent, a_hat, b_hat, mask, slack):
+    """Interval ``[t_lo, t_hi]`` of ``foot + t tangent`` that rows ``a_hat . u <= b_hat`` leave.
+
+    ``foot, tangent``: ``(R, K, 2)`` lines; rows ``(R, L, ...)``. Returns ``t_lo, t_hi, ok``
+    with ``ok`` False where the interval is empty (a parallel row cuts the whole line off, or
+    the bounds cross by more than ``slack``).
+    """
+    alpha, beta = line_cut(  # (R, K, L): row l on line k
+        a_hat[:, None, :, 0], a_hat[:, None, :, 1], b_hat[:, None, :],
+        foot[..., 0, None], foot[..., 1, None], tangent[..., 0, None], tangent[..., 1, None],
+    )  # fmt: skip
+    rows_l = mask[:, None, :]
+    parallel = np.abs(alpha) <= PARALLEL
+    ratio = np.divide(beta, alpha, out=np.zeros_like(beta), where=~parallel)
+    t_hi = np.where(rows_l & (alpha > PARALLEL), ratio, np.inf).min(axis=-1, initial=np.inf)
+    t_lo = np.where(rows_l & (alpha < -PARALLEL), ratio, -np.inf).max(axis=-1, initial=-np.inf)
+    blocked = (rows_l & parallel & (beta < -slack[:, None, None])).any(axis=-1)
+    return t_lo, t_hi, ~blocked & (t_lo <= t_hi + slack[:, None])
+
+
+def _slack(u0, b_hat, mask):
+    return round_off(u0[:, 0], u0[:, 1], np.where(mask, np.abs(b_hat), 0.0).max(axis=-1, initial=0.0))
+
+
+def _foot(a_hat, b_hat, u0):
+    """Feet ``(..., 2)`` of ``u0 (R, 2)`` on the lines of rows ``(R, ..., 2)`` and their tangents."""
+    shape = (u0.shape[0],) + (1,) * (b_hat.ndim - 1)
+    fx, fy = foot(a_hat[..., 0], a_hat[..., 1], b_hat, u0[:, 0].reshape(shape), u0[:, 1].reshape(shape))
+    return np.stack([fx, fy], axis=-1), np.stack([-a_hat[..., 1], a_hat[..., 0]], axis=-1)
+
+
+def project_enumerate(u0, a_hat, b_hat, mask):
+    """Reference exact projection of ``u0 (R, 2)`` onto each polygon ``{a_hat . u <= b_hat}``.
+
+    For every row that ``u0`` violates, project ``u0`` onto its line and clip to the interval
+    all rows leave there; the nearest such point is the projection (O(M^2) per robot).
+    Returns ``(u (R, 2), found (R,))``; ``found`` is False where the polygon is empty.
+    """
+    slack = _slack(u0, b_hat, mask)
+    lines = row_violation(u0, a_hat, b_hat, mask) > 0  # only violated rows' lines can hold the solution
+    feet, tangent = _foot(a_hat, b_hat, u0)  # (R, K, 2) projection onto line k
+    t_lo, t_hi, ok = _line_interval(feet, tangent, a_hat, b_hat, mask, slack)
+    ok &= lines
+    t = np.where(ok, clip_to_interval(t_lo, t_hi), 0.0)
+    candidate = feet + t[..., None] * tangent
+    step = candidate - u0[:, None]
+    dist = np.where(ok, np.einsum("rkj,rkj->rk", step, step), np.inf)
+    best = np.argmin(dist, axis=-1)
+    u = np.take_along_axis(candidate, best[:, None, None], axis=1)[:, 0]
+    return u, np.isfinite(dist.min(axis=-1))
+
+
+def project_incremental(u0, a_hat, b_hat, mask):
+    """Exact projection as :func:`project_enumerate`, usually in a few O(M) passes per robot.
+
+    Seidel's incremental method with a greedy order: keep the projection ``u`` of ``u0`` onto
+    the polygon of the rows taken so far; while some row is violated at ``u``, take the most
+    violated one. The new projection lies on that row's line (``u`` was optimal for the rows
+    taken, and violates the new one), so it is ``u0`` projected onto the line and clipped to
+    the interval the rows taken leave there; an empty interval means an empty polygon. When
+    no row is violated, ``u`` is feasible and optimal for a superset of the polygon, hence
+    optimal. Each pass takes a new row, so at most M passes; robots that are done drop out.
+    """
+    slack = _slack(u0, b_hat, mask)
+    u = u0.copy()
+    alive = np.ones(u0.shape[0], dtype=bool)
+    taken = np.zeros(mask.shape, dtype=bool)
+    todo = np.arange(u0.shape[0])
+    for _ in range(mask.shape[1]):
+        if todo.size == u0.shape[0]:  # first pass: no gathering
+            viol = row_violation(u, a_hat, b_hat, mask)
+        else:
+            viol = row_violation(u[todo], a_hat[todo], b_hat[todo], mask[todo])
+        k = np.argmax(viol, axis=-1)
+        going = viol[np.arange(todo.size), k] > slack[todo]
+        todo, k = todo[going], k[going]
+        if todo.size == 0:
+            break
+        feet, tangent = _foot(a_hat[todo, k], b_hat[todo, k], u0[todo])
+        t_lo, t_hi, ok = _line_interval(
+            feet[:, None], tangent[:, None], a_hat[todo], b_hat[todo], taken[todo], slack[todo]
+        )
+        t = clip_to_interval(t_lo[:, 0], t_hi[:, 0])
+        u[todo] = feet + t[:, None] * tangent
+        taken[todo, k] = True
+        dead = ~ok[:, 0]
+        alive[todo[dead]] = False
+        todo = todo[~dead]
+    return u, alive
+
+
+@cache
+def _supports(n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    pairs = np.array(list(itertools.combinations(range(n_rows), 2)), dtype=np.intp).reshape(-1, 2)
+    triples = np.array(list(itertools.combinations(range(n_rows), 3)), dtype=np.intp).reshape(-1, 3)
+    return pairs, triples
+
+
+def _least_violation_chunk(a_hat, b_hat, mask):
+    """Exact ``min_u max_k (a_hat_k . u - b_hat_k)`` for each robot, via the dual LP.
+
+    ``max -lambda . b  s.t.  sum lambda a = 0, sum lambda = 1, lambda >= 0``: its vertices
+    are two antiparallel rows (lambda = 1/2, 1/2) or three rows whose normals surround the
+    origin (barycentric lambda). Returns ``(R,)``; ``-inf`` where the polygon is unbounded.
+    """
+    n_rows = a_hat.shape[1]
+    best = np.full(a_hat.shape[0], -np.inf)
+    pairs, triples = _supports(n_rows)
+    if len(pairs):
+        ak, al = a_hat[:, pairs[:, 0]], a_hat[:, pairs[:, 1]]
+        opposite, value = opposite_support(
+            ak[..., 0], ak[..., 1], al[..., 0], al[..., 1], b_hat[:, pairs[:, 0]], b_hat[:, pairs[:, 1]]
+        )
+        opposite &= mask[:, pairs[:, 0]] & mask[:, pairs[:, 1]]
+        best = np.maximum(best, np.where(opposite, value, -np.inf).max(axis=-1))
+    if len(triples):
+        a0, a1, a2 = (a_hat[:, triples[:, c]] for c in range(3))
+        b0, b1, b2 = (b_hat[:, triples[:, c]] for c in range(3))
+        valid, value = triple_support(
+            a0[..., 0], a0[..., 1], a1[..., 0], a1[..., 1], a2[..., 0], a2[..., 1], b0, b1, b2
+        )
+        valid &= mask[:, triples].all(axis=-1)
+        best = np.maximum(best, np.where(valid, value, -np.inf).max(axis=-1))
+    return best
+
+
+_TRIPLE_BUDGET = 1_000_000  # (robot, triple) pairs per chunk of the dual enumeration
+ENUMERATE_MAX_ROWS = 40  # above this many rows the least violation comes from HiGHS instead
+
+
+_LP_FLOOR = -1e12  # t >= this in the block LP, so a robot whose worst violation is unbounded below cannot
+# make the whole LP unbounded; such a robot's value is -inf
+_LP_START_ROWS = 12  # rows per robot in the first working set of the least-violation LP
+
+
+def _block_lp(a_hat, b_hat, mask):
+    """One HiGHS LP for every robot: ``(t (R,), u (R, 2))`` or None if HiGHS fails."""
+    import scipy.sparse as sp
+    from scipy.optimize import linprog
+
+    n_robots = a_hat.shape[0]
+    robot, row = np.nonzero(mask)
+    index = np.arange(robot.size)
+    a_ub = sp.csr_matrix(
+        (np.stack([a_hat[robot, row, 0], a_hat[robot, row, 1], -np.ones(robot.size)], axis=-1).ravel(),
+         (np.repeat(index, 3), (3 * robot[:, None] + np.arange(3)).ravel())),
+        shape=(robot.size, 3 * n_robots),
+    )  # fmt: skip
+    cost = np.tile([0.0, 0.0, 1.0], n_robots)
+    bounds = np.tile([[-np.inf, np.inf], [-np.inf, np.inf], [_LP_FLOOR, np.inf]], (n_robots, 1))
+    lp = linprog(cost, A_ub=a_ub, b_ub=b_hat[robot, row], bounds=bounds, method="highs")
+    if lp.status != 0:
+        return None
+    x = lp.x.reshape(n_robots, 3)
+    return x[:, 2], x[:, :2]
+
+
+def least_violation_lp(a_hat, b_hat, mask):
+    """``min_u max_k (a_k . u - b_k)`` by LP (scipy's HiGHS) for all robots at once: for robots
+    with more rows than the O(M^3) enumeration should take. Exact to HiGHS's 1e-9 tolerances.
+
+    One block-diagonal LP (variables ``(u_x, u_y, t)`` per robot, objective ``sum t``: its optimum
+    is every robot's own), one call instead of one per robot (HiGHS's set-up is about 1 ms a
+    call), by constraint generation: each robot starts from its rows of smallest ``b`` (the ones
+    that can bind), and rows that the solution violates by more than 1e-12 join until none
+    does. The value on a subset of rows never exceeds the full one, and a ``u`` that keeps every
+    row within it attains it, so the result is the full LP's.
+    """
+    n_robots = a_hat.shape[0]
+    out = np.full(n_robots, -np.inf)
+    if not mask.any():
+        return out
+    keyed = np.where(mask, b_hat, np.inf)
+    rank = np.argsort(np.argsort(keyed, axis=-1, kind="stable"), axis=-1, kind="stable")
+    working = mask & (rank < _LP_START_ROWS)
+    for _ in range(mask.shape[1]):
+        solved = _block_lp(a_hat, b_hat, working)
+        if solved is None:  # not expected: the LP is bounded and feasible
+            break
+        t, u = solved
+        excess = a_hat[..., 0] * u[:, None, 0] + a_hat[..., 1] * u[:, None, 1] - b_hat - t[:, None]
+        violated = mask & ~working & (excess > 1e-12 * (1.0 + np.abs(t[:, None])))
+        if not violated.any():
+            return np.where(mask.any(axis=-1) & (t > 0.5 * _LP_FLOOR), t, -np.inf)
+        working |= violated
+    from scipy.optimize import linprog
+
+    for r in range(n_robots):  # the fallback: robot by robot on every row
+        rows = mask[r]
+        single = np.concatenate([a_hat[r][rows], -np.ones((int(rows.sum()), 1))], axis=1)
+        one = linprog([0.0, 0.0, 1.0], A_ub=single, b_ub=b_hat[r][rows], bounds=[(None, None)] * 3, method="highs")
+        if one.status == 0:
+            out[r] = one.fun
+    return out
+
+
+def least_violation_enumerate(a_hat, b_hat, mask):
+    """:func:`_least_violation_chunk` for ``(R, M)`` rows, in chunks of robots with similar row
+    counts, each trimmed to its own rows, so memory stays bounded for up to hundreds of rows."""
+    n_robots = a_hat.shape[0]
+    out = np.full(n_robots, -np.inf)
+    if n_robots == 0:
+        return out
+    order = np.argsort(~mask, axis=-1, kind="stable")  # each robot's applying rows first
+    a_hat = np.take_along_axis(a_hat, order[..., None], axis=1)
+    b_hat = np.take_along_axis(b_hat, order, axis=1)
+    mask = np.take_along_axis(mask, order, axis=1)
+    counts = mask.sum(axis=-1)
+    many = np.flatnonzero(counts > ENUMERATE_MAX_ROWS)
+    if many.size:
+        out[many] = least_violation_lp(a_hat[many], b_hat[many], mask[many])
+    by_count = np.argsort(-counts, kind="stable")  # most rows first: a chunk's first is its largest
+    by_count = by_count[counts[by_count] <= ENUMERATE_MAX_ROWS]
+    start = 0
+    while start < by_count.size:
+        m = int(counts[by_count[start]])
+        per_robot = max(1, m * (m - 1) * (m - 2) // 6 + m * (m - 1) // 2)
+        stop = start + max(1, _TRIPLE_BUDGET // per_robot)
+        idx = by_count[start:stop]
+        out[idx] = _least_violation_chunk(a_hat[idx, :m], b_hat[idx, :m], mask[idx, :m])
+        start = stop
+    return out
+
+
+# ----------------------------------------------------------------------------- the back end
+
+
+class NumpyBackend:
+    """The reference back end: numpy on whole arrays (see :class:`~cbf_marl.backends.base.Backend`).
+
+    Args:
+        projection: the exact projection for :meth:`project` (default :func:`project_incremental`;
+            tests pass :func:`project_enumerate`, the brute-force reference).
+    """
+
+    name = "numpy"
+
+    def __init__(self, projection=None):
+        self.projection = projection or project_incremental
+
+    def __reduce__(self):
+        return (NumpyBackend, (None if self.projection is project_incremental else self.projection,))
+
+    def dense_rows(self, positions, velocities, mask, scheme, params):
+        p_rel, v_rel = relative_states(positions, velocities)
+        coincident = mask & (norm(p_rel) < COINCIDENT)
+        a, b = scheme_rows(p_rel, v_rel, velocities, mask & ~coincident, scheme, params)
+        return a, b, coincident
+
+    def project(self, u0, a, b, mask, scale):
+        a_hat, b_hat = (a, b) if scale == 1.0 else (a / scale, b / scale)
+        u = u0.copy()
+        found = np.ones(u0.shape[0], dtype=bool)
+        outside = np.flatnonzero((row_violation(u0, a_hat, b_hat, mask) > 0).any(axis=-1))
+        for start in range(0, outside.size, CHUNK):
+            idx = outside[start : start + CHUNK]
+            u[idx], found[idx] = self.projection(u0[idx], a_hat[idx], b_hat[idx], mask[idx])
+        return u, found, None
+
+    def least_violation(self, a_hat, b_hat, mask):
+        return least_violation_enumerate(a_hat, b_hat, mask)
+
+    def shield_step(self, positions, velocities, p_noise, v_noise, u_nominal, *, scheme, params, radius, limit_rows):
+        return None  # rows, then project: the shield composes them
+
+    def nearest_distance(self, positions):
+        return pairwise_distance(positions).min(axis=-1)
+
+    def centralized_margin(self, positions, velocities, inputs, params, radius):
+        condition = centralized_condition(positions, velocities, inputs, params)
+        if radius is not None:
+            condition = np.where(pairwise_distance(positions) <= radius, condition, np.inf)
+        return condition.min(axis=(-2, -1))
+
+    def k_nearest(self, positions, k):
+        return None  # the engine sorts the sensed distances
+
+    def advance(self, positions, velocities, inputs, goals, *, mass, dt, goal_radius, success_speed):
+        new_p, new_v = double_integrator(positions, velocities, inputs, mass, dt)
+        finite = np.isfinite(new_p).all(axis=(1, 2)) & np.isfinite(new_v).all(axis=(1, 2))
+        goal_distance = norm(goals - new_p)
+        success = np.all((goal_distance <= goal_radius) & (norm(new_v) <= success_speed), axis=-1)
+        return Advanced(new_p, new_v, goal_distance, success, finite, None)
