@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -36,3 +37,46 @@ def check_choice(name: str, value: object, choices: Sequence[str]) -> str:
     if not isinstance(value, str) or value not in choices:
         raise UnknownNameError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}")
     return value
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+def check_number(name: str, value: object, *, minimum: float | None = None, strict: bool = False) -> float:
+    """Return ``value`` as a float if it is a finite number (``> minimum`` with ``strict``,
+    else ``>= minimum``), else raise :class:`InvalidArgumentError` naming ``name``.
+
+    Strings that hold a number (``"0.5"``) are taken, as ``float()`` takes them."""
+    bound = "" if minimum is None else f" {'>' if strict else '>='} {minimum:g}"
+    expected = f"{name} must be a finite number{bound}"
+    try:
+        number = float(value) if _is_number(value) or isinstance(value, str) else None  # type: ignore[arg-type]
+    except ValueError:
+        number = None
+    if number is None:
+        raise InvalidArgumentError(f"{expected}, got {value!r} of type {type(value).__name__}")
+    if not math.isfinite(number) or (minimum is not None and (number <= minimum if strict else number < minimum)):
+        raise InvalidArgumentError(f"{expected}, got {value!r}")
+    return number
+
+
+def check_positive(name: str, value: object) -> float:
+    """Return ``value`` as a float, or raise if it is not finite and > 0."""
+    return check_number(name, value, minimum=0.0, strict=True)
+
+
+def check_count(name: str, value: object, minimum: int = 1, unit: str = "") -> int:
+    """Return ``value`` as an int if it is an integer >= ``minimum`` (not a bool), else raise
+    :class:`InvalidArgumentError` naming ``name`` (and the ``unit``, e.g. ``"steps"``)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        what = f" ({unit})" if unit else ""
+        raise InvalidArgumentError(f"{name} must be an integer >= {minimum}{what}, got {value!r}")
+    return int(value)
+
+
+def check_tolerance(tol: object) -> float:
+    """The no-solution threshold ``tol``: a finite number >= 0 (not a string)."""
+    if isinstance(tol, str):
+        raise InvalidArgumentError(f"tol must be a finite number >= 0, got {tol!r}")
+    return check_number("tol", tol, minimum=0.0)

@@ -24,11 +24,10 @@ from functools import cache
 import numpy as np
 
 from cbf_marl._formulas import ACTIVE, COINCIDENT, distance, input_gain, pair_condition, unit
-from cbf_marl._validation import check_choice
 from cbf_marl.cbf import brake_input
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams
-from cbf_marl.qp import FALLBACKS, RELAX_WEIGHT, Status
+from cbf_marl.qp import RELAX_WEIGHT, Status, check_fallback
 
 __all__ = ["CentralizedResult", "PairRows", "pair_rows", "solve", "solver_names"]
 
@@ -39,6 +38,20 @@ polished onto its active set, :func:`_polish`)."""
 
 
 @cache
+def check_solver(solver: object, *, exact_means_default: bool = False) -> str:
+    """``solver`` if it is a sparse qpsolvers back end (:func:`solver_names`), else
+    :class:`UnknownNameError`; with ``exact_means_default``, ``"exact"`` is :data:`DEFAULT_SOLVER`."""
+    if exact_means_default and solver == "exact":
+        return DEFAULT_SOLVER
+    if not isinstance(solver, str) or solver not in solver_names():
+        also = " ('exact' means clarabel)" if exact_means_default else ""
+        raise UnknownNameError(
+            f"solver: the centralized QP needs a sparse qpsolvers back end, one of "
+            f"{', '.join(map(repr, solver_names()))}{also}; got {solver!r}"
+        )
+    return solver
+
+
 def solver_names() -> tuple[str, ...]:
     """The sparse qpsolvers back ends installed here (clarabel always; osqp, piqp, proxqp, ...)."""
     import qpsolvers
@@ -273,12 +286,8 @@ def solve(
     """
     import scipy.sparse as sp
 
-    if solver not in solver_names():
-        raise UnknownNameError(
-            f"solver: the centralized QP needs a sparse qpsolvers back end, one of "
-            f"{', '.join(map(repr, solver_names()))}; got {solver!r}"
-        )
-    check_choice("on_infeasible", on_infeasible, FALLBACKS)
+    check_solver(solver)
+    check_fallback(on_infeasible)
     u_nominal = np.asarray(u_nominal, dtype=np.float64)
     if u_nominal.ndim != 3 or u_nominal.shape != np.shape(positions) or u_nominal.shape != np.shape(velocities):
         raise InvalidArgumentError(

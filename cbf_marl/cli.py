@@ -24,12 +24,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "sweep": not args.no_sweep,
         "progress": not args.no_progress,
-        "executor": args.executor,
-        "ray_address": args.ray_address,
-        "workers": args.workers,
-        "resume": args.resume,
-        "overwrite": args.overwrite,
-        "compute": args.compute,
+        "run": _run_options(args),
     }
     if args.cost_every is not None:
         changes["cost_every"] = args.cost_every
@@ -74,14 +69,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         seed=args.seed,
         scenario=args.scenario,
         out=args.out,
-        executor=args.executor,
-        ray_address=args.ray_address,
-        workers=args.workers,
-        compute=args.compute,
+        run=_run_options(args),
         cost_every=args.cost_every,
         checkpoint_dir=None if args.out is None else Path(args.out).with_suffix(".chunks"),
-        resume=args.resume,
-        overwrite=args.overwrite,
     )
     print(markdown_table(rows, EVAL_COLUMNS))
     if args.out:
@@ -93,11 +83,7 @@ def _benchmark(args: argparse.Namespace) -> int:
     from cbf_marl.experiments.benchmark import BENCHMARK_MD_COLUMNS, BenchmarkConfig, benchmark
     from cbf_marl.experiments.tables import markdown_table
 
-    changes = {
-        "scenario": args.scenario, "out": Path(args.out), "seed": args.seed, "executor": args.executor,
-        "ray_address": args.ray_address, "workers": args.workers, "compute": args.compute, "resume": args.resume,
-        "overwrite": args.overwrite,
-    }  # fmt: skip
+    changes = {"scenario": args.scenario, "out": Path(args.out), "seed": args.seed, "run": _run_options(args)}
     for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
@@ -125,17 +111,23 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
-class _DeprecatedBackend(argparse.Action):
+class _Renamed(argparse.Action):
+    """An option that was renamed: a one-line error naming the new one."""
+
+    def __init__(self, *args, new: str, **kwargs):
+        self.new = new
+        super().__init__(*args, **kwargs)
+
     def __call__(self, parser, namespace, values, option_string=None):
-        print("cbf-marl: --backend is deprecated; use --executor", file=sys.stderr)
-        namespace.executor = values
+        parser.error(f"{option_string} was renamed {self.new}")
 
 
-def _add_run_options(parser: argparse.ArgumentParser) -> None:
+def _add_run_options(parser: argparse.ArgumentParser, checkpoints: str) -> None:
+    """The options of :class:`~cbf_marl.experiments.executors.RunOptions`, the same for every command."""
     parser.add_argument(
         "--executor", choices=EXECUTORS, default="local", help="where chunks of episodes run (ray: the ray extra)"
     )
-    parser.add_argument("--backend", choices=EXECUTORS, action=_DeprecatedBackend, help=argparse.SUPPRESS)
+    parser.add_argument("--backend", action=_Renamed, new="--executor", help=argparse.SUPPRESS)
     parser.add_argument("--ray-address", default=None, help="a running Ray cluster (default: start Ray locally)")
     parser.add_argument(
         "--workers",
@@ -146,6 +138,21 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--compute", choices=COMPUTES, default="auto", help="numpy, or numba kernels (auto: numba when installed)"
     )
+    parser.add_argument(
+        "--resume", action="store_true", help=f"keep finished chunks of an interrupted run in {checkpoints}"
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help=f"discard finished chunks in {checkpoints} and run all"
+    )
+
+
+def _run_options(args: argparse.Namespace):
+    from cbf_marl.experiments.executors import RunOptions
+
+    return RunOptions(
+        executor=args.executor, ray_address=args.ray_address, workers=args.workers, compute=args.compute,
+        resume=args.resume, overwrite=args.overwrite,
+    )  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -175,9 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="measure the cost of decentralization every this many steps (default 4; --quick 8; 0: never)",
     )
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
-    _add_run_options(rep)
-    rep.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run in OUT/chunks")
-    rep.add_argument("--overwrite", action="store_true", help="discard finished chunks in OUT/chunks and run all")
+    _add_run_options(rep, "OUT/chunks")
     rep.set_defaults(func=_reproduce)
 
     schemes = list(filter_schemes())
@@ -212,9 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence the episode seeds come from")
     ev.add_argument("--scenario", default="paper_2d", help="scenario name")
     ev.add_argument("--out", default=None, help="CSV file for the table")
-    _add_run_options(ev)
-    ev.add_argument("--resume", action="store_true", help="keep finished chunks in OUT.chunks/ (needs --out)")
-    ev.add_argument("--overwrite", action="store_true", help="discard finished chunks in OUT.chunks/ and run all")
+    _add_run_options(ev, "OUT.chunks/ (needs --out)")
     ev.add_argument(
         "--cost-every", type=_count(0), default=0, help="measure the cost of decentralization every this many steps"
     )
@@ -239,9 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--neighbors", type=_radius_or_all, default=None, help="sensing radius in m, or 'all' (default: the scenario's)"
     )
     be.add_argument("--out", default="results", help="output folder")
-    _add_run_options(be)
-    be.add_argument("--resume", action="store_true", help="keep finished chunks in OUT/chunks_SCENARIO/")
-    be.add_argument("--overwrite", action="store_true", help="discard finished chunks and run all")
+    _add_run_options(be, "OUT/chunks_SCENARIO/")
     be.add_argument("--no-progress", action="store_true", help="no progress bar")
     be.set_defaults(func=_benchmark)
 

@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cbf_marl import backends
-from cbf_marl._validation import as_float_array
+from cbf_marl._validation import as_float_array, check_count
 from cbf_marl.cbf import nearest_distance, norm
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.params import COLLISION_TOL
@@ -104,10 +104,8 @@ class RendezvousEngine:
     ):
         if not isinstance(scenario, Scenario):
             raise InvalidArgumentError(f"scenario must be a Scenario, got {type(scenario).__name__}")
-        if not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
-            raise InvalidArgumentError(f"n_envs must be an integer >= 1, got {n_envs!r}")
-        if not isinstance(k_neighbors, (int, np.integer)) or k_neighbors < 0:
-            raise InvalidArgumentError(f"k_neighbors must be an integer >= 0, got {k_neighbors!r}")
+        check_count("n_envs", n_envs)
+        check_count("k_neighbors", k_neighbors, 0)
         self.scenario = scenario
         self.n_envs = int(n_envs)
         self.n_agents = scenario.n_agents

@@ -3,24 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 
-from cbf_marl.errors import InvalidArgumentError
-
-
-def check_positive(name: str, value: float) -> float:
-    """Return ``value`` as a float, or raise if it is not finite and > 0."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise InvalidArgumentError(
-            f"{name} must be a finite number > 0, got {value!r} of type {type(value).__name__}"
-        ) from None
-    if not math.isfinite(number) or number <= 0:
-        raise InvalidArgumentError(f"{name} must be a finite number > 0, got {value!r}")
-    return number
-
+from cbf_marl._validation import check_positive
 
 COLLISION_TOL = 1e-6
 """Robots collide when closer than ``r_s - COLLISION_TOL`` m: the one definition that ``infos``,

@@ -30,11 +30,11 @@ import numpy as np
 
 from cbf_marl import backends
 from cbf_marl._formulas import is_active, violation
-from cbf_marl._validation import as_float_array, check_choice
+from cbf_marl._validation import as_float_array, check_choice, check_tolerance
 from cbf_marl.backends import Backend
 from cbf_marl.backends.numpy import CHUNK, row_violation
 from cbf_marl.cbf import Constraints
-from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
+from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError
 
 FALLBACKS: tuple[str, ...] = ("relax", "brake", "nominal", "raise")
 """What a robot whose QP has no solution gets (``on_infeasible``)."""
@@ -225,6 +225,16 @@ def solver_names() -> tuple[str, ...]:
     return ("exact", *_qpsolvers_names())
 
 
+def check_solver(solver: object) -> str:
+    """``solver`` if :func:`solve` takes it (:func:`solver_names`), else :class:`UnknownNameError`."""
+    return check_choice("solver", solver, solver_names())
+
+
+def check_fallback(on_infeasible: object) -> str:
+    """``on_infeasible`` if it is one of :data:`FALLBACKS`, else :class:`UnknownNameError`."""
+    return check_choice("on_infeasible", on_infeasible, FALLBACKS)
+
+
 def _solve_qpsolvers(u0, a, b, mask, solver: str, options: dict):
     """Robot by robot through qpsolvers. Returns ``u, found, status``."""
     import warnings
@@ -295,13 +305,10 @@ def solve(
         raise InvalidArgumentError(
             f"u_nominal must have shape {(*batch_shape, 2)} to match the constraints, got {u_nominal.shape}"
         )
-    names = solver_names()
-    if solver not in names:
-        raise UnknownNameError(f"solver must be one of {', '.join(map(repr, names))}; got {solver!r}")
-    check_choice("on_infeasible", on_infeasible, FALLBACKS)
+    check_solver(solver)
+    check_fallback(on_infeasible)
     backend = backends.resolve(compute)
-    if not (np.isfinite(tol) and tol >= 0):
-        raise InvalidArgumentError(f"tol must be finite and >= 0, got {tol!r}")
+    tol = check_tolerance(tol)
     if on_infeasible == "brake" and constraints.brake is None:
         raise InvalidArgumentError("on_infeasible='brake' needs constraints.brake (rows built from velocities)")
 

@@ -16,11 +16,11 @@ from typing import NamedTuple
 import numpy as np
 
 from cbf_marl._formulas import step_reward
-from cbf_marl._validation import as_float_array, check_choice
+from cbf_marl._validation import as_float_array, check_choice, check_count, check_number, check_positive
 from cbf_marl.backends import Backend
 from cbf_marl.cbf import nearest_distance, norm
 from cbf_marl.errors import InvalidArgumentError, UnknownNameError, UnsafeStateError
-from cbf_marl.params import CBFParams, check_positive
+from cbf_marl.params import CBFParams
 
 _RESAMPLE_TRIES = 1000
 PERTURBATIONS = ("gaussian", "box", "position_box")
@@ -44,10 +44,9 @@ class RewardWeights:
     def __post_init__(self) -> None:
         for name in ("progress", "effort", "collision"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            if isinstance(value, str):  # a weight is a number, not text that holds one
                 raise InvalidArgumentError(f"RewardWeights.{name} must be a finite number, got {value!r}")
-            if not np.isfinite(value):
-                raise InvalidArgumentError(f"RewardWeights.{name} must be a finite number, got {value!r}")
+            check_number(f"RewardWeights.{name}", value)
 
 
 class Transition(NamedTuple):
@@ -169,19 +168,14 @@ class Scenario:
     input_limit: float | None = None
 
     def __post_init__(self) -> None:
-        if not isinstance(self.n_agents, (int, np.integer)) or isinstance(self.n_agents, bool) or self.n_agents < 2:
-            raise InvalidArgumentError(f"n_agents must be an integer >= 2, got {self.n_agents!r}")
-        if not isinstance(self.max_cycles, (int, np.integer)) or self.max_cycles < 1:
-            raise InvalidArgumentError(f"max_cycles must be an integer >= 1, got {self.max_cycles!r}")
+        check_count("n_agents", self.n_agents, 2)
+        check_count("max_cycles", self.max_cycles)
         if not isinstance(self.cbf, CBFParams):
             raise InvalidArgumentError(f"cbf must be a CBFParams, got {type(self.cbf).__name__}")
         check_positive("dt", self.dt)
         check_positive("success_speed", self.success_speed)
         check_choice("perturbation", self.perturbation, PERTURBATIONS)
-        if isinstance(self.control_delay, bool) or not isinstance(self.control_delay, (int, np.integer)):
-            raise InvalidArgumentError(f"control_delay must be an integer >= 0 (steps), got {self.control_delay!r}")
-        if self.control_delay < 0:
-            raise InvalidArgumentError(f"control_delay must be an integer >= 0 (steps), got {self.control_delay!r}")
+        check_count("control_delay", self.control_delay, 0, "steps")
         if self.input_limit is not None:
             check_positive("input_limit", self.input_limit)
         if self.success_radius is not None:
@@ -197,9 +191,7 @@ class Scenario:
             "velocity_noise",
             "actuator_lag",
         ):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value >= 0):
-                raise InvalidArgumentError(f"{name} must be a finite number >= 0, got {value!r}")
+            check_number(name, getattr(self, name), minimum=0.0)
         goal = tuple(float(x) for x in np.asarray(self.goal, dtype=float).reshape(-1))
         if len(goal) != 2 or not all(map(math.isfinite, goal)):
             raise InvalidArgumentError(f"goal must be 2 finite numbers, got {self.goal!r}")

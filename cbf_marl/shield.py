@@ -16,11 +16,11 @@ import numpy as np
 
 from cbf_marl import backends, cbf, centralized, qp, schemes
 from cbf_marl._formulas import violation
-from cbf_marl._validation import check_choice
+from cbf_marl._validation import check_choice, check_count, check_positive, check_tolerance
 from cbf_marl.cbf import Constraints, norm
 from cbf_marl.engine import RendezvousEngine, Sensed, StepResult
-from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
-from cbf_marl.params import CBFParams, check_positive
+from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError
+from cbf_marl.params import CBFParams
 from cbf_marl.report import ShieldReport, fallback_codes
 from cbf_marl.stats import ShieldStats
 
@@ -148,26 +148,12 @@ class CBFShield:
             raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
         self.params = params
         if self.scheme == CENTRALIZED:
-            solver = centralized.DEFAULT_SOLVER if solver == "exact" else solver
-            if solver not in centralized.solver_names():
-                raise UnknownNameError(
-                    f"solver: scheme 'centralized' needs a sparse qpsolvers back end, one of "
-                    f"{', '.join(map(repr, centralized.solver_names()))} ('exact' means clarabel); got {solver!r}"
-                )
-        elif solver not in qp.solver_names():
-            raise UnknownNameError(f"solver must be one of {', '.join(map(repr, qp.solver_names()))}; got {solver!r}")
-        self.solver = solver
-        if isinstance(cost_every, bool) or not isinstance(cost_every, (int, np.integer)) or cost_every < 0:
-            raise InvalidArgumentError(f"cost_every must be an integer >= 0 (steps; 0: never), got {cost_every!r}")
-        self.cost_every = int(cost_every)
-        if (
-            isinstance(tol, bool)
-            or not isinstance(tol, (int, float, np.integer, np.floating))
-            or not (np.isfinite(tol) and tol >= 0)
-        ):
-            raise InvalidArgumentError(f"tol must be a finite number >= 0, got {tol!r}")
-        self.tol = float(tol)
-        self.on_infeasible = check_choice("on_infeasible", on_infeasible, qp.FALLBACKS)
+            self.solver = centralized.check_solver(solver, exact_means_default=True)
+        else:
+            self.solver = qp.check_solver(solver)
+        self.cost_every = check_count("cost_every", cost_every, 0, "steps; 0: never")
+        self.tol = check_tolerance(tol)
+        self.on_infeasible = qp.check_fallback(on_infeasible)
         if isinstance(neighbors, np.ndarray):
             if neighbors.dtype != bool or neighbors.ndim not in (2, 3) or neighbors.shape[-1] != neighbors.shape[-2]:
                 raise InvalidArgumentError(

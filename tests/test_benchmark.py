@@ -7,14 +7,15 @@ import pytest
 
 from cbf_marl import cli
 from cbf_marl.experiments.benchmark import BENCHMARK_COLUMNS, BenchmarkConfig, benchmark
+from cbf_marl.experiments.executors import RunOptions
 from cbf_marl.experiments.runner import run_episodes
 from cbf_marl.scenarios import make_scenario
 
 
 def test_benchmark_rows_are_the_runs_they_summarise(tmp_path):
     config = BenchmarkConfig(scenario="random_goals", out=tmp_path, n_agents=(6, 12), trials=3, max_cycles=120,
-                             schemes=("symmetric", "asymmetric", "centralized"), cost_every=6, chunk_size=2,
-                             workers=1)  # fmt: skip
+                             schemes=("symmetric", "asymmetric", "centralized"), cost_every=6,
+                             run=RunOptions(chunk_size=2, workers=1))  # fmt: skip
     rows = benchmark(config, progress=False)
     assert [(r["n_agents"], r["scheme"]) for r in rows] == [
         (n, s) for n in (6, 12) for s in ("symmetric", "asymmetric", "centralized")

@@ -166,7 +166,8 @@ def test_input_limits_and_infeasible_envs_are_reported_and_fall_back():
 
 
 def test_mistakes_name_the_argument():
-    with pytest.raises(UnknownNameError, match="solver: scheme 'centralized' needs a sparse"):
+    expected = r"solver: the centralized QP needs a sparse .*\('exact' means clarabel\); got 'daqp'"
+    with pytest.raises(UnknownNameError, match=expected):
         CBFShield("centralized", PARAMS, solver="daqp")
     with pytest.raises(UnknownNameError, match="sparse qpsolvers back end"):
         centralized.solve(np.zeros((1, 2, 2)), np.zeros((1, 2, 2)), np.zeros((1, 2, 2)), PARAMS, solver="nope")

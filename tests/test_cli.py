@@ -6,8 +6,8 @@ import dataclasses
 import pytest
 
 from cbf_marl import cli
-from cbf_marl.errors import UnknownNameError
-from cbf_marl.experiments.executors import LocalExecutor
+from cbf_marl.errors import InvalidArgumentError, UnknownNameError
+from cbf_marl.experiments.executors import LocalExecutor, RunOptions
 
 
 class Captured(Exception):
@@ -80,17 +80,16 @@ def test_every_option_changes_what_runs(monkeypatch, tmp_path, command):
 
 
 @pytest.mark.parametrize("command", ["reproduce", "evaluate"])
-@pytest.mark.parametrize("flag", ["--executor", "--backend"])
-def test_executor_ray_reaches_make_executor(monkeypatch, tmp_path, command, flag):
-    """``--executor ray`` (and the deprecated ``--backend ray``) asks for Ray's executor."""
+def test_executor_ray_reaches_make_executor(monkeypatch, tmp_path, command):
+    """``--executor ray`` asks for Ray's executor."""
+    flag = "--executor"
     asked = []
 
     def make_executor(name="local", address=None, **kwargs):
         asked.append((name, address))
         raise Captured
 
-    module = "cbf_marl.experiments.paper" if command == "reproduce" else "cbf_marl.experiments.evaluation"
-    monkeypatch.setattr(f"{module}.make_executor", make_executor)
+    monkeypatch.setattr("cbf_marl.experiments.executors.make_executor", make_executor)
     argv = [command, flag, "ray", "--ray-address", "auto"]
     argv += ["--out", str(tmp_path / "out")] if command == "reproduce" else ["--episodes", "2"]
     if command == "reproduce":  # skip the figures: only the chunks' executor matters here
@@ -109,11 +108,25 @@ def test_evaluate_runs_on_the_executor_it_is_given(monkeypatch):
             ran.extend(chunks)
             return super().map(fn, chunks)
 
-    monkeypatch.setattr("cbf_marl.experiments.evaluation.make_executor", lambda name, address=None, **_: Recording())
+    monkeypatch.setattr("cbf_marl.experiments.executors.make_executor", lambda name, address=None, **_: Recording())
     from cbf_marl.experiments.evaluation import evaluate
 
-    rows = evaluate(["pd"], ["asymmetric"], episodes=2, executor="ray", steps=5)
+    rows = evaluate(["pd"], ["asymmetric"], episodes=2, run=RunOptions(executor="ray"), steps=5)
     assert len(ran) == 1 and rows[0]["episodes"] == 2
+
+
+def test_a_renamed_option_names_the_new_one(capsys):
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["reproduce", "--backend", "ray"])
+    assert stop.value.code == 2
+    assert "--backend was renamed --executor" in capsys.readouterr().err
+
+
+def test_run_options_are_checked_where_they_are_made():
+    with pytest.raises(UnknownNameError, match="executor must be one of 'local', 'ray'; got 'slurm'"):
+        RunOptions(executor="slurm")
+    with pytest.raises(InvalidArgumentError, match="chunk_size must be an integer >= 1, got 0"):
+        RunOptions(chunk_size=0)
 
 
 def test_user_mistakes_are_one_line(capsys):

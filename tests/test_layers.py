@@ -95,7 +95,8 @@ def test_no_import_cycles():
 
 
 COMPARES_A_COMPUTE_NAME = re.compile(
-    r"""(==|!=|\bin)\s*[(\[{]?\s*["'](numpy|numba)["']|["'](numpy|numba)["']\s*(==|!=)|compute\s*(==|!=|\bin\b)"""
+    r"""(==|!=|\bin)\s*[(\[{]?\s*["'](numpy|numba)["']|["'](numpy|numba)["']\s*(==|!=)"""
+    r"""|\bcompute\s*(==|!=)|\bcompute\s+(not\s+)?in\s*[(\[{]"""
 )
 
 
@@ -115,7 +116,9 @@ def test_only_the_back_ends_compare_compute_names():
 def test_the_pattern_finds_a_comparison():
     assert COMPARES_A_COMPUTE_NAME.search('if self.compute == "numba":')
     assert COMPARES_A_COMPUTE_NAME.search("if compute in ('numpy', 'auto'):")
+    assert COMPARES_A_COMPUTE_NAME.search("if config.compute != other:")
     assert not COMPARES_A_COMPUTE_NAME.search('backend = backends.resolve("numba")')
+    assert not COMPARES_A_COMPUTE_NAME.search('if "compute" in run_kwargs:')
 
 
 def test_the_engine_sits_below_the_shield_and_the_env_above_it():

@@ -4,6 +4,7 @@ import sys
 
 import pytest
 
+from cbf_marl.experiments.executors import RunOptions
 from cbf_marl.experiments.paper import PAPER_TABLE3, ReproduceConfig, reproduce
 
 EXPECTED_FILES = [
@@ -107,7 +108,7 @@ def test_cli_help_runs_in_a_subprocess():
 
 def test_progress_says_what_runs_from_the_first_second(tmp_path, capsys):
     """A line per phase on stderr, the first at once; the bar counts episodes, not chunks."""
-    config = ReproduceConfig(out=tmp_path, trials=2, sweep=False, chunk_size=1, workers=1)
+    config = ReproduceConfig(out=tmp_path, trials=2, sweep=False, run=RunOptions(chunk_size=1, workers=1))
     reproduce(config)
     err = capsys.readouterr().err
     phases = [line for line in err.splitlines() if line.startswith("cbf-marl reproduce [")]

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from cbf_marl._validation import check_choice
-from cbf_marl.experiments.executors import Chunk, concatenate, episode_chunks, make_executor, run_chunks
-from cbf_marl.experiments.tables import markdown_table, wilson_interval, write_csv
+from cbf_marl.experiments.executors import Chunk, RunOptions, concatenate, episode_chunks
+from cbf_marl.experiments.tables import config_record, markdown_table, wilson_interval, write_csv
 from cbf_marl.scenarios import GOAL_SCENARIOS, make_scenario
 from cbf_marl.shield import CENTRALIZED, filter_schemes
 
@@ -46,8 +46,8 @@ class BenchmarkConfig:
         cost_every: measure the cost of decentralization on every this many steps (0: never).
         neighbors: the filters' sensing radius: ``"scenario"`` (the scenario's
             ``sensing_radius`` if it has one, else every robot), None (every robot) or metres.
-        chunk_size, executor, ray_address, workers, compute, resume, overwrite: as in
-            :class:`~cbf_marl.experiments.paper.ReproduceConfig`.
+        run: how the episodes run (:class:`~cbf_marl.experiments.executors.RunOptions`);
+            checkpoints go to ``out/chunks_<scenario>``.
     """
 
     scenario: str = "antipodal_swap"
@@ -59,13 +59,7 @@ class BenchmarkConfig:
     seed: int = 0
     cost_every: int = 10
     neighbors: str | float | None = "scenario"
-    chunk_size: int = 25
-    executor: str = "local"
-    ray_address: str | None = None
-    workers: int | None = None
-    compute: str = "auto"
-    resume: bool = False
-    overwrite: bool = False
+    run: RunOptions = field(default_factory=RunOptions)
 
     @classmethod
     def quick(cls, **changes) -> BenchmarkConfig:
@@ -82,10 +76,10 @@ def _radius(config: BenchmarkConfig, n_agents: int) -> float | None:
 
 def benchmark_chunks(config: BenchmarkConfig) -> list[Chunk]:
     """Every (N, scheme) in chunks of ``chunk_size`` episodes, the same seeds for every scheme."""
-    seeds = episode_chunks(config.seed, config.trials, config.chunk_size)
+    seeds = episode_chunks(config.seed, config.trials, config.run.chunk_size)
     chunks = []
     for n in config.n_agents:
-        run_kwargs = {"compute": config.compute, "cost_every": config.cost_every, "neighbors": _radius(config, n)}
+        run_kwargs = {"compute": config.run.compute, "cost_every": config.cost_every, "neighbors": _radius(config, n)}
         changes = {"n_agents": int(n), **({} if config.max_cycles is None else {"max_cycles": int(config.max_cycles)})}
         chunks += [Chunk(key=f"bench__{config.scenario}__n{n}__{scheme}__{c:03d}", scenario=config.scenario,
                          scheme=scheme, seeds=tuple(seeds[c]), changes=changes, run_kwargs=run_kwargs)
@@ -153,7 +147,6 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     chunks = benchmark_chunks(config)
-    executor = make_executor(config.executor, config.ray_address, workers=config.workers)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -168,8 +161,7 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
             bar.update(len(chunk.seeds) * chunk.changes["n_agents"])
 
     try:
-        results = run_chunks(chunks, executor, checkpoint_dir=out / f"chunks_{config.scenario}", resume=config.resume,
-                             overwrite=config.overwrite, on_result=advance)  # fmt: skip
+        results = config.run.run(chunks, out / f"chunks_{config.scenario}", on_result=advance)
     finally:
         if bar is not None:
             bar.close()
@@ -183,8 +175,7 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
     write_csv(stem.with_suffix(".csv"), rows, BENCHMARK_COLUMNS)
     stem.with_suffix(".md").write_text(markdown_table(rows, BENCHMARK_MD_COLUMNS) + "\n")
     _plot(rows, stem.with_suffix(".png"), f"{config.scenario}: {config.trials} trials per point, seed {config.seed}")
-    meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()},
-            "run_time_s": time.perf_counter() - started, "rows": rows}  # fmt: skip
+    meta = {"config": config_record(config), "run_time_s": time.perf_counter() - started, "rows": rows}
     stem.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
     return rows
 

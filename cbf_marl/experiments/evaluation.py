@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from cbf_marl.experiments.executors import Chunk, concatenate, episode_chunks, make_executor, run_chunks
+from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.experiments.executors import Chunk, RunOptions, concatenate, episode_chunks
 from cbf_marl.experiments.tables import write_csv
 from cbf_marl.scenarios import make_scenario
 
@@ -27,14 +27,8 @@ def evaluate(
     seed: int = 0,
     scenario: str = "paper_2d",
     out: str | Path | None = None,
-    executor: str = "local",
-    ray_address: str | None = None,
-    workers: int | None = None,
-    chunk_size: int = 25,
+    run: RunOptions | None = None,
     checkpoint_dir: str | Path | None = None,
-    resume: bool = False,
-    overwrite: bool = False,
-    backend: str | None = None,
     **run_kwargs,
 ) -> list[dict]:
     """One row per policy x scheme x gamma, each over ``episodes`` seeded episodes.
@@ -47,15 +41,11 @@ def evaluate(
             the ``c``-th child of ``SeedSequence(seed)``, the same for every row.
         scenario: scenario name.
         out: optional CSV path.
-        executor, ray_address: where chunks run, ``"local"`` or ``"ray"`` (see
-            :mod:`cbf_marl.experiments.executors`).
-        workers: processes of the local executor (None: every CPU this process may use; 1:
-            in this process).
-        checkpoint_dir, resume, overwrite: write chunks there as they finish; with ``resume`` keep
-            those already there, with ``overwrite`` discard them (see :func:`run_chunks`).
-        backend: deprecated name of ``executor``.
-        run_kwargs: more :func:`~cbf_marl.experiments.run_episodes` arguments (``compute``,
-            ``neighbors``, ``u_max``, ...).
+        run: how the episodes run (:class:`~cbf_marl.experiments.executors.RunOptions`:
+            executor, workers, compute, chunk size, resume, overwrite; default local on every CPU).
+        checkpoint_dir: write chunks there as they finish (see :func:`run_chunks`).
+        run_kwargs: more :func:`~cbf_marl.experiments.run_episodes` arguments (``neighbors``,
+            ``u_max``, ``cost_every``, ...).
 
     Returns:
         Rows with :data:`EVAL_COLUMNS`: episodes with any no-solution, the fraction of
@@ -67,10 +57,13 @@ def evaluate(
         percentile of the scheme's total correction over the centralized QP's on every k-th
         step, and the fraction of those steps where only the scheme corrected; NaN without).
     """
-    if backend is not None:
-        warnings.warn("evaluate(backend=...) is now evaluate(executor=...)", DeprecationWarning, stacklevel=2)
-        executor = backend
-    seeds = episode_chunks(seed, episodes, chunk_size)
+    run = run or RunOptions()
+    if "compute" in run_kwargs:
+        raise InvalidArgumentError(
+            "evaluate: pass compute in run=RunOptions(compute=...), not as a run_episodes argument"
+        )
+    run_kwargs = {"compute": run.compute, **run_kwargs}
+    seeds = episode_chunks(seed, episodes, run.chunk_size)
     n_chunks = len(seeds)
     configs: list[tuple[str, str, float, str]] = []
     chunks: list[Chunk] = []
@@ -84,8 +77,7 @@ def evaluate(
                                  changes=changes, policy=str(name), run_kwargs=dict(run_kwargs))
                            for c in range(n_chunks)]  # fmt: skip
     checkpoints = None if checkpoint_dir is None else Path(checkpoint_dir)
-    runner = make_executor(executor, ray_address, workers=workers)
-    results = run_chunks(chunks, runner, checkpoint_dir=checkpoints, resume=resume, overwrite=overwrite)
+    results = run.run(chunks, checkpoints)
     rows = []
     for name, scheme, gamma, tag in configs:
         batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])  # type: ignore[misc]

@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 
 from cbf_marl import _compiled
+from cbf_marl._validation import check_choice, check_count
+from cbf_marl.backends import COMPUTES
 from cbf_marl.errors import CheckpointError, InvalidArgumentError, MissingDependencyError, UnknownNameError
 from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.policies import load_policy
@@ -104,9 +106,7 @@ class LocalExecutor:
     name = "local"
 
     def __init__(self, workers: int = 1):
-        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-            raise InvalidArgumentError(f"workers must be an integer >= 1, got {workers!r}")
-        self.workers = int(workers)
+        self.workers = check_count("workers", workers)
 
     def map(self, fn: Callable, chunks: Sequence[Chunk]) -> Iterator[tuple[Chunk, object]]:
         workers = min(self.workers, len(chunks))
@@ -324,3 +324,54 @@ def concatenate(batches: Sequence[EpisodeBatch]) -> EpisodeBatch:
         else:
             fields[name] = value
     return EpisodeBatch(**fields)
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a batch of episodes runs, the same for ``reproduce``, ``benchmark`` and ``evaluate``
+    (and their CLI commands, ``--executor``, ``--ray-address``, ``--workers``, ``--compute``,
+    ``--resume``, ``--overwrite``).
+
+    Attributes:
+        executor: where chunks run, ``"local"`` or ``"ray"`` (:data:`EXECUTORS`).
+        ray_address: a Ray cluster (None: start one locally); only with ``"ray"``.
+        workers: processes of the local executor (None: every CPU this process may use; 1: in
+            this process); only with ``"local"``.
+        compute: how the arithmetic runs (:data:`cbf_marl.COMPUTES`).
+        chunk_size: episodes per chunk (the unit of work and of checkpointing).
+        resume: keep the finished chunks of an interrupted run of the same configuration.
+        overwrite: discard the finished chunks in the checkpoint folder and run all.
+    """
+
+    executor: str = "local"
+    ray_address: str | None = None
+    workers: int | None = None
+    compute: str = "auto"
+    chunk_size: int = 25
+    resume: bool = False
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        check_choice("executor", self.executor, EXECUTORS)
+        check_choice("compute", self.compute, COMPUTES)
+        check_count("chunk_size", self.chunk_size)
+        if self.workers is not None:
+            check_count("workers", self.workers)
+
+    def make_executor(self):
+        """The executor these options name (:func:`make_executor`)."""
+        return make_executor(self.executor, self.ray_address, workers=self.workers)
+
+    def run(
+        self,
+        chunks: Sequence[Chunk],
+        checkpoint_dir: Path | None = None,
+        *,
+        executor=None,
+        on_result: Callable[[Chunk], None] | None = None,
+    ) -> dict[str, object]:
+        """:func:`run_chunks` with these options (``executor``: one already made from them)."""
+        return run_chunks(
+            chunks, executor or self.make_executor(), checkpoint_dir=checkpoint_dir, resume=self.resume,
+            overwrite=self.overwrite, on_result=on_result,
+        )  # fmt: skip

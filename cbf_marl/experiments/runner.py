@@ -111,15 +111,10 @@ def run_episodes(
     seeds: list[int] | np.ndarray,
     policy: Callable[[np.ndarray], np.ndarray] | None = None,
     initial_states: tuple[np.ndarray, np.ndarray] | None = None,
-    solver: str = "exact",
-    on_infeasible: str = "relax",
-    neighbors: float | None = None,
-    u_max: float | None = None,
-    tol: float = 1e-6,
-    cost_every: int = 0,
     compute: str = "auto",
     steps: int | None = None,
     progress: Callable[[int], None] | None = None,
+    **shield_options,
 ) -> EpisodeBatch:
     """Run ``len(seeds)`` episodes of ``scenario`` at once, every action through the shield.
 
@@ -132,26 +127,18 @@ def run_episodes(
             does, without building observations.
         initial_states: optional ``(B, N, 2)`` positions and velocities instead of the
             scenario's (for sweeps that batch several scenarios' states).
-        solver, on_infeasible, neighbors, u_max, tol, cost_every, compute: see :class:`CBFShield`
-            (``compute`` also runs the per-step statistics).
+        compute: how the arithmetic runs (:data:`cbf_marl.COMPUTES`): the engine, its per-step
+            statistics and the shield.
         steps: episode length (default the scenario's ``max_cycles``).
         progress: called with 1 after every step (for progress bars).
+        shield_options: the :class:`CBFShield`'s keywords (``solver``, ``on_infeasible``,
+            ``neighbors``, ``u_max``, ``tol``, ``cost_every``, ...), passed on as they are.
     """
     seeds = np.asarray(seeds, dtype=np.int64)
     n_envs = int(seeds.shape[0])
     steps = scenario.max_cycles if steps is None else int(steps)
     engine = RendezvousEngine(scenario, n_envs, compute=compute)
-    shield = CBFShield(
-        scheme,
-        scenario.cbf,
-        solver=solver,
-        tol=tol,
-        on_infeasible=on_infeasible,
-        neighbors=neighbors,
-        u_max=u_max,
-        cost_every=cost_every,
-        compute=compute,
-    )
+    shield = CBFShield(scheme, scenario.cbf, compute=compute, **shield_options)
     shielded = ShieldedEngine(engine, shield)
     if initial_states is None:
         shielded.reset([int(s) for s in seeds])
@@ -203,7 +190,7 @@ def run_episodes(
         mean_correction=correction / steps,
         fallback_count=stats.fallback_count.copy(),
         pair_violation_steps=stats.pair_violation_steps.copy(),
-        cost_ratio=_columns(stats.cost_ratio, -(-steps // cost_every) if cost_every else 0),
+        cost_ratio=_columns(stats.cost_ratio, -(-steps // shield.cost_every) if shield.cost_every else 0),
         cost_steps=stats.cost_steps.copy(),
         needless_steps=stats.needless_steps.copy(),
         dt=scenario.dt,

@@ -18,6 +18,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from cbf_marl._validation import check_positive
 from cbf_marl.cbf import lowest_h
 from cbf_marl.engine import RendezvousEngine, RewardWeights
 from cbf_marl.errors import InvalidArgumentError
@@ -56,8 +57,7 @@ class RendezvousVecEnv(VecEnv):
         compute: str = "auto",
         **shield_kwargs: Any,
     ):
-        if not (np.isfinite(action_bound) and action_bound > 0):
-            raise InvalidArgumentError(f"action_bound must be finite and > 0, got {action_bound!r}")
+        check_positive("action_bound", action_bound)
         self.engine = RendezvousEngine(
             scenario, n_envs, k_neighbors=k_neighbors, reward_weights=reward_weights, compute=compute
         )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
@@ -34,20 +36,19 @@ class SafetyFilter(BaseParallelWrapper):
         scheme: a registered scheme (``"asymmetric"``, default; ``"symmetric"``,
             ``"speed_ratio"``, ...) or ``"none"``.
         params: CBF parameters; None takes the scenario's.
-        solver: ``"exact"`` (default) or a qpsolvers back end.
-        on_infeasible: ``"relax"`` (default), ``"brake"``, ``"nominal"`` or ``"raise"``.
-        neighbors: None (every robot), a sensing radius in m, or a bool mask.
-        u_max: input limit ``|u| <= u_max`` as extra rows (16-gon), or None.
-        tol: no-solution threshold on the least worst violation of unit-scaled rows (>= 0).
-        compute: ``"auto"`` (default), ``"numpy"`` or ``"numba"``.
         infos: ``"nested"`` (default: ``infos[agent]["cbf"]`` below) or ``"flat"``: the same keys
             and values as ``cbf_<key>`` entries of ``infos[agent]``, all numbers or bools (``status``
             its :class:`~cbf_marl.qp.Status` code, ``fallback`` its index in
             :data:`cbf_marl.qp.FALLBACKS` or -1, a missing number NaN), for clients that make
             tensors of infos (TorchRL). Both are views of one :class:`cbf_marl.report.ShieldReport`,
             as are the SB3 VecEnv's infos.
-        cost_every: every this many steps, solve the centralized QP on the same state on the side
-            and report the cost of decentralization (``cost_ratio`` below; 0: never).
+        shield_options: the :class:`~cbf_marl.shield.CBFShield`'s keywords, passed on as they
+            are: ``solver`` (``"exact"`` or a qpsolvers back end), ``on_infeasible`` (``"relax"``,
+            ``"brake"``, ``"nominal"``, ``"raise"``), ``neighbors`` (None: every robot; a sensing
+            radius in m; a bool mask), ``u_max`` (input limit as 16-gon rows), ``tol`` (the
+            no-solution threshold), ``cost_every`` (every this many steps, solve the centralized QP
+            on the same state on the side and report the cost of decentralization, ``cost_ratio``
+            below), ``compute``.
 
     ``infos[agent]["cbf"]`` every step (plain Python types):
 
@@ -79,14 +80,9 @@ class SafetyFilter(BaseParallelWrapper):
         env,
         scheme: str = "asymmetric",
         params: CBFParams | None = None,
-        solver: str = "exact",
-        on_infeasible: str = "relax",
-        neighbors: float | np.ndarray | None = None,
-        u_max: float | None = None,
-        tol: float = 1e-6,
-        compute: str = "auto",
+        *,
         infos: str = "nested",
-        cost_every: int = 0,
+        **shield_options: Any,
     ):
         if not isinstance(env, ParallelEnv):
             raise InvalidArgumentError(
@@ -98,21 +94,12 @@ class SafetyFilter(BaseParallelWrapper):
             raise InvalidArgumentError(f"env must wrap a rendezvous_v0 parallel env, got {type(base).__name__}")
         params = base.scenario.cbf if params is None else params
         n_agents = base.scenario.n_agents
+        neighbors = shield_options.get("neighbors")
         if isinstance(neighbors, np.ndarray) and neighbors.shape[-2:] != (n_agents, n_agents):
             raise InvalidArgumentError(
                 f"neighbors: a mask must be ({n_agents}, {n_agents}), got shape {neighbors.shape}"
             )
-        shield = CBFShield(
-            scheme,
-            params,
-            solver=solver,
-            tol=tol,
-            on_infeasible=on_infeasible,
-            neighbors=neighbors,
-            u_max=u_max,
-            cost_every=cost_every,
-            compute=compute,
-        )
+        shield = CBFShield(scheme, params, **shield_options)
         super().__init__(env)
         base.install_shield(shield, infos=infos)
 
