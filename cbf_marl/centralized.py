@@ -253,6 +253,39 @@ def _relaxed(u0: np.ndarray, G, h: np.ndarray, solver: str, options: dict, weigh
     return None if x is None else x[:n_vars]
 
 
+def _solve_env(eye, u0, G, h, solver, options, tol, on_infeasible, velocities, params):
+    """One env's QP: ``(u (N, 2), status, the back end's word)``; without a solution ``u`` is
+    ``on_infeasible``'s (relax, brake or the nominal input; ``"raise"`` is the caller's)."""
+    n_agents = u0.size // 2
+    try:
+        x, word, certified = _working_set_qp(eye, u0, G, h, solver, options, tol)
+    except Exception as error:  # a failing back end is a status, never a crash
+        x, word, certified = None, f"error: {type(error).__name__}", False
+    if x is not None and float(np.max(G @ x - h)) <= tol:
+        return x.reshape(n_agents, 2), Status.OPTIMAL, word
+    status = Status.INFEASIBLE if certified else Status.SOLVER_ERROR if word.startswith("error") else Status.NOT_FOUND
+    u = u0.reshape(n_agents, 2)
+    if on_infeasible == "relax":
+        x = _relaxed(u0, G, h, solver, options, RELAX_WEIGHT)
+        u = u if x is None else x.reshape(n_agents, 2)
+    elif on_infeasible == "brake":
+        u = brake_input(velocities, params)
+    return u, status, word
+
+
+def _pair_report(rows: PairRows, u: np.ndarray, n_agents: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each robot's lowest (10) over its pairs with the inputs ``u (N, 2)``, and its active pair rows."""
+    margin = np.full(n_agents, np.inf)
+    value = rows.value(u)
+    np.minimum.at(margin, rows.first, value)
+    np.minimum.at(margin, rows.second, value)
+    active = np.abs(value) <= ACTIVE * (1.0 + np.abs(rows.bound))
+    n_active = np.bincount(rows.first[active], minlength=n_agents) + np.bincount(
+        rows.second[active], minlength=n_agents
+    )
+    return margin, n_active
+
+
 def solve(
     u_nominal: np.ndarray,
     positions: np.ndarray,
@@ -313,35 +346,14 @@ def solve(
         if h.size == 0:
             words.append("no rows")
             continue
-        try:
-            x, word, certified = _working_set_qp(eye, u0, G, h, solver, options, tol)
-        except Exception as error:  # a failing back end is a status, never a crash
-            x, word, certified = None, f"error: {type(error).__name__}", False
-        words.append(word)
-        if x is not None and float(np.max(G @ x - h)) <= tol:
-            u[env] = x.reshape(n_agents, 2)
-        else:
-            status[env] = (
-                Status.INFEASIBLE
-                if certified
-                else Status.SOLVER_ERROR
-                if word.startswith("error")
-                else Status.NOT_FOUND
-            )
-            failed.append(env)
-            if on_infeasible == "relax":
-                x = _relaxed(u0, G, h, solver, options, RELAX_WEIGHT)
-                u[env] = u_nominal[env] if x is None else x.reshape(n_agents, 2)
-            elif on_infeasible == "brake":
-                u[env] = brake_input(velocities[env], params)
-        worst[env] = max(0.0, float(np.max(G @ u[env].reshape(-1) - h)))
-        value = rows.value(u[env])
-        np.minimum.at(margin[env], rows.first, value)
-        np.minimum.at(margin[env], rows.second, value)
-        active = np.abs(value) <= ACTIVE * (1.0 + np.abs(rows.bound))
-        n_active[env] = np.bincount(rows.first[active], minlength=n_agents) + np.bincount(
-            rows.second[active], minlength=n_agents
+        u[env], status[env], word = _solve_env(
+            eye, u0, G, h, solver, options, tol, on_infeasible, velocities[env], params
         )
+        words.append(word)
+        if status[env] != Status.OPTIMAL:
+            failed.append(env)
+        worst[env] = max(0.0, float(np.max(G @ u[env].reshape(-1) - h)))
+        margin[env], n_active[env] = _pair_report(rows, u[env], n_agents)
     if failed and on_infeasible == "raise":
         raise InfeasibleQPError(
             f"the centralized QP of {len(failed)} env(s) {failed[:10]} has no solution "

@@ -157,13 +157,20 @@ def _run_options(args: argparse.Namespace):
 
 def build_parser() -> argparse.ArgumentParser:
     from cbf_marl.shield import filter_schemes
-    from cbf_marl.train.training import ALGOS, TrainConfig
 
     formatter = argparse.ArgumentDefaultsHelpFormatter
     parser = argparse.ArgumentParser(prog="cbf-marl", description="Decentralized CBF safety filters for robot swarms")
     parser.add_argument("--version", action="version", version=f"cbf-marl {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     sub = parser.add_subparsers(dest="command", required=True)
+    schemes = list(filter_schemes())
+    for add in (_add_reproduce, _add_train, _add_evaluate, _add_benchmark, _add_render):
+        add(sub, formatter, schemes)
+    return parser
+
+
+def _add_reproduce(sub, formatter, schemes: list[str]) -> None:
+    """``cbf-marl reproduce``."""
     rep = sub.add_parser(
         "reproduce",
         help="reproduce the paper's figures and Table 3, plus a sensitivity sweep",
@@ -185,7 +192,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(rep, "OUT/chunks")
     rep.set_defaults(func=_reproduce)
 
-    schemes = list(filter_schemes())
+
+def _add_train(sub, formatter, schemes: list[str]) -> None:
+    """``cbf-marl train``."""
+    from cbf_marl.train.training import ALGOS, TrainConfig
+
     defaults = TrainConfig()
     tr = sub.add_parser(
         "train", help="train an SB3 policy (shared by every robot) behind the CBF shield", formatter_class=formatter
@@ -203,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 
+
+def _add_evaluate(sub, formatter, schemes: list[str]) -> None:
+    """``cbf-marl evaluate``."""
     ev = sub.add_parser(
         "evaluate",
         help="no-solution rates, collisions and success of policies under schemes",
@@ -223,7 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.set_defaults(func=_evaluate)
 
-    from cbf_marl.scenarios import GOAL_SCENARIOS, SCENARIOS
+
+def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
+    """``cbf-marl benchmark``."""
+    from cbf_marl.scenarios import GOAL_SCENARIOS
 
     be = sub.add_parser(
         "benchmark",
@@ -246,6 +263,11 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--no-progress", action="store_true", help="no progress bar")
     be.set_defaults(func=_benchmark)
 
+
+def _add_render(sub, formatter, schemes: list[str]) -> None:
+    """``cbf-marl render``."""
+    from cbf_marl.scenarios import SCENARIOS
+
     rd = sub.add_parser(
         "render",
         help="schemes side by side on the same initial state, to a GIF or MP4",
@@ -262,7 +284,6 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--fps", type=_count(1), default=20, help="frames per second")
     rd.add_argument("--compute", choices=COMPUTES, default="auto", help="numpy or numba kernels")
     rd.set_defaults(func=_render)
-    return parser
 
 
 def _radius_or_all(text: str) -> str | float:

@@ -225,6 +225,27 @@ def solver_names() -> tuple[str, ...]:
     return ("exact", *_qpsolvers_names())
 
 
+def _fallback_inputs(on_infeasible, failed, u0, rows: _UnitRows, brake, relax_weight, least, tol, batch_shape):
+    """The inputs of the robots ``failed`` (flat indices), which have no solution: by
+    ``on_infeasible``, or :class:`InfeasibleQPError` naming them for ``"raise"``."""
+    if on_infeasible == "raise":
+        robots = [tuple(int(i) for i in np.unravel_index(r, batch_shape)) for r in failed]
+        raise InfeasibleQPError(
+            f"no input satisfies the CBF rows of {len(robots)} robot(s) (index (..., robot)): "
+            f"{robots[:10]}{' ...' if len(robots) > 10 else ''}; least worst violation "
+            f"{least[failed].max():.3g} > tol {tol:g}",
+            robots,
+        )
+    if on_infeasible == "brake":
+        return brake[failed]
+    if on_infeasible == "nominal":
+        return u0[failed]
+    out = np.empty((failed.size, 2))
+    for part in _chunks(failed.size):  # relax
+        out[part] = _relax_chunk(u0[failed[part]], *rows.take(failed[part]), relax_weight)
+    return out
+
+
 def check_solver(solver: object) -> str:
     """``solver`` if :func:`solve` takes it (:func:`solver_names`), else :class:`UnknownNameError`."""
     return check_choice("solver", solver, solver_names())
@@ -335,23 +356,9 @@ def solve(
     fallback = None
     if failed.size:
         fallback = on_infeasible
-        if on_infeasible == "raise":
-            robots = [tuple(int(i) for i in np.unravel_index(r, batch_shape)) for r in failed]
-            raise InfeasibleQPError(
-                f"no input satisfies the CBF rows of {len(robots)} robot(s) (index (..., robot)): "
-                f"{robots[:10]}{' ...' if len(robots) > 10 else ''}; least worst violation "
-                f"{least[failed].max():.3g} > tol {tol:g}",
-                robots,
-            )
-        if on_infeasible == "relax":
-            for part in _chunks(failed.size):
-                idx = failed[part]
-                u[idx] = _relax_chunk(u0[idx], *rows.take(idx), relax_weight)
-        elif on_infeasible == "brake":
-            assert constraints.brake is not None
-            u[failed] = np.broadcast_to(constraints.brake, u_nominal.shape).reshape(-1, 2)[failed]
-        else:
-            u[failed] = u0[failed]
+        brake = constraints.brake
+        brake = None if brake is None else np.broadcast_to(brake, u_nominal.shape).reshape(-1, 2)
+        u[failed] = _fallback_inputs(on_infeasible, failed, u0, rows, brake, relax_weight, least, tol, batch_shape)
 
     if n_active is None:
         n_active = _count_active(u, *rows.full())

@@ -16,11 +16,40 @@ from cbf_marl.scenarios import make_scenario
 
 
 def report_markdown(summary: dict, config: ReproduceConfig, rows: list[dict]) -> str:
-    one_d = summary["paper_1d"]
-    rail = summary["robot_experiment"]
-    sc2: Any = make_scenario("paper_2d")
+    """``report.md``: every section, from the run's ``summary`` and Table 3's ``rows``."""
+    lines = [
+        "# cbf-marl: reproduction of Etchu, Origane and Kurabayashi",
+        "",
+        f"Run time {summary['run_time_s']:.1f} s. Command: `cbf-marl reproduce --out {config.out}"
+        f"{' --quick' if config.trials == 10 and config.sweep_trials == 3 else ''} --seed {config.seed}`"
+        f" (trials {config.trials}, sweep trials {config.sweep_trials}, executor {config.run.executor},"
+        f" compute {config.run.compute}).",
+        "",
+        *_paper_1d_section(summary["paper_1d"]),
+        *_table3_section(summary, config, rows),
+        *_cost_section(summary, config),
+        *_robot_experiment_section(summary, config),
+    ]
+    if "sensitivity" in summary:
+        lines += [
+            "## Sensitivity: what the paper leaves open",
+            "",
+            f"Episodes with any no-solution out of {config.sweep_trials} per cell, the same seeds (from "
+            f"SeedSequence({config.seed + 1})) in every cell; perturbation = std of initial positions (m) and "
+            "velocities (m/s). Full numbers in `sensitivity.csv`.",
+            "",
+            sweep_markdown(summary["sensitivity"], config),
+            "",
+            *_perturbation_findings(summary["perturbation_fit"], config),
+            "",
+        ]
+    lines += ["## Versions", "", "```", json.dumps(summary["versions"], indent=2), "```", ""]
+    return "\n".join(lines)
+
+
+def _paper_1d_section(one_d: dict) -> list[str]:
+    """Figs. 2-3: when the centre robot of paper_1d has no solution."""
     sc1 = make_scenario("paper_1d")
-    rex: Any = make_scenario("robot_experiment")
 
     def when(entry):
         if entry["first_no_solution_time"] is None:
@@ -30,14 +59,7 @@ def report_markdown(summary: dict, config: ReproduceConfig, rows: list[dict]) ->
             f"({entry['no_solution_steps']} steps)"
         )
 
-    lines = [
-        "# cbf-marl: reproduction of Etchu, Origane and Kurabayashi",
-        "",
-        f"Run time {summary['run_time_s']:.1f} s. Command: `cbf-marl reproduce --out {config.out}"
-        f"{' --quick' if config.trials == 10 and config.sweep_trials == 3 else ''} --seed {config.seed}`"
-        f" (trials {config.trials}, sweep trials {config.sweep_trials}, executor {config.run.executor},"
-        f" compute {config.run.compute}).",
-        "",
+    return [
         "## paper_1d: the symmetric squeeze (Figs. 2, 3)",
         "",
         f"Parameters: r_s = {sc1.cbf.r_s}, gamma = {sc1.cbf.gamma}, T_c = {sc1.cbf.t_c}, dt = {sc1.dt}, "
@@ -53,6 +75,13 @@ def report_markdown(summary: dict, config: ReproduceConfig, rows: list[dict]) ->
         "",
         "![bounds](fig2_3_bounds_1d.png)",
         "",
+    ]
+
+
+def _table3_section(summary: dict, config: ReproduceConfig, rows: list[dict]) -> list[str]:
+    """Table 3, its findings and Figs. 5-7."""
+    sc2: Any = make_scenario("paper_2d")
+    return [
         "## paper_2d: Table 3",
         "",
         f"{sc2.n_agents} robots on a circle of radius {sc2.radius} m (not given in the paper), PD k = {sc2.k}, "
@@ -94,7 +123,14 @@ def report_markdown(summary: dict, config: ReproduceConfig, rows: list[dict]) ->
         "",
         "![decentralized margins](fig5_7_decentralized_margin.png)",
         "",
-        *_cost_section(summary, config),
+    ]
+
+
+def _robot_experiment_section(summary: dict, config: ReproduceConfig) -> list[str]:
+    """Figs. 10-13: the rail robots, the sensing noise sweep and what real robots add."""
+    rail = summary["robot_experiment"]
+    rex: Any = make_scenario("robot_experiment")
+    return [
         "## robot_experiment (Figs. 10-13)",
         "",
         f"r_s = {rex.cbf.r_s} m, T_c = {rex.cbf.t_c}, gamma = {rex.cbf.gamma}, dt = {rex.dt} s, outer robots "
@@ -119,21 +155,6 @@ def report_markdown(summary: dict, config: ReproduceConfig, rows: list[dict]) ->
         *_robot_effect_findings(summary["robot_effects"], rex.cbf.r_s),
         "",
     ]
-    if "sensitivity" in summary:
-        lines += [
-            "## Sensitivity: what the paper leaves open",
-            "",
-            f"Episodes with any no-solution out of {config.sweep_trials} per cell, the same seeds (from "
-            f"SeedSequence({config.seed + 1})) in every cell; perturbation = std of initial positions (m) and "
-            "velocities (m/s). Full numbers in `sensitivity.csv`.",
-            "",
-            sweep_markdown(summary["sensitivity"], config),
-            "",
-            *_perturbation_findings(summary["perturbation_fit"], config),
-            "",
-        ]
-    lines += ["## Versions", "", "```", json.dumps(summary["versions"], indent=2), "```", ""]
-    return "\n".join(lines)
 
 
 _READING_WEIGHTS = {  # w2_ij of each reading, in Markdown (escaped bars)

@@ -144,15 +144,7 @@ def run_episodes(
         shielded.reset([int(s) for s in seeds])
     else:
         shielded.reset([int(s) for s in seeds], positions=initial_states[0], velocities=initial_states[1])
-    n = scenario.n_agents
-    infeasible = np.zeros((n_envs, steps), dtype=np.int64)
-    centralized = np.zeros((n_envs, steps))
-    decentralized = np.zeros((n_envs, steps))
-    closest = np.zeros((n_envs, steps))
-    collided: set[tuple[int, int, int]] = set()  # (env, i, j), i < j: pairs that came closer than the limit
-    returns = np.zeros((n_envs, n))
-    correction = np.zeros(n_envs)
-    reached = np.full(n_envs, -1, dtype=np.int64)
+    record = _Record(n_envs, scenario.n_agents, steps)
     for t in range(steps):
         if policy is None:
             u_nominal = scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
@@ -160,42 +152,65 @@ def run_episodes(
             u_nominal = policy(engine.observations())
         result, out = shielded.step(u_nominal)
         assert out is not None  # the engine has a shield
-        infeasible[:, t] = (~out.result.feasible).sum(axis=-1)
-        centralized[:, t] = shielded.last_centralized
-        decentralized[:, t] = out.margin.min(axis=-1)
-        closest[:, t] = result.nearest_distance.min(axis=-1)
-        if result.collision.any():
-            collided |= _colliding_pairs(engine.positions, result.collision, engine.collision_limit)
-        returns += result.rewards
-        correction += out.correction.mean(axis=-1)
-        reached[(reached < 0) & result.success] = t + 1
+        record.step(t, result, out, shielded)
         if progress is not None:
             progress(1)
-    collisions = np.bincount(np.array([e for e, _, _ in collided], dtype=np.intp), minlength=n_envs)
-    stats = shielded.stats
-    return EpisodeBatch(
-        scheme=scheme,
-        gamma=scenario.cbf.gamma,
-        seeds=seeds,
-        no_solution_steps=stats.no_solution_steps.copy(),
-        first_no_solution_step=stats.first_no_solution_step.copy(),
-        infeasible_per_step=infeasible,
-        centralized_margin=centralized,
-        decentralized_margin=decentralized,
-        min_distance_per_step=closest,
-        collisions=collisions,
-        success=engine.success(),
-        time_to_rendezvous=np.where(reached >= 0, reached * scenario.dt, np.nan),
-        returns=returns,
-        mean_correction=correction / steps,
-        fallback_count=stats.fallback_count.copy(),
-        pair_violation_steps=stats.pair_violation_steps.copy(),
-        cost_ratio=_columns(stats.cost_ratio, -(-steps // shield.cost_every) if shield.cost_every else 0),
-        cost_steps=stats.cost_steps.copy(),
-        needless_steps=stats.needless_steps.copy(),
-        dt=scenario.dt,
-        r_s=scenario.cbf.r_s,
-    )
+    return record.batch(scheme, scenario, seeds, shielded)
+
+
+class _Record:
+    """What :func:`run_episodes` keeps of every step, and the :class:`EpisodeBatch` it makes."""
+
+    def __init__(self, n_envs: int, n_agents: int, steps: int):
+        self.steps = steps
+        self.infeasible = np.zeros((n_envs, steps), dtype=np.int64)
+        self.centralized = np.zeros((n_envs, steps))
+        self.decentralized = np.zeros((n_envs, steps))
+        self.closest = np.zeros((n_envs, steps))
+        self.collided: set[tuple[int, int, int]] = set()  # (env, i, j), i < j: pairs closer than the limit
+        self.returns = np.zeros((n_envs, n_agents))
+        self.correction = np.zeros(n_envs)
+        self.reached = np.full(n_envs, -1, dtype=np.int64)
+
+    def step(self, t: int, result, out, shielded: ShieldedEngine) -> None:
+        engine = shielded.engine
+        self.infeasible[:, t] = (~out.result.feasible).sum(axis=-1)
+        self.centralized[:, t] = shielded.last_centralized
+        self.decentralized[:, t] = out.margin.min(axis=-1)
+        self.closest[:, t] = result.nearest_distance.min(axis=-1)
+        if result.collision.any():
+            self.collided |= _colliding_pairs(engine.positions, result.collision, engine.collision_limit)
+        self.returns += result.rewards
+        self.correction += out.correction.mean(axis=-1)
+        self.reached[(self.reached < 0) & result.success] = t + 1
+
+    def batch(self, scheme: str, scenario: Scenario, seeds: np.ndarray, shielded: ShieldedEngine) -> EpisodeBatch:
+        n_envs, steps = self.infeasible.shape
+        collisions = np.bincount(np.array([e for e, _, _ in self.collided], dtype=np.intp), minlength=n_envs)
+        stats, every = shielded.stats, shielded.shield.cost_every  # type: ignore[union-attr]
+        return EpisodeBatch(
+            scheme=scheme,
+            gamma=scenario.cbf.gamma,
+            seeds=seeds,
+            no_solution_steps=stats.no_solution_steps.copy(),
+            first_no_solution_step=stats.first_no_solution_step.copy(),
+            infeasible_per_step=self.infeasible,
+            centralized_margin=self.centralized,
+            decentralized_margin=self.decentralized,
+            min_distance_per_step=self.closest,
+            collisions=collisions,
+            success=shielded.engine.success(),
+            time_to_rendezvous=np.where(self.reached >= 0, self.reached * scenario.dt, np.nan),
+            returns=self.returns,
+            mean_correction=self.correction / steps,
+            fallback_count=stats.fallback_count.copy(),
+            pair_violation_steps=stats.pair_violation_steps.copy(),
+            cost_ratio=_columns(stats.cost_ratio, -(-steps // every) if every else 0),
+            cost_steps=stats.cost_steps.copy(),
+            needless_steps=stats.needless_steps.copy(),
+            dt=scenario.dt,
+            r_s=scenario.cbf.r_s,
+        )
 
 
 def _colliding_pairs(positions: np.ndarray, colliding: np.ndarray, limit: float) -> set[tuple[int, int, int]]:
