@@ -1,4 +1,5 @@
-"""Every Python block of the README runs on its own, as a script, and prints what the text says."""
+"""Every Python block of the README and of the pages in docs/ runs on its own, as a script, and
+prints what the text says."""
 
 import re
 import subprocess
@@ -7,12 +8,15 @@ from pathlib import Path
 
 import pytest
 
-README = Path(__file__).resolve().parents[1] / "README.md"
-BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
+BLOCKS = [block for page in PAGES for block in re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S)]
 
 
 def test_the_readme_has_python_blocks():
-    assert len(BLOCKS) >= 2
+    assert len(re.findall(r"```python\n", README.read_text())) >= 2
+    assert len(BLOCKS) >= 3  # and the pages it links to
 
 
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
