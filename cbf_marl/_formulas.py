@@ -77,6 +77,16 @@ def share(part, whole):
     return (part + 0.5 * at_rest) / (whole + at_rest)
 
 
+def need_split(need_i, need_j, total):
+    """Robot i's part of a pair's slack ``total`` when the two robots need ``need_i``, ``need_j``
+    (each >= 0): its need plus half of what is left when both needs fit, else ``total`` split in
+    proportion to the needs (equally when neither needs any). The two parts add up to ``total``
+    and are continuous in the needs; both are >= 0 when ``total`` is."""
+    surplus = total - need_i - need_j
+    enough = surplus >= 0.0
+    return enough * (need_i + 0.5 * surplus) + (1.0 - enough) * total * share(need_i, need_i + need_j)
+
+
 def input_gain(nx, ny, t_c, mass):
     """``Lg_h = (T_c / m) n`` (12): how the pair's ECBF responds to ``u_j - u_i``."""
     return (t_c / mass) * nx, (t_c / mass) * ny

@@ -72,6 +72,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         run=_run_options(args),
         cost_every=args.cost_every,
         checkpoint_dir=None if args.out is None else Path(args.out).with_suffix(".chunks"),
+        liveness=args.liveness,
     )
     print(markdown_table(rows, EVAL_COLUMNS))
     if args.out:
@@ -84,7 +85,7 @@ def _benchmark(args: argparse.Namespace) -> int:
     from cbf_marl.experiments.tables import markdown_table
 
     changes = {"scenario": args.scenario, "out": Path(args.out), "seed": args.seed, "run": _run_options(args)}
-    for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles"):
+    for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles", "liveness"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     if args.neighbors is not None:
@@ -105,7 +106,7 @@ def _render(args: argparse.Namespace) -> int:
         changes["gamma"] = args.gamma
     path = render_schemes(
         args.scenario, args.scheme, args.out, seed=args.seed, steps=args.steps, every=args.every, fps=args.fps,
-        compute=args.compute, **changes,
+        compute=args.compute, liveness=args.liveness, **changes,
     )  # fmt: skip
     print(f"wrote {path}")
     return 0
@@ -217,6 +218,8 @@ def _add_train(sub, formatter, schemes: list[str]) -> None:
 
 def _add_evaluate(sub, formatter, schemes: list[str]) -> None:
     """``cbf-marl evaluate``."""
+    from cbf_marl.liveness import names as liveness_names
+
     ev = sub.add_parser(
         "evaluate",
         help="no-solution rates, collisions and success of policies under schemes",
@@ -230,6 +233,7 @@ def _add_evaluate(sub, formatter, schemes: list[str]) -> None:
     ev.add_argument("--episodes", type=_count(1), default=20, help="episodes per row")
     ev.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence the episode seeds come from")
     ev.add_argument("--scenario", default="paper_2d", help="scenario name")
+    ev.add_argument("--liveness", nargs="+", choices=liveness_names(), default=["none"], help="liveness methods")
     ev.add_argument("--out", default=None, help="CSV file for the table")
     _add_run_options(ev, "OUT.chunks/ (needs --out)")
     ev.add_argument(
@@ -240,6 +244,7 @@ def _add_evaluate(sub, formatter, schemes: list[str]) -> None:
 
 def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
     """``cbf-marl benchmark``."""
+    from cbf_marl.liveness import names as liveness_names
     from cbf_marl.scenarios import GOAL_SCENARIOS
 
     be = sub.add_parser(
@@ -252,7 +257,11 @@ def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
     be.add_argument("--n-agents", nargs="+", type=_count(2), default=None, help="robot counts (default 8 20 100)")
     be.add_argument("--schemes", nargs="+", choices=schemes, default=None, help="default: all and centralized")
     be.add_argument("--trials", type=_count(1), default=None, help="episodes per (N, scheme) (default 100)")
-    be.add_argument("--max-cycles", type=_count(1), default=None, help="steps per episode (default the scenario's)")
+    be.add_argument(
+        "--max-cycles", type=_steps_or_travel, default=None,
+        help="steps per episode, or 'travel': 3 x what the slowest lone robot needs (default the scenario's)",
+    )  # fmt: skip
+    be.add_argument("--liveness", nargs="+", choices=liveness_names(), default=None, help="liveness methods (none)")
     be.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence of the episode seeds")
     be.add_argument("--cost-every", type=_count(0), default=None, help="cost of decentralization every k steps (10)")
     be.add_argument(
@@ -266,6 +275,7 @@ def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
 
 def _add_render(sub, formatter, schemes: list[str]) -> None:
     """``cbf-marl render``."""
+    from cbf_marl.liveness import names as liveness_names
     from cbf_marl.scenarios import SCENARIOS
 
     rd = sub.add_parser(
@@ -283,7 +293,20 @@ def _add_render(sub, formatter, schemes: list[str]) -> None:
     rd.add_argument("--every", type=_count(1), default=4, help="draw every this many steps")
     rd.add_argument("--fps", type=_count(1), default=20, help="frames per second")
     rd.add_argument("--compute", choices=COMPUTES, default="auto", help="numpy or numba kernels")
+    rd.add_argument(
+        "--liveness", nargs="+", choices=liveness_names(), default=["none"], help="liveness methods, side by side"
+    )
     rd.set_defaults(func=_render)
+
+
+def _steps_or_travel(text: str) -> str | int:
+    """An argparse type: ``travel`` or a number of steps >= 1."""
+    if text == "travel":
+        return text
+    try:
+        return _count(1)(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected 'travel' or an integer >= 1, got {text!r}") from None
 
 
 def _radius_or_all(text: str) -> str | float:

@@ -128,6 +128,7 @@ def render_schemes(
     fps: int = 20,
     size: int = 360,
     compute: str = "auto",
+    liveness: Sequence[str] = ("none",),
     **changes,
 ) -> Path:
     """Run ``scenario`` under each of ``schemes`` from the same seeded initial state (PD nominal
@@ -136,7 +137,15 @@ def render_schemes(
     if Path(path).suffix.lower() not in (".gif", ".mp4"):
         raise InvalidArgumentError(f"path must end in .gif or .mp4, got {Path(path).name!r}")
     frames = scheme_frames(
-        scenario, schemes, seed=seed, steps=steps, every=every, size=size, compute=compute, **changes
+        scenario,
+        schemes,
+        seed=seed,
+        steps=steps,
+        every=every,
+        size=size,
+        compute=compute,
+        liveness=liveness,
+        **changes,
     )
     return save_animation(frames, path, fps=fps)
 
@@ -150,6 +159,7 @@ def scheme_frames(
     every: int = 4,
     size: int = 360,
     compute: str = "auto",
+    liveness: Sequence[str] = ("none",),
     **changes,
 ) -> list[np.ndarray]:
     """Frames ``(size, k (size + 2) - 2, 3)`` of ``scenario`` under each of the ``k`` schemes,
@@ -158,9 +168,11 @@ def scheme_frames(
 
     Robots whose QP had no solution at that step are red; each panel is labelled with its
     scheme, the time and the no-solution robot-steps so far; per-robot goals are small green
-    crosses. ``changes`` go to :func:`~cbf_marl.scenarios.make_scenario` (``n_agents``,
-    ``gamma``, ...).
+    crosses. With several ``liveness`` methods (:mod:`cbf_marl.liveness`), each scheme runs with
+    each, side by side (the centralized QP only as it is). ``changes`` go to
+    :func:`~cbf_marl.scenarios.make_scenario` (``n_agents``, ``gamma``, ...).
     """
+    from cbf_marl import liveness as liveness_module
     from cbf_marl.engine import RendezvousEngine
     from cbf_marl.scenarios import make_scenario
     from cbf_marl.shield import CBFShield, ShieldedEngine, filter_schemes
@@ -169,13 +181,18 @@ def scheme_frames(
         raise InvalidArgumentError(f"schemes: need a list of one or more scheme names, got {schemes!r}")
     for name in schemes:
         check_choice("schemes", name, filter_schemes())
+    for method in liveness:
+        check_choice("liveness", method, liveness_module.names())
     sc = make_scenario(scenario, **changes)
     steps = sc.max_cycles if steps is None else int(steps)
     radius = getattr(sc, "sensing_radius", None)
     runs = []
-    for name in schemes:
+    cells = [(name, m) for name in schemes for m in liveness if m == "none" or name not in ("none", "centralized")]
+    for scheme, method in cells:
+        name = scheme if method == "none" else f"{scheme} + {method}"
+        shield = CBFShield(scheme, sc.cbf, neighbors=radius, compute=compute, liveness=method)
         engine = RendezvousEngine(sc, 1, compute=compute)
-        shielded = ShieldedEngine(engine, CBFShield(name, sc.cbf, neighbors=radius, compute=compute))
+        shielded = ShieldedEngine(engine, shield)
         shielded.reset([seed])
         positions, velocities, flags = [engine.positions[0]], [engine.velocities[0]], [np.zeros(sc.n_agents, bool)]
         for _ in range(steps):

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_marl._formulas import curvature, distance, drift_and_barrier, share
+from cbf_marl._formulas import curvature, distance, drift_and_barrier, need_split, share
 from cbf_marl.errors import UnknownNameError
 
 
@@ -141,6 +141,28 @@ def speed_ratio_own_sum2(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
     drift, barrier = drift_and_barrier(d, nx, ny, vx, vy, t_c, r_s)
     speed_i, speed_j = distance(vix, viy), distance(vix + vx, viy + vy)
     return drift + 2.0 * share(speed_i, speed_i + speed_j) * gamma * barrier
+
+
+@register("need_share", equation="brake-certified split (this library)", summary="always feasible, slack by need")
+def need_share(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
+    """A less conservative always-feasible split: (42)'s form with the pair's slack given where it is needed.
+
+    Every row of the form ``b_ij = -2 (1 + gamma T_c) v_i.n + sigma_ij`` is satisfied by Theorem 2's
+    brake ``u_i = -m (gamma + 1/T_c) v_i`` whenever ``sigma_ij >= 0``, and the rows of a pair add up
+    to twice (10) exactly when ``sigma_ij + sigma_ji = 2 S`` with ``S = T_c cross^2/d^3 + gamma (d - r_s)``
+    (>= 0 when ``d >= r_s``). The asymmetric scheme (42) takes ``sigma_ij = S`` for both robots. Here
+    robot i *needs* ``2 (1 + gamma T_c) max(0, v_i.n)`` to keep its speed toward j (to coast), and
+    gets it plus half the rest when both needs fit in ``2 S``, else ``2 S`` split in proportion to
+    the needs (:func:`~cbf_marl._formulas.need_split`). Both robots compute the same needs from what
+    they sense (``v_i``, ``v_j`` and ``n``), so the parts add up to ``2 S``; both are >= 0 when
+    ``S`` is, so Theorem 2's argument holds unchanged (docs/liveness.md). A robot following another
+    that moves away gets the slack the leader does not need; at rest both get ``S``, as in (42).
+    """
+    own = nx * vix + ny * viy  # v_i . n: robot i's speed toward j
+    other = -(nx * (vix + vx) + ny * (viy + vy))  # v_j . n_ji: j's speed toward i
+    brake = 2.0 * (1.0 + gamma * t_c)
+    total = 2.0 * (curvature(nx, ny, vx, vy, d, t_c) + gamma * (d - r_s))
+    return -brake * own + need_split(brake * np.maximum(own, 0.0), brake * np.maximum(other, 0.0), total)
 
 
 def rhs(name: str, d, nx, ny, vx, vy, vix, viy, t_c: float, gamma: float, r_s: float) -> np.ndarray:

@@ -15,6 +15,7 @@ import functools
 import numpy as np
 
 from cbf_marl import backends, cbf, centralized, qp, schemes
+from cbf_marl import liveness as liveness_module
 from cbf_marl._formulas import violation
 from cbf_marl._validation import check_choice, check_count, check_positive, check_tolerance
 from cbf_marl.cbf import Constraints, norm
@@ -74,6 +75,9 @@ class ShieldOutput:
 
     reference: centralized.CentralizedResult | None = None
     """The centralized QP's result when the scheme is ``"centralized"``."""
+    u_reference: np.ndarray | None = None
+    """``(B, N, 2)`` what the QP was asked for when a liveness method changed it (else None:
+    the policy's actions, :attr:`u_nominal`)."""
     centralized_margin: np.ndarray | None = None
     """``(B,)`` each env's lowest (10) over its pairs (within the sensing radius) with ``u`` on
     the true state, when the compiled shield computed it with the inputs (at most 64 robots);
@@ -121,6 +125,9 @@ class CBFShield:
         cost_every: every this many steps of each env (from its first), solve the centralized
             QP on the same state on the side (not applied) and record the cost of
             decentralization (:class:`~cbf_marl.stats.ShieldStats`); 0 (default) never.
+        liveness: a liveness method (:mod:`cbf_marl.liveness`): ``"none"`` (default, the paper's
+            filter) or ``"right_hand"``: it changes only the reference input each QP is asked
+            for, never a row, so every guarantee of the scheme holds as without it.
         compute: ``"auto"`` (compiled kernels when numba is installed), ``"numpy"`` (the
             reference: no compiled code at all) or ``"numba"``. With ``"numba"``, solver
             ``"exact"``, a scheme other than ``"none"`` and ``neighbors`` None or a radius, rows
@@ -140,6 +147,7 @@ class CBFShield:
         u_max: float | None = None,
         measure_scheme: str = "asymmetric",
         cost_every: int = 0,
+        liveness: str = "none",
         compute: str = "auto",
     ):
         self.scheme = check_choice("scheme", scheme, filter_schemes())
@@ -167,6 +175,9 @@ class CBFShield:
         self._limit_rows = None if self.u_max is None else input_limit_rows(self.u_max)
         self.backend = backends.resolve(compute)
         self.compute = self.backend.name
+        self.liveness = liveness_module.get(liveness).name
+        if self.scheme == "none" and self.liveness != "none":
+            raise InvalidArgumentError(f"liveness {liveness!r} needs a filter: scheme 'none' passes actions unchanged")
         self.fused = (  # rows and QP in one pass of the back end, where it has one
             solver == "exact" and self.scheme not in ("none", CENTRALIZED) and not isinstance(neighbors, np.ndarray)
         )
@@ -224,7 +235,16 @@ class CBFShield:
         )
 
     def __call__(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
-        """Filter ``u_nominal (B, N, 2)`` given ``sensed``."""
+        """Filter ``u_nominal (B, N, 2)`` given ``sensed``: every robot's QP is asked for the
+        liveness method's reference input (the policy's action under ``"none"``); the
+        correction is measured from the policy's action."""
+        u_ref = liveness_module.reference(self.liveness, sensed, u_nominal, self.params, self.radius)
+        out = self._filter(sensed, u_ref)
+        if u_ref is not u_nominal:
+            out.u_nominal, out.u_reference = u_nominal, u_ref
+        return out
+
+    def _filter(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
         if self.scheme == CENTRALIZED:
             return self._call_centralized(sensed, u_nominal)
         if self.fused:

@@ -49,5 +49,5 @@ def test_benchmark_cli_writes_the_table(tmp_path, capsys):
             "--no-progress"]  # fmt: skip
     assert cli.main(argv) == 0
     out = capsys.readouterr().out
-    assert "| 4 | asymmetric | 2 |" in out and "| 4 | centralized | 2 |" in out
+    assert "| 4 | asymmetric | none | 2 |" in out and "| 4 | centralized | none | 2 |" in out
     assert (tmp_path / "benchmark_crossing_flows.md").read_text().count("\n") == 4

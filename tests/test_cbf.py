@@ -42,7 +42,11 @@ def test_pair_terms_match_finite_differences():
 
 
 @settings(max_examples=200, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 8), scheme=st.sampled_from(["symmetric", "asymmetric"]))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(2, 8),
+    scheme=st.sampled_from(["symmetric", "asymmetric", "need_share"]),
+)
 def test_rows_of_a_pair_add_up_to_twice_the_centralized_condition(seed, n, scheme):
     """(37) with w1_ij + w1_ji = 2 and w2_ij + w2_ji = 2 (40)-(41): rows (i,j) + (j,i) = 2 x (10)."""
     rng = np.random.default_rng(seed)
@@ -104,8 +108,11 @@ def test_asymmetric_equals_the_weighted_form_with_weights_38_39():
     t_c=st.floats(0.005, 1.0),
     r_s=st.floats(0.05, 2.0),
     mass=st.floats(0.2, 5.0),
+    scheme=st.sampled_from(["asymmetric", "need_share"]),
 )
-def test_theorem_2_brake_satisfies_every_asymmetric_row(seed, n, gamma, t_c, r_s, mass):
+def test_theorem_2_brake_satisfies_every_asymmetric_row(seed, n, gamma, t_c, r_s, mass, scheme):
+    """Theorem 2 for (42), and for every brake-certified split (need_share): the brake input
+    satisfies every row whenever every distance is at least r_s, so every QP has a solution."""
     rng = np.random.default_rng(seed)
     params = CBFParams(gamma, t_c, r_s, mass)
     p, v = random_state(rng, n, spread=r_s * n, speed=3.0, r_s=r_s)
@@ -115,7 +122,7 @@ def test_theorem_2_brake_satisfies_every_asymmetric_row(seed, n, gamma, t_c, r_s
         d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(n) * 1e9
         if d.min() < r_s * (1 - 1e-12):
             return
-    rows = cbf.constraints(p, v, scheme="asymmetric", params=params)
+    rows = cbf.constraints(p, v, scheme=scheme, params=params)
     brake = cbf.brake_input(v, params)
     slack = rows.b - np.einsum("ijk,ik->ij", rows.a, brake)
     scale = 1 + np.abs(rows.b)

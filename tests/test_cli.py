@@ -45,8 +45,11 @@ def other_value(action: argparse.Action, tmp_path):
         return [str(tmp_path / "elsewhere")]
     if action.dest == "neighbors":
         return ["0.7"]
+    if action.dest == "max_cycles":
+        return ["travel"]
     if action.choices:
-        choice = next(c for c in action.choices if c not in (action.default, [action.default], "auto"))
+        defaults = action.default if isinstance(action.default, list) else [action.default]
+        choice = next(c for c in action.choices if c not in (*defaults, "auto"))
         return [choice] if action.nargs == "+" else [str(choice)]
     if action.type is int or getattr(action.type, "__name__", "").startswith("integer"):
         return [str((action.default or 2) + 3)]

@@ -4,6 +4,8 @@ import inspect
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cbf_marl import _compiled, _formulas, cbf, rendezvous_v0, schemes
 from cbf_marl.engine import RendezvousEngine
@@ -156,3 +158,33 @@ def test_speed_ratio_sum2_is_speed_ratio_at_twice_gamma():
     one = cbf.constraints(p, v, scheme="speed_ratio_sum2", params=make_scenario("paper_2d", gamma=1.5).cbf)
     two = cbf.constraints(p, v, scheme="speed_ratio", params=make_scenario("paper_2d", gamma=3.0).cbf)
     np.testing.assert_allclose(one.b, two.b, rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(need_i=st.floats(0, 10), need_j=st.floats(0, 10), total=st.floats(0, 10), nudge=st.floats(-1e-9, 1e-9))
+def test_need_split_parts_add_up_are_non_negative_and_continuous(need_i, need_j, total, nudge):
+    from cbf_marl._formulas import need_split
+
+    mine, theirs = need_split(need_i, need_j, total), need_split(need_j, need_i, total)
+    assert mine + theirs == pytest.approx(total, rel=1e-12, abs=1e-12)
+    assert mine >= -1e-12 and theirs >= -1e-12
+    if need_i + need_j <= total:  # both needs fit: each gets its need and half the rest
+        assert mine == pytest.approx(need_i + (total - need_i - need_j) / 2, abs=1e-12)
+    # continuous across the two cases (a nudge of the total moves a part by about the nudge)
+    assert abs(need_split(need_i, need_j, total + abs(nudge)) - mine) <= 2 * abs(nudge) + 1e-12
+
+
+def test_need_share_is_asymmetric_at_rest_and_gives_a_follower_the_leaders_slack():
+    params = make_scenario("antipodal_swap").cbf
+    p = np.array([[0.0, 0.0], [0.24, 0.0]])
+    at_rest = np.zeros((2, 2))
+    rows = {s: cbf.constraints(p, at_rest, scheme=s, params=params) for s in ("asymmetric", "need_share")}
+    np.testing.assert_allclose(rows["need_share"].b, rows["asymmetric"].b, rtol=1e-12)
+    platoon = np.array([[0.1, 0.0], [0.1, 0.0]])  # robot 0 follows robot 1 at the same speed
+    follow = {s: cbf.constraints(p, platoon, scheme=s, params=params) for s in ("asymmetric", "need_share")}
+    # the follower may keep its speed (zero input) under need_share; under (42) it must brake
+    assert follow["need_share"].b[0, 1] >= 0.0 > follow["asymmetric"].b[0, 1]
+    slack = params.gamma * (0.24 - params.r_s)  # S = T_c cross^2 / d^3 + gamma (d - r_s), and cross = 0
+    brake = 2 * (1 + params.gamma * params.t_c)
+    expected = -brake * 0.1 + (brake * 0.1 + (2 * slack - brake * 0.1) / 2)  # its need and half the rest
+    assert follow["need_share"].b[0, 1] == pytest.approx(expected, rel=1e-12)

@@ -16,18 +16,24 @@ from pathlib import Path
 
 import numpy as np
 
+from cbf_marl import liveness
 from cbf_marl._validation import check_choice
 from cbf_marl.experiments.executors import Chunk, RunOptions, concatenate, episode_chunks
 from cbf_marl.experiments.tables import config_record, markdown_table, wilson_interval, write_csv
 from cbf_marl.scenarios import GOAL_SCENARIOS, make_scenario
 from cbf_marl.shield import CENTRALIZED, filter_schemes
 
-BENCHMARK_COLUMNS = ["scenario", "n_agents", "scheme", "trials", "no_solution_episodes", "collisions",
-                     "collision_episodes", "min_distance", "success_rate", "success_low", "success_high",
-                     "time_to_goal", "pair_violation_fraction", "cost_ratio_median", "cost_ratio_p90",
-                     "needless_fraction", "mean_correction"]  # fmt: skip
-BENCHMARK_MD_COLUMNS = ["n_agents", "scheme", "trials", "no_solution_episodes", "collisions", "min_distance",
-                        "success_rate", "time_to_goal", "cost_ratio_median", "cost_ratio_p90"]  # fmt: skip
+BENCHMARK_COLUMNS = ["scenario", "n_agents", "scheme", "liveness", "trials", "steps", "no_solution_episodes",
+                     "collisions", "collision_episodes", "min_distance", "success_rate", "success_low",
+                     "success_high", "time_to_goal", "time_to_goal_median", "deadlocked", "pair_violation_fraction",
+                     "cost_ratio_median", "cost_ratio_p90", "needless_fraction", "mean_correction"]  # fmt: skip
+BENCHMARK_MD_COLUMNS = ["n_agents", "scheme", "liveness", "trials", "no_solution_episodes", "collisions",
+                        "min_distance", "success_rate", "time_to_goal_median", "deadlocked", "cost_ratio_median",
+                        "cost_ratio_p90"]  # fmt: skip
+TRAVEL = "travel"
+"""``max_cycles="travel"``: episodes last :data:`TRAVEL_FACTOR` times what the slowest lone robot
+of the scenario needs (:func:`lone_robot_steps`), so that no success means stuck, not slow."""
+TRAVEL_FACTOR = 3
 QUICK_SCHEMES = ("asymmetric", "speed_ratio", "symmetric", CENTRALIZED)
 
 
@@ -41,7 +47,10 @@ class BenchmarkConfig:
         n_agents: robot counts.
         schemes: filter schemes (default every registered one and ``"centralized"``).
         trials: episodes per (N, scheme), the same seeds for every scheme.
-        max_cycles: steps per episode (None: the scenario's, 600).
+        max_cycles: steps per episode: None (the scenario's, 600), a number, or ``"travel"``
+            (:data:`TRAVEL_FACTOR` times what the slowest lone robot needs, per scenario and N).
+        liveness: liveness methods (:mod:`cbf_marl.liveness`); every filter scheme but the
+            centralized QP (the reference, which runs as it is) runs with each.
         seed: seed of the ``SeedSequence`` the episode seeds come from.
         cost_every: measure the cost of decentralization on every this many steps (0: never).
         neighbors: the filters' sensing radius: ``"scenario"`` (the scenario's
@@ -55,10 +64,11 @@ class BenchmarkConfig:
     n_agents: Sequence[int] = (8, 20, 100)
     schemes: Sequence[str] = field(default_factory=lambda: (*filter_schemes()[1:],))
     trials: int = 100
-    max_cycles: int | None = None
+    max_cycles: int | str | None = None
     seed: int = 0
     cost_every: int = 10
     neighbors: str | float | None = "scenario"
+    liveness: Sequence[str] = ("none",)
     run: RunOptions = field(default_factory=RunOptions)
 
     @classmethod
@@ -74,34 +84,87 @@ def _radius(config: BenchmarkConfig, n_agents: int) -> float | None:
     return getattr(make_scenario(config.scenario, n_agents=n_agents), "sensing_radius", None)
 
 
+def lone_robot_steps(scenario) -> int:
+    """Steps the slowest robot of ``scenario``'s unperturbed start needs to reach its goal alone:
+    every robot under its nominal input, without the others and without a filter, until it is
+    within the success radius and slower than the success speed (at most 100,000 steps)."""
+    from cbf_marl.dynamics import step
+
+    positions, velocities = scenario.nominal_state()
+    goals = scenario.nominal_goals()
+    done = np.zeros(scenario.n_agents, dtype=bool)
+    for t in range(100_000):
+        done |= (np.linalg.norm(goals - positions, axis=-1) <= scenario.goal_radius) & (
+            np.linalg.norm(velocities, axis=-1) <= scenario.success_speed
+        )
+        if done.all():
+            return max(t, 1)
+        u = scenario.nominal_input(positions, velocities, goals)
+        positions, velocities = step(positions, velocities, u, mass=scenario.cbf.mass, dt=scenario.dt)
+    return 100_000
+
+
+def episode_steps(config: BenchmarkConfig, n_agents: int) -> int:
+    """The episode length of ``config`` at ``n_agents`` robots (see :attr:`BenchmarkConfig.max_cycles`)."""
+    scenario = make_scenario(config.scenario, n_agents=int(n_agents))
+    if config.max_cycles is None:
+        return scenario.max_cycles
+    if config.max_cycles == TRAVEL:
+        return TRAVEL_FACTOR * lone_robot_steps(scenario)
+    return int(config.max_cycles)
+
+
+def _cells(config: BenchmarkConfig) -> list[tuple[str, str]]:
+    """``(scheme, liveness)`` of every row: each scheme with each method (the centralized QP and
+    the unfiltered baseline only as they are)."""
+    return [(scheme, method) for scheme in config.schemes for method in config.liveness
+            if method == "none" or scheme not in ("none", CENTRALIZED)]  # fmt: skip
+
+
+def _cell_key(config: BenchmarkConfig, n_agents: int, scheme: str, method: str) -> str:
+    label = scheme if method == "none" else f"{scheme}+{method}"
+    return f"bench__{config.scenario}__n{n_agents}__{label}__"
+
+
 def benchmark_chunks(config: BenchmarkConfig) -> list[Chunk]:
-    """Every (N, scheme) in chunks of ``chunk_size`` episodes, the same seeds for every scheme."""
+    """Every (N, scheme, liveness) in chunks of ``chunk_size`` episodes, the same seeds for every cell."""
     seeds = episode_chunks(config.seed, config.trials, config.run.chunk_size)
     chunks = []
     for n in config.n_agents:
-        run_kwargs = {"compute": config.run.compute, "cost_every": config.cost_every, "neighbors": _radius(config, n)}
-        changes = {"n_agents": int(n), **({} if config.max_cycles is None else {"max_cycles": int(config.max_cycles)})}
-        chunks += [Chunk(key=f"bench__{config.scenario}__n{n}__{scheme}__{c:03d}", scenario=config.scenario,
-                         scheme=scheme, seeds=tuple(seeds[c]), changes=changes, run_kwargs=run_kwargs)
-                   for scheme in config.schemes for c in range(len(seeds))]  # fmt: skip
+        base = {"compute": config.run.compute, "cost_every": config.cost_every, "neighbors": _radius(config, n)}
+        changes = {"n_agents": int(n)}
+        if config.max_cycles is not None:
+            changes["max_cycles"] = episode_steps(config, n)
+        for scheme, method in _cells(config):
+            run_kwargs = base if method == "none" else {**base, "liveness": method}
+            chunks += [Chunk(key=f"{_cell_key(config, n, scheme, method)}{c:03d}", scenario=config.scenario,
+                             scheme=scheme, seeds=tuple(seeds[c]), changes=changes, run_kwargs=run_kwargs)
+                       for c in range(len(seeds))]  # fmt: skip
     return chunks
 
 
-def _row(config: BenchmarkConfig, n_agents: int, scheme: str, batch) -> dict:
+def _row(config: BenchmarkConfig, n_agents: int, scheme: str, method: str, batch) -> dict:
     trials = batch.episodes
     successes = int(batch.success.sum())
     low, high = wilson_interval(successes, trials)
     reached = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]
     return {
-        "scenario": config.scenario, "n_agents": int(n_agents), "scheme": scheme, "trials": trials,
+        "scenario": config.scenario, "n_agents": int(n_agents), "scheme": scheme, "liveness": method,
+        "trials": trials, "steps": batch.infeasible_per_step.shape[1],
         "no_solution_episodes": batch.no_solution_episodes, "collisions": int(batch.collisions.sum()),
         "collision_episodes": int((batch.collisions > 0).sum()), "min_distance": batch.min_distance,
         "success_rate": successes / trials, "success_low": low, "success_high": high,
         "time_to_goal": float(reached.mean()) if reached.size else float("nan"),
+        "time_to_goal_median": float(np.median(reached)) if reached.size else float("nan"),
+        "deadlocked": float(batch.deadlocked.mean()),
         "pair_violation_fraction": batch.pair_violation_fraction,
         "cost_ratio_median": batch.cost_quantile(0.5), "cost_ratio_p90": batch.cost_quantile(0.9),
         "needless_fraction": batch.needless_fraction, "mean_correction": float(batch.mean_correction.mean()),
     }  # fmt: skip
+
+
+def _label(row: dict) -> str:
+    return row["scheme"] if row["liveness"] == "none" else f"{row['scheme']} + {row['liveness']}"
 
 
 def _plot(rows: list[dict], path: Path, title: str) -> None:
@@ -110,14 +173,14 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    schemes = list(dict.fromkeys(r["scheme"] for r in rows))
+    labels = list(dict.fromkeys(_label(r) for r in rows))
     panels = [("no_solution_episodes", "episodes with no-solution (fraction)", True),
               ("success_rate", "success rate", False),
               ("cost_ratio_median", "cost of decentralization (median)", False)]  # fmt: skip
     fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.8))
     for ax, (key, label, per_trial) in zip(axes, panels, strict=True):
-        for scheme in schemes:
-            mine = [r for r in rows if r["scheme"] == scheme]
+        for scheme in labels:
+            mine = [r for r in rows if _label(r) == scheme]
             x = [r["n_agents"] for r in mine]
             y = [r[key] / r["trials"] if per_trial else r[key] for r in mine]
             ax.plot(x, y, marker="o", label=scheme)
@@ -142,6 +205,8 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
     started = time.perf_counter()
     for scheme in config.schemes:
         check_choice("schemes", scheme, filter_schemes())
+    for method in config.liveness:
+        check_choice("liveness", method, liveness.names())
     for n in config.n_agents:
         make_scenario(config.scenario, n_agents=int(n))  # a bad name or N fails before any work
     out = Path(config.out)
@@ -167,10 +232,10 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
             bar.close()
     rows = []
     for n in config.n_agents:
-        for scheme in config.schemes:
-            prefix = f"bench__{config.scenario}__n{n}__{scheme}__"
+        for scheme, method in _cells(config):
+            prefix = _cell_key(config, n, scheme, method)
             batch = concatenate([results[c.key] for c in chunks if c.key.startswith(prefix)])  # type: ignore[misc]
-            rows.append(_row(config, n, scheme, batch))
+            rows.append(_row(config, n, scheme, method, batch))
     stem = out / f"benchmark_{config.scenario}"
     write_csv(stem.with_suffix(".csv"), rows, BENCHMARK_COLUMNS)
     stem.with_suffix(".md").write_text(markdown_table(rows, BENCHMARK_MD_COLUMNS) + "\n")

@@ -12,7 +12,7 @@ from cbf_marl.experiments.executors import Chunk, RunOptions, concatenate, episo
 from cbf_marl.experiments.tables import write_csv
 from cbf_marl.scenarios import make_scenario
 
-EVAL_COLUMNS = ["policy", "scheme", "gamma", "episodes", "no_solution_episodes", "infeasible_step_fraction",
+EVAL_COLUMNS = ["policy", "scheme", "liveness", "gamma", "episodes", "no_solution_episodes", "infeasible_step_fraction",
                 "collisions", "min_distance", "success_rate", "time_to_rendezvous", "mean_correction",
                 "mean_return", "pair_violation_fraction", "cost_ratio_median", "cost_ratio_p90",
                 "needless_fraction"]  # fmt: skip
@@ -29,6 +29,7 @@ def evaluate(
     out: str | Path | None = None,
     run: RunOptions | None = None,
     checkpoint_dir: str | Path | None = None,
+    liveness: Sequence[str] = ("none",),
     **run_kwargs,
 ) -> list[dict]:
     """One row per policy x scheme x gamma, each over ``episodes`` seeded episodes.
@@ -44,6 +45,8 @@ def evaluate(
         run: how the episodes run (:class:`~cbf_marl.experiments.executors.RunOptions`:
             executor, workers, compute, chunk size, resume, overwrite; default local on every CPU).
         checkpoint_dir: write chunks there as they finish (see :func:`run_chunks`).
+        liveness: liveness methods (:mod:`cbf_marl.liveness`): each filter scheme but the
+            centralized QP runs with each (rows say which); ``"none"`` and ``"centralized"`` as they are.
         run_kwargs: more :func:`~cbf_marl.experiments.run_episodes` arguments (``neighbors``,
             ``u_max``, ``cost_every``, ...).
 
@@ -65,25 +68,27 @@ def evaluate(
     run_kwargs = {"compute": run.compute, **run_kwargs}
     seeds = episode_chunks(seed, episodes, run.chunk_size)
     n_chunks = len(seeds)
-    configs: list[tuple[str, str, float, str]] = []
+    configs: list[tuple[str, str, str, float, str]] = []
     chunks: list[Chunk] = []
+    cells = [(s, m) for s in schemes for m in liveness if m == "none" or s not in ("none", "centralized")]
     for name in policies:
         for gamma in gammas:
             changes = {} if gamma is None else {"gamma": float(gamma)}
-            for scheme in schemes:
+            for scheme, method in cells:
                 tag = f"{len(configs):03d}"
-                configs.append((name, scheme, make_scenario(scenario, **changes).cbf.gamma, tag))
+                configs.append((name, scheme, method, make_scenario(scenario, **changes).cbf.gamma, tag))
+                kwargs = run_kwargs if method == "none" else {**run_kwargs, "liveness": method}
                 chunks += [Chunk(key=f"eval__{tag}__{c:03d}", scenario=scenario, scheme=scheme, seeds=tuple(seeds[c]),
-                                 changes=changes, policy=str(name), run_kwargs=dict(run_kwargs))
+                                 changes=changes, policy=str(name), run_kwargs=dict(kwargs))
                            for c in range(n_chunks)]  # fmt: skip
     checkpoints = None if checkpoint_dir is None else Path(checkpoint_dir)
     results = run.run(chunks, checkpoints)
     rows = []
-    for name, scheme, gamma, tag in configs:
+    for name, scheme, method, gamma, tag in configs:
         batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])  # type: ignore[misc]
         reached = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]
         rows.append({
-            "policy": str(name), "scheme": scheme, "gamma": gamma, "episodes": batch.episodes,
+            "policy": str(name), "scheme": scheme, "liveness": method, "gamma": gamma, "episodes": batch.episodes,
             "no_solution_episodes": batch.no_solution_episodes,
             "infeasible_step_fraction": batch.infeasible_step_fraction,
             "collisions": int(batch.collisions.sum()), "min_distance": batch.min_distance,

@@ -41,6 +41,8 @@ class EpisodeBatch:
             without ``cost_every``).
         cost_steps: ``(B,)`` steps measured. needless_steps: ``(B,)`` measured steps where the
             scheme corrected the input and the centralized QP did not.
+        deadlocked: ``(B,)`` robots stuck at the end: slower than ``success_speed``, farther than
+            the success radius from their goal, with an active row.
         dt: step length, s.
         r_s: safe distance, m.
     """
@@ -64,6 +66,7 @@ class EpisodeBatch:
     cost_ratio: np.ndarray
     cost_steps: np.ndarray
     needless_steps: np.ndarray
+    deadlocked: np.ndarray
     dt: float
     r_s: float
 
@@ -208,9 +211,21 @@ class _Record:
             cost_ratio=_columns(stats.cost_ratio, -(-steps // every) if every else 0),
             cost_steps=stats.cost_steps.copy(),
             needless_steps=stats.needless_steps.copy(),
+            deadlocked=_deadlocked(shielded, scenario),
             dt=scenario.dt,
             r_s=scenario.cbf.r_s,
         )
+
+
+def _deadlocked(shielded: ShieldedEngine, scenario: Scenario) -> np.ndarray:
+    """``(B,)`` robots that are stuck now: slower than ``success_speed``, away from their goal
+    (farther than the success radius) and held by an active row of their last QP."""
+    engine, last = shielded.engine, shielded.last
+    if last is None:
+        return np.zeros(engine.n_envs, dtype=np.int64)
+    slow = norm(engine.velocities) < scenario.success_speed
+    away = norm(engine.goals - engine.positions) > scenario.goal_radius
+    return (slow & away & (last.result.n_active > 0)).sum(axis=-1)
 
 
 def _colliding_pairs(positions: np.ndarray, colliding: np.ndarray, limit: float) -> set[tuple[int, int, int]]:

@@ -1,0 +1,116 @@
+"""Liveness methods: the registry, the right-hand rule against its formula, and the safety argument
+(a method changes only the reference input, so Theorem 2's feasibility and (10) still hold)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cbf_marl import cbf, liveness, rendezvous_v0
+from cbf_marl.engine import Sensed
+from cbf_marl.errors import InvalidArgumentError, UnknownNameError
+from cbf_marl.experiments.runner import run_episodes
+from cbf_marl.params import CBFParams
+from cbf_marl.scenarios import make_scenario
+from cbf_marl.shield import CBFShield
+from cbf_marl.wrappers import SafetyFilter
+
+PARAMS = CBFParams(gamma=1.0, t_c=0.025, r_s=0.08)
+
+
+def _sensed(positions, velocities):
+    positions, velocities = np.asarray(positions, float)[None], np.asarray(velocities, float)[None]
+    return Sensed(positions, velocities, None, None, np.zeros_like(positions))
+
+
+def test_the_registry_and_its_errors():
+    assert liveness.names()[:2] == ("none", "right_hand")
+    with pytest.raises(UnknownNameError, match="liveness must be one of 'none', 'right_hand'"):
+        CBFShield("asymmetric", PARAMS, liveness="roundabout")
+    with pytest.raises(InvalidArgumentError, match="needs a filter"):
+        CBFShield("none", PARAMS, liveness="right_hand")
+    with pytest.raises(UnknownNameError, match="already registered"):
+        liveness.register("none", lambda *a: a[1], summary="", source="")
+    with pytest.raises(InvalidArgumentError, match="RightHandRule.reach must be a finite number > 1"):
+        liveness.RightHandRule(reach=1.0)
+
+
+def test_right_hand_rule_against_its_formula():
+    """Two robots at rest, head-on 0.2 m apart: each turns right of the other by
+    gain |u| w(d), w(0.2) = (5 r_s - 0.2) / (4 r_s) = 0.625; a moving robot is left alone."""
+    u = np.array([[[1.0, 0.0], [-1.0, 0.0]]])
+    ref = liveness.RightHandRule()(_sensed([[-0.1, 0], [0.1, 0]], [[0, 0], [0, 0]]), u, PARAMS, None)
+    np.testing.assert_allclose(ref[0], [[1.0, -2 * 0.625], [-1.0, 2 * 0.625]], rtol=1e-12)
+    half = liveness.RightHandRule()(_sensed([[-0.1, 0], [0.1, 0]], [[0.05, 0], [0, 0]]), u, PARAMS, None)
+    assert half[0, 0, 1] == pytest.approx(-2 * 0.625 * 0.5)  # half as slow: half the turn
+    moving = liveness.RightHandRule()(_sensed([[-0.1, 0], [0.1, 0]], [[0.2, 0], [0, 0]]), u, PARAMS, None)
+    np.testing.assert_array_equal(moving[0, 0], u[0, 0])
+    beside = liveness.RightHandRule()(_sensed([[0, -0.1], [0, 0.1]], [[0, 0], [0, 0]]), u, PARAMS, None)
+    np.testing.assert_array_equal(beside, u)  # a neighbour beside, not ahead: no turn
+    outside = liveness.RightHandRule()(_sensed([[-0.1, 0], [0.1, 0]], [[0, 0], [0, 0]]), u, PARAMS, 0.1)
+    np.testing.assert_array_equal(outside, u)  # beyond the sensing radius: not sensed
+
+
+def test_the_filter_solves_the_same_qp_for_the_reference():
+    """With a method the shield solves, over the same rows, the QP of the reference input; the
+    correction is measured from the policy's action."""
+    rng = np.random.default_rng(3)
+    positions = np.stack(np.meshgrid(np.arange(4), np.arange(3)), -1).reshape(-1, 2) * 0.15
+    sensed = _sensed(positions, rng.normal(0, 0.02, (12, 2)))
+    u_nom = rng.normal(0, 1, (1, 12, 2))
+    u_ref = liveness.RightHandRule()(sensed, u_nom, PARAMS, None)
+    assert not np.allclose(u_ref, u_nom)
+    with_method = CBFShield("asymmetric", PARAMS, liveness="right_hand")(sensed, u_nom)
+    of_reference = CBFShield("asymmetric", PARAMS)(sensed, u_ref)
+    np.testing.assert_array_equal(with_method.u, of_reference.u)
+    np.testing.assert_array_equal(with_method.u_reference, u_ref)
+    np.testing.assert_allclose(with_method.correction, np.linalg.norm(with_method.u - u_nom, axis=-1))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(3, 30),
+    gamma=st.floats(0.3, 20.0),
+    radius=st.one_of(st.none(), st.floats(0.15, 2.0)),
+    scheme=st.sampled_from(["asymmetric", "need_share"]),
+)
+def test_with_a_liveness_method_every_qp_has_a_solution_and_10_holds(seed, n, gamma, radius, scheme):
+    """Safety by construction, on random states in the safe set (every distance >= r_s), random
+    goals and a random sensing radius: no no-solution robot and (10) >= -1e-9 for every pair that
+    has rows, with the right-hand rule turning the references of the slow robots."""
+    rng = np.random.default_rng(seed)
+    params = PARAMS.replace(gamma=gamma)
+    side = 0.12 * np.sqrt(n) + 0.2
+    for _ in range(200):  # robots in a square, at least r_s apart (some exactly at r_s)
+        positions = rng.uniform(-side, side, (n, 2))
+        d = np.linalg.norm(positions[:, None] - positions[None], axis=-1) + np.eye(n) * 1e9
+        if d.min() >= params.r_s:
+            break
+    else:
+        return
+    velocities = rng.normal(0, 0.08, (n, 2)) * (rng.random((n, 1)) < 0.7)  # many slow, some at rest
+    goals = rng.uniform(-2 * side, 2 * side, (n, 2))
+    sensed = Sensed(positions[None], velocities[None], None, None, goals[None])
+    u_nom = make_scenario("antipodal_swap").nominal_input(positions, velocities, goals)[None]
+    shield = CBFShield(scheme, params, neighbors=radius, liveness="right_hand", compute="numpy")
+    out = shield(sensed, u_nom)
+    assert out.result.feasible.all() and not out.fallback_used.any()
+    condition = cbf.centralized_condition(positions, velocities, out.u[0], params)
+    with_rows = ~np.eye(n, dtype=bool) if radius is None else cbf.pairwise_distance(positions) <= radius
+    assert condition[with_rows].min(initial=np.inf) >= -1e-9 * (1 + np.abs(condition[with_rows]).max(initial=0))
+
+
+def test_the_right_hand_rule_resolves_the_antipodal_deadlock():
+    """antipodal_swap, N = 8: behind (42) every robot stops in the middle; with the right-hand
+    rule every robot reaches its goal, with no no-solution step and no collision."""
+    scenario = make_scenario("antipodal_swap", n_agents=8)
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario=scenario), scheme="asymmetric", liveness="right_hand")
+    assert env.shield.liveness == "right_hand"
+    plain = run_episodes(scenario, "asymmetric", seeds=[0, 1])
+    live = run_episodes(scenario, "asymmetric", seeds=[0, 1], liveness="right_hand")
+    assert not plain.success.any() and plain.deadlocked.min() > 0
+    assert live.success.all() and live.deadlocked.max() == 0
+    assert live.no_solution_episodes == 0 and int(live.collisions.sum()) == 0
