@@ -103,13 +103,16 @@ class RightHandRule:
     Robot i, when it is slow, turns its reference to the right of each neighbour that stands in
     the way of its nominal input::
 
-        u_ref_i = u_i + gain |u_i| slow_i sum_j w(d_ij) max(0, n_ij . u_i / |u_i|) R n_ij
+        u_ref_i = u_i + gain |u_i| stuck_i sum_j w(d_ij) max(0, n_ij . u_i / |u_i|) R n_ij
 
     with ``u_i`` the nominal input, ``n_ij`` the sensed direction to neighbour j (within the
     sensing radius), ``R n`` that direction turned by -90 degrees (pass it on the right),
     ``w(d) = clip((reach r_s - d) / ((reach - 1) r_s), 0, 1)`` (1 at ``r_s``, 0 from ``reach r_s``)
-    and ``slow_i = clip(1 - |v_i| / slow_speed, 0, 1)`` (1 at rest, 0 from ``slow_speed``), so a
-    robot that moves is left alone and one that is stopped by a neighbour ahead slides past it.
+    and ``stuck_i = clip(1 - |v_i| / slow_speed, 0, 1) clip((|g_i - p_i| - reach r_s) / r_s, 0, 1)``
+    (1 at rest and farther than ``(reach + 1) r_s`` from its goal ``g_i``; 0 from ``slow_speed``
+    or within ``reach r_s`` of the goal), so a robot that moves is left alone, one that is
+    stopped by a neighbour ahead slides past it, and robots that gather at their goals (a
+    rendezvous) settle instead of circling.
     Every robot turns the same way, so two robots that meet head-on pass each other and a crowd
     forms a roundabout. This is the consistent perturbation of Wang, Ames and Egerstedt ("Safety
     barrier certificates for collisions-free multirobot systems", IEEE T-RO 2017, Section VI),
@@ -136,8 +139,11 @@ class RightHandRule:
         size = np.sqrt(u_nominal[..., 0] ** 2 + u_nominal[..., 1] ** 2)
         heading = u_nominal / np.maximum(size, 1e-12)[..., None]
         speed = np.sqrt(sensed.v_self[..., 0] ** 2 + sensed.v_self[..., 1] ** 2)
-        slow = np.clip(1.0 - speed / self.slow_speed, 0.0, 1.0)
-        active = np.flatnonzero((slow * size).reshape(-1) > 0.0)  # only slow robots with somewhere to go
+        goal = sensed.goal_offset
+        away = np.sqrt(goal[..., 0] ** 2 + goal[..., 1] ** 2)
+        reach = self.reach * params.r_s
+        slow = np.clip(1.0 - speed / self.slow_speed, 0.0, 1.0) * np.clip((away - reach) / params.r_s, 0.0, 1.0)
+        active = np.flatnonzero((slow * size).reshape(-1) > 0.0)  # only slow robots away from their goal
         turn = np.zeros(u_nominal.shape)
         flat = turn.reshape(-1, 2)
         block = max(1, _PAIRS_PER_BLOCK // u_nominal.shape[1])  # (robots, N) pairs at a time: bounded memory

@@ -20,9 +20,10 @@ from cbf_marl.wrappers import SafetyFilter
 PARAMS = CBFParams(gamma=1.0, t_c=0.025, r_s=0.08)
 
 
-def _sensed(positions, velocities):
+def _sensed(positions, velocities, goals=((5.0, 0.0), (-5.0, 0.0))):
     positions, velocities = np.asarray(positions, float)[None], np.asarray(velocities, float)[None]
-    return Sensed(positions, velocities, None, None, np.zeros_like(positions))
+    goals = np.broadcast_to(np.asarray(goals, float)[: positions.shape[1]], positions.shape)
+    return Sensed(positions, velocities, None, None, goals)
 
 
 def test_the_registry_and_its_errors():
@@ -51,6 +52,8 @@ def test_right_hand_rule_against_its_formula():
     np.testing.assert_array_equal(beside, u)  # a neighbour beside, not ahead: no turn
     outside = liveness.RightHandRule()(_sensed([[-0.1, 0], [0.1, 0]], [[0, 0], [0, 0]]), u, PARAMS, 0.1)
     np.testing.assert_array_equal(outside, u)  # beyond the sensing radius: not sensed
+    home = _sensed([[-0.1, 0], [0.1, 0]], [[0, 0], [0, 0]], goals=((0.2, 0), (-0.2, 0)))
+    np.testing.assert_array_equal(liveness.RightHandRule()(home, u, PARAMS, None), u)  # near its goal: settles
 
 
 def test_the_filter_solves_the_same_qp_for_the_reference():
@@ -58,7 +61,7 @@ def test_the_filter_solves_the_same_qp_for_the_reference():
     correction is measured from the policy's action."""
     rng = np.random.default_rng(3)
     positions = np.stack(np.meshgrid(np.arange(4), np.arange(3)), -1).reshape(-1, 2) * 0.15
-    sensed = _sensed(positions, rng.normal(0, 0.02, (12, 2)))
+    sensed = _sensed(positions, rng.normal(0, 0.02, (12, 2)), goals=rng.uniform(-3, 3, (12, 2)))
     u_nom = rng.normal(0, 1, (1, 12, 2))
     u_ref = liveness.RightHandRule()(sensed, u_nom, PARAMS, None)
     assert not np.allclose(u_ref, u_nom)

@@ -188,8 +188,8 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
         ax.set_xlabel("robots N")
         ax.set_title(label, fontsize=10)
         ax.grid(alpha=0.3)
-        if key == "cost_ratio_median":
-            ax.set_yscale("log")
+        if key == "cost_ratio_median" and any(np.isfinite(r[key]) and r[key] > 0 for r in rows):
+            ax.set_yscale("log")  # (without cost_every there is nothing to draw)
     axes[-1].legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()

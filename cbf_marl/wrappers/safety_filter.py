@@ -48,7 +48,8 @@ class SafetyFilter(BaseParallelWrapper):
             radius in m; a bool mask), ``u_max`` (input limit as 16-gon rows), ``tol`` (the
             no-solution threshold), ``cost_every`` (every this many steps, solve the centralized QP
             on the same state on the side and report the cost of decentralization, ``cost_ratio``
-            below), ``compute``.
+            below), ``liveness`` (a :mod:`cbf_marl.liveness` method, ``"none"`` or ``"right_hand"``),
+            ``compute``.
 
     ``infos[agent]["cbf"]`` every step (plain Python types):
 
