@@ -75,7 +75,7 @@ def gap(positions, e, i, j):
 
 def project(ax, ay, bb, m, u0x, u0y, taken, excess):
     """Greedy Seidel projection of ``u0`` onto ``{a_k . u <= b_k, k < m}`` (unit rows), as
-    :func:`cbf_marl.qp._project_incremental`. Returns ``(ux, uy, found)``. ``taken`` and
+    :func:`cbf_marl.backends.numpy.project_incremental`. Returns ``(ux, uy, found)``. ``taken`` and
     ``excess`` are scratch of length >= m.
 
     Each pass first counts the rows violated at ``u`` in a loop without branches (it

@@ -6,12 +6,15 @@ Robot ``i`` solves ``minimize 1/2 |u - u_nom|^2  subject to  a_ik . u <= b_ik`` 
 1. if ``u_nom`` satisfies every row it is the solution;
 2. otherwise the solution lies on the line of a violated row: Seidel's incremental method
    takes the most violated row, projects ``u_nom`` onto its line and clips to the interval the
-   rows taken so far leave there, until no row is violated (:func:`_project_incremental`);
-   the reference :func:`_project_enumerate` tries every violated row's line instead;
+   rows taken so far leave there, until no row is violated (the back end's ``project``:
+   :func:`cbf_marl.backends.numpy.project_incremental`, or its compiled loop); the reference
+   :func:`cbf_marl.backends.numpy.project_enumerate` tries every violated row's line instead;
 3. if no line has a non-empty interval the polygon is empty, and the least achievable worst
    violation ``min_u max_k (a_k . u - b_k)`` is computed exactly from the dual LP, whose
    optimum has a support of two antiparallel rows or three rows that surround the origin
    (for robots with more than 40 rows, by scipy's HiGHS LP instead).
+
+The arithmetic runs on a compute back end (:mod:`cbf_marl.backends`, ``compute=``).
 
 **No-solution** means that least worst violation exceeds ``tol``. Robots whose polygon is empty
 but within ``tol`` are feasible and get the projection onto the rows relaxed by ``tol``.

@@ -50,7 +50,8 @@ NO_FALLBACK = -1
 """``fallback`` code of a robot whose input is its QP's solution (else an index into
 :data:`cbf_marl.qp.FALLBACKS`)."""
 
-_MISSING_AS_NONE = ("first_no_solution_time", "cost_ratio")
+_STATUS, _FALLBACK = FIELDS.index("status"), FIELDS.index("fallback")
+_MISSING_AS_NONE = (FIELDS.index("first_no_solution_time"), FIELDS.index("cost_ratio"))
 
 
 @dataclass(frozen=True)
@@ -106,8 +107,9 @@ class ShieldReport:
 
     def columns(self, env: int | None = None) -> list[list]:
         """Each field's values as Python lists: one env's ``(N,)`` or, with ``env`` None, every robot's ``(B N,)``."""
-        pick = (lambda x: x.ravel()) if env is None else (lambda x: x[env])
-        return [pick(getattr(self, name)).tolist() for name in FIELDS]
+        if env is None:
+            return [getattr(self, name).ravel().tolist() for name in FIELDS]
+        return [getattr(self, name)[env].tolist() for name in FIELDS]
 
     def flat(self, env: int = 0) -> list[dict]:
         """``{"cbf_<name>": number}`` for each robot of env ``env`` (the ``infos="flat"`` view)."""
@@ -119,16 +121,12 @@ class ShieldReport:
 
     def nested(self, env: int = 0) -> list[dict]:
         """The report of each robot of env ``env`` as plain Python values (``infos[agent]["cbf"]``)."""
-        out = []
-        for values in zip(*self.columns(env), strict=True):
-            record = dict(zip(FIELDS, values, strict=True))
-            record["status"] = STATUS_NAMES[record["status"]]
-            record["fallback"] = None if record["fallback"] == NO_FALLBACK else FALLBACKS[record["fallback"]]
-            for name in _MISSING_AS_NONE:
-                if math.isnan(record[name]):
-                    record[name] = None
-            out.append(record)
-        return out
+        columns = self.columns(env)
+        columns[_STATUS] = [STATUS_NAMES[code] for code in columns[_STATUS]]
+        columns[_FALLBACK] = [None if code == NO_FALLBACK else FALLBACKS[code] for code in columns[_FALLBACK]]
+        for k in _MISSING_AS_NONE:
+            columns[k] = [None if value != value else value for value in columns[k]]  # NaN -> None
+        return [dict(zip(FIELDS, values, strict=True)) for values in zip(*columns, strict=True)]
 
 
 _FLAT_KEYS = tuple(f"cbf_{name}" for name in FIELDS)
@@ -140,5 +138,6 @@ def _flat_dicts(columns: list[list]) -> list[dict]:
 
 def fallback_codes(fallback_used: np.ndarray, fallback: str | None) -> np.ndarray:
     """``(B, N)`` :attr:`ShieldReport.fallback` codes: ``fallback``'s index where ``fallback_used``."""
-    code = NO_FALLBACK if fallback is None else FALLBACKS.index(fallback)
-    return np.where(fallback_used, code, NO_FALLBACK)
+    if fallback is None or not fallback_used.any():
+        return np.full(fallback_used.shape, NO_FALLBACK)
+    return np.where(fallback_used, FALLBACKS.index(fallback), NO_FALLBACK)

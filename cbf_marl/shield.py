@@ -418,12 +418,17 @@ class ShieldedEngine:
         centralized = np.broadcast_to(self.last_centralized[:, None], shape)
         ratio = np.full(shape[0], np.nan) if self.last_cost_ratio is None else self.last_cost_ratio
         first = stats.first_no_solution_step
+        times = (
+            np.where(first < 0, np.nan, first * self.engine.scenario.dt)
+            if (first >= 0).any()
+            else np.full(shape, np.nan)
+        )
         return ShieldReport(
             feasible=res.feasible, max_violation=res.max_violation, n_rows=res.n_rows, n_active=res.n_active,
             correction=out.correction, margin=out.margin, fallback=fallback_codes(out.fallback_used, res.fallback),
             status=res.status, centralized_margin=centralized, pair_condition_broken=centralized < -shield.tol,
             no_solution_steps=stats.no_solution_steps,
-            first_no_solution_time=np.where(first < 0, np.nan, first * self.engine.scenario.dt),
+            first_no_solution_time=times,
             cost_ratio=np.broadcast_to(ratio[:, None], shape), min_h=start_h, in_safe_set=start_h >= 0.0,
         )  # fmt: skip
 
