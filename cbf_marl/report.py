@@ -54,7 +54,7 @@ _STATUS, _FALLBACK = FIELDS.index("status"), FIELDS.index("fallback")
 _MISSING_AS_NONE = (FIELDS.index("first_no_solution_time"), FIELDS.index("cost_ratio"))
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class ShieldReport:
     """Every robot's report of one step, ``(B, N)`` arrays (per-env values broadcast).
 
@@ -126,14 +126,14 @@ class ShieldReport:
         columns[_FALLBACK] = [None if code == NO_FALLBACK else FALLBACKS[code] for code in columns[_FALLBACK]]
         for k in _MISSING_AS_NONE:
             columns[k] = [None if value != value else value for value in columns[k]]  # NaN -> None
-        return [dict(zip(FIELDS, values, strict=True)) for values in zip(*columns, strict=True)]
+        return [dict(zip(FIELDS, values)) for values in zip(*columns)]  # noqa: B905 (lengths equal by construction)
 
 
 _FLAT_KEYS = tuple(f"cbf_{name}" for name in FIELDS)
 
 
 def _flat_dicts(columns: list[list]) -> list[dict]:
-    return [dict(zip(_FLAT_KEYS, values, strict=True)) for values in zip(*columns, strict=True)]
+    return [dict(zip(_FLAT_KEYS, values)) for values in zip(*columns)]  # noqa: B905 (lengths equal by construction)
 
 
 def fallback_codes(fallback_used: np.ndarray, fallback: str | None) -> np.ndarray:

@@ -415,7 +415,7 @@ class ShieldedEngine:
         assert out is not None and shield is not None and self.last_centralized is not None, "no shielded step yet"
         res, stats = out.result, self.stats
         shape = res.feasible.shape
-        centralized = np.broadcast_to(self.last_centralized[:, None], shape)
+        centralized = np.repeat(self.last_centralized[:, None], shape[1], axis=1)
         ratio = np.full(shape[0], np.nan) if self.last_cost_ratio is None else self.last_cost_ratio
         first = stats.first_no_solution_step
         times = (
@@ -429,7 +429,7 @@ class ShieldedEngine:
             status=res.status, centralized_margin=centralized, pair_condition_broken=centralized < -shield.tol,
             no_solution_steps=stats.no_solution_steps,
             first_no_solution_time=times,
-            cost_ratio=np.broadcast_to(ratio[:, None], shape), min_h=start_h, in_safe_set=start_h >= 0.0,
+            cost_ratio=np.repeat(ratio[:, None], shape[1], axis=1), min_h=start_h, in_safe_set=start_h >= 0.0,
         )  # fmt: skip
 
     def _measure_cost(self, sensed: Sensed, u_nominal: np.ndarray, out: ShieldOutput) -> None:
