@@ -178,9 +178,15 @@ register(
 )
 
 
+def cells(schemes, methods) -> list[tuple[str, str]]:
+    """``(scheme, method)`` of every filter scheme with every liveness method; the unfiltered
+    baseline ``"none"`` and the centralized QP (the reference) only as they are."""
+    return [(scheme, m) for scheme in schemes for m in methods if m == "none" or scheme not in ("none", "centralized")]
+
+
 def reference(name: str, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None) -> np.ndarray:
     """The reference input of every robot under the method ``name``."""
     return get(name).reference(sensed, u_nominal, params, radius)
 
 
-__all__ = ["Liveness", "RightHandRule", "get", "names", "reference", "register", "right_of"]
+__all__ = ["Liveness", "RightHandRule", "cells", "get", "names", "reference", "register", "right_of"]

@@ -187,8 +187,7 @@ def scheme_frames(
     steps = sc.max_cycles if steps is None else int(steps)
     radius = getattr(sc, "sensing_radius", None)
     runs = []
-    cells = [(name, m) for name in schemes for m in liveness if m == "none" or name not in ("none", "centralized")]
-    for scheme, method in cells:
+    for scheme, method in liveness_module.cells(schemes, liveness):
         name = scheme if method == "none" else f"{scheme} + {method}"
         shield = CBFShield(scheme, sc.cbf, neighbors=radius, compute=compute, liveness=method)
         engine = RendezvousEngine(sc, 1, compute=compute)

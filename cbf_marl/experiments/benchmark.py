@@ -117,8 +117,7 @@ def episode_steps(config: BenchmarkConfig, n_agents: int) -> int:
 def _cells(config: BenchmarkConfig) -> list[tuple[str, str]]:
     """``(scheme, liveness)`` of every row: each scheme with each method (the centralized QP and
     the unfiltered baseline only as they are)."""
-    return [(scheme, method) for scheme in config.schemes for method in config.liveness
-            if method == "none" or scheme not in ("none", CENTRALIZED)]  # fmt: skip
+    return liveness.cells(config.schemes, config.liveness)
 
 
 def _cell_key(config: BenchmarkConfig, n_agents: int, scheme: str, method: str) -> str:

@@ -10,6 +10,7 @@ import numpy as np
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.experiments.executors import Chunk, RunOptions, concatenate, episode_chunks
 from cbf_marl.experiments.tables import write_csv
+from cbf_marl.liveness import cells as liveness_cells
 from cbf_marl.scenarios import make_scenario
 
 EVAL_COLUMNS = ["policy", "scheme", "liveness", "gamma", "episodes", "no_solution_episodes", "infeasible_step_fraction",
@@ -70,7 +71,7 @@ def evaluate(
     n_chunks = len(seeds)
     configs: list[tuple[str, str, str, float, str]] = []
     chunks: list[Chunk] = []
-    cells = [(s, m) for s in schemes for m in liveness if m == "none" or s not in ("none", "centralized")]
+    cells = liveness_cells(schemes, liveness)
     for name in policies:
         for gamma in gammas:
             changes = {} if gamma is None else {"gamma": float(gamma)}
