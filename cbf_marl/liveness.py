@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbf_marl._validation import check_choice, check_number, check_positive
+from cbf_marl.cbf import norm
 from cbf_marl.engine import Sensed
 from cbf_marl.errors import UnknownNameError
 from cbf_marl.params import CBFParams
@@ -136,11 +137,10 @@ class RightHandRule:
         check_positive("RightHandRule.slow_speed", self.slow_speed)
 
     def __call__(self, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None) -> np.ndarray:
-        size = np.sqrt(u_nominal[..., 0] ** 2 + u_nominal[..., 1] ** 2)
+        size = norm(u_nominal)
         heading = u_nominal / np.maximum(size, 1e-12)[..., None]
-        speed = np.sqrt(sensed.v_self[..., 0] ** 2 + sensed.v_self[..., 1] ** 2)
-        goal = sensed.goal_offset
-        away = np.sqrt(goal[..., 0] ** 2 + goal[..., 1] ** 2)
+        speed = norm(sensed.v_self)
+        away = norm(sensed.goal_offset)
         reach = self.reach * params.r_s
         slow = np.clip(1.0 - speed / self.slow_speed, 0.0, 1.0) * np.clip((away - reach) / params.r_s, 0.0, 1.0)
         active = np.flatnonzero((slow * size).reshape(-1) > 0.0)  # only slow robots away from their goal
@@ -160,7 +160,7 @@ class RightHandRule:
         p_rel = sensed.positions[env] - sensed.positions[env, robot][:, None, :]  # (R, N, 2)
         if sensed.p_noise is not None:
             p_rel = p_rel + sensed.p_noise[env, robot]
-        d = np.sqrt(p_rel[..., 0] ** 2 + p_rel[..., 1] ** 2)
+        d = norm(p_rel)
         d[np.arange(active.size), robot] = np.inf  # not itself
         if radius is not None:
             d = np.where(d <= radius, d, np.inf)

@@ -33,12 +33,6 @@ class NumbaBackend:
 
     name = "numba"
 
-    def __init__(self) -> None:
-        if not _compiled.HAVE_NUMBA:
-            from cbf_marl.errors import MissingDependencyError
-
-            raise MissingDependencyError("compute='numba' needs numba", extra="fast")
-
     @staticmethod
     def _kernel(name: str, work: int):
         return _compiled.pick(name, work)

@@ -18,6 +18,7 @@ import numpy as np
 
 from cbf_marl import liveness
 from cbf_marl._validation import check_choice
+from cbf_marl.cbf import norm
 from cbf_marl.experiments.executors import Chunk, RunOptions, concatenate, episode_chunks
 from cbf_marl.experiments.tables import config_record, markdown_table, wilson_interval, write_csv
 from cbf_marl.scenarios import GOAL_SCENARIOS, make_scenario
@@ -94,9 +95,7 @@ def lone_robot_steps(scenario) -> int:
     goals = scenario.nominal_goals()
     done = np.zeros(scenario.n_agents, dtype=bool)
     for t in range(100_000):
-        done |= (np.linalg.norm(goals - positions, axis=-1) <= scenario.goal_radius) & (
-            np.linalg.norm(velocities, axis=-1) <= scenario.success_speed
-        )
+        done |= (norm(goals - positions) <= scenario.goal_radius) & (norm(velocities) <= scenario.success_speed)
         if done.all():
             return max(t, 1)
         u = scenario.nominal_input(positions, velocities, goals)
