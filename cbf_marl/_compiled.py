@@ -77,15 +77,15 @@ def _module_source(registered: tuple[schemes.Scheme, ...]) -> str:
     formulas = inspect.getsource(_formulas).replace("from __future__ import annotations\n", "")
     parts = [_HEADER, formulas]
     parts += [_function_source(s.rhs, f"scheme_{s.code}") for s in registered]
-    args = "d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s"
+    args = "d, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s"
     dispatch = [f"def scheme_rhs(code, {args}):"]
     dispatch += [f"    if code == {s.code}:\n        return scheme_{s.code}({args})" for s in registered]
     dispatch.append("    return np.nan  # unreachable: codes come from the registry")
     parts.append("\n".join(dispatch))
     # the same dispatch around a loop over arrays: a branch per call, not per element, so the
     # compiler vectorizes the loop (a per-element dispatch keeps it scalar)
-    arrays = "d[c], nx[c], ny[c], vx[c], vy[c], vix, viy, t_c, gamma, r_s"
-    dispatch = ["def scheme_rows(code, n, d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s, out):"]
+    arrays = "d[c], nx[c], ny[c], vx[c], vy[c], vix, viy, bend[c], t_c, gamma, r_s"
+    dispatch = ["def scheme_rows(code, n, d, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s, out):"]
     for s in registered:
         loop = f"        for c in range(n):\n            out[c] = scheme_{s.code}({arrays})"
         dispatch.append(f"    if code == {s.code}:\n{loop}")

@@ -61,10 +61,47 @@ def curvature(nx, ny, vx, vy, d, t_c):
     return t_c * cross * cross / d
 
 
-def drift_and_barrier(d, nx, ny, vx, vy, t_c, r_s):
-    """``(Lf_h, h)``: the drift term (13) and the ECBF (8) of a pair."""
+def drift_and_barrier(d, nx, ny, vx, vy, bend, t_c, r_s):
+    """``(Lf_h, h)``: the drift term (13) and the ECBF (8) of a pair, with ``bend`` the drift's
+    curvature term (:func:`frame`)."""
     vrn = nx * vx + ny * vy
-    return vrn + curvature(nx, ny, vx, vy, d, t_c), d + t_c * vrn - r_s
+    return vrn + bend, d + t_c * vrn - r_s
+
+
+def witness(px, py, vx, vy, t_c, sampled):
+    """The point ``q`` of the segment ``[p, p + T_c v]`` nearest the origin when ``sampled`` is 1,
+    and ``p`` itself (exactly) when it is 0.
+
+    ``p + T_c v`` is where the pair would be after ``T_c`` at its present relative velocity; the
+    segment misses the open disk of radius ``r_s`` exactly when some unit ``e`` has
+    ``e . p >= r_s`` and ``e . (p + T_c v) >= r_s``, and ``q / |q|`` is the ``e`` with the most room
+    (``e . x >= |q|`` on the whole segment). It is the direction of the sampled-data rows
+    (docs/guarantees.md)."""
+    vv = squared_distance(vx, vy)
+    scale = t_c * vv
+    reach = -(px * vx + py * vy) / (scale + (scale == 0.0))
+    s = sampled * np.minimum(np.maximum(reach, 0.0), 1.0)
+    return px + s * t_c * vx, py + s * t_c * vy
+
+
+def frame(px, py, vx, vy, d, nx, ny, t_c, sampled):
+    """``(d_used, ex, ey, bend)``: the distance, unit direction and curvature term the rows of a
+    pair are built from, given its distance ``d > 0`` and direction ``n``.
+
+    Continuous time (``sampled`` 0, the paper): ``(d, n, T_c cross^2 / d^3)``, bit for bit.
+    Sampled data (``sampled`` 1): the direction ``e = q / |q|`` of :func:`witness`, the distance
+    along it ``e . p`` and no curvature term: the rows of the one-dimensional double integrator
+    along a fixed ``e``, which a zero-order hold keeps exact (docs/guarantees.md). Where the
+    segment passes within :data:`COINCIDENT` of the origin (far outside the safe set) ``e = n``.
+    """
+    qx, qy = witness(px, py, vx, vy, t_c, sampled)
+    dq = distance(qx, qy)
+    usable = sampled * (dq >= COINCIDENT)
+    dq = dq + (dq < COINCIDENT)  # never a 0 division; unused there
+    ex = nx + usable * (qx / dq - nx)
+    ey = ny + usable * (qy / dq - ny)
+    d_used = d + usable * (ex * px + ey * py - d)
+    return d_used, ex, ey, (1.0 - sampled) * curvature(nx, ny, vx, vy, d, t_c)
 
 
 def share(part, whole):
@@ -87,18 +124,21 @@ def need_split(need_i, need_j, total):
     return enough * (need_i + 0.5 * surplus) + (1.0 - enough) * total * share(need_i, need_i + need_j)
 
 
-def input_gain(nx, ny, t_c, mass):
-    """``Lg_h = (T_c / m) n`` (12): how the pair's ECBF responds to ``u_j - u_i``."""
-    return (t_c / mass) * nx, (t_c / mass) * ny
+def input_gain(nx, ny, t_gain, mass):
+    """``Lg_h = (T_c / m) n`` (12): how the pair's ECBF responds to ``u_j - u_i`` (``t_gain``:
+    ``T_c``, or ``T_c + dt/2`` for the sampled-data condition)."""
+    return (t_gain / mass) * nx, (t_gain / mass) * ny
 
 
-def pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass):
+def pair_condition(d, nx, ny, vx, vy, ux, uy, bend, t_c, t_gain, gamma, r_s, mass):
     """Left side of the centralized pair condition (10), ``Lf_h + Lg_h . (u_j - u_i) + gamma h``,
-    with ``(ux, uy) = u_j - u_i``; negative means the pair's safety condition is broken."""
-    vrn = nx * vx + ny * vy
-    drift = vrn + curvature(nx, ny, vx, vy, d, t_c)  # Lf_h (13)
-    gx, gy = input_gain(nx, ny, t_c, mass)
-    return drift + (gx * ux + gy * uy) + gamma * (d + t_c * vrn - r_s)
+    with ``(ux, uy) = u_j - u_i``; negative means the pair's safety condition is broken.
+
+    ``(d, n, bend)`` come from :func:`frame`; ``t_gain`` is the input's time constant, ``T_c``
+    in continuous time (12) and ``T_c + dt/2`` for the sampled-data condition (10-D)."""
+    drift, barrier = drift_and_barrier(d, nx, ny, vx, vy, bend, t_c, r_s)  # Lf_h (13), h (8)
+    gx, gy = input_gain(nx, ny, t_gain, mass)
+    return drift + (gx * ux + gy * uy) + gamma * barrier
 
 
 # ----------------------------------------------------------------------------- the robots and the task
@@ -109,6 +149,76 @@ def double_integrator(p, v, u, mass, dt):
     coordinate: ``(p + v dt + (u/m) dt^2 / 2, v + (u/m) dt)``."""
     acceleration = u / mass
     return p + v * dt + acceleration * (0.5 * dt * dt), v + acceleration * dt
+
+
+HOLD_BISECTIONS = 48
+"""Bisection steps of :func:`held_squared_minimum` on each monotone piece: the time of a minimum
+to ``dt / 2^48``, so the squared distance there to round-off (it is flat at a minimum)."""
+
+
+def held_offset(px, py, vx, vy, ax, ay, t):
+    """``p + v t + a t^2 / 2``: a pair's relative position ``t`` into a step with its relative
+    acceleration ``a = (u_j - u_i) / m`` held (the double integrator (1) under the hold)."""
+    return px + t * (vx + 0.5 * t * ax), py + t * (vy + 0.5 * t * ay)
+
+
+def held_slope(px, py, vx, vy, ax, ay, t):
+    """Half the time derivative of ``|p(t)|^2`` along the held step: ``p(t) . (v + a t)``."""
+    qx, qy = held_offset(px, py, vx, vy, ax, ay, t)
+    return qx * (vx + t * ax) + qy * (vy + t * ay)
+
+
+def held_descent(px, py, vx, vy, ax, ay, lo, hi):
+    """A time in ``[lo, hi]`` where :func:`held_slope` goes from negative to non-negative, found by
+    :data:`HOLD_BISECTIONS` bisection steps; on a piece where the slope is monotone and increasing
+    it is the one minimum of ``|p(t)|`` there, elsewhere some time of the piece (a valid candidate)."""
+    for _ in range(HOLD_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        down = held_slope(px, py, vx, vy, ax, ay, mid) < 0.0
+        lo = lo + down * (mid - lo)
+        hi = mid + down * (hi - mid)
+    return 0.5 * (lo + hi)
+
+
+def held_squared_minimum(px, py, vx, vy, ax, ay, dt):
+    """``min_{0 <= t <= dt} |p + v t + a t^2/2|^2``: the exact closest approach of a pair within a
+    step of the zero-order hold (``p``, ``v`` relative at the step's start, ``a`` the relative
+    acceleration), not only at the samples.
+
+    The squared distance is a quartic in ``t``; its minima are the ends or roots of the cubic
+    :func:`held_slope`, which is monotone between the roots of its derivative
+    ``1.5 |a|^2 t^2 + 3 (v . a) t + |v|^2 + p . a``. So the step splits into at most three
+    monotone pieces, each holding at most one minimum, found by :func:`held_descent`; the least
+    of the five candidates (ends and pieces) is the minimum. Every candidate is a time of the step,
+    so the result is never below the true minimum by more than round-off."""
+    qa = 1.5 * squared_distance(ax, ay)
+    qb = 3.0 * (vx * ax + vy * ay)
+    qc = squared_distance(vx, vy) + px * ax + py * ay
+    disc = qb * qb - 4.0 * qa * qc
+    real = (qa > 0.0) * (disc > 0.0)
+    root = np.sqrt(np.maximum(disc, 0.0))
+    twice = 2.0 * qa + (qa == 0.0)
+    t1 = np.minimum(np.maximum(real * (-qb - root) / twice, 0.0), dt)
+    t2 = np.minimum(np.maximum(real * (-qb + root) / twice, t1), dt)
+    best = squared_distance(px, py)
+    for lo, hi in ((0.0 * t1, t1), (t1, t2), (t2, 0.0 * t2 + dt)):
+        t = held_descent(px, py, vx, vy, ax, ay, lo, hi)
+        qx, qy = held_offset(px, py, vx, vy, ax, ay, t)
+        best = np.minimum(best, squared_distance(qx, qy))
+    qx, qy = held_offset(px, py, vx, vy, ax, ay, dt)
+    return np.minimum(best, squared_distance(qx, qy))
+
+
+def held_lower_bound(px, py, qx, qy, ax, ay, dt):
+    """A cheap lower bound on the closest approach within a held step from ``p`` (start) to ``q``
+    (end): the distance from the origin to the chord ``[p, q]`` less ``|a| dt^2 / 8``, the most the
+    parabola strays from its chord. Pairs whose bound exceeds what is already known skip
+    :func:`held_squared_minimum`."""
+    cx = qx - px
+    cy = qy - py
+    cc = squared_distance(cx, cy)
+    s = np.minimum(np.maximum(-(px * cx + py * cy) / (cc + (cc == 0.0)), 0.0), 1.0)
+    return distance(px + s * cx, py + s * cy) - distance(ax, ay) * (0.125 * dt * dt)
 
 
 def step_reward(before, after, ux, uy, collided, progress, effort, collision, dt):

@@ -50,7 +50,7 @@ def smallest(values, n):
     return min(low0, low1)
 
 
-def pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass):
+def pair_value(positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gamma, r_s, mass):
     """``(d, value)``: the distance of the pair (i, j) of env e and its (10) with the applied
     inputs (``-inf`` for coincident robots)."""
     px = positions[e, j, 0] - positions[e, i, 0]
@@ -63,7 +63,8 @@ def pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass):
     vy = velocities[e, j, 1] - velocities[e, i, 1]
     ux = inputs[e, j, 0] - inputs[e, i, 0]
     uy = inputs[e, j, 1] - inputs[e, i, 1]
-    return d, pair_condition(d, nx, ny, vx, vy, ux, uy, t_c, gamma, r_s, mass)
+    du, nx, ny, bend = frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
+    return d, pair_condition(du, nx, ny, vx, vy, ux, uy, bend, t_c, t_gain, gamma, r_s, mass)
 
 
 def gap(positions, e, i, j):
@@ -126,7 +127,7 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
 
 @kernel
 def shield(
-    positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, gamma, r_s, mass, radius,
+    positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, t_gain, sampled, gamma, r_s, mass, radius,
     lim_a, lim_b, order, sorted_keys, cells, n_y, u_out, empty, n_rows, n_active, margin, env_margin,
 ):  # fmt: skip
     """Rows and QP of every robot of every env, fused (no ``(B, N, N)`` temporaries).
@@ -144,7 +145,7 @@ def shield(
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     n_lim = lim_b.shape[0]
     size = n_agents - 1 + n_lim
-    norm = 2.0 * t_c / mass
+    norm = 2.0 * t_gain / mass
     noisy = p_noise.shape[0] > 0
     use_grid = order.shape[0] > 0
     n_robots = n_envs * n_agents
@@ -169,8 +170,9 @@ def shield(
         cdd = np.empty(n_agents)
         cnx = np.empty(n_agents)
         cny = np.empty(n_agents)
+        cbend = np.empty(n_agents)
         cb = np.empty(n_agents)
-        pairs = np.empty((6, n_pairs))  # pair (i, j > i) of the env at hand: d, d used, n, v_ij
+        pairs = np.empty((7, n_pairs))  # pair (i, j > i) of the env at hand: d, d used, n, v_ij, bend
         for r in range(block * per_block, min(n_robots, (block + 1) * per_block)):
             e = r // n_agents
             i = r - e * n_agents
@@ -208,11 +210,12 @@ def shield(
                 d = distance(cpx[c], cpy[c])
                 tiny = d < COINCIDENT  # as cbf.rows(on_coincident="fixed"): n = +-x, d = COINCIDENT
                 cd[c] = d
-                cdd[c] = COINCIDENT if tiny else d
-                nx, ny = unit(cpx[c], cpy[c], cdd[c])
-                cnx[c] = (1.0 if cj[c] > i else -1.0) if tiny else nx
-                cny[c] = 0.0 if tiny else ny
-            scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, t_c, gamma, r_s, cb)
+                dd = COINCIDENT if tiny else d
+                nx, ny = unit(cpx[c], cpy[c], dd)
+                nx = (1.0 if cj[c] > i else -1.0) if tiny else nx
+                ny = 0.0 if tiny else ny
+                cdd[c], cnx[c], cny[c], cbend[c] = frame(cpx[c], cpy[c], cvx[c], cvy[c], dd, nx, ny, t_c, sampled)
+            scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, cbend, t_c, gamma, r_s, cb)
             if reuse:
                 start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
                 for j in range(i + 1, n_agents):
@@ -222,6 +225,7 @@ def shield(
                     pairs[3, start + j] = cny[j]
                     pairs[4, start + j] = cvx[j]
                     pairs[5, start + j] = cvy[j]
+                    pairs[6, start + j] = cbend[j]
             m = 0
             for c in range(n_c):
                 if cj[c] != i and cd[c] <= radius:
@@ -248,13 +252,13 @@ def shield(
             margin[e, i] = smallest(excess, m)
             if with_margin and i == n_agents - 1:  # env e is done
                 if reuse:
-                    lowest = kept_pairs_margin(pairs, u_out, e, t_c, gamma, r_s, mass, radius)
+                    lowest = kept_pairs_margin(pairs, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius)
                 else:
-                    lowest = env_centralized_margin(positions, velocities, u_out, e, t_c, gamma, r_s, mass, radius)
+                    lowest = env_centralized_margin(positions, velocities, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius)
                 env_margin[e] = lowest
 
 
-def kept_pairs_margin(pairs, inputs, e, t_c, gamma, r_s, mass, radius):
+def kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, radius):
     """:func:`env_centralized_margin` of env e from the pair terms the rows were built from
     (``pairs``: distance, distance used, n and v_ij of each pair ``i < j`` in order, on the true
     state): the same values, without a second square root and direction per pair."""
@@ -268,7 +272,7 @@ def kept_pairs_margin(pairs, inputs, e, t_c, gamma, r_s, mass, radius):
             if pairs[0, k] <= radius:
                 value = pair_condition(
                     pairs[1, k], pairs[2, k], pairs[3, k], pairs[4, k], pairs[5, k], inputs[e, j, 0] - uix,
-                    inputs[e, j, 1] - uiy, t_c, gamma, r_s, mass,
+                    inputs[e, j, 1] - uiy, pairs[6, k], t_c, t_gain, gamma, r_s, mass,
                 )  # fmt: skip
                 lowest = min(lowest, -np.inf if pairs[0, k] < COINCIDENT else value)
             k += 1
@@ -306,12 +310,12 @@ def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
 
 
 @kernel
-def dense_rows(positions, velocities, mask, scheme, t_c, gamma, r_s, mass, a, b, coincident):
+def dense_rows(positions, velocities, mask, scheme, t_c, t_gain, sampled, gamma, r_s, mass, a, b, coincident):
     """Rows of scheme ``scheme`` (a registry code) for every pair where ``mask (B, N, N)``, as
     :func:`cbf_marl.cbf.rows` on the true state: ``a (B, N, N, 2)``, ``b (B, N, N)`` (zero where
     masked), and ``coincident (B, N, N)``, pairs closer than :data:`COINCIDENT` (rows left zero)."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
-    norm = 2.0 * t_c / mass
+    norm = 2.0 * t_gain / mass
     for r in prange(n_envs * n_agents):
         e = r // n_agents
         i = r - e * n_agents
@@ -333,9 +337,10 @@ def dense_rows(positions, velocities, mask, scheme, t_c, gamma, r_s, mass, a, b,
             nx, ny = unit(px, py, d)
             vx = velocities[e, j, 0] - vix
             vy = velocities[e, j, 1] - viy
+            du, nx, ny, bend = frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
             a[e, i, j, 0] = norm * nx
             a[e, i, j, 1] = norm * ny
-            b[e, i, j] = scheme_rhs(scheme, d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s)
+            b[e, i, j] = scheme_rhs(scheme, du, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s)
 
 
 @kernel
@@ -370,7 +375,7 @@ def least_violation(a_hat, b_hat, mask, out):
 
 @kernel
 def centralized_margin_near(
-    positions, velocities, inputs, t_c, gamma, r_s, mass, radius, order, sorted_keys, cells, n_y, per_robot
+    positions, velocities, inputs, t_c, t_gain, sampled, gamma, r_s, mass, radius, order, sorted_keys, cells, n_y, per_robot
 ):  # fmt: skip
     """(10) over the pairs closer than ``radius``, found in a grid of cell size >= radius
     (:func:`cbf_marl._compiled.grid`): ``per_robot (B, N)`` gets robot i's lowest over its pairs."""
@@ -384,7 +389,7 @@ def centralized_margin_near(
             for s in range(start, stop):
                 j = order[e, s]
                 if j != i:
-                    d, value = pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass)
+                    d, value = pair_value(positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gamma, r_s, mass)
                     if d <= radius:
                         lowest = min(lowest, value)
         per_robot[e, i] = lowest
@@ -410,25 +415,25 @@ def nearest_near(positions, cell, order, sorted_keys, cells, n_y, out):
         out[e, i] = best
 
 
-def env_centralized_margin(positions, velocities, inputs, e, t_c, gamma, r_s, mass, radius):
+def env_centralized_margin(positions, velocities, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, radius):
     """Min of (10) over the pairs of env e closer than ``radius`` (``inf``: every pair), each
     pair once, with the applied inputs (``-inf`` for coincident robots)."""
     n_agents = positions.shape[1]
     lowest = np.inf
     for i in range(n_agents):
         for j in range(i + 1, n_agents):
-            d, value = pair_value(positions, velocities, inputs, e, i, j, t_c, gamma, r_s, mass)
+            d, value = pair_value(positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gamma, r_s, mass)
             if d <= radius:
                 lowest = min(lowest, value)
     return lowest
 
 
 @kernel
-def centralized_margin(positions, velocities, inputs, t_c, gamma, r_s, mass, out):
+def centralized_margin(positions, velocities, inputs, t_c, t_gain, sampled, gamma, r_s, mass, out):
     """Min over pairs of (10) with the applied inputs, per env, as
     :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots). Parallel over envs."""
     for e in prange(positions.shape[0]):
-        out[e] = env_centralized_margin(positions, velocities, inputs, e, t_c, gamma, r_s, mass, np.inf)
+        out[e] = env_centralized_margin(positions, velocities, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, np.inf)
 
 
 @kernel
@@ -484,8 +489,8 @@ def advance(
     :meth:`cbf_marl.backends.numpy.NumpyBackend.advance`: the new state, each robot's distance
     to its goal, ``success (B,)`` (every robot within ``goal_radius`` of its goal and not faster
     than ``success_speed``) and ``finite (B,)`` (the new state is finite). When ``nearest`` is
-    ``(B, N)`` (not ``(0, 0)``), also each robot's nearest distance after the step
-    (:func:`env_nearest`), in the same parallel region over envs."""
+    ``(B, N)`` (not ``(0, 0)``), also each robot's closest approach over the step
+    (:func:`env_nearest_held`), in the same parallel region over envs."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     with_pairs = nearest.shape[0] > 0
     for e in prange(n_envs):
@@ -505,7 +510,7 @@ def advance(
         success[e] = done
         finite[e] = ok
         if with_pairs:
-            env_nearest(new_p, e, nearest)
+            env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, nearest)
 
 
 def env_nearest(positions, e, out):
@@ -529,3 +534,67 @@ def nearest(positions, out):
     """Distance from each robot to its nearest other robot, ``(B, N)``. Parallel over envs."""
     for e in prange(positions.shape[0]):
         env_nearest(positions, e, out)
+
+
+def held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, known):
+    """The squared closest approach of robots i and j of env e over the held step, or ``known``
+    when :func:`held_lower_bound` shows they stay at least ``sqrt(known)`` apart."""
+    px = positions[e, j, 0] - positions[e, i, 0]
+    py = positions[e, j, 1] - positions[e, i, 1]
+    ax = (inputs[e, j, 0] - inputs[e, i, 0]) / mass
+    ay = (inputs[e, j, 1] - inputs[e, i, 1]) / mass
+    qx = new_p[e, j, 0] - new_p[e, i, 0]
+    qy = new_p[e, j, 1] - new_p[e, i, 1]
+    if held_lower_bound(px, py, qx, qy, ax, ay, dt) >= np.sqrt(known):
+        return known
+    vx = velocities[e, j, 0] - velocities[e, i, 0]
+    vy = velocities[e, j, 1] - velocities[e, i, 1]
+    return min(known, squared_distance(qx, qy), held_squared_minimum(px, py, vx, vy, ax, ay, dt))
+
+
+def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out):
+    """``out[e, i]``: robot i's closest approach to any other robot of env e over the held step:
+    the squared distances at the step's end (each pair once), then the exact minimum between the
+    samples for the pairs that may come closer (:func:`held_pair`), one square root per robot."""
+    n_agents = new_p.shape[1]
+    for i in range(n_agents):
+        out[e, i] = np.inf
+    for i in range(n_agents):
+        best = out[e, i]
+        for j in range(i + 1, n_agents):
+            d2 = squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1])
+            best = min(best, d2)
+            out[e, j] = min(out[e, j], d2)
+        out[e, i] = best
+    for i in range(n_agents):
+        for j in range(i + 1, n_agents):
+            held = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, max(out[e, i], out[e, j]))
+            out[e, i] = min(out[e, i], held)
+            out[e, j] = min(out[e, j], held)
+    for i in range(n_agents):
+        out[e, i] = np.sqrt(out[e, i])
+
+
+@kernel
+def nearest_held_near(positions, velocities, inputs, mass, dt, new_p, cell, reach, order, sorted_keys, cells, n_y, out):
+    """:func:`env_nearest_held` through a grid of the step's end positions of cell size ``cell``:
+    exact, since a robot outside the 3 x 3 cells around robot i ends at least ``cell`` away and
+    so comes no closer than ``cell - reach`` during the step (``reach``: at least twice the most
+    any robot moves from its end position within the step); robots whose closest found is
+    farther than that (or none) scan every robot."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        best = np.inf
+        for q in range(3):
+            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
+            for s in range(start, stop):
+                j = order[e, s]
+                if j != i:
+                    best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, best)
+        if cell <= reach or best > (cell - reach) * (cell - reach):
+            for j in range(n_agents):
+                if j != i:
+                    best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, best)
+        out[e, i] = np.sqrt(best)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbf_marl import backends, schemes
-from cbf_marl._formulas import COINCIDENT, curvature, unit
+from cbf_marl._formulas import COINCIDENT, curvature, unit, witness
 from cbf_marl._validation import as_float_array, check_choice
 from cbf_marl.backends import Backend
 from cbf_marl.backends.numpy import centralized_condition as centralized_condition  # the array helpers, re-exported
@@ -108,6 +108,16 @@ def h(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.ndarray:
     """ECBF (8): ``h = d + T_c (v_ij . n) - r_s``. Inputs ``(..., 2)``, ``d > 0``; returns ``(...)``."""
     d = norm(p_rel)
     return d + params.t_c * np.einsum("...k,...k->...", v_rel, p_rel) / d - params.r_s
+
+
+def h_sampled(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.ndarray:
+    """The sampled-data barrier ``|q| - r_s``, with ``q`` the point of the segment
+    ``[p_ij, p_ij + T_c v_ij]`` nearest the origin (:func:`cbf_marl._formulas.witness`): ``>= 0``
+    exactly when some unit ``e`` has ``e . p_ij >= r_s`` and ``e . (p_ij + T_c v_ij) >= r_s``, the
+    set the sampled-data rows (10-D) keep invariant (docs/guarantees.md). At least :func:`h`
+    wherever ``d >= r_s``. Inputs ``(..., 2)``; returns ``(...)``."""
+    qx, qy = witness(p_rel[..., 0], p_rel[..., 1], v_rel[..., 0], v_rel[..., 1], params.t_c, 1.0)
+    return np.hypot(qx, qy) - params.r_s
 
 
 def cross_term(p_rel: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
@@ -219,7 +229,7 @@ def rows(
             f"index {where}; the CBF direction n is undefined"
         )
     a, b = scheme_rows(p_rel, v_rel, v_self, mask, spec, params)
-    return Constraints(a=a, b=b, mask=mask, brake=brake_input(v_self, params), row_norm=2.0 * params.t_c / params.mass)
+    return Constraints(a=a, b=b, mask=mask, brake=brake_input(v_self, params), row_norm=2.0 * params.t_gain / params.mass)
 
 
 def neighbor_mask(positions: np.ndarray, neighbors: float | np.ndarray | None) -> np.ndarray:
@@ -305,7 +315,7 @@ def constraints(
         b=b.reshape(full),
         mask=flat_mask.reshape(full),
         brake=brake_input(velocities, params),
-        row_norm=2.0 * params.t_c / params.mass,
+        row_norm=2.0 * params.t_gain / params.mass,
     )
 
 

@@ -23,7 +23,7 @@ from functools import cache
 
 import numpy as np
 
-from cbf_marl._formulas import ACTIVE, COINCIDENT, distance, input_gain, pair_condition, unit
+from cbf_marl._formulas import ACTIVE, COINCIDENT, distance, frame, input_gain, pair_condition, unit
 from cbf_marl.cbf import brake_input
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams
@@ -97,9 +97,11 @@ def pair_rows(
     d = np.where(coincident, COINCIDENT, d)
     nx, ny = unit(p[:, 0], p[:, 1], d)
     nx, ny = np.where(coincident, 1.0, nx), np.where(coincident, 0.0, ny)
-    t_c, mass = params.t_c, params.mass
-    bound = pair_condition(d, nx, ny, v[:, 0], v[:, 1], 0.0, 0.0, t_c, params.gamma, params.r_s, mass)
-    gx, gy = input_gain(nx, ny, t_c, mass)
+    t_c, t_gain, sampled, gamma, r_s, mass = params.terms()
+    vx, vy = v[:, 0], v[:, 1]
+    d, nx, ny, bend = frame(p[:, 0], p[:, 1], vx, vy, d, nx, ny, t_c, sampled)
+    bound = pair_condition(d, nx, ny, vx, vy, 0.0, 0.0, bend, t_c, t_gain, gamma, r_s, mass)
+    gx, gy = input_gain(nx, ny, t_gain, mass)
     return PairRows(first, second, np.stack([gx, gy], axis=-1), bound)
 
 

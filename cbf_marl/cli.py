@@ -39,7 +39,9 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-_TRAIN_OPTIONS = ("algo", "scheme", "scenario", "gamma", "n_agents", "timesteps", "seed", "n_envs", "out", "compute")
+_TRAIN_OPTIONS = (
+    "algo", "scheme", "scenario", "gamma", "n_agents", "timesteps", "seed", "n_envs", "out", "compute", "discrete_time",
+)  # fmt: skip
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -73,6 +75,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         cost_every=args.cost_every,
         checkpoint_dir=None if args.out is None else Path(args.out).with_suffix(".chunks"),
         liveness=args.liveness,
+        discrete_time=args.discrete_time,
     )
     print(markdown_table(rows, EVAL_COLUMNS))
     if args.out:
@@ -85,7 +88,7 @@ def _benchmark(args: argparse.Namespace) -> int:
     from cbf_marl.experiments.tables import markdown_table
 
     changes = {"scenario": args.scenario, "out": Path(args.out), "seed": args.seed, "run": _run_options(args)}
-    for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles", "liveness"):
+    for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles", "liveness", "discrete_time"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     if args.neighbors is not None:
@@ -106,7 +109,7 @@ def _render(args: argparse.Namespace) -> int:
         changes["gamma"] = args.gamma
     path = render_schemes(
         args.scenario, args.scheme, args.out, seed=args.seed, steps=args.steps, every=args.every, fps=args.fps,
-        compute=args.compute, liveness=args.liveness, **changes,
+        compute=args.compute, liveness=args.liveness, discrete_time=args.discrete_time, **changes,
     )  # fmt: skip
     print(f"wrote {path}")
     return 0
@@ -121,6 +124,14 @@ class _Renamed(argparse.Action):
 
     def __call__(self, parser, namespace, values, option_string=None):
         parser.error(f"{option_string} was renamed {self.new}")
+
+
+def _add_discrete_time(parser: argparse.ArgumentParser) -> None:
+    """``--discrete-time`` (default) / ``--no-discrete-time``: the rows every command that filters builds."""
+    parser.add_argument(
+        "--discrete-time", action=argparse.BooleanOptionalAction, default=True,
+        help="sampled-data CBF rows for the scenario's dt, safe between samples (--no-discrete-time: the paper's)",
+    )  # fmt: skip
 
 
 def _add_run_options(parser: argparse.ArgumentParser, checkpoints: str) -> None:
@@ -212,6 +223,7 @@ def _add_train(sub, formatter, schemes: list[str]) -> None:
     tr.add_argument("--seed", type=_count(0), default=defaults.seed, help="seeds Python, numpy, torch and the envs")
     tr.add_argument("--out", default=defaults.out, help="folder for model.zip, config.json, tb/")
     tr.add_argument("--compute", choices=COMPUTES, default=defaults.compute, help="numpy or numba kernels")
+    _add_discrete_time(tr)
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 
@@ -234,6 +246,7 @@ def _add_evaluate(sub, formatter, schemes: list[str]) -> None:
     ev.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence the episode seeds come from")
     ev.add_argument("--scenario", default="paper_2d", help="scenario name")
     ev.add_argument("--liveness", nargs="+", choices=liveness_names(), default=["none"], help="liveness methods")
+    _add_discrete_time(ev)
     ev.add_argument("--out", default=None, help="CSV file for the table")
     _add_run_options(ev, "OUT.chunks/ (needs --out)")
     ev.add_argument(
@@ -267,6 +280,7 @@ def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
     be.add_argument(
         "--neighbors", type=_radius_or_all, default=None, help="sensing radius in m, or 'all' (default: the scenario's)"
     )
+    _add_discrete_time(be)
     be.add_argument("--out", default="results", help="output folder")
     _add_run_options(be, "OUT/chunks_SCENARIO/")
     be.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -296,6 +310,7 @@ def _add_render(sub, formatter, schemes: list[str]) -> None:
     rd.add_argument(
         "--liveness", nargs="+", choices=liveness_names(), default=["none"], help="liveness methods, side by side"
     )
+    _add_discrete_time(rd)
     rd.set_defaults(func=_render)
 
 

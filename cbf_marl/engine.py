@@ -12,9 +12,9 @@ import numpy as np
 
 from cbf_marl import backends
 from cbf_marl._validation import as_float_array, check_count
-from cbf_marl.cbf import nearest_distance, norm
+from cbf_marl.cbf import norm
 from cbf_marl.errors import InvalidArgumentError
-from cbf_marl.params import COLLISION_TOL
+from cbf_marl.params import collision_limit
 from cbf_marl.scenarios import RewardWeights, Scenario, Transition
 
 
@@ -138,8 +138,9 @@ class RendezvousEngine:
 
     @property
     def collision_limit(self) -> float:
-        """Robots closer than this (m) collide: ``r_s - COLLISION_TOL``, the one definition."""
-        return self.scenario.cbf.r_s - COLLISION_TOL
+        """Robots closer than this (m) at any time of a step collide: ``r_s (1 - COLLISION_TOL)``,
+        the one definition (:func:`cbf_marl.params.collision_limit`)."""
+        return collision_limit(self.scenario.cbf.r_s)
 
     @property
     def state_dim(self) -> int:
@@ -310,9 +311,9 @@ class RendezvousEngine:
         self.positions, self.velocities = after.positions, after.velocities
         self.steps += 1
         self._sensed = None
-        nearest = after.nearest
+        nearest = after.nearest  # the closest approach between the samples, not only at them
         if nearest is None:
-            nearest = nearest_distance(self.positions, compute=self.backend)
+            nearest = self.backend.nearest_held(before[0], before[1], inputs, after.positions, mass=sc.cbf.mass, dt=sc.dt)
         collision = nearest < self.collision_limit
         transition = Transition(
             before[0], before[1], after.positions, after.velocities, inputs, self.goals,

@@ -129,6 +129,7 @@ def render_schemes(
     size: int = 360,
     compute: str = "auto",
     liveness: Sequence[str] = ("none",),
+    discrete_time: bool = True,
     **changes,
 ) -> Path:
     """Run ``scenario`` under each of ``schemes`` from the same seeded initial state (PD nominal
@@ -145,6 +146,7 @@ def render_schemes(
         size=size,
         compute=compute,
         liveness=liveness,
+        discrete_time=discrete_time,
         **changes,
     )
     return save_animation(frames, path, fps=fps)
@@ -160,6 +162,7 @@ def scheme_frames(
     size: int = 360,
     compute: str = "auto",
     liveness: Sequence[str] = ("none",),
+    discrete_time: bool = True,
     **changes,
 ) -> list[np.ndarray]:
     """Frames ``(size, k (size + 2) - 2, 3)`` of ``scenario`` under each of the ``k`` schemes,
@@ -170,12 +173,13 @@ def scheme_frames(
     scheme, the time and the no-solution robot-steps so far; per-robot goals are small green
     crosses. With several ``liveness`` methods (:mod:`cbf_marl.liveness`), each scheme runs with
     each, side by side (the centralized QP only as it is). ``changes`` go to
-    :func:`~cbf_marl.scenarios.make_scenario` (``n_agents``, ``gamma``, ...).
+    :func:`~cbf_marl.scenarios.make_scenario` (``n_agents``, ``gamma``, ...). ``discrete_time``:
+    the sampled-data rows for the scenario's ``dt`` (default) or the paper's (False).
     """
     from cbf_marl import liveness as liveness_module
     from cbf_marl.engine import RendezvousEngine
     from cbf_marl.scenarios import make_scenario
-    from cbf_marl.shield import CBFShield, ShieldedEngine, filter_schemes
+    from cbf_marl.shield import CBFShield, ShieldedEngine, filter_schemes, sampled_params
 
     if isinstance(schemes, str) or not schemes:
         raise InvalidArgumentError(f"schemes: need a list of one or more scheme names, got {schemes!r}")
@@ -186,10 +190,11 @@ def scheme_frames(
     sc = make_scenario(scenario, **changes)
     steps = sc.max_cycles if steps is None else int(steps)
     radius = getattr(sc, "sensing_radius", None)
+    params = sampled_params(sc.cbf, sc.dt, discrete_time)
     runs = []
     for scheme, method in liveness_module.cells(schemes, liveness):
         name = scheme if method == "none" else f"{scheme} + {method}"
-        shield = CBFShield(scheme, sc.cbf, neighbors=radius, compute=compute, liveness=method)
+        shield = CBFShield(scheme, params, neighbors=radius, compute=compute, liveness=method)
         engine = RendezvousEngine(sc, 1, compute=compute)
         shielded = ShieldedEngine(engine, shield)
         shielded.reset([seed])

@@ -33,8 +33,8 @@ class RewardWeights:
 
     ``progress * (|g - p_i|_before - |g - p_i|_after) - effort * |u_i|^2 dt - collision * c_i``
 
-    where ``c_i`` is 1 while another robot is closer than ``r_s - COLLISION_TOL`` to robot i
-    (:data:`cbf_marl.params.COLLISION_TOL`, the definition every count uses). Weights are finite.
+    where ``c_i`` is 1 while another robot is closer than ``r_s (1 - COLLISION_TOL)`` to robot i
+    during the step (:func:`cbf_marl.params.collision_limit`, the definition every count uses). Weights are finite.
     """
 
     progress: float = 1.0
@@ -59,7 +59,7 @@ class Transition(NamedTuple):
         inputs: ``(B, N, 2)`` the inputs the robots received (after delay, lag, saturation).
         goals: ``(B, N, 2)`` each robot's goal.
         goal_distance_before, goal_distance: ``(B, N)`` each robot's distance to its goal.
-        collision: ``(B, N)`` bool, robots closer than ``r_s - COLLISION_TOL`` to another after the step.
+        collision: ``(B, N)`` bool, robots closer than ``r_s (1 - COLLISION_TOL)`` to another during the step.
         dt: the step length, s.
     """
 

@@ -45,6 +45,22 @@ def filter_schemes() -> tuple[str, ...]:
     return ("none", *schemes.names(), CENTRALIZED)
 
 
+def sampled_params(params: CBFParams, dt: float, discrete_time: bool) -> CBFParams:
+    """``params`` for a filter whose inputs are held over ``dt``: the sampled-data rows (10-D)
+    when ``discrete_time`` (the library's default), the paper's continuous-time rows when False.
+
+    Raises :class:`~cbf_marl.errors.InvalidArgumentError` for a non-bool ``discrete_time``, or
+    when the proof of (10-D) does not cover ``dt`` (``dt <= T_c`` and ``gamma dt <= 1``)."""
+    if not isinstance(discrete_time, (bool, np.bool_)):
+        raise InvalidArgumentError(f"discrete_time must be True or False, got {discrete_time!r}")
+    if not discrete_time:
+        return params.continuous
+    try:
+        return params.replace(dt=dt)
+    except InvalidArgumentError as error:
+        raise InvalidArgumentError(f"{error}; pass discrete_time=False for the paper's continuous-time rows") from None
+
+
 def input_limit_rows(u_max: float, sides: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Rows ``a_k . u <= b_k`` of the regular ``sides``-gon inscribed in ``|u| <= u_max``.
 
@@ -128,6 +144,10 @@ class CBFShield:
         liveness: a liveness method (:mod:`cbf_marl.liveness`): ``"none"`` (default, the paper's
             filter) or ``"right_hand"``: it changes only the reference input each QP is asked
             for, never a row, so every guarantee of the scheme holds as without it.
+        dt: the sampling period of the inputs' zero-order hold, s, for the sampled-data rows
+            (10-D) that keep every pair at least ``r_s`` apart between samples too
+            (docs/guarantees.md; needs ``dt <= T_c`` and ``gamma dt <= 1``); None (default)
+            keeps ``params.dt`` (None: the paper's continuous-time rows (10)).
         compute: ``"auto"`` (compiled kernels when numba is installed), ``"numpy"`` (the
             reference: no compiled code at all) or ``"numba"``. With ``"numba"``, solver
             ``"exact"``, a scheme other than ``"none"`` and ``neighbors`` None or a radius, rows
@@ -148,13 +168,14 @@ class CBFShield:
         measure_scheme: str = "asymmetric",
         cost_every: int = 0,
         liveness: str = "none",
+        dt: float | None = None,
         compute: str = "auto",
     ):
         self.scheme = check_choice("scheme", scheme, filter_schemes())
         self.measure_scheme = schemes.get(measure_scheme).name
         if not isinstance(params, CBFParams):
             raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
-        self.params = params
+        self.params = params if dt is None else params.replace(dt=dt)
         if self.scheme == CENTRALIZED:
             self.solver = centralized.check_solver(solver, exact_means_default=True)
         else:
@@ -187,6 +208,11 @@ class CBFShield:
         """The scheme whose per-robot rows are built (``measure_scheme`` when ``scheme`` is
         ``"none"`` or ``"centralized"``)."""
         return self.measure_scheme if self.scheme in ("none", CENTRALIZED) else self.scheme
+
+    @property
+    def dt(self) -> float | None:
+        """The sampling period the rows are built for (``params.dt``), or None: continuous time."""
+        return self.params.dt
 
     @property
     def radius(self) -> float | None:

@@ -22,6 +22,7 @@ METHODS = (
     "least_violation",
     "shield_step",
     "nearest_distance",
+    "nearest_held",
     "centralized_margin",
     "k_nearest",
     "advance",

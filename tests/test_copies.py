@@ -119,7 +119,7 @@ def test_wrappers_between_give_the_bare_filters_trajectory(stack, bound):
     env = SafetyFilter(STACKS[stack](rendezvous_v0.parallel_env(scenario="paper_1d", action_bound=bound)), "symmetric")
     scenario = make_scenario("paper_1d")
     engine = RendezvousEngine(scenario, 1)
-    shielded = ShieldedEngine(engine, CBFShield("symmetric", scenario.cbf))
+    shielded = ShieldedEngine(engine, CBFShield("symmetric", scenario.cbf, dt=scenario.dt))  # the filter's default
     shielded.reset([4])
     env.reset(seed=4)
     largest = 0.0

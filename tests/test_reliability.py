@@ -26,7 +26,7 @@ def test_verdict_matches_an_lp(seed, n_rows):
         assert bool(res.feasible[0]) == (least <= 1e-6)
 
 
-STRESS_TOLERANCE = 1e-4  # m below r_s allowed in the stress test (discrete time; measured 2.2e-5)
+STRESS_TOLERANCE = 1e-10  # m below r_s allowed between samples with the sampled-data rows (round-off)
 
 
 def in_safe_set(p, v, params):
@@ -64,14 +64,14 @@ def test_stress_1000_episodes_asymmetric_never_fails():
             batch = run_episodes(scenario, "asymmetric", seeds=np.arange(63), initial_states=states)
             assert batch.no_solution_steps.sum() == 0, (n_agents, gamma)
             assert batch.fallback_count.sum() == 0
-            # (10) holds at every step; between steps the zero-order hold lets pairs dip below r_s
-            # by a discrete-time amount (worst measured here: 2.2e-5 m at gamma = 20)
+            # the sampled-data condition (10-D) holds at every step, so no pair comes closer than r_s
+            # between the samples either (the exact closest approach, docs/guarantees.md)
             assert batch.centralized_margin.min() >= -1e-9
             assert batch.min_distance >= scenario.cbf.r_s - STRESS_TOLERANCE
             closest = min(closest, batch.min_distance - scenario.cbf.r_s)
             episodes += batch.episodes
     assert episodes >= 1000
-    print(f"stress: {episodes} asymmetric episodes, closest approach r_s {closest:+.3e} m")
+    print(f"stress: {episodes} asymmetric episodes (sampled-data rows), closest approach between samples r_s {closest:+.3e} m")
 
 
 @pytest.mark.slow
@@ -150,21 +150,33 @@ def test_many_rows_use_the_lp_path_and_agree():
 
 
 def test_colliding_pairs_equal_every_pair_checked():
-    """The runner's collision count looks only at robots whose nearest distance is below the
-    limit: on random crowded states it finds exactly the pairs a check of every pair finds."""
-    from cbf_marl.cbf import nearest_distance, pairwise_distance
+    """The runner's collision count looks only at robots whose closest approach over the step is
+    below the limit: on random crowded states it finds exactly the pairs a check of every pair's
+    closest approach between the samples finds, including pairs apart at both samples."""
+    from cbf_marl._formulas import held_squared_minimum
+    from cbf_marl.backends import resolve
     from cbf_marl.experiments.runner import _colliding_pairs
 
     rng = np.random.default_rng(3)
-    found = 0
+    found = between = 0
+    dt, mass, limit = 0.025, 1.0, 0.08
     for n_agents in (2, 7, 40):
         positions = rng.uniform(0.0, 0.15 * np.sqrt(n_agents), size=(5, n_agents, 2))
-        limit = 0.08
-        pairs = _colliding_pairs(positions, nearest_distance(positions) < limit, limit)
-        env, i, j = np.nonzero(pairwise_distance(positions) < limit)
-        assert pairs == {(e, a, b) for e, a, b in zip(env.tolist(), i.tolist(), j.tolist(), strict=True) if a < b}
+        velocities = rng.normal(0.0, 3.0, size=(5, n_agents, 2))
+        inputs = rng.normal(0.0, 10.0, size=(5, n_agents, 2))
+        after = positions + velocities * dt + inputs * dt * dt / 2
+        nearest = resolve("numpy").nearest_held(positions, velocities, inputs, after, mass=mass, dt=dt)
+        pairs = _colliding_pairs((positions, velocities), inputs, nearest < limit, limit, mass, dt)
+        p = positions[:, None] - positions[:, :, None]
+        v = velocities[:, None] - velocities[:, :, None]
+        a = (inputs[:, None] - inputs[:, :, None]) / mass
+        closest = np.sqrt(held_squared_minimum(p[..., 0], p[..., 1], v[..., 0], v[..., 1], a[..., 0], a[..., 1], dt))
+        env, i, j = np.nonzero(closest < limit)
+        assert pairs == {(e, x, y) for e, x, y in zip(env.tolist(), i.tolist(), j.tolist(), strict=True) if x < y}
         found += len(pairs)
-    assert found > 0
+        ends = np.linalg.norm(p, axis=-1), np.linalg.norm(after[:, None] - after[:, :, None], axis=-1)
+        between += int(((closest < limit) & (ends[0] >= limit) & (ends[1] >= limit)).sum())
+    assert found > 0 and between > 0
 
 
 def test_without_a_filter_every_pair_meets():

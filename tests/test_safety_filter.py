@@ -88,7 +88,7 @@ def test_pettingzoo_filter_equals_batched_engine():
     obs, _ = env.reset(seed=9)
     scenario = env.unwrapped.scenario
     engine = RendezvousEngine(scenario, 1)
-    shielded = ShieldedEngine(engine, CBFShield("symmetric", scenario.cbf))
+    shielded = ShieldedEngine(engine, CBFShield("symmetric", scenario.cbf, dt=scenario.dt))  # the filter's default
     shielded.reset(seeds=[9])
     from cbf_marl.policies import PDPolicy
 

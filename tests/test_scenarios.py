@@ -12,8 +12,7 @@ from cbf_marl.policies import PDPolicy
 from cbf_marl.scenarios import GOAL_SCENARIOS, jittered_grid, make_scenario
 from cbf_marl.wrappers import SafetyFilter
 
-STRESS_TOLERANCE = 1e-4  # m below r_s allowed (discrete time) up to gamma = 5, as the paper_2d stress test
-STRESS_TOLERANCE_GAMMA_20 = 5e-4  # gamma dt = 0.5: the hold is coarse (measured: 2.0e-4 m in antipodal_swap)
+STRESS_TOLERANCE = 1e-10  # m below r_s allowed between samples with the sampled-data rows (round-off)
 
 
 def closest(points):
@@ -105,7 +104,7 @@ def in_safe_set(p, v, params):
 def test_stress_theorem_2_beyond_rendezvous(name):
     """Seeded episodes over N, gamma and sensing radius from states in the safe set: the
     asymmetric scheme never loses its solution, (10) holds for every pair with rows, and the
-    worst discrete-time dip below r_s stays within the stress tolerance."""
+    closest approach between the samples is r_s to round-off (the sampled-data rows)."""
     rng = np.random.default_rng(zlib.crc32(name.encode()))  # not hash(): it changes per process
     episodes, worst = 0, np.inf
     for n_agents in (3, 8, 20, 50):
@@ -119,11 +118,10 @@ def test_stress_theorem_2_beyond_rendezvous(name):
             assert batch.no_solution_steps.sum() == 0, (n_agents, gamma, radius)
             assert batch.fallback_count.sum() == 0
             assert batch.centralized_margin.min() >= -1e-9
-            allowed = STRESS_TOLERANCE_GAMMA_20 if gamma >= 20 else STRESS_TOLERANCE
-            assert batch.min_distance >= sc.cbf.r_s - allowed, (n_agents, gamma, radius)
+            assert batch.min_distance >= sc.cbf.r_s - STRESS_TOLERANCE, (n_agents, gamma, radius)
             worst = min(worst, batch.min_distance - sc.cbf.r_s)
             episodes += batch.episodes
-    print(f"stress {name}: {episodes} asymmetric episodes, closest approach r_s {worst:+.3e} m")
+    print(f"stress {name}: {episodes} asymmetric episodes (sampled-data rows), closest approach between samples r_s {worst:+.3e} m")
 
 
 @pytest.mark.parametrize("name", GOAL_SCENARIOS)

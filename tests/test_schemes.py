@@ -20,12 +20,11 @@ needs_numba = pytest.mark.skipif(not _compiled.HAVE_NUMBA, reason="numba is not 
 @pytest.fixture
 def half_gamma():
     """A fourth scheme, added the documented way: one registered function, nothing else."""
-    from cbf_marl._formulas import curvature
 
     @schemes.register("test_half_gamma", equation="(37) with w1 = 1, w2 = 1/2", summary="test only")
-    def half(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):
+    def half(d, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s):
         vrn = nx * vx + ny * vy
-        return vrn + curvature(nx, ny, vx, vy, d, t_c) + 0.5 * gamma * (d + t_c * vrn - r_s)
+        return vrn + bend + 0.5 * gamma * (d + t_c * vrn - r_s)
 
     yield "test_half_gamma"
     del schemes._REGISTRY["test_half_gamma"]  # the registry only grows in real use
@@ -80,9 +79,9 @@ def test_the_compiled_module_is_the_formulas_source():
     for function in (_formulas.curvature, _formulas.pair_condition, _formulas.triple_support):
         assert inspect.getsource(function) in text
     for scheme in schemes.all_schemes():
-        assert f"def scheme_{scheme.code}(d, nx, ny, vx, vy, vix, viy, t_c, gamma, r_s):" in text
+        assert f"def scheme_{scheme.code}(d, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s):" in text
     # a code no scheme has gives NaN rows, never another scheme's
-    assert np.isnan(module.scheme_rhs(len(schemes.names()), 1.0, 1.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.025, 1.0, 0.08))
+    assert np.isnan(module.scheme_rhs(len(schemes.names()), 1.0, 1.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.0, 0.025, 1.0, 0.08))
 
 
 def test_the_built_in_schemes_and_unknown_names():
@@ -108,8 +107,9 @@ def test_the_built_in_schemes_and_unknown_names():
 def test_scheme_functions_broadcast_like_scalars(name):
     """The one definition runs on floats (as compiled) and on arrays (numpy) with equal results."""
     rng = np.random.default_rng(2)
-    args = rng.normal(size=(7, 50))
+    args = rng.normal(size=(8, 50))
     args[0] = np.abs(args[0]) + 0.1  # d > 0
+    args[7] = np.abs(args[7])  # the curvature term bend >= 0
     norm = np.hypot(args[1], args[2])
     args[1], args[2] = args[1] / norm, args[2] / norm
     args[5:7, :5] = 0.0  # robot i at rest

@@ -53,8 +53,9 @@ class Advanced(NamedTuple):
         success: ``(B,)`` every robot within ``goal_radius`` of its goal and not faster than
             ``success_speed``.
         finite: ``(B,)`` the new state is finite.
-        nearest: ``(B, N)`` each robot's distance to its nearest other robot after the step,
-            or None when the back end left it to :meth:`Backend.nearest_distance`.
+        nearest: ``(B, N)`` each robot's closest approach to any other robot over the step
+            (the exact minimum between the samples, :meth:`Backend.nearest_held`), or None when
+            the back end left it to :meth:`Backend.nearest_held`.
     """
 
     positions: np.ndarray
@@ -116,6 +117,15 @@ class Backend(Protocol):
 
     def nearest_distance(self, positions: np.ndarray) -> np.ndarray:
         """``(B, N)`` each robot's distance to its nearest other robot, from ``(B, N, 2)``."""
+        ...
+
+    def nearest_held(
+        self, positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, new_positions: np.ndarray,
+        *, mass: float, dt: float,
+    ) -> np.ndarray:  # fmt: skip
+        """``(B, N)`` each robot's closest approach to any other robot over a step ``dt`` from
+        ``(positions, velocities)`` with ``inputs`` held (ending at ``new_positions``): the exact
+        minimum between the samples (:func:`cbf_marl._formulas.held_squared_minimum`)."""
         ...
 
     def centralized_margin(

@@ -43,8 +43,7 @@ class NumbaBackend:
         b = np.empty(mask.shape)
         coincident = np.empty(mask.shape, dtype=bool)
         self._kernel("dense_rows", mask.size)(
-            p, v, np.ascontiguousarray(mask), scheme.code, params.t_c, params.gamma, params.r_s, params.mass,
-            a, b, coincident,
+            p, v, np.ascontiguousarray(mask), scheme.code, *params.terms(), a, b, coincident,
         )  # fmt: skip
         return a, b, coincident
 
@@ -106,8 +105,8 @@ class NumbaBackend:
         self._kernel("shield", n_envs * n_agents * candidates)(
             np.ascontiguousarray(positions), np.ascontiguousarray(velocities),
             _NO_NOISE if p_noise is None else p_noise, _NO_NOISE if v_noise is None else v_noise,
-            np.ascontiguousarray(u_nominal, dtype=np.float64), scheme.code, params.t_c, params.gamma,
-            params.r_s, params.mass, float(radius), *(limit_rows or _NO_LIMITS), *cells,
+            np.ascontiguousarray(u_nominal, dtype=np.float64), scheme.code, *params.terms(),
+            float(radius), *(limit_rows or _NO_LIMITS), *cells,
             u, empty, n_rows, n_active, margin, env_margin,
         )  # fmt: skip
         return FusedStep(u, empty, n_rows, n_active, margin, env_margin if env_margin.size else None)
@@ -124,11 +123,24 @@ class NumbaBackend:
             self._kernel("nearest_near", n_envs * n_agents * 40)(flat, cell, *grid(flat, cell), out)
         return out.reshape(positions.shape[:-1])
 
+    def nearest_held(self, positions, velocities, inputs, new_positions, *, mass, dt):
+        p, v, u, q = _flat(positions, velocities, inputs, new_positions)
+        n_envs, n_agents = p.shape[:2]
+        out = np.empty((n_envs, n_agents))
+        extent = np.ptp(q, axis=1).max(axis=0)
+        cell = 2.0 * max(float(np.sqrt(extent[0] * extent[1] / n_agents)), float(extent.max()) / n_agents, 1e-9)
+        # twice the farthest any robot is from its end position within the step (backward from the end)
+        speed = np.sqrt(np.max(np.sum((v + u * (dt / mass)) ** 2, axis=-1)))
+        accel = np.sqrt(np.max(np.sum(u**2, axis=-1))) / mass
+        reach = 2.0 * (speed * dt + 0.5 * accel * dt * dt)
+        self._kernel("nearest_held_near", n_envs * n_agents * 40)(p, v, u, mass, dt, q, cell, reach, *grid(q, cell), out)
+        return out.reshape(positions.shape[:-1])
+
     def centralized_margin(self, positions, velocities, inputs, params, radius):
         shape = positions.shape[:-2]
         flat = _flat(positions, velocities, inputs)
         n_envs, n_agents = flat[0].shape[:2]
-        terms = (params.t_c, params.gamma, params.r_s, params.mass)
+        terms = params.terms()
         if radius is not None:
             per_robot = np.empty((n_envs, n_agents))
             kernel = self._kernel("centralized_margin_near", n_envs * n_agents * 40)

@@ -20,6 +20,9 @@ from cbf_marl._formulas import (
     distance,
     double_integrator,
     foot,
+    frame,
+    held_lower_bound,
+    held_squared_minimum,
     line_cut,
     opposite_support,
     pair_condition,
@@ -73,19 +76,23 @@ def scheme_rows(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(a (..., N, M, 2), b (..., N, M))`` of ``scheme`` from relative states ``(..., N, M, 2)``
     with no coincident pair where ``mask``; ``b`` zero where masked (see :func:`cbf_marl.cbf.rows`)."""
+    t_c, t_gain, sampled, gamma, r_s, mass = params.terms()
+    px, py = np.where(mask, p_rel[..., 0], 0.0), np.where(mask, p_rel[..., 1], 0.0)
     d = np.where(mask, norm(p_rel), 1.0)
-    nx, ny = unit(np.where(mask, p_rel[..., 0], 0.0), np.where(mask, p_rel[..., 1], 0.0), d)
+    nx, ny = unit(px, py, d)
     vx, vy = np.where(mask, v_rel[..., 0], 0.0), np.where(mask, v_rel[..., 1], 0.0)
+    d, nx, ny, bend = frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
     vix, viy = v_self[..., :, None, 0], v_self[..., :, None, 1]
-    b = scheme.rhs(d, nx, ny, vx, vy, vix, viy, params.t_c, params.gamma, params.r_s)
-    scale = 2.0 * params.t_c / params.mass
+    b = scheme.rhs(d, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s)
+    scale = 2.0 * t_gain / mass
     return scale * np.stack([nx, ny], axis=-1), np.where(mask, b, 0.0)
 
 
 def centralized_condition(
     positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, params: CBFParams
 ) -> np.ndarray:
-    """Left side of the centralized pair condition (10) with the applied inputs of both robots.
+    """Left side of the centralized pair condition (10) with the applied inputs of both robots
+    (the sampled-data (10-D) when ``params.dt`` is set).
 
     ``Lf_h + Lg_h . (u_j - u_i) + gamma h``; negative means the pair's safety condition is
     broken. Arguments are ``(..., N, 2)``; returns ``(..., N, N)``, symmetric, with ``+inf`` on
@@ -99,13 +106,38 @@ def centralized_condition(
     coincident = (d < COINCIDENT) & ~eye
     undefined = eye | coincident
     d = np.where(undefined, 1.0, d)
-    nx, ny = unit(np.where(undefined, 1.0, p_rel[..., 0]), np.where(undefined, 0.0, p_rel[..., 1]), d)
-    value = pair_condition(
-        d, nx, ny, v_rel[..., 0], v_rel[..., 1], u_rel[..., 0], u_rel[..., 1],
-        params.t_c, params.gamma, params.r_s, params.mass,
-    )  # fmt: skip
+    px, py = np.where(undefined, 1.0, p_rel[..., 0]), np.where(undefined, 0.0, p_rel[..., 1])
+    nx, ny = unit(px, py, d)
+    vx, vy = v_rel[..., 0], v_rel[..., 1]
+    t_c, t_gain, sampled, gamma, r_s, mass = params.terms()
+    d, nx, ny, bend = frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
+    value = pair_condition(d, nx, ny, vx, vy, u_rel[..., 0], u_rel[..., 1], bend, t_c, t_gain, gamma, r_s, mass)
     value = np.where(coincident, -np.inf, value)
     return np.where(eye, np.inf, value)
+
+
+def nearest_held(
+    positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, new_positions: np.ndarray, mass: float, dt: float
+) -> np.ndarray:
+    """``(B, N)`` each robot's closest approach over a held step (see
+    :meth:`~cbf_marl.backends.base.Backend.nearest_held`): the distances at the step's end, then
+    :func:`held_squared_minimum` for the pairs whose :func:`held_lower_bound` says they may come
+    closer than either robot's nearest at the end."""
+    end = pairwise_distance(new_positions)
+    nearest_end = end.min(axis=-1)
+    p_rel, v_rel = relative_states(positions, velocities)
+    q_rel = new_positions[..., None, :, :] - new_positions[..., :, None, :]
+    a_rel = (inputs[..., None, :, :] - inputs[..., :, None, :]) / mass
+    bound = held_lower_bound(
+        p_rel[..., 0], p_rel[..., 1], q_rel[..., 0], q_rel[..., 1], a_rel[..., 0], a_rel[..., 1], dt
+    )  # fmt: skip
+    known = np.maximum(nearest_end[..., :, None], nearest_end[..., None, :])
+    closer = (bound < known) & np.isfinite(end)
+    if closer.any():
+        p, v, a = p_rel[closer], v_rel[closer], a_rel[closer]
+        held = np.sqrt(held_squared_minimum(p[:, 0], p[:, 1], v[:, 0], v[:, 1], a[:, 0], a[:, 1], dt))
+        end[closer] = np.minimum(end[closer], held)
+    return end.min(axis=-1)
 
 
 # ----------------------------------------------------------------------------- the exact QP, robot-parallel
@@ -384,6 +416,9 @@ class NumpyBackend:
 
     def nearest_distance(self, positions):
         return pairwise_distance(positions).min(axis=-1)
+
+    def nearest_held(self, positions, velocities, inputs, new_positions, *, mass, dt):
+        return nearest_held(positions, velocities, inputs, new_positions, mass, dt)
 
     def centralized_margin(self, positions, velocities, inputs, params, radius):
         condition = centralized_condition(positions, velocities, inputs, params)

@@ -56,6 +56,8 @@ class BenchmarkConfig:
         cost_every: measure the cost of decentralization on every this many steps (0: never).
         neighbors: the filters' sensing radius: ``"scenario"`` (the scenario's
             ``sensing_radius`` if it has one, else every robot), None (every robot) or metres.
+        discrete_time: the filters' sampled-data rows for the scenario's ``dt`` (default) or,
+            False, the paper's continuous-time rows (the centralized QP's too).
         run: how the episodes run (:class:`~cbf_marl.experiments.executors.RunOptions`);
             checkpoints go to ``out/chunks_<scenario>``.
     """
@@ -70,6 +72,7 @@ class BenchmarkConfig:
     cost_every: int = 10
     neighbors: str | float | None = "scenario"
     liveness: Sequence[str] = ("none",)
+    discrete_time: bool = True
     run: RunOptions = field(default_factory=RunOptions)
 
     @classmethod
@@ -129,7 +132,10 @@ def benchmark_chunks(config: BenchmarkConfig) -> list[Chunk]:
     seeds = episode_chunks(config.seed, config.trials, config.run.chunk_size)
     chunks = []
     for n in config.n_agents:
-        base = {"compute": config.run.compute, "cost_every": config.cost_every, "neighbors": _radius(config, n)}
+        base = {
+            "compute": config.run.compute, "cost_every": config.cost_every, "neighbors": _radius(config, n),
+            "discrete_time": bool(config.discrete_time),
+        }  # fmt: skip
         changes = {"n_agents": int(n)}
         if config.max_cycles is not None:
             changes["max_cycles"] = episode_steps(config, n)

@@ -31,6 +31,7 @@ def evaluate(
     run: RunOptions | None = None,
     checkpoint_dir: str | Path | None = None,
     liveness: Sequence[str] = ("none",),
+    discrete_time: bool = True,
     **run_kwargs,
 ) -> list[dict]:
     """One row per policy x scheme x gamma, each over ``episodes`` seeded episodes.
@@ -48,13 +49,15 @@ def evaluate(
         checkpoint_dir: write chunks there as they finish (see :func:`run_chunks`).
         liveness: liveness methods (:mod:`cbf_marl.liveness`): each filter scheme but the
             centralized QP runs with each (rows say which); ``"none"`` and ``"centralized"`` as they are.
+        discrete_time: the sampled-data rows for the scenario's ``dt`` (default) or, False, the
+            paper's continuous-time rows (:func:`cbf_marl.shield.sampled_params`).
         run_kwargs: more :func:`~cbf_marl.experiments.run_episodes` arguments (``neighbors``,
             ``u_max``, ``cost_every``, ...).
 
     Returns:
         Rows with :data:`EVAL_COLUMNS`: episodes with any no-solution, the fraction of
-        infeasible robot-steps, collisions (pairs closer than r_s - 1e-6 m), the minimum
-        distance, the rendezvous success rate, the mean time to rendezvous of successful
+        infeasible robot-steps, collisions (pairs closer than r_s at any time of a step, to
+        round-off), the minimum distance (between the samples too), the rendezvous success rate, the mean time to rendezvous of successful
         episodes (NaN if none), the mean correction ``|u - u_nom|``, the mean return per robot,
         the fraction of steps whose inputs broke (10) for some pair, and with
         ``cost_every=k`` in ``run_kwargs`` the cost of decentralization (median and 90th
@@ -66,7 +69,7 @@ def evaluate(
         raise InvalidArgumentError(
             "evaluate: pass compute in run=RunOptions(compute=...), not as a run_episodes argument"
         )
-    run_kwargs = {"compute": run.compute, **run_kwargs}
+    run_kwargs = {"compute": run.compute, "discrete_time": bool(discrete_time), **run_kwargs}
     seeds = episode_chunks(seed, episodes, run.chunk_size)
     n_chunks = len(seeds)
     configs: list[tuple[str, str, str, float, str]] = []

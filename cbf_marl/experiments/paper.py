@@ -41,7 +41,7 @@ from cbf_marl.experiments.paper_setup import VARIANTS as VARIANTS
 from cbf_marl.experiments.paper_setup import ReproduceConfig as ReproduceConfig
 from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.experiments.tables import config_record, markdown_table, wilson_interval, write_csv
-from cbf_marl.params import COLLISION_TOL
+from cbf_marl.params import collision_limit
 from cbf_marl.scenarios import PERTURBATIONS, Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
@@ -220,7 +220,7 @@ def figures_robot_experiment(out: Path, seed: int = 0, compute: str = "auto") ->
 # ----------------------------------------------------------------------------- Table 3, Figs. 5-7
 
 
-def _table_row(batch: EpisodeBatch, seeds: str) -> dict:
+def _table_row(batch: EpisodeBatch, seeds: str, condition: str) -> dict:
     n = batch.episodes
     no_solution = batch.no_solution_episodes
     low, high = wilson_interval(no_solution, n)
@@ -228,10 +228,11 @@ def _table_row(batch: EpisodeBatch, seeds: str) -> dict:
     collided_low, collided_high = wilson_interval(collided, n)
     successes = int(batch.success.sum())
     success_low, success_high = wilson_interval(successes, n)
-    paper = PAPER_TABLE3.get((batch.scheme, batch.gamma))
+    paper = PAPER_TABLE3.get((batch.scheme, batch.gamma)) if condition == "paper" else None
     outside = "" if paper is None else ("yes" if not low <= paper / 100 <= high else "no")
     return {
         "scheme": batch.scheme,
+        "condition": condition,
         "gamma": batch.gamma,
         "trials": n,
         "no_solution_episodes": no_solution,
@@ -260,14 +261,30 @@ def _table_row(batch: EpisodeBatch, seeds: str) -> dict:
     }
 
 
+CONDITIONS = {"paper": "table3", "sampled": "table3dt"}
+"""Table 3's two conditions and their chunk-key prefixes: the paper's continuous-time rows (10)
+and the sampled-data rows (10-D) for the step's ``dt`` (docs/guarantees.md)."""
+
+
+def _table3_cells(config: ReproduceConfig) -> list[tuple[str, float, str]]:
+    """``(condition, gamma, scheme)`` of every Table 3 row: the paper's rows for every column,
+    the sampled-data rows for ``config.sampled_schemes``."""
+    return [
+        (condition, float(gamma), scheme)
+        for condition in CONDITIONS for gamma in config.gammas
+        for scheme in (config.schemes if condition == "paper" else config.sampled_schemes)
+    ]  # fmt: skip
+
+
 def table3_chunks(config: ReproduceConfig) -> list[Chunk]:
-    """Table 3's work: every (gamma, scheme) in chunks of ``chunk_size`` episodes."""
+    """Table 3's work: every (condition, gamma, scheme) in chunks of ``chunk_size`` episodes."""
     seeds = episode_chunks(config.seed, config.trials, config.run.chunk_size)
     return [
-        Chunk(key=f"table3__{scheme}__gamma{float(gamma):g}__{c:03d}", scenario="paper_2d", scheme=scheme,
-              seeds=tuple(seeds[c]), changes={"gamma": float(gamma)},
-              run_kwargs={"compute": config.run.compute, "cost_every": config.cost_every})
-        for gamma in config.gammas for scheme in config.schemes for c in range(len(seeds))
+        Chunk(key=f"{CONDITIONS[condition]}__{scheme}__gamma{gamma:g}__{c:03d}", scenario="paper_2d", scheme=scheme,
+              seeds=tuple(seeds[c]), changes={"gamma": gamma},
+              run_kwargs={"compute": config.run.compute, "cost_every": config.cost_every,
+                          "discrete_time": condition == "sampled"})
+        for condition, gamma, scheme in _table3_cells(config) for c in range(len(seeds))
     ]  # fmt: skip
 
 
@@ -276,18 +293,19 @@ def table3(config: ReproduceConfig, results: dict) -> tuple[list[dict], dict]:
     {(scheme, gamma): (episodes, steps)}}``, and ``"cost"``: ``{(scheme, gamma): ratios}``, the
     comparable cost-of-decentralization samples), from the chunks' results."""
     rows: list[dict] = []
-    margins: dict[str, dict] = {"centralized": {}, "decentralized": {}, "cost": {}}
+    margins: dict[str, dict] = {"centralized": {}, "decentralized": {}, "cost": {}, "cost_sampled": {}}
     chunks = table3_chunks(config)
-    for gamma in config.gammas:
-        for scheme in config.schemes:
-            parts = [c for c in chunks if c.scheme == scheme and c.changes["gamma"] == float(gamma)]
-            batch = concatenate([results[c.key] for c in parts])
-            rows.append(
-                _table_row(batch, f"SeedSequence({config.seed}), {len(parts)} chunk(s) of {len(parts[0].seeds)}")
-            )
-            margins["centralized"][(scheme, float(gamma))] = batch.centralized_margin
-            margins["decentralized"][(scheme, float(gamma))] = batch.decentralized_margin
-            margins["cost"][(scheme, float(gamma))] = batch.cost_ratio[np.isfinite(batch.cost_ratio)]
+    for condition, gamma, scheme in _table3_cells(config):
+        prefix = f"{CONDITIONS[condition]}__{scheme}__gamma{gamma:g}__"
+        parts = [c for c in chunks if c.key.startswith(prefix)]
+        batch = concatenate([results[c.key] for c in parts])
+        seeds = f"SeedSequence({config.seed}), {len(parts)} chunk(s) of {len(parts[0].seeds)}"
+        rows.append(_table_row(batch, seeds, condition))
+        if condition == "paper":
+            margins["centralized"][(scheme, gamma)] = batch.centralized_margin
+            margins["decentralized"][(scheme, gamma)] = batch.decentralized_margin
+        cost_key = "cost" if condition == "paper" else "cost_sampled"
+        margins[cost_key][(scheme, gamma)] = batch.cost_ratio[np.isfinite(batch.cost_ratio)]
     return rows, margins
 
 
@@ -295,7 +313,9 @@ def cost_table(rows: list[dict], margins: dict) -> list[dict]:
     """The cost of decentralization of every Table 3 column (:data:`COST_COLUMNS`)."""
     return [
         {**{key: row[key] for key in COST_COLUMNS if key in row},
-         "comparable_steps": int(margins["cost"][(row["scheme"], float(row["gamma"]))].size)}
+         "comparable_steps": int(
+             margins["cost" if row["condition"] == "paper" else "cost_sampled"][(row["scheme"], float(row["gamma"]))].size
+         )}
         for row in rows
     ]  # fmt: skip
 
@@ -413,7 +433,7 @@ def robot_effects(out: Path, seed: int = 0, compute: str = "auto") -> list[dict]
             run = bounds_run(base.replace(**effect), scheme, seed=seed, compute=compute)
             closest = float(run["gap"].min())
             rows.append({"effect": label, "scheme": scheme, "closest_approach": closest,
-                         "breach": closest < r_s - COLLISION_TOL,
+                         "breach": closest < collision_limit(r_s),
                          "no_solution_steps": int((~run["feasible"]).sum())})  # fmt: skip
     write_csv(out / "robot_experiment_effects.csv", rows, list(rows[0]))
     labels: list[str] = list(dict.fromkeys(str(r["effect"]) for r in rows))

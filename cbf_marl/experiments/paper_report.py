@@ -90,7 +90,8 @@ def _table3_section(summary: dict, config: ReproduceConfig, rows: list[dict]) ->
         f"{sc2.velocity_perturbation} m/s (not given in the paper). Seeds from SeedSequence({config.seed}), "
         f"chunks of {min(config.run.chunk_size, config.trials)} episodes, the same initial states for every scheme "
         "and gamma. "
-        f"Collisions: robot pairs that came closer than r_s - {COLLISION_TOL:g} m.",
+        f"Collisions: robot pairs that came closer than r_s (1 - {COLLISION_TOL:g}) at any time of a step "
+        "(the exact minimum between the samples).",
         "",
         markdown_table(rows, TABLE3_MD_COLUMNS),
         "",
@@ -202,6 +203,7 @@ def _table3_findings(summary: dict, rows: list[dict]) -> list[str]:
         f"interval: {', '.join(outside) or 'none'}.",
         "",
     ]
+    rows = [r for r in rows if r["condition"] == "paper"]  # the readings are of the paper's rows
     readings = [s for s in _READING_WEIGHTS if any(r["scheme"] == s for r in rows)]
     if len(readings) < 2:
         return lines

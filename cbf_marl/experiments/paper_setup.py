@@ -30,6 +30,10 @@ SCHEMES = ("asymmetric", "speed_ratio", "symmetric", *VARIANTS, CENTRALIZED)
 (the reference of the cost of decentralization; not in the paper)."""
 
 
+SAMPLED_SCHEMES = ("asymmetric", "speed_ratio", "symmetric", CENTRALIZED)
+"""Table 3's columns run again with the sampled-data rows (10-D): the paper's three and the centralized QP."""
+
+
 PERTURBATION_SIZES = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02)
 """Initial perturbation stds (m and m/s) of the sweep for the symmetric column."""
 
@@ -50,13 +54,13 @@ NOISE_LEVELS = (0.0, 0.01, 0.03, 0.1)
 GAMMAS = (0.5, 1.0, 5.0)
 
 
-TABLE3_MD_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "no_solution_95",
+TABLE3_MD_COLUMNS = ["scheme", "condition", "gamma", "trials", "no_solution_episodes", "no_solution_95",
                      "paper_no_solution_episodes", "paper_outside_95", "infeasible_step_fraction", "min_distance",
                      "collisions", "success_rate", "pair_violation_fraction", "cost_ratio_median",
                      "cost_ratio_p90"]  # fmt: skip
 
 
-TABLE3_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "no_solution_low", "no_solution_high",
+TABLE3_COLUMNS = ["scheme", "condition", "gamma", "trials", "no_solution_episodes", "no_solution_low", "no_solution_high",
                   "paper_no_solution_episodes", "paper_outside_95", "infeasible_step_fraction", "min_distance",
                   "collisions", "collision_episodes", "collision_episodes_low", "collision_episodes_high",
                   "min_centralized_margin", "min_decentralized_margin", "success_rate", "success_low", "success_high",
@@ -64,7 +68,7 @@ TABLE3_COLUMNS = ["scheme", "gamma", "trials", "no_solution_episodes", "no_solut
                   "cost_steps", "seeds"]  # fmt: skip
 
 
-COST_COLUMNS = ["scheme", "gamma", "trials", "cost_steps", "comparable_steps", "cost_ratio_median", "cost_ratio_p90",
+COST_COLUMNS = ["scheme", "condition", "gamma", "trials", "cost_steps", "comparable_steps", "cost_ratio_median", "cost_ratio_p90",
                 "needless_fraction", "pair_violation_fraction"]  # fmt: skip
 """Counts come with 95 % Wilson intervals (``_low``/``_high``, in episodes; success as a rate)."""
 
@@ -78,7 +82,9 @@ class ReproduceConfig:
         trials: Table 3 episodes per configuration (the paper: 100).
         seed: first seed; Table 3 uses seeds ``seed .. seed + trials - 1`` for every
             configuration, so schemes are compared on the same initial states.
-        gammas, schemes: Table 3's grid.
+        gammas, schemes: Table 3's grid (the paper's continuous-time rows (10), as printed).
+        sampled_schemes: the columns Table 3 runs again with the sampled-data rows (10-D) for the
+            step's ``dt`` (condition ``"sampled"``; empty: none).
         sweep: run the sensitivity sweep (over ``sweep_schemes``) and the perturbation sweep.
         sweep_trials: episodes per sweep cell.
         radii, perturbations: the sweep's circle radii (m) and initial perturbation sizes (std
@@ -99,6 +105,7 @@ class ReproduceConfig:
     seed: int = 0
     gammas: Sequence[float] = GAMMAS
     schemes: Sequence[str] = SCHEMES
+    sampled_schemes: Sequence[str] = SAMPLED_SCHEMES
     sweep: bool = True
     sweep_schemes: Sequence[str] = ("asymmetric", "speed_ratio", "symmetric")
     sweep_trials: int = 20

@@ -7,10 +7,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cbf_marl._formulas import held_squared_minimum
 from cbf_marl.cbf import norm
 from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import Scenario
-from cbf_marl.shield import CBFShield, ShieldedEngine
+from cbf_marl.shield import CBFShield, ShieldedEngine, sampled_params
 
 
 @dataclass(frozen=True)
@@ -28,7 +29,7 @@ class EpisodeBatch:
             the applied inputs (the quantity of (42) and its counterparts; < 0 only where a
             robot's input came from ``on_infeasible``).
         min_distance_per_step: ``(B, T)`` closest pair after each step, m.
-        collisions: ``(B,)`` pairs that came closer than ``r_s - COLLISION_TOL``.
+        collisions: ``(B,)`` pairs that came closer than ``r_s (1 - COLLISION_TOL)`` at any time.
         success: ``(B,)`` rendezvous reached at the end.
         time_to_rendezvous: ``(B,)`` first time (s) the success condition held, NaN if never.
         returns: ``(B, N)`` summed rewards.
@@ -117,6 +118,7 @@ def run_episodes(
     compute: str = "auto",
     steps: int | None = None,
     progress: Callable[[int], None] | None = None,
+    discrete_time: bool = True,
     **shield_options,
 ) -> EpisodeBatch:
     """Run ``len(seeds)`` episodes of ``scenario`` at once, every action through the shield.
@@ -134,6 +136,8 @@ def run_episodes(
             statistics and the shield.
         steps: episode length (default the scenario's ``max_cycles``).
         progress: called with 1 after every step (for progress bars).
+        discrete_time: True (default): the sampled-data rows (10-D) for the scenario's ``dt``;
+            False: the paper's continuous-time rows (10) (:func:`cbf_marl.shield.sampled_params`).
         shield_options: the :class:`CBFShield`'s keywords (``solver``, ``on_infeasible``,
             ``neighbors``, ``u_max``, ``tol``, ``cost_every``, ...), passed on as they are.
     """
@@ -141,7 +145,8 @@ def run_episodes(
     n_envs = int(seeds.shape[0])
     steps = scenario.max_cycles if steps is None else int(steps)
     engine = RendezvousEngine(scenario, n_envs, compute=compute)
-    shield = CBFShield(scheme, scenario.cbf, compute=compute, **shield_options)
+    params = sampled_params(scenario.cbf, scenario.dt, discrete_time)
+    shield = CBFShield(scheme, params, compute=compute, **shield_options)
     shielded = ShieldedEngine(engine, shield)
     if initial_states is None:
         shielded.reset([int(s) for s in seeds])
@@ -153,9 +158,10 @@ def run_episodes(
             u_nominal = scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
         else:
             u_nominal = policy(engine.observations())
+        before = engine.positions, engine.velocities  # the engine replaces these arrays, never writes into them
         result, out = shielded.step(u_nominal)
         assert out is not None  # the engine has a shield
-        record.step(t, result, out, shielded)
+        record.step(t, result, out, shielded, before)
         if progress is not None:
             progress(1)
     return record.batch(scheme, scenario, seeds, shielded)
@@ -175,14 +181,17 @@ class _Record:
         self.correction = np.zeros(n_envs)
         self.reached = np.full(n_envs, -1, dtype=np.int64)
 
-    def step(self, t: int, result, out, shielded: ShieldedEngine) -> None:
+    def step(self, t: int, result, out, shielded: ShieldedEngine, before: tuple[np.ndarray, np.ndarray]) -> None:
         engine = shielded.engine
         self.infeasible[:, t] = (~out.result.feasible).sum(axis=-1)
         self.centralized[:, t] = shielded.last_centralized
         self.decentralized[:, t] = out.margin.min(axis=-1)
         self.closest[:, t] = result.nearest_distance.min(axis=-1)
         if result.collision.any():
-            self.collided |= _colliding_pairs(engine.positions, result.collision, engine.collision_limit)
+            sc = engine.scenario
+            self.collided |= _colliding_pairs(
+                before, result.applied, result.collision, engine.collision_limit, sc.cbf.mass, sc.dt
+            )  # fmt: skip
         self.returns += result.rewards
         self.correction += out.correction.mean(axis=-1)
         self.reached[(self.reached < 0) & result.success] = t + 1
@@ -228,16 +237,22 @@ def _deadlocked(shielded: ShieldedEngine, scenario: Scenario) -> np.ndarray:
     return (slow & away & (last.result.n_active > 0)).sum(axis=-1)
 
 
-def _colliding_pairs(positions: np.ndarray, colliding: np.ndarray, limit: float) -> set[tuple[int, int, int]]:
-    """``(env, i, j)`` with ``i < j`` of every pair closer than ``limit`` now. Only the robots
-    in ``colliding (B, N)`` (nearest distance below ``limit``) can be in one, so only their
-    distances to the others are computed: memory O(colliding robots x N), not O(B N^2)."""
+def _colliding_pairs(
+    before: tuple[np.ndarray, np.ndarray], inputs: np.ndarray, colliding: np.ndarray, limit: float, mass: float, dt: float
+) -> set[tuple[int, int, int]]:
+    """``(env, i, j)`` with ``i < j`` of every pair whose closest approach over the step just taken
+    (from the state ``before``, ``inputs`` held, :func:`~cbf_marl._formulas.held_squared_minimum`)
+    is below ``limit``. Only the robots in ``colliding (B, N)`` (closest approach below ``limit``)
+    can be in one, so only their pairs are computed: memory O(colliding robots x N), not O(B N^2)."""
+    positions, velocities = before
     env_idx, robot_idx = np.nonzero(colliding)
     rows = np.arange(env_idx.size)
-    own = positions[env_idx, robot_idx]
-    distance = norm(positions[env_idx] - own[:, None, :])
-    distance[rows, robot_idx] = np.inf
-    hit, other = np.nonzero(distance < limit)
+    p = positions[env_idx] - positions[env_idx, robot_idx][:, None, :]
+    v = velocities[env_idx] - velocities[env_idx, robot_idx][:, None, :]
+    a = (inputs[env_idx] - inputs[env_idx, robot_idx][:, None, :]) / mass
+    squared = held_squared_minimum(p[..., 0], p[..., 1], v[..., 0], v[..., 1], a[..., 0], a[..., 1], dt)
+    squared[rows, robot_idx] = np.inf
+    hit, other = np.nonzero(np.sqrt(squared) < limit)
     first, second = np.minimum(robot_idx[hit], other), np.maximum(robot_idx[hit], other)
     return set(zip(env_idx[hit].tolist(), first.tolist(), second.tolist(), strict=True))
 

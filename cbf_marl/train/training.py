@@ -39,6 +39,8 @@ class TrainConfig:
         out: output folder (``model.zip``, ``config.json``, ``tb/``).
         progress_bar: show SB3's progress bar.
         compute: ``"auto"``, ``"numpy"`` or ``"numba"`` for the shielded engine.
+        discrete_time: the shield's sampled-data rows for the scenario's ``dt`` (default) or,
+            False, the paper's continuous-time rows.
     """
 
     algo: str = "ppo"
@@ -56,6 +58,7 @@ class TrainConfig:
     out: str = "runs/ppo"
     progress_bar: bool = False
     compute: str = "auto"
+    discrete_time: bool = True
 
     def __post_init__(self) -> None:
         check_choice("algo", self.algo, ALGOS)
@@ -93,6 +96,7 @@ def make_vec_env(config: TrainConfig):
         scheme=config.scheme,
         action_bound=config.action_bound,
         compute=config.compute,
+        discrete_time=config.discrete_time,
     )
     venv.seed(config.seed)
     return VecMonitor(venv)

@@ -23,7 +23,7 @@ from cbf_marl.cbf import lowest_h
 from cbf_marl.engine import RendezvousEngine, RewardWeights
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.scenarios import Scenario
-from cbf_marl.shield import CBFShield, ShieldedEngine
+from cbf_marl.shield import CBFShield, ShieldedEngine, sampled_params
 
 
 class RendezvousVecEnv(VecEnv):
@@ -37,6 +37,8 @@ class RendezvousVecEnv(VecEnv):
         k_neighbors: neighbours in each observation.
         reward_weights: the dense reward's weights.
         compute: ``"auto"``, ``"numpy"`` or ``"numba"`` (engine and shield).
+        discrete_time: the sampled-data rows for the scenario's ``dt`` (default) or, False, the
+            paper's continuous-time rows (:func:`cbf_marl.shield.sampled_params`).
         shield_kwargs: more :class:`~cbf_marl.shield.CBFShield` arguments (solver,
             on_infeasible, neighbors, u_max, tol).
 
@@ -55,13 +57,15 @@ class RendezvousVecEnv(VecEnv):
         k_neighbors: int = 6,
         reward_weights: RewardWeights | None = None,
         compute: str = "auto",
+        discrete_time: bool = True,
         **shield_kwargs: Any,
     ):
         check_positive("action_bound", action_bound)
         self.engine = RendezvousEngine(
             scenario, n_envs, k_neighbors=k_neighbors, reward_weights=reward_weights, compute=compute
         )
-        self.shielded = ShieldedEngine(self.engine, CBFShield(scheme, scenario.cbf, compute=compute, **shield_kwargs))
+        params = sampled_params(scenario.cbf, scenario.dt, discrete_time)
+        self.shielded = ShieldedEngine(self.engine, CBFShield(scheme, params, compute=compute, **shield_kwargs))
         self.n_agents = scenario.n_agents
         self.n_envs_inner = n_envs
         self.render_mode = None

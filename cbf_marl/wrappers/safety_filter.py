@@ -11,7 +11,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from cbf_marl.envs.rendezvous import RendezvousEnv
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.params import CBFParams
-from cbf_marl.shield import CBFShield
+from cbf_marl.shield import CBFShield, sampled_params
 
 
 class SafetyFilter(BaseParallelWrapper):
@@ -36,6 +36,10 @@ class SafetyFilter(BaseParallelWrapper):
         scheme: a registered scheme (``"asymmetric"``, default; ``"symmetric"``,
             ``"speed_ratio"``, ...) or ``"none"``.
         params: CBF parameters; None takes the scenario's.
+        discrete_time: True (default): the sampled-data rows (10-D) for the env's step ``dt``,
+            which keep every pair at least ``r_s`` apart between samples as well
+            (docs/guarantees.md); False: the paper's continuous-time rows (10), which the
+            zero-order hold lets dip below ``r_s`` by a discrete-time amount.
         infos: ``"nested"`` (default: ``infos[agent]["cbf"]`` below) or ``"flat"``: the same keys
             and values as ``cbf_<key>`` entries of ``infos[agent]``, all numbers or bools (``status``
             its :class:`~cbf_marl.qp.Status` code, ``fallback`` its index in
@@ -83,6 +87,7 @@ class SafetyFilter(BaseParallelWrapper):
         params: CBFParams | None = None,
         *,
         infos: str = "nested",
+        discrete_time: bool = True,
         **shield_options: Any,
     ):
         if not isinstance(env, ParallelEnv):
@@ -93,7 +98,7 @@ class SafetyFilter(BaseParallelWrapper):
         base = env.unwrapped
         if not isinstance(base, RendezvousEnv):
             raise InvalidArgumentError(f"env must wrap a rendezvous_v0 parallel env, got {type(base).__name__}")
-        params = base.scenario.cbf if params is None else params
+        params = sampled_params(base.scenario.cbf if params is None else params, base.scenario.dt, discrete_time)
         n_agents = base.scenario.n_agents
         neighbors = shield_options.get("neighbors")
         if isinstance(neighbors, np.ndarray) and neighbors.shape[-2:] != (n_agents, n_agents):
