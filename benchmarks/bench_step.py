@@ -1,6 +1,6 @@
 """Filtered stepping speed: batched engine, PettingZoo SafetyFilter, scaling in N, Table 3 protocol.
 
-    python benchmarks/bench_step.py [--sections batch threads filter scaling table3 parts]
+    python benchmarks/bench_step.py [--sections batch threads filter sampled scaling table3 parts]
 
 Prints tables; asserts nothing about time. "numba" rows use the compiled kernels (the default
 when numba is installed), "numpy" rows the reference implementation (``compute="numpy"``).
@@ -106,6 +106,39 @@ def section_filter() -> None:
         print(f"| {compute} | {rate:,.0f} | {20 * rate:,.0f} |")
 
 
+def section_sampled() -> None:
+    """The sampled-data rows (10-D) beside the paper's (10), interleaved, best of 5: the fused
+    batched step at B = 1024 and the PettingZoo filter (which also measures the closest approach
+    between samples every step, under both)."""
+    print("\n## Sampled-data rows against the paper's, asymmetric, N = 20 (numba), best of 5 interleaved\n")
+    print("| path | paper's rows (10) | sampled rows (10-D) | ratio |")
+    print("|---|---|---|---|")
+    scenario = make_scenario("paper_2d")
+    batch: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(5):
+        for sampled in (False, True):
+            engine, shielded = warm_engine(scenario, 1024, "numba", dt=scenario.dt if sampled else None)
+            batch[sampled].append(1024 * 20 / time_steps(engine, shielded, scenario, 20))
+    paper, held = max(batch[False]), max(batch[True])
+    print(f"| batched engine B = 1024, M robot-steps/s | {paper / 1e6:.2f} | {held / 1e6:.2f} | {held / paper:.2f} |")
+    rates: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(5):
+        for sampled in (False, True):
+            env = SafetyFilter(rendezvous_v0.parallel_env(), discrete_time=sampled)
+            pd = PDPolicy.from_env(env)
+            obs, _ = env.reset(seed=1)
+            for _ in range(5):
+                obs, *_ = env.step({a: pd(obs[a]) for a in env.agents})
+            obs, _ = env.reset(seed=0)
+            steps, start = 0, time.perf_counter()
+            while env.agents:
+                obs, *_ = env.step({a: pd(obs[a]) for a in env.agents})
+                steps += 1
+            rates[sampled].append(steps / (time.perf_counter() - start))
+    paper, held = max(rates[False]), max(rates[True])
+    print(f"| SafetyFilter(parallel_env()), steps/s | {paper:,.0f} | {held:,.0f} | {held / paper:.2f} |")
+
+
 def grid_swarm(n_agents: int) -> CustomScenario:
     side = int(np.ceil(np.sqrt(n_agents)))
     idx = np.arange(n_agents)
@@ -196,7 +229,9 @@ def section_parts() -> None:
 def main() -> None:
     global COMPUTES
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sections", nargs="+", default=["batch", "threads", "filter", "scaling", "table3", "parts"])
+    parser.add_argument(
+        "--sections", nargs="+", default=["batch", "threads", "filter", "sampled", "scaling", "table3", "parts"]
+    )
     parser.add_argument("--computes", nargs="+", default=list(COMPUTES), choices=["numba", "numpy"])  # noqa: F823
     args = parser.parse_args()
     COMPUTES = tuple(args.computes)

@@ -254,7 +254,9 @@ def shield(
                 if reuse:
                     lowest = kept_pairs_margin(pairs, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius)
                 else:
-                    lowest = env_centralized_margin(positions, velocities, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius)
+                    lowest = env_centralized_margin(
+                        positions, velocities, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius
+                    )
                 env_margin[e] = lowest
 
 
@@ -375,7 +377,8 @@ def least_violation(a_hat, b_hat, mask, out):
 
 @kernel
 def centralized_margin_near(
-    positions, velocities, inputs, t_c, t_gain, sampled, gamma, r_s, mass, radius, order, sorted_keys, cells, n_y, per_robot
+    positions, velocities, inputs, t_c, t_gain, sampled, gamma, r_s, mass, radius, order, sorted_keys, cells, n_y,
+    per_robot,
 ):  # fmt: skip
     """(10) over the pairs closer than ``radius``, found in a grid of cell size >= radius
     (:func:`cbf_marl._compiled.grid`): ``per_robot (B, N)`` gets robot i's lowest over its pairs."""
@@ -389,7 +392,9 @@ def centralized_margin_near(
             for s in range(start, stop):
                 j = order[e, s]
                 if j != i:
-                    d, value = pair_value(positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gamma, r_s, mass)
+                    d, value = pair_value(
+                        positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gamma, r_s, mass
+                    )
                     if d <= radius:
                         lowest = min(lowest, value)
         per_robot[e, i] = lowest
@@ -433,7 +438,9 @@ def centralized_margin(positions, velocities, inputs, t_c, t_gain, sampled, gamm
     """Min over pairs of (10) with the applied inputs, per env, as
     :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots). Parallel over envs."""
     for e in prange(positions.shape[0]):
-        out[e] = env_centralized_margin(positions, velocities, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, np.inf)
+        out[e] = env_centralized_margin(
+            positions, velocities, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, np.inf
+        )
 
 
 @kernel

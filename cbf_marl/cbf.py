@@ -229,7 +229,9 @@ def rows(
             f"index {where}; the CBF direction n is undefined"
         )
     a, b = scheme_rows(p_rel, v_rel, v_self, mask, spec, params)
-    return Constraints(a=a, b=b, mask=mask, brake=brake_input(v_self, params), row_norm=2.0 * params.t_gain / params.mass)
+    return Constraints(
+        a=a, b=b, mask=mask, brake=brake_input(v_self, params), row_norm=2.0 * params.t_gain / params.mass
+    )
 
 
 def neighbor_mask(positions: np.ndarray, neighbors: float | np.ndarray | None) -> np.ndarray:

@@ -313,7 +313,9 @@ class RendezvousEngine:
         self._sensed = None
         nearest = after.nearest  # the closest approach between the samples, not only at them
         if nearest is None:
-            nearest = self.backend.nearest_held(before[0], before[1], inputs, after.positions, mass=sc.cbf.mass, dt=sc.dt)
+            nearest = self.backend.nearest_held(
+                before[0], before[1], inputs, after.positions, mass=sc.cbf.mass, dt=sc.dt
+            )
         collision = nearest < self.collision_limit
         transition = Transition(
             before[0], before[1], after.positions, after.velocities, inputs, self.goals,

@@ -155,7 +155,8 @@ def need_share(d, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s):
     gets it plus half the rest when both needs fit in ``2 S``, else ``2 S`` split in proportion to
     the needs (:func:`~cbf_marl._formulas.need_split`). Both robots compute the same needs from what
     they sense (``v_i``, ``v_j`` and ``n``), so the parts add up to ``2 S``; both are >= 0 when
-    ``S`` is, so Theorem 2's argument holds unchanged (docs/liveness.md). A robot following another
+    ``S`` is, so Theorem 2's argument holds unchanged (docs/liveness.md), and so does Theorem 2-D's
+    on the sampled-data frame (``bend = 0``, ``d = e . p``; docs/guarantees.md). A robot following another
     that moves away gets the slack the leader does not need; at rest both get ``S``, as in (42).
     """
     own = nx * vix + ny * viy  # v_i . n: robot i's speed toward j
@@ -165,6 +166,6 @@ def need_share(d, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s):
     return -brake * own + need_split(brake * np.maximum(own, 0.0), brake * np.maximum(other, 0.0), total)
 
 
-def rhs(name: str, d, nx, ny, vx, vy, vix, viy, t_c: float, gamma: float, r_s: float) -> np.ndarray:
+def rhs(name: str, d, nx, ny, vx, vy, vix, viy, bend, t_c: float, gamma: float, r_s: float) -> np.ndarray:
     """``b_ij`` of the scheme ``name`` on numpy arrays (the reference execution)."""
     return np.asarray(get(name).rhs(d, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s), dtype=np.float64)

@@ -73,6 +73,8 @@ def test_every_option_changes_what_runs(monkeypatch, tmp_path, command):
     checked = []
     for action in options(command):
         flag = action.option_strings[0]
+        if isinstance(action, argparse.BooleanOptionalAction):  # --discrete-time (default) / --no-discrete-time
+            flag = next(f for f in action.option_strings if f.startswith("--no-"))
         values = other_value(action, tmp_path)
         changed = capture(monkeypatch, [*base, flag, *(values if isinstance(values, list) else [values])])
         assert changed != default, f"{command} {flag} {values} is parsed and dropped"

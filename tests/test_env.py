@@ -304,7 +304,7 @@ def test_one_collision_definition():
 
     env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=2, k_neighbors=1)
     r_s = env.scenario.cbf.r_s
-    for gap, collides in ((r_s * (1 - COLLISION_TOL / 2), False), (r_s * (1 - 4 * COLLISION_TOL), True)):
+    for gap, collides in ((r_s * (1 - COLLISION_TOL / 2), False), (r_s * (1 - 2 * COLLISION_TOL), True)):
         closing = np.array([[0.0, 0.0], [-(r_s - gap) / env.scenario.dt, 0.0]])
         env.reset(seed=0, options={"positions": np.array([[0.0, 0.0], [r_s, 0.0]]), "velocities": closing})
         _, rewards, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})

@@ -71,7 +71,10 @@ def test_stress_1000_episodes_asymmetric_never_fails():
             closest = min(closest, batch.min_distance - scenario.cbf.r_s)
             episodes += batch.episodes
     assert episodes >= 1000
-    print(f"stress: {episodes} asymmetric episodes (sampled-data rows), closest approach between samples r_s {closest:+.3e} m")
+    print(
+        f"stress: {episodes} asymmetric episodes (sampled-data rows), "
+        f"closest approach between samples r_s {closest:+.3e} m"
+    )
 
 
 @pytest.mark.slow

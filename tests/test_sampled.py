@@ -6,13 +6,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cbf_marl import cbf, qp, rendezvous_v0
+from cbf_marl import cbf, centralized, qp, rendezvous_v0
 from cbf_marl._formulas import frame, held_offset, held_squared_minimum, witness
 from cbf_marl.backends import available, resolve
-from cbf_marl import centralized
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.experiments.runner import run_episodes
-from cbf_marl.params import CBFParams
+from cbf_marl.params import COLLISION_TOL, CBFParams, collision_limit
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, sampled_params
 from cbf_marl.wrappers import SafetyFilter
@@ -141,7 +140,7 @@ def test_one_held_step_keeps_every_pair_apart_and_in_the_set(seed, n, gamma, t_c
         assert scheme == "symmetric"
         return
     dip, after = step_is_safe(p, v, result.u, params, dt)
-    assert dip >= -1e-12 * r_s
+    assert dip >= -COLLISION_TOL * r_s
     assert after >= -1e-9 * r_s
 
 
@@ -193,7 +192,7 @@ def test_paper_rows_dip_between_samples_and_sampled_rows_do_not(compute):
     paper = run_episodes(sc, "asymmetric", seeds=seeds, compute=compute, discrete_time=False)
     sampled = run_episodes(sc, "asymmetric", seeds=seeds, compute=compute)
     assert paper.min_distance < sc.cbf.r_s - 1e-9 and paper.collisions.sum() > 0
-    assert sampled.min_distance >= sc.cbf.r_s * (1 - 1e-12)
+    assert sampled.min_distance >= collision_limit(sc.cbf.r_s)
     assert sampled.collisions.sum() == 0 and sampled.no_solution_steps.sum() == 0
 
 

@@ -121,7 +121,10 @@ def test_stress_theorem_2_beyond_rendezvous(name):
             assert batch.min_distance >= sc.cbf.r_s - STRESS_TOLERANCE, (n_agents, gamma, radius)
             worst = min(worst, batch.min_distance - sc.cbf.r_s)
             episodes += batch.episodes
-    print(f"stress {name}: {episodes} asymmetric episodes (sampled-data rows), closest approach between samples r_s {worst:+.3e} m")
+    print(
+        f"stress {name}: {episodes} asymmetric episodes (sampled-data rows), "
+        f"closest approach between samples r_s {worst:+.3e} m"
+    )
 
 
 @pytest.mark.parametrize("name", GOAL_SCENARIOS)

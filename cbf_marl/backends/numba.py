@@ -133,7 +133,9 @@ class NumbaBackend:
         speed = np.sqrt(np.max(np.sum((v + u * (dt / mass)) ** 2, axis=-1)))
         accel = np.sqrt(np.max(np.sum(u**2, axis=-1))) / mass
         reach = 2.0 * (speed * dt + 0.5 * accel * dt * dt)
-        self._kernel("nearest_held_near", n_envs * n_agents * 40)(p, v, u, mass, dt, q, cell, reach, *grid(q, cell), out)
+        self._kernel("nearest_held_near", n_envs * n_agents * 40)(
+            p, v, u, mass, dt, q, cell, reach, *grid(q, cell), out
+        )
         return out.reshape(positions.shape[:-1])
 
     def centralized_margin(self, positions, velocities, inputs, params, radius):

@@ -57,8 +57,9 @@ def evaluate(
     Returns:
         Rows with :data:`EVAL_COLUMNS`: episodes with any no-solution, the fraction of
         infeasible robot-steps, collisions (pairs closer than r_s at any time of a step, to
-        round-off), the minimum distance (between the samples too), the rendezvous success rate, the mean time to rendezvous of successful
-        episodes (NaN if none), the mean correction ``|u - u_nom|``, the mean return per robot,
+        round-off), the minimum distance (between the samples too), the rendezvous success rate,
+        the mean time to rendezvous of successful episodes (NaN if none), the mean correction
+        ``|u - u_nom|``, the mean return per robot,
         the fraction of steps whose inputs broke (10) for some pair, and with
         ``cost_every=k`` in ``run_kwargs`` the cost of decentralization (median and 90th
         percentile of the scheme's total correction over the centralized QP's on every k-th

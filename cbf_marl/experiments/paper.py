@@ -91,8 +91,8 @@ def bounds_run(
     """One episode with ``u_nom`` from the scenario, recording ``robot``'s input bounds along x.
 
     Returns arrays over steps: ``time``, ``lower``, ``upper`` (Figs. 2, 3, 10, 11), ``feasible``,
-    ``u`` (applied input of ``robot``), ``x`` (every robot's x), and ``gap`` (distance from
-    ``robot`` to its nearest neighbour).
+    ``u`` (applied input of ``robot``), ``x`` (every robot's x), and ``gap`` (closest approach of
+    ``robot`` to its nearest neighbour over each step, between the samples too).
     """
     engine = RendezvousEngine(scenario, 1, compute=compute)
     shielded = ShieldedEngine(engine, CBFShield(scheme, scenario.cbf, compute=compute))
@@ -102,16 +102,14 @@ def bounds_run(
         u_nom = scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
         record["time"].append(t * scenario.dt)
         record["x"].append(engine.positions[0, :, 0].copy())
-        _, out = shielded.step(u_nom)
+        result, out = shielded.step(u_nom)
         assert out is not None  # the engine has a shield
         lower, upper = cbf.input_bounds_1d(out.constraints)
         record["lower"].append(lower[0, robot])
         record["upper"].append(upper[0, robot])
         record["feasible"].append(bool(out.result.feasible[0, robot]))
         record["u"].append(out.u[0, robot, 0])
-        dist = np.linalg.norm(engine.positions[0] - engine.positions[0, robot], axis=-1)
-        dist[robot] = np.inf
-        record["gap"].append(dist.min())
+        record["gap"].append(result.nearest_distance[0, robot])  # the closest approach over the step
     return {k: np.asarray(v) for k, v in record.items()}
 
 
@@ -250,6 +248,7 @@ def _table_row(batch: EpisodeBatch, seeds: str, condition: str) -> dict:
         "min_centralized_margin": float(batch.centralized_margin.min()),
         "min_decentralized_margin": float(batch.decentralized_margin.min()),
         "success_rate": successes / n,
+        "mean_correction": float(batch.mean_correction.mean()),
         "success_low": success_low,
         "success_high": success_high,
         "pair_violation_fraction": batch.pair_violation_fraction,
@@ -309,13 +308,17 @@ def table3(config: ReproduceConfig, results: dict) -> tuple[list[dict], dict]:
     return rows, margins
 
 
+def _comparable_steps(margins: dict, row: dict) -> int:
+    """Steps of a Table 3 row where the cost of decentralization has a denominator."""
+    samples = margins["cost" if row["condition"] == "paper" else "cost_sampled"]
+    return int(samples[(row["scheme"], float(row["gamma"]))].size)
+
+
 def cost_table(rows: list[dict], margins: dict) -> list[dict]:
     """The cost of decentralization of every Table 3 column (:data:`COST_COLUMNS`)."""
     return [
         {**{key: row[key] for key in COST_COLUMNS if key in row},
-         "comparable_steps": int(
-             margins["cost" if row["condition"] == "paper" else "cost_sampled"][(row["scheme"], float(row["gamma"]))].size
-         )}
+         "comparable_steps": _comparable_steps(margins, row)}
         for row in rows
     ]  # fmt: skip
 

@@ -95,8 +95,14 @@ def _table3_section(summary: dict, config: ReproduceConfig, rows: list[dict]) ->
         "",
         markdown_table(rows, TABLE3_MD_COLUMNS),
         "",
-        "The asymmetric column is the paper's: no no-solution at any gamma, and no pair closer than r_s beyond "
-        "the zero-order hold's round-off. The symmetric and speed-ratio counts depend on what the paper leaves "
+        "`condition` `paper` is the paper's continuous-time rows (10), as printed; `sampled` the sampled-data "
+        "rows (10-D) for the step's dt, which keep every pair at least r_s apart between the samples as well "
+        "(docs/guarantees.md). `min_distance` and `collisions` are the exact closest approach over every held "
+        "step, not the distance at the samples: under the paper's rows the hold takes pairs below r_s by a "
+        "discrete-time amount, which counts as a collision; under the sampled rows it does not.",
+        "",
+        "The asymmetric column is the paper's: no no-solution at any gamma. The symmetric and speed-ratio counts "
+        "depend on what the paper leaves "
         "open (circle radius, perturbation size, which reading of (45)); see below. `no_solution_95` is the "
         "95 % Wilson interval of our count; `paper_outside_95` says whether the paper's count lies outside it "
         "(the paper's count is a sample of 100 too, so this is a screen, not a test).",
@@ -261,7 +267,7 @@ def _robot_effect_findings(rows: list[dict], r_s: float) -> list[str]:
         "",
         "The same rail experiment with one effect at a time (a control delay in steps of 0.1 s, a first-order "
         "actuator lag in s, saturation of the applied input in m/s^2; the filter knows none of them). Theorem 2 "
-        "assumes none of them. `breach`: closer than r_s - 1e-6.",
+        "assumes none of them. `breach`: closer than r_s (1 - 1e-10).",
         "",
         markdown_table(rows, ["effect", "scheme", "closest_approach", "breach", "no_solution_steps"]),
         "",

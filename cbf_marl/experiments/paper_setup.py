@@ -56,20 +56,20 @@ GAMMAS = (0.5, 1.0, 5.0)
 
 TABLE3_MD_COLUMNS = ["scheme", "condition", "gamma", "trials", "no_solution_episodes", "no_solution_95",
                      "paper_no_solution_episodes", "paper_outside_95", "infeasible_step_fraction", "min_distance",
-                     "collisions", "success_rate", "pair_violation_fraction", "cost_ratio_median",
+                     "collisions", "success_rate", "mean_correction", "pair_violation_fraction", "cost_ratio_median",
                      "cost_ratio_p90"]  # fmt: skip
 
 
-TABLE3_COLUMNS = ["scheme", "condition", "gamma", "trials", "no_solution_episodes", "no_solution_low", "no_solution_high",
-                  "paper_no_solution_episodes", "paper_outside_95", "infeasible_step_fraction", "min_distance",
-                  "collisions", "collision_episodes", "collision_episodes_low", "collision_episodes_high",
-                  "min_centralized_margin", "min_decentralized_margin", "success_rate", "success_low", "success_high",
-                  "pair_violation_fraction", "cost_ratio_median", "cost_ratio_p90", "needless_fraction",
-                  "cost_steps", "seeds"]  # fmt: skip
+TABLE3_COLUMNS = ["scheme", "condition", "gamma", "trials", "no_solution_episodes", "no_solution_low",
+                  "no_solution_high", "paper_no_solution_episodes", "paper_outside_95", "infeasible_step_fraction",
+                  "min_distance", "collisions", "collision_episodes", "collision_episodes_low",
+                  "collision_episodes_high", "min_centralized_margin", "min_decentralized_margin", "success_rate",
+                  "success_low", "success_high", "mean_correction", "pair_violation_fraction", "cost_ratio_median",
+                  "cost_ratio_p90", "needless_fraction", "cost_steps", "seeds"]  # fmt: skip
 
 
-COST_COLUMNS = ["scheme", "condition", "gamma", "trials", "cost_steps", "comparable_steps", "cost_ratio_median", "cost_ratio_p90",
-                "needless_fraction", "pair_violation_fraction"]  # fmt: skip
+COST_COLUMNS = ["scheme", "condition", "gamma", "trials", "cost_steps", "comparable_steps", "cost_ratio_median",
+                "cost_ratio_p90", "needless_fraction", "pair_violation_fraction"]  # fmt: skip
 """Counts come with 95 % Wilson intervals (``_low``/``_high``, in episodes; success as a rate)."""
 
 
@@ -120,5 +120,7 @@ class ReproduceConfig:
     @classmethod
     def quick(cls, **changes) -> ReproduceConfig:
         """The README's quick setting: 10 trials, 3 per sweep cell, 5 per perturbation cell, the
-        cost of decentralization on every 8th step."""
-        return cls(**{"trials": 10, "sweep_trials": 3, "perturbation_trials": 5, "cost_every": 8, **changes})
+        cost of decentralization on every 8th step, the sampled-data rows for the asymmetric
+        scheme and the centralized QP only."""
+        quick = {"trials": 10, "sweep_trials": 3, "perturbation_trials": 5, "cost_every": 8}
+        return cls(**{**quick, "sampled_schemes": ("asymmetric", CENTRALIZED), **changes})

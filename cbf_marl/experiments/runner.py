@@ -238,7 +238,12 @@ def _deadlocked(shielded: ShieldedEngine, scenario: Scenario) -> np.ndarray:
 
 
 def _colliding_pairs(
-    before: tuple[np.ndarray, np.ndarray], inputs: np.ndarray, colliding: np.ndarray, limit: float, mass: float, dt: float
+    before: tuple[np.ndarray, np.ndarray],
+    inputs: np.ndarray,
+    colliding: np.ndarray,
+    limit: float,
+    mass: float,
+    dt: float,
 ) -> set[tuple[int, int, int]]:
     """``(env, i, j)`` with ``i < j`` of every pair whose closest approach over the step just taken
     (from the state ``before``, ``inputs`` held, :func:`~cbf_marl._formulas.held_squared_minimum`)
