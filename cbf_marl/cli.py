@@ -41,6 +41,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 _TRAIN_OPTIONS = (
     "algo", "scheme", "scenario", "gamma", "n_agents", "timesteps", "seed", "n_envs", "out", "compute", "discrete_time",
+    "checkpoint_every", "resume", "intervention_penalty",
 )  # fmt: skip
 
 
@@ -54,7 +55,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from cbf_marl.experiments.evaluation import EVAL_COLUMNS, evaluate
+    from cbf_marl.experiments.evaluation import EVAL_MD_COLUMNS, evaluate
     from cbf_marl.experiments.tables import markdown_table
 
     if (args.resume or args.overwrite) and args.out is None:
@@ -70,6 +71,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         seed=args.seed,
         scenario=args.scenario,
+        n_agents=args.n_agents,
         out=args.out,
         run=_run_options(args),
         cost_every=args.cost_every,
@@ -77,7 +79,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         liveness=args.liveness,
         discrete_time=args.discrete_time,
     )
-    print(markdown_table(rows, EVAL_COLUMNS))
+    print(markdown_table(rows, EVAL_MD_COLUMNS))
     if args.out:
         print(f"wrote {args.out}")
     return 0
@@ -224,6 +226,15 @@ def _add_train(sub, formatter, schemes: list[str]) -> None:
     tr.add_argument("--out", default=defaults.out, help="folder for model.zip, config.json, tb/")
     tr.add_argument("--compute", choices=COMPUTES, default=defaults.compute, help="numpy or numba kernels")
     _add_discrete_time(tr)
+    tr.add_argument(
+        "--checkpoint-every", type=_count(0), default=defaults.checkpoint_every,
+        help="save a checkpoint to OUT/checkpoints/ every this many robot-steps (0: never)",
+    )  # fmt: skip
+    tr.add_argument("--resume", action="store_true", help="continue a killed run from its newest checkpoint")
+    tr.add_argument(
+        "--intervention-penalty", type=float, default=defaults.intervention_penalty,
+        help="subtract this times |u - u_nom|^2 (the shield's squared correction) from each reward",
+    )  # fmt: skip
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 
@@ -241,10 +252,24 @@ def _add_evaluate(sub, formatter, schemes: list[str]) -> None:
         "--policy", nargs="+", default=["pd"], help="pd, random, or paths of model.zip files (pickles: only your own)"
     )
     ev.add_argument("--scheme", nargs="+", default=["asymmetric"], choices=schemes, help="filter schemes")
-    ev.add_argument("--gamma", nargs="+", type=float, default=None, help="CBF gammas (default: the scenario's)")
+    ev.add_argument(
+        "--gamma",
+        nargs="+",
+        type=float,
+        default=None,
+        help="CBF gammas (default: a model's training gamma, else the scenario's)",
+    )
     ev.add_argument("--episodes", type=_count(1), default=20, help="episodes per row")
     ev.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence the episode seeds come from")
-    ev.add_argument("--scenario", default="paper_2d", help="scenario name")
+    ev.add_argument(
+        "--scenario", default=None, help="scenario name (default: a model's training scenario, else paper_2d)"
+    )
+    ev.add_argument(
+        "--n-agents",
+        type=_count(2),
+        default=None,
+        help="robots (default: a model's training count, else the scenario's)",
+    )
     ev.add_argument("--liveness", nargs="+", choices=liveness_names(), default=["none"], help="liveness methods")
     _add_discrete_time(ev)
     ev.add_argument("--out", default=None, help="CSV file for the table")

@@ -144,8 +144,9 @@ class RendezvousEngine:
 
     @property
     def state_dim(self) -> int:
-        """Length of :meth:`state`: positions (N x 2), velocities (N x 2), then the step count."""
-        return 4 * self.n_agents + 1
+        """Length of :meth:`state`: positions (N x 2), velocities (N x 2), the goals (N x 2, only
+        where the scenario has per-robot goals), then the step count."""
+        return (6 if self.scenario.per_robot_goals else 4) * self.n_agents + 1
 
     # ------------------------------------------------------------------ reset
 
@@ -262,15 +263,16 @@ class RendezvousEngine:
         return self.scenario.observation(sensed.goal_offset, sensed.v_self, near_p, near_v, k)
 
     def state(self) -> np.ndarray:
-        """``(B, 4N + 1)`` float64 global state: positions (N x 2, row-major), velocities, step."""
-        return np.concatenate(
-            [
-                self.positions.reshape(self.n_envs, -1),
-                self.velocities.reshape(self.n_envs, -1),
-                self.steps[:, None].astype(np.float64),
-            ],
-            axis=-1,
-        )
+        """``(B, state_dim)`` float64 global state (for centralized critics): positions (N x 2,
+        row-major: ``x_0, y_0, x_1, ...``), velocities (N x 2), every robot's goal (N x 2) where
+        the scenario has per-robot goals (:attr:`~cbf_marl.scenarios.Scenario.per_robot_goals`;
+        the rendezvous point is the same in every episode, so the rendezvous scenarios leave it
+        out), then the step count."""
+        parts = [self.positions.reshape(self.n_envs, -1), self.velocities.reshape(self.n_envs, -1)]
+        if self.scenario.per_robot_goals:
+            parts.append(self.goals.reshape(self.n_envs, -1))
+        parts.append(self.steps[:, None].astype(np.float64))
+        return np.concatenate(parts, axis=-1)
 
     # ------------------------------------------------------------------ stepping
 

@@ -223,6 +223,12 @@ class Scenario:
         return self.nominal_goals()
 
     @property
+    def per_robot_goals(self) -> bool:
+        """Every robot has its own goal (the scenario overrides :meth:`nominal_goals`): then the
+        global state carries the goals (:meth:`cbf_marl.engine.RendezvousEngine.state`)."""
+        return type(self).nominal_goals is not Scenario.nominal_goals
+
+    @property
     def default_action_bound(self) -> float:
         """The action space's bound when the env is given none: five times the largest nominal
         (PD) input at the unperturbed start, and at least 1 (paper_2d: 5, paper_1d and

@@ -17,7 +17,7 @@ import numpy as np
 from cbf_marl import backends, cbf, centralized, qp, schemes
 from cbf_marl import liveness as liveness_module
 from cbf_marl._formulas import violation
-from cbf_marl._validation import check_choice, check_count, check_positive, check_tolerance
+from cbf_marl._validation import check_choice, check_count, check_number, check_positive, check_tolerance
 from cbf_marl.cbf import Constraints, norm
 from cbf_marl.engine import RendezvousEngine, Sensed, StepResult
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError
@@ -148,6 +148,9 @@ class CBFShield:
             (10-D) that keep every pair at least ``r_s`` apart between samples too
             (docs/guarantees.md; needs ``dt <= T_c`` and ``gamma dt <= 1``); None (default)
             keeps ``params.dt`` (None: the paper's continuous-time rows (10)).
+        intervention_penalty: ``lam >= 0``: every robot's reward loses ``lam |u - u_nom|^2``, the
+            squared correction the shield made to its action, so a policy can learn to need the
+            shield less (a shield-aware reward); 0 (default) leaves the task's reward as it is.
         compute: ``"auto"`` (compiled kernels when numba is installed), ``"numpy"`` (the
             reference: no compiled code at all) or ``"numba"``. With ``"numba"``, solver
             ``"exact"``, a scheme other than ``"none"`` and ``neighbors`` None or a radius, rows
@@ -169,6 +172,7 @@ class CBFShield:
         cost_every: int = 0,
         liveness: str = "none",
         dt: float | None = None,
+        intervention_penalty: float = 0.0,
         compute: str = "auto",
     ):
         self.scheme = check_choice("scheme", scheme, filter_schemes())
@@ -176,6 +180,7 @@ class CBFShield:
         if not isinstance(params, CBFParams):
             raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
         self.params = params if dt is None else params.replace(dt=dt)
+        self.intervention_penalty = check_number("intervention_penalty", intervention_penalty, minimum=0.0)
         if self.scheme == CENTRALIZED:
             self.solver = centralized.check_solver(solver, exact_means_default=True)
         else:
@@ -430,6 +435,8 @@ class ShieldedEngine:
                 engine.positions, engine.velocities, out.u, shield.params, compute=shield.backend, radius=shield.radius
             )
         result = engine.apply(out.u)
+        if shield.intervention_penalty:
+            result = result._replace(rewards=result.rewards - shield.intervention_penalty * out.correction**2)
         self.stats.update(out.result.feasible, out.fallback_used, margin, result.nearest_distance, shield.tol)
         self.last, self.last_centralized = out, margin
         return result, out

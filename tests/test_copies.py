@@ -167,6 +167,8 @@ def test_sb3_ppo_through_supersuit_keeps_the_shield(num_cpus):
     sb3 = pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.callbacks import BaseCallback
 
+    from cbf_marl.train import seedable
+
     class Closest(BaseCallback):
         closest, steps = np.inf, 0
 
@@ -179,10 +181,8 @@ def test_sb3_ppo_through_supersuit_keeps_the_shield(num_cpus):
 
     env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=5, max_cycles=100), "asymmetric")
     vec = ss.pettingzoo_env_to_vec_env_v1(env)
-    venv = ss.concat_vec_envs_v1(vec, 2, num_cpus=num_cpus, base_class="stable_baselines3")
-    # SuperSuit 3.11's SB3 wrapper forwards seed() to vector envs that have none, and SB3 2.x seeds
-    # at construction: give them the seeding SB3 expects (reset(seed=s) seeds env i with s + i)
-    venv.venv.seed = lambda seed=None: [venv.venv.reset(seed=seed), [seed] * venv.num_envs][1]
+    # SuperSuit's SB3 wrapper forwards SB3's seed() to a vector env that has none: seedable gives it one
+    venv = seedable(ss.concat_vec_envs_v1(vec, 2, num_cpus=num_cpus, base_class="stable_baselines3"))
     try:
         model = sb3.PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
         model.learn(total_timesteps=2 * 5 * 64 * 3, callback=Closest())

@@ -118,3 +118,54 @@ def test_tiny_sac_run_loads_and_acts(tmp_path):
     path = train(TrainConfig(algo="sac", out=str(tmp_path / "sac"), n_agents=3, timesteps=600, n_envs=2, batch_size=64))
     actions = load_policy(path)(np.zeros((4, 34), dtype=np.float32))
     assert actions.shape == (4, 2) and np.all(np.abs(actions) <= 2.0)
+
+
+def test_evaluate_runs_a_model_where_it_was_trained(tmp_path):
+    """Without scenario options, evaluate takes them from the model's config.json; given, they win.
+    The counts come with the Wilson intervals Table 3 has."""
+    from cbf_marl.experiments.tables import wilson_interval
+
+    path = train(TrainConfig(out=str(tmp_path / "run"), scenario="antipodal_swap", gamma=2.0, **TINY))
+    trained = evaluate([str(path)], ["asymmetric"], episodes=2)[0]
+    assert (trained["scenario"], trained["n_agents"], trained["gamma"]) == ("antipodal_swap", 3, 2.0)
+    told = evaluate([str(path)], ["asymmetric"], [1.0], episodes=2, scenario="antipodal_swap", n_agents=4)[0]
+    assert (told["n_agents"], told["gamma"]) == (4, 1.0)
+    pd = evaluate(["pd"], ["asymmetric"], episodes=2)[0]
+    assert (pd["scenario"], pd["n_agents"]) == ("paper_2d", 20)
+    low, high = wilson_interval(round(pd["success_rate"] * 2), 2)
+    assert (pd["success_low"], pd["success_high"]) == (low, high)
+    assert pd["no_solution_low"] == wilson_interval(pd["no_solution_episodes"], 2)[0] * 2
+
+
+def test_a_killed_training_run_resumes_from_its_checkpoint(tmp_path):
+    """``cbf-marl train`` killed after its first checkpoint; ``--resume`` continues from it (the
+    step count goes on from the checkpoint's) and ends at the run's total."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from stable_baselines3 import PPO
+
+    from cbf_marl.train.training import latest_checkpoint
+
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "cbf_marl.cli", "train", "--n-agents", "3", "--n-envs", "2", "--timesteps", "3840",
+            "--checkpoint-every", "768", "--out", str(out), "--no-progress"]  # fmt: skip
+    process = subprocess.Popen(argv, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    deadline = time.monotonic() + 300
+    while latest_checkpoint(out / "checkpoints") is None and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    first = latest_checkpoint(out / "checkpoints")
+    assert first is not None and not (out / "model.zip").exists(), "the run finished before it could be killed"
+    assert json.loads((out / "config.json").read_text())["n_agents"] == 3
+    done = PPO.load(first).num_timesteps
+    assert 0 < done < 3840
+    path = train(TrainConfig(out=str(out), n_agents=3, n_envs=2, timesteps=3840, checkpoint_every=768, resume=True))
+    assert PPO.load(path).num_timesteps == 3840
+    with pytest.raises(ValueError, match="no checkpoint"):
+        train(TrainConfig(out=str(tmp_path / "empty"), n_agents=3, n_envs=2, timesteps=3840, resume=True))

@@ -62,8 +62,10 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     | 4 + 5k + (2-3) | v_j - v_i of the k-th nearest neighbour (sensed) | m/s |
     | 4 + 5k + 4 | 1 if that neighbour exists, else 0 (then the row is zeros) | - |
 
-    ``state()`` is ``(4N + 1,)`` float64: every position (N x 2, row-major), every velocity
-    (N x 2), then the step count.
+    ``state()`` is ``(state_space.shape[0],)`` float64, for centralized critics: every position
+    (N x 2, row-major), every velocity (N x 2), every robot's goal (N x 2) in the scenarios with
+    per-robot goals (``antipodal_swap``, ``random_goals``, ``crossing_flows``; ``6N + 1`` in all),
+    then the step count (``4N + 1`` in the rendezvous scenarios).
 
     ## Rewards
 
@@ -102,8 +104,12 @@ class RendezvousEnv(ParallelEnv, EzPickle):
 
     ## Infos
 
-    ``goal_distance``, ``nearest_distance`` (m), ``collision`` (bool), ``success`` (bool) and
-    ``step`` (int): plain Python types, no wall-clock values. With a shield installed (by
+    ``goal_distance``, ``nearest_distance`` (m: the closest approach to another robot over the
+    step, between the samples too), ``collision`` (bool: that approach is below ``r_s`` to
+    round-off), ``cost`` (float: 1.0 on a step where the robot collides, else 0.0, the per-agent
+    safety cost that safe-RL libraries read beside the reward; :func:`~cbf_marl.wrappers.with_cost`
+    returns it as the 6-tuple of Safety-Gymnasium), ``success`` (bool) and ``step`` (int): plain
+    Python types, no wall-clock values. With a shield installed (by
     :class:`~cbf_marl.wrappers.SafetyFilter`) also ``infos[agent]["cbf"]``.
 
     ## Shield
@@ -370,6 +376,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
                 "goal_distance": float(goal[i]),
                 "nearest_distance": float(nearest[i]),
                 "collision": bool(nearest[i] < limit),
+                "cost": float(nearest[i] < limit),
                 "success": success,
                 "step": step,
             }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -9,14 +10,38 @@ import numpy as np
 
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.experiments.executors import Chunk, RunOptions, concatenate, episode_chunks
-from cbf_marl.experiments.tables import write_csv
+from cbf_marl.experiments.tables import wilson_interval, write_csv
 from cbf_marl.liveness import cells as liveness_cells
 from cbf_marl.scenarios import make_scenario
 
-EVAL_COLUMNS = ["policy", "scheme", "liveness", "gamma", "episodes", "no_solution_episodes", "infeasible_step_fraction",
-                "collisions", "min_distance", "success_rate", "time_to_rendezvous", "mean_correction",
-                "mean_return", "pair_violation_fraction", "cost_ratio_median", "cost_ratio_p90",
-                "needless_fraction"]  # fmt: skip
+EVAL_COLUMNS = ["policy", "scenario", "n_agents", "scheme", "liveness", "gamma", "episodes", "no_solution_episodes",
+                "no_solution_low", "no_solution_high", "infeasible_step_fraction", "collisions", "collision_episodes",
+                "collision_episodes_low", "collision_episodes_high", "min_distance", "success_rate", "success_low",
+                "success_high", "time_to_rendezvous", "mean_correction", "mean_return", "pair_violation_fraction",
+                "cost_ratio_median", "cost_ratio_p90", "needless_fraction"]  # fmt: skip
+"""Counts come with 95 % Wilson intervals: ``no_solution_*`` and ``collision_episodes_*`` in episodes,
+``success_*`` as rates (as Table 3)."""
+
+EVAL_MD_COLUMNS = ["policy", "scenario", "n_agents", "scheme", "liveness", "gamma", "episodes", "no_solution_episodes",
+                   "no_solution_95", "collision_episodes", "collision_95", "min_distance", "success_rate",
+                   "success_95", "time_to_rendezvous", "mean_correction", "mean_return"]  # fmt: skip
+"""The columns ``cbf-marl evaluate`` prints, the intervals as ``[low, high]``."""
+
+TRAINED_OPTIONS = ("scenario", "n_agents", "gamma")
+"""The scenario options :func:`evaluate` takes from a model's ``config.json`` when not given."""
+
+
+def trained_setting(policy: str) -> dict:
+    """The scenario options (:data:`TRAINED_OPTIONS`) a saved model was trained with, from the
+    ``config.json`` that ``cbf-marl train`` writes beside ``model.zip``; ``{}`` for ``"pd"``,
+    ``"random"`` or a model without one."""
+    if policy in ("pd", "random"):
+        return {}
+    config = Path(policy).parent / "config.json"
+    if not config.is_file():
+        return {}
+    recorded = json.loads(config.read_text())
+    return {key: recorded[key] for key in TRAINED_OPTIONS if recorded.get(key) is not None}
 
 
 def evaluate(
@@ -26,7 +51,8 @@ def evaluate(
     *,
     episodes: int = 20,
     seed: int = 0,
-    scenario: str = "paper_2d",
+    scenario: str | None = None,
+    n_agents: int | None = None,
     out: str | Path | None = None,
     run: RunOptions | None = None,
     checkpoint_dir: str | Path | None = None,
@@ -39,10 +65,13 @@ def evaluate(
     Args:
         policies: ``"pd"``, ``"random"`` (uniform in [-2, 2]^2) or paths of saved SB3 models.
         schemes: filter schemes, ``"none"`` included.
-        gammas: CBF gammas (None: the scenario's).
+        gammas: CBF gammas (None: the one a model was trained with, else the scenario's).
         episodes: episodes per row, in chunks of ``chunk_size``; chunk ``c`` takes its seeds from
             the ``c``-th child of ``SeedSequence(seed)``, the same for every row.
-        scenario: scenario name.
+        scenario: scenario name; None (default): each model's training scenario
+            (:func:`trained_setting`), else ``"paper_2d"``.
+        n_agents: robots; None: each model's training count, else the scenario's. So a model is
+            evaluated where it was trained unless told otherwise.
         out: optional CSV path.
         run: how the episodes run (:class:`~cbf_marl.experiments.executors.RunOptions`:
             executor, workers, compute, chunk size, resume, overwrite; default local on every CPU).
@@ -73,31 +102,49 @@ def evaluate(
     run_kwargs = {"compute": run.compute, "discrete_time": bool(discrete_time), **run_kwargs}
     seeds = episode_chunks(seed, episodes, run.chunk_size)
     n_chunks = len(seeds)
-    configs: list[tuple[str, str, str, float, str]] = []
+    configs: list[tuple[str, str, int, str, str, float, str]] = []
     chunks: list[Chunk] = []
     cells = liveness_cells(schemes, liveness)
     for name in policies:
+        trained = trained_setting(str(name))
+        where = scenario or trained.get("scenario", "paper_2d")
+        robots = n_agents if n_agents is not None else trained.get("n_agents")
         for gamma in gammas:
+            gamma = trained.get("gamma") if gamma is None else gamma
             changes = {} if gamma is None else {"gamma": float(gamma)}
+            if robots is not None:
+                changes["n_agents"] = int(robots)
+            sc = make_scenario(where, **changes)
             for scheme, method in cells:
                 tag = f"{len(configs):03d}"
-                configs.append((name, scheme, method, make_scenario(scenario, **changes).cbf.gamma, tag))
+                configs.append((name, where, sc.n_agents, scheme, method, sc.cbf.gamma, tag))
                 kwargs = run_kwargs if method == "none" else {**run_kwargs, "liveness": method}
-                chunks += [Chunk(key=f"eval__{tag}__{c:03d}", scenario=scenario, scheme=scheme, seeds=tuple(seeds[c]),
+                chunks += [Chunk(key=f"eval__{tag}__{c:03d}", scenario=where, scheme=scheme, seeds=tuple(seeds[c]),
                                  changes=changes, policy=str(name), run_kwargs=dict(kwargs))
                            for c in range(n_chunks)]  # fmt: skip
     checkpoints = None if checkpoint_dir is None else Path(checkpoint_dir)
     results = run.run(chunks, checkpoints)
     rows = []
-    for name, scheme, method, gamma, tag in configs:
+    for name, where, robots, scheme, method, gamma, tag in configs:
         batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])  # type: ignore[misc]
         reached = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]
+        n = batch.episodes
+        no_solution_low, no_solution_high = wilson_interval(batch.no_solution_episodes, n)
+        collided = int((batch.collisions > 0).sum())
+        collided_low, collided_high = wilson_interval(collided, n)
+        success_low, success_high = wilson_interval(int(batch.success.sum()), n)
         rows.append({
-            "policy": str(name), "scheme": scheme, "liveness": method, "gamma": gamma, "episodes": batch.episodes,
-            "no_solution_episodes": batch.no_solution_episodes,
+            "policy": str(name), "scenario": where, "n_agents": robots, "scheme": scheme, "liveness": method,
+            "gamma": gamma, "episodes": n, "no_solution_episodes": batch.no_solution_episodes,
+            "no_solution_low": no_solution_low * n, "no_solution_high": no_solution_high * n,
             "infeasible_step_fraction": batch.infeasible_step_fraction,
-            "collisions": int(batch.collisions.sum()), "min_distance": batch.min_distance,
-            "success_rate": float(batch.success.mean()),
+            "collisions": int(batch.collisions.sum()), "collision_episodes": collided,
+            "collision_episodes_low": collided_low * n, "collision_episodes_high": collided_high * n,
+            "min_distance": batch.min_distance,
+            "success_rate": float(batch.success.mean()), "success_low": success_low, "success_high": success_high,
+            "no_solution_95": f"[{no_solution_low * n:.1f}, {no_solution_high * n:.1f}]",
+            "collision_95": f"[{collided_low * n:.1f}, {collided_high * n:.1f}]",
+            "success_95": f"[{success_low:.2f}, {success_high:.2f}]",
             "time_to_rendezvous": float(reached.mean()) if reached.size else float("nan"),
             "mean_correction": float(batch.mean_correction.mean()),
             "mean_return": float(batch.returns.mean()),

@@ -7,6 +7,7 @@ Needs the ``train`` extra (stable-baselines3, torch, tensorboard). :func:`evalua
 
 from cbf_marl.experiments.evaluation import EVAL_COLUMNS, evaluate
 from cbf_marl.policies import load_policy
+from cbf_marl.train.supersuit import seedable
 from cbf_marl.train.training import TrainConfig, train
 
-__all__ = ["EVAL_COLUMNS", "TrainConfig", "evaluate", "load_policy", "train"]
+__all__ = ["EVAL_COLUMNS", "TrainConfig", "evaluate", "load_policy", "seedable", "train"]

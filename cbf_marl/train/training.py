@@ -41,6 +41,13 @@ class TrainConfig:
         compute: ``"auto"``, ``"numpy"`` or ``"numba"`` for the shielded engine.
         discrete_time: the shield's sampled-data rows for the scenario's ``dt`` (default) or,
             False, the paper's continuous-time rows.
+        intervention_penalty: the shield-aware reward: each robot's reward loses this times
+            ``|u - u_nom|^2``, the shield's squared correction of its action (0: the task's reward).
+        checkpoint_every: save the model (weights, optimizer, step count) to
+            ``out/checkpoints/`` about every this many robot-steps (SB3's ``CheckpointCallback``,
+            rounded to whole vector steps); 0: never.
+        resume: continue from the newest checkpoint in ``out/checkpoints/`` (a run that was
+            killed) instead of starting again; the same other options are needed.
     """
 
     algo: str = "ppo"
@@ -59,6 +66,9 @@ class TrainConfig:
     progress_bar: bool = False
     compute: str = "auto"
     discrete_time: bool = True
+    intervention_penalty: float = 0.0
+    checkpoint_every: int = 50_000
+    resume: bool = False
 
     def __post_init__(self) -> None:
         check_choice("algo", self.algo, ALGOS)
@@ -97,9 +107,21 @@ def make_vec_env(config: TrainConfig):
         action_bound=config.action_bound,
         compute=config.compute,
         discrete_time=config.discrete_time,
+        intervention_penalty=config.intervention_penalty,
     )
     venv.seed(config.seed)
     return VecMonitor(venv)
+
+
+def latest_checkpoint(folder: Path) -> Path | None:
+    """The newest ``model_<steps>_steps.zip`` SB3's ``CheckpointCallback`` wrote in ``folder``
+    (the most steps), or None."""
+    found = []
+    for path in folder.glob("model_*_steps.zip"):
+        middle = path.stem[len("model_") : -len("_steps")]
+        if middle.isdigit():
+            found.append((int(middle), path))
+    return max(found)[1] if found else None
 
 
 def train(config: TrainConfig | None = None, **overrides) -> Path:
@@ -119,6 +141,12 @@ def train(config: TrainConfig | None = None, **overrides) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     seed_everything(config.seed)
     venv = make_vec_env(config)
+    checkpoints = out / "checkpoints"
+    start = latest_checkpoint(checkpoints) if config.resume else None
+    if config.resume and start is None:
+        raise InvalidArgumentError(
+            f"--resume: no checkpoint in {checkpoints} (a run saves one every checkpoint_every steps)"
+        )
     common: dict[str, Any] = {
         "seed": config.seed,
         "verbose": 0,
@@ -127,7 +155,10 @@ def train(config: TrainConfig | None = None, **overrides) -> Path:
         "learning_rate": config.learning_rate,
     }
     model: Any
-    if config.algo == "ppo":
+    algorithm = PPO if config.algo == "ppo" else SAC
+    if start is not None:
+        model = algorithm.load(start, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
+    elif config.algo == "ppo":
         model = PPO("MlpPolicy", venv, n_steps=config.n_steps, batch_size=config.batch_size, **common)
     else:
         model = SAC("MlpPolicy", venv, batch_size=config.batch_size, **common)
@@ -137,14 +168,24 @@ def train(config: TrainConfig | None = None, **overrides) -> Path:
     total = -(-config.timesteps // unit) * unit
     if total != config.timesteps and config.progress_bar:
         print(f"cbf-marl train: {total:,} robot-steps (timesteps rounded up to whole rollouts of {unit:,})")
-    model.learn(
-        total_timesteps=total,
-        progress_bar=config.progress_bar,
-        tb_log_name=f"rendezvous_v0__{config.algo}__{config.scheme}__{config.seed}",
-    )
-    path = out / "model.zip"
-    model.save(path)
+    callbacks = []
+    if config.checkpoint_every:
+        from stable_baselines3.common.callbacks import CheckpointCallback
+
+        every = max(1, config.checkpoint_every // venv.num_envs)  # the callback counts vector steps
+        callbacks.append(CheckpointCallback(every, str(checkpoints), name_prefix="model"))
     record = dataclasses.asdict(config)
     record["scenario_params"] = dataclasses.asdict(config.make_scenario())  # numbers stay numbers
-    (out / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+    (out / "config.json").write_text(json.dumps(record, indent=2) + "\n")  # before learning: a killed run has it
+    remaining = total - (model.num_timesteps if start is not None else 0)
+    if remaining > 0:
+        model.learn(
+            total_timesteps=remaining,
+            callback=callbacks,
+            progress_bar=config.progress_bar,
+            tb_log_name=f"rendezvous_v0__{config.algo}__{config.scheme}__{config.seed}",
+            reset_num_timesteps=start is None,
+        )
+    path = out / "model.zip"
+    model.save(path)
     return path

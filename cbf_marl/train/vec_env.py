@@ -6,8 +6,8 @@ shield filters them before the engine steps. Episodes end by truncation at ``max
 all robots of an env together; the env then resets automatically, and each of its slots'
 ``infos`` carries ``terminal_observation`` and ``TimeLimit.truncated = True`` as SB3 expects.
 Every slot's info is the shield's flat report (:meth:`cbf_marl.report.ShieldReport.flat`: the
-``cbf_*`` keys of ``SafetyFilter(infos="flat")``) plus ``collision``; at an episode's end also
-``success``.
+``cbf_*`` keys of ``SafetyFilter(infos="flat")``) plus ``collision`` and ``cost`` (1.0 on a step
+where the robot collides, else 0.0, as the PettingZoo env's); at an episode's end also ``success``.
 """
 
 from __future__ import annotations
@@ -110,6 +110,7 @@ class RendezvousVecEnv(VecEnv):
         infos: list[dict[str, Any]] = self.shielded.report(self._start_h).flat_slots()  # one per slot, as SB3 asks
         for slot, collided in zip(infos, result.collision.ravel().tolist(), strict=True):
             slot["collision"] = collided
+            slot["cost"] = float(collided)
         if done_envs.size:
             for e in done_envs:
                 for i in range(self.n_agents):

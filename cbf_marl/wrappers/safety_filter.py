@@ -53,7 +53,8 @@ class SafetyFilter(BaseParallelWrapper):
             no-solution threshold), ``cost_every`` (every this many steps, solve the centralized QP
             on the same state on the side and report the cost of decentralization, ``cost_ratio``
             below), ``liveness`` (a :mod:`cbf_marl.liveness` method, ``"none"`` or ``"right_hand"``),
-            ``compute``.
+            ``intervention_penalty`` (``lam``: each robot's reward loses ``lam |u - u_nom|^2``, the
+            shield's squared correction of its action, a shield-aware reward), ``compute``.
 
     ``infos[agent]["cbf"]`` every step (plain Python types):
 
