@@ -178,9 +178,48 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     sub = parser.add_subparsers(dest="command", required=True)
     schemes = list(filter_schemes())
-    for add in (_add_reproduce, _add_train, _add_evaluate, _add_benchmark, _add_render):
+    for add in (_add_reproduce, _add_train, _add_evaluate, _add_benchmark, _add_render, _add_study):
         add(sub, formatter, schemes)
     return parser
+
+
+def _study(args: argparse.Namespace) -> int:
+    from cbf_marl.experiments.tables import markdown_table
+    from cbf_marl.train.study import STUDY_MD_COLUMNS, StudyConfig, study
+
+    changes: dict = {"out": Path(args.out), "seed": args.seed, "run": _run_options(args)}
+    for name in ("timesteps", "episodes"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
+    if args.training_seeds is not None:
+        changes["training_seeds"] = tuple(args.training_seeds)
+    config = StudyConfig.quick(**changes) if args.quick else StudyConfig(**changes)
+    rows = study(config, progress=(lambda message: None) if args.no_progress else _say)
+    print(markdown_table(rows, STUDY_MD_COLUMNS))
+    print(f"wrote {config.out}/study.csv, .md, .png")
+    return 0
+
+
+def _say(message: str) -> None:
+    print(f"cbf-marl study: {message}", flush=True)
+
+
+def _add_study(sub, formatter, schemes: list[str]) -> None:
+    """``cbf-marl study``."""
+    st = sub.add_parser(
+        "study",
+        help="train PPO behind every scheme and evaluate every policy behind every scheme (train x deploy)",
+        formatter_class=formatter,
+    )
+    st.add_argument("--out", default="results/study", help="output folder (runs/, study.csv, .md, .png)")
+    st.add_argument("--quick", action="store_true", help="tiny training runs, one seed, 3 arms, 5 episodes")
+    st.add_argument("--timesteps", type=_count(1), default=None, help="robot-steps per training run (200,000)")
+    st.add_argument("--training-seeds", nargs="+", type=_count(0), default=None, help="training seeds (0 1 2)")
+    st.add_argument("--episodes", type=_count(1), default=None, help="episodes per policy and deploy cell (100)")
+    st.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence of the evaluation episodes")
+    st.add_argument("--no-progress", action="store_true", help="no progress lines")
+    _add_run_options(st, "OUT/eval_SCENARIO.chunks/ (and the training runs' checkpoints)")
+    st.set_defaults(func=_study)
 
 
 def _add_reproduce(sub, formatter, schemes: list[str]) -> None:

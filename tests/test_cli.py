@@ -20,6 +20,7 @@ TARGETS = {  # subcommand -> the function its handler calls, as imported there
     "evaluate": "cbf_marl.experiments.evaluation.evaluate",
     "benchmark": "cbf_marl.experiments.benchmark.benchmark",
     "render": "cbf_marl.render.render_schemes",
+    "study": "cbf_marl.train.study.study",
 }
 
 

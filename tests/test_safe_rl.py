@@ -107,7 +107,9 @@ def test_seeded_ppo_on_the_supersuit_path_is_reproducible_and_shielded():
 
     class Closest(BaseCallback):
         def _on_step(self) -> bool:
-            self.closest = min(getattr(self, "closest", np.inf), min(i["nearest_distance"] for i in self.locals["infos"]))
+            self.closest = min(
+                getattr(self, "closest", np.inf), min(i["nearest_distance"] for i in self.locals["infos"])
+            )
             return True
 
     def run():
@@ -131,7 +133,9 @@ def test_intervention_penalty_subtracts_the_squared_correction():
     """SafetyFilter(intervention_penalty=lam): each reward loses lam |u - u_nom|^2, nothing else changes."""
     lam = 0.7
     plain = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=8, gamma=5.0))
-    shaped = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=8, gamma=5.0), intervention_penalty=lam)
+    shaped = SafetyFilter(
+        rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=8, gamma=5.0), intervention_penalty=lam
+    )
     pd = PDPolicy.from_env(plain)
     obs_a, _ = plain.reset(seed=2)
     obs_b, _ = shaped.reset(seed=2)

@@ -41,6 +41,7 @@ class TrainConfig:
         compute: ``"auto"``, ``"numpy"`` or ``"numba"`` for the shielded engine.
         discrete_time: the shield's sampled-data rows for the scenario's ``dt`` (default) or,
             False, the paper's continuous-time rows.
+        liveness: the shield's liveness method during training (:mod:`cbf_marl.liveness`).
         intervention_penalty: the shield-aware reward: each robot's reward loses this times
             ``|u - u_nom|^2``, the shield's squared correction of its action (0: the task's reward).
         checkpoint_every: save the model (weights, optimizer, step count) to
@@ -66,6 +67,7 @@ class TrainConfig:
     progress_bar: bool = False
     compute: str = "auto"
     discrete_time: bool = True
+    liveness: str = "none"
     intervention_penalty: float = 0.0
     checkpoint_every: int = 50_000
     resume: bool = False
@@ -108,6 +110,7 @@ def make_vec_env(config: TrainConfig):
         compute=config.compute,
         discrete_time=config.discrete_time,
         intervention_penalty=config.intervention_penalty,
+        liveness=config.liveness,
     )
     venv.seed(config.seed)
     return VecMonitor(venv)
