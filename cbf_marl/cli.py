@@ -41,7 +41,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 _TRAIN_OPTIONS = (
     "algo", "scheme", "scenario", "gamma", "n_agents", "timesteps", "seed", "n_envs", "out", "compute", "discrete_time",
-    "checkpoint_every", "resume", "intervention_penalty",
+    "checkpoint_every", "resume", "intervention_penalty", "liveness",
 )  # fmt: skip
 
 
@@ -255,7 +255,10 @@ def _add_train(sub, formatter, schemes: list[str]) -> None:
         "train", help="train an SB3 policy (shared by every robot) behind the CBF shield", formatter_class=formatter
     )
     tr.add_argument("--algo", choices=ALGOS, default=defaults.algo, help="SB3 algorithm")
+    from cbf_marl.liveness import names as liveness_names
+
     tr.add_argument("--scheme", choices=schemes, default=defaults.scheme, help="shield during training")
+    tr.add_argument("--liveness", choices=liveness_names(), default=defaults.liveness, help="liveness method")
     tr.add_argument("--scenario", default=defaults.scenario, help="scenario name")
     tr.add_argument("--gamma", type=float, default=defaults.gamma, help="CBF gamma (None: the scenario's)")
     tr.add_argument("--n-agents", type=_count(2), default=defaults.n_agents, help="robots (None: the scenario's)")
