@@ -48,8 +48,16 @@ def test_resume_skips_finished_chunks(tmp_path, monkeypatch):
     resumed = run_chunks(chunks, checkpoint_dir=stamp, resume=True, fn=counting)
     assert calls.read_text().split() == ["c2", "c3"]
     assert resumed == {"c0": 1, "c1": 3, "c2": 5, "c3": 7}
-    with pytest.raises(InvalidArgumentError, match="different run"):
+    with pytest.raises(InvalidArgumentError, match="different run"):  # c3 finished but no longer in the run
         run_chunks(small_chunks(3), checkpoint_dir=stamp, resume=True, fn=counting)
+    reseeded = [Chunk(key=c.key, scenario=c.scenario, scheme=c.scheme, seeds=(9, 9)) for c in chunks]
+    with pytest.raises(InvalidArgumentError, match="different run"):  # the same keys, other seeds
+        run_chunks(reseeded, checkpoint_dir=stamp, resume=True, fn=counting)
+    grown = tmp_path / "ck3"  # a run that gained chunks (a column added) keeps the finished ones
+    run_chunks(chunks[:2], checkpoint_dir=grown, fn=counting)
+    calls.write_text("")
+    assert run_chunks(chunks, checkpoint_dir=grown, resume=True, fn=counting) == resumed
+    assert calls.read_text().split() == ["c2", "c3"]
     with pytest.raises(InvalidArgumentError, match="holds 4 finished chunk"):  # nothing deleted unasked
         run_chunks(chunks, checkpoint_dir=stamp, fn=counting)
     assert len(list(stamp.glob("*.json"))) == 5  # four chunks and run.json, untouched

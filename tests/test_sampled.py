@@ -219,3 +219,21 @@ def test_back_ends_agree_on_the_closest_approach_between_samples(n_agents):
         full[i, j] = full[j, i] = pair
         np.testing.assert_allclose(numpy_value[e], full.min(axis=1), rtol=1e-12)
     assert np.all(numpy_value <= np.sort(np.linalg.norm(q[:, :, None] - q[:, None], axis=-1), axis=-1)[..., 1] + 1e-15)
+
+
+@pytest.mark.parametrize("compute", COMPUTES)
+def test_a_pass_between_samples_is_a_collision_in_the_env(compute):
+    """Two robots that swap places within one step are 0.2 m apart at both samples; the env's
+    infos report the closest approach between them (0) and a collision, as the counts do."""
+    env = rendezvous_v0.parallel_env(scenario="paper_2d", n_agents=2, k_neighbors=1, compute=compute)
+    p = np.array([[-0.1, 0.0], [0.1, 0.0]])
+    v = np.array([[8.0, 0.0], [-8.0, 0.0]])
+    env.reset(seed=0, options={"positions": p, "velocities": v})
+    _, rewards, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})
+    positions = env.unwrapped.engine.positions[0]
+    assert np.linalg.norm(positions[1] - positions[0]) == pytest.approx(0.2)
+    assert infos["robot_0"]["nearest_distance"] == pytest.approx(0.0, abs=1e-12)
+    assert infos["robot_0"]["collision"] and infos["robot_1"]["cost"] == 1.0
+    batch = run_episodes(make_scenario("paper_2d", n_agents=2), "none", seeds=[0], initial_states=(p[None], v[None]),
+                         steps=1, compute=compute)  # fmt: skip
+    assert batch.collisions.tolist() == [1] and batch.min_distance == pytest.approx(0.0, abs=1e-12)

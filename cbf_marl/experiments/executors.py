@@ -247,6 +247,21 @@ def load_result(path: Path, chunk: Chunk) -> object:
     return meta["result"]
 
 
+def _grew(finished: Sequence[Path], chunks: Sequence[Chunk]) -> bool:
+    """Every finished checkpoint is one of ``chunks``, unchanged (its key and fingerprint): the run
+    only gained chunks (a Table 3 column added, say), so resuming keeps them and runs the rest."""
+    by_key = {c.key: c for c in chunks}
+    for path in finished:
+        chunk = by_key.get(path.stem)
+        if chunk is None or path.suffix not in _CHECKPOINT_SUFFIXES:
+            return False
+        try:
+            load_result(path, chunk)
+        except CheckpointError:
+            return False
+    return True
+
+
 def _finished(directory: Path) -> list[Path]:
     return sorted(p for p in directory.iterdir() if p.suffix in (*_CHECKPOINT_SUFFIXES, ".pkl") and p.stem != "run")
 
@@ -282,7 +297,14 @@ def run_chunks(
         fingerprint = _fingerprint(chunks)
         finished = _finished(checkpoint_dir)
         if resume:
-            if stamp.exists() and json.loads(stamp.read_text()).get("fingerprint") != fingerprint:
+            changed = stamp.exists() and json.loads(stamp.read_text()).get("fingerprint") != fingerprint
+            if changed and _grew(finished, chunks):
+                print(
+                    f"cbf-marl: resume: the run grew to {len(chunks)} chunks; "
+                    f"its {len(finished)} finished ones are kept",
+                    file=sys.stderr,
+                )
+            elif changed:
                 raise InvalidArgumentError(
                     f"resume: the checkpoints in {checkpoint_dir} belong to a different run (other chunks or "
                     "seeds); use another --out, or --overwrite to discard them"

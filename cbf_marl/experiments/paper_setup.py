@@ -25,13 +25,15 @@ PAPER_TABLE3 = {
 compared with the paper's speed-ratio column)."""
 
 
-SCHEMES = ("asymmetric", "speed_ratio", "symmetric", *VARIANTS, CENTRALIZED)
-"""Table 3's columns: the paper's three schemes, the speed-ratio readings and the centralized QP
-(the reference of the cost of decentralization; not in the paper)."""
+SCHEMES = ("asymmetric", "speed_ratio", "symmetric", *VARIANTS, "need_share", CENTRALIZED)
+"""Table 3's columns: the paper's three schemes, the speed-ratio readings, this library's
+always-feasible ``need_share`` split (docs/liveness.md) and the centralized QP (the reference of the
+cost of decentralization; the last two not in the paper)."""
 
 
-SAMPLED_SCHEMES = ("asymmetric", "speed_ratio", "symmetric", CENTRALIZED)
-"""Table 3's columns run again with the sampled-data rows (10-D): the paper's three and the centralized QP."""
+SAMPLED_SCHEMES = ("asymmetric", "speed_ratio", "symmetric", "need_share", CENTRALIZED)
+"""Table 3's columns run again with the sampled-data rows (10-D): the paper's three, ``need_share``
+and the centralized QP."""
 
 
 PERTURBATION_SIZES = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02)
