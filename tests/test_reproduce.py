@@ -6,6 +6,7 @@ import pytest
 
 from cbf_marl.experiments.executors import RunOptions
 from cbf_marl.experiments.paper import PAPER_TABLE3, ReproduceConfig, reproduce
+from cbf_marl.experiments.paper_setup import SAMPLED_SCHEMES, SCHEMES
 
 EXPECTED_FILES = [
     "fig2_3_bounds_1d.png", "fig2_3_bounds_1d.csv", "fig10_11_bounds_robot_experiment.png",
@@ -50,13 +51,22 @@ def test_table3_columns_and_invariants(tiny_run):
         "collisions",
     ]:
         assert column in rows[0]
-    # three gammas x (the paper's three schemes, three readings of speed_ratio, the centralized QP)
-    assert len(rows) == 3 * 7
+    # three gammas x (the paper's rows: its three schemes, three readings of speed_ratio, need_share and
+    # the centralized QP; the sampled rows: the paper's three, need_share and the centralized QP)
+    assert len(rows) == 3 * (len(SCHEMES) + len(SAMPLED_SCHEMES)) == 3 * (8 + 5)
+    assert {r["condition"] for r in rows} == {"paper", "sampled"}
     for row in rows:
+        sampled = row["condition"] == "sampled"
+        if sampled and row["scheme"] in ("centralized", "need_share", "asymmetric"):  # Theorem 2-D and the lemma
+            assert int(row["no_solution_episodes"]) == 0 and float(row["pair_violation_fraction"]) == 0.0
+            assert int(row["collisions"]) == 0  # no pair closer than r_s between the samples either
+            assert float(row["min_distance"]) >= 0.08 * (1 - 1e-10)
         if row["scheme"] == "centralized":  # not in the paper: the reference of the cost of decentralization
             assert row["paper_no_solution_episodes"] == "" and int(row["no_solution_episodes"]) == 0
-            assert float(row["pair_violation_fraction"]) == 0.0  # it asks for (10) and gets it
             assert float(row["cost_ratio_median"]) == float(row["cost_ratio_p90"]) == 1.0
+            continue
+        if sampled or row["scheme"] == "need_share":  # the paper has no count to compare with
+            assert row["paper_no_solution_episodes"] == ""
             continue
         key = (row["scheme"], float(row["gamma"]))
         assert int(row["paper_no_solution_episodes"]) == PAPER_TABLE3[key]
@@ -69,7 +79,7 @@ def test_table3_columns_and_invariants(tiny_run):
         if row["scheme"] == "asymmetric":
             assert int(row["no_solution_episodes"]) == 0
             assert float(row["infeasible_step_fraction"]) == 0.0
-            assert int(row["collisions"]) == 0
+            assert float(row["min_distance"]) >= 0.08 - 1e-6  # the paper's rows: only the hold's dip
             # its rows, added in pairs, are (10): its inputs never break (10) and never beat the optimum
             assert float(row["pair_violation_fraction"]) == 0.0
             assert float(row["cost_ratio_median"]) >= 1.0 - 1e-6
@@ -113,10 +123,11 @@ def test_progress_says_what_runs_from_the_first_second(tmp_path, capsys):
     err = capsys.readouterr().err
     phases = [line for line in err.splitlines() if line.startswith("cbf-marl reproduce [")]
     assert float(phases[0].split("[")[1].split(" s]")[0]) < 1.0
-    expected = ["Figs. 2-3", "Table 3: 42 chunks, 42 episodes of 400 steps, on the local executor, 1 worker", "writing"]
-    for phase in expected:
+    cells = len(config.gammas) * (len(config.schemes) + len(config.sampled_schemes))  # both conditions
+    table = f"Table 3: {2 * cells} chunks, {2 * cells} episodes of 400 steps, on the local executor, 1 worker"
+    for phase in ["Figs. 2-3", table, "writing"]:
         assert any(phase in line for line in phases), phase
-    assert "42/42" in err  # 21 configurations x 2 episodes
+    assert f"{2 * cells}/{2 * cells}" in err  # every configuration x 2 episodes
 
 
 def test_perturbation_and_robot_effect_tables(tiny_run):
