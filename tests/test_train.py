@@ -152,7 +152,7 @@ def test_a_killed_training_run_resumes_from_its_checkpoint(tmp_path):
     from cbf_marl.train.training import latest_checkpoint
 
     out = tmp_path / "run"
-    argv = [sys.executable, "-m", "cbf_marl.cli", "train", "--n-agents", "3", "--n-envs", "2", "--timesteps", "3840",
+    argv = [sys.executable, "-m", "cbf_marl.cli", "train", "--n-agents", "3", "--n-envs", "2", "--timesteps", "7680",
             "--checkpoint-every", "768", "--out", str(out), "--no-progress"]  # fmt: skip
     process = subprocess.Popen(argv, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     deadline = time.monotonic() + 300
@@ -164,8 +164,12 @@ def test_a_killed_training_run_resumes_from_its_checkpoint(tmp_path):
     assert first is not None and not (out / "model.zip").exists(), "the run finished before it could be killed"
     assert json.loads((out / "config.json").read_text())["n_agents"] == 3
     done = PPO.load(first).num_timesteps
-    assert 0 < done < 3840
-    path = train(TrainConfig(out=str(out), n_agents=3, n_envs=2, timesteps=3840, checkpoint_every=768, resume=True))
-    assert PPO.load(path).num_timesteps == 3840
+    assert 0 < done < 7680
+    truncated = out / "checkpoints" / "model_99999_steps.zip"  # what a kill while SB3 writes one leaves
+    truncated.write_bytes(first.read_bytes()[:1000])
+    assert latest_checkpoint(out / "checkpoints") == first
+    truncated.unlink()
+    path = train(TrainConfig(out=str(out), n_agents=3, n_envs=2, timesteps=7680, checkpoint_every=768, resume=True))
+    assert PPO.load(path).num_timesteps == 7680
     with pytest.raises(ValueError, match="no checkpoint"):
         train(TrainConfig(out=str(tmp_path / "empty"), n_agents=3, n_envs=2, timesteps=3840, resume=True))

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import random
+import sys
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -117,14 +119,24 @@ def make_vec_env(config: TrainConfig):
 
 
 def latest_checkpoint(folder: Path) -> Path | None:
-    """The newest ``model_<steps>_steps.zip`` SB3's ``CheckpointCallback`` wrote in ``folder``
-    (the most steps), or None."""
+    """The newest complete ``model_<steps>_steps.zip`` SB3's ``CheckpointCallback`` wrote in
+    ``folder`` (the most steps), or None. SB3 writes a checkpoint in place, so a run killed while
+    writing one leaves it truncated: such a file is skipped (named on stderr) for the one before."""
     found = []
     for path in folder.glob("model_*_steps.zip"):
         middle = path.stem[len("model_") : -len("_steps")]
         if middle.isdigit():
             found.append((int(middle), path))
-    return max(found)[1] if found else None
+    for _, path in sorted(found, reverse=True):
+        try:
+            with zipfile.ZipFile(path) as archive:
+                if archive.testzip() is None:
+                    return path
+        except (zipfile.BadZipFile, OSError):
+            pass
+        print(f"cbf-marl: checkpoint {path} is incomplete (a run killed while writing it); using the one before",
+              file=sys.stderr)  # fmt: skip
+    return None
 
 
 def train(config: TrainConfig | None = None, **overrides) -> Path:
