@@ -123,6 +123,6 @@ class ReproduceConfig:
     def quick(cls, **changes) -> ReproduceConfig:
         """The README's quick setting: 10 trials, 3 per sweep cell, 5 per perturbation cell, the
         cost of decentralization on every 8th step, the sampled-data rows for the asymmetric
-        scheme and the centralized QP only."""
+        scheme only (the centralized QP's, the slowest column, in the full run)."""
         quick = {"trials": 10, "sweep_trials": 3, "perturbation_trials": 5, "cost_every": 8}
-        return cls(**{**quick, "sampled_schemes": ("asymmetric", CENTRALIZED), **changes})
+        return cls(**{**quick, "sampled_schemes": ("asymmetric",), **changes})
