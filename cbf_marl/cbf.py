@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbf_marl import backends, schemes
-from cbf_marl._formulas import COINCIDENT, curvature, unit, witness
+from cbf_marl._formulas import COINCIDENT, curvature, distance, unit, witness
 from cbf_marl._validation import as_float_array, check_choice
 from cbf_marl.backends import Backend
 from cbf_marl.backends.numpy import centralized_condition as centralized_condition  # the array helpers, re-exported
@@ -117,7 +117,7 @@ def h_sampled(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.nda
     set the sampled-data rows (10-D) keep invariant (docs/guarantees.md). At least :func:`h`
     wherever ``d >= r_s``. Inputs ``(..., 2)``; returns ``(...)``."""
     qx, qy = witness(p_rel[..., 0], p_rel[..., 1], v_rel[..., 0], v_rel[..., 1], params.t_c, 1.0)
-    return np.hypot(qx, qy) - params.r_s
+    return distance(qx, qy) - params.r_s
 
 
 def cross_term(p_rel: np.ndarray, v_rel: np.ndarray) -> np.ndarray:

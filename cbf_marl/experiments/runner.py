@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_marl._formulas import held_lower_bound, held_squared_minimum
+from cbf_marl._formulas import held_lower_bound, held_offset, held_squared_minimum
 from cbf_marl.cbf import norm
 from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import Scenario
@@ -255,8 +255,8 @@ def _colliding_pairs(
     p = positions[env_idx] - positions[env_idx, robot_idx][:, None, :]
     v = velocities[env_idx] - velocities[env_idx, robot_idx][:, None, :]
     a = (inputs[env_idx] - inputs[env_idx, robot_idx][:, None, :]) / mass
-    q = p + v * dt + a * (0.5 * dt * dt)  # at the step's end
-    near = held_lower_bound(p[..., 0], p[..., 1], q[..., 0], q[..., 1], a[..., 0], a[..., 1], dt) < limit
+    qx, qy = held_offset(p[..., 0], p[..., 1], v[..., 0], v[..., 1], a[..., 0], a[..., 1], dt)  # at the step's end
+    near = held_lower_bound(p[..., 0], p[..., 1], qx, qy, a[..., 0], a[..., 1], dt) < limit
     near[rows, robot_idx] = False
     closest = np.full(near.shape, np.inf)  # the exact minimum only where the chord bound allows a hit
     pn, vn, an = p[near], v[near], a[near]
