@@ -605,3 +605,357 @@ def nearest_held_near(positions, velocities, inputs, mass, dt, new_p, cell, reac
                 if j != i:
                     best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, best)
         out[e, i] = np.sqrt(best)
+
+
+# ----- the centralized QP: a dual active-set method (Goldfarb and Idnani) per env -----
+
+QP_ADD = 1e-11
+"""The centralized solver adds a unit-scaled row violated by more than this."""
+QP_INDEPENDENT = 1e-14
+"""A row whose squared distance from the span of the active rows is below this is dependent."""
+QP_CERTIFY = 1e-9
+"""Certified optimal: no unit-scaled row violated by more, no multiplier below ``-QP_CERTIFY``
+(as :data:`cbf_marl.centralized.POLISH_TOL`, which the qpsolvers path is polished to)."""
+
+
+def qp_row_dot(first, second, gx, gy, k, v):
+    """``a_k . v`` for row k of a centralized QP in ``x = u.reshape(2N)``: robot ``first[k]``
+    has the coefficients ``(gx, gy)``, robot ``second[k]`` (``-1``: none) their opposite."""
+    i = first[k]
+    out = gx[k] * v[2 * i] + gy[k] * v[2 * i + 1]
+    j = second[k]
+    if j >= 0:
+        out -= gx[k] * v[2 * j] + gy[k] * v[2 * j + 1]
+    return out
+
+
+def qp_row_add(first, second, gx, gy, k, t, v):
+    """``v += t a_k``."""
+    i = first[k]
+    v[2 * i] += t * gx[k]
+    v[2 * i + 1] += t * gy[k]
+    j = second[k]
+    if j >= 0:
+        v[2 * j] -= t * gx[k]
+        v[2 * j + 1] -= t * gy[k]
+
+
+def qp_rows_dot(first, second, gx, gy, k, l):
+    """``a_k . a_l``: the robots the two rows share, signed, times ``g_k . g_l``."""
+    shared = 0.0
+    if first[k] == first[l]:
+        shared += 1.0
+    if second[l] >= 0 and first[k] == second[l]:
+        shared -= 1.0
+    if second[k] >= 0 and second[k] == first[l]:
+        shared -= 1.0
+    if second[k] >= 0 and second[k] == second[l]:
+        shared += 1.0
+    if shared == 0.0:
+        return 0.0
+    return shared * (gx[k] * gx[l] + gy[k] * gy[l])
+
+
+def qp_cholesky_row(first, second, gx, gy, active, q, chol):
+    """Row ``q`` of the Cholesky factor of the Gram matrix of the rows ``active[:q + 1]``, given
+    rows ``0 .. q - 1``; returns the squared pivot (``<= 0``: the new row is dependent)."""
+    p = active[q]
+    for a in range(q):
+        s = qp_rows_dot(first, second, gx, gy, active[a], p)
+        for b in range(a):
+            s -= chol[q, b] * chol[a, b]
+        chol[q, a] = s / chol[a, a]
+    s = qp_rows_dot(first, second, gx, gy, p, p)
+    for b in range(q):
+        s -= chol[q, b] * chol[q, b]
+    chol[q, q] = np.sqrt(max(s, 0.0))
+    return s
+
+
+def qp_gram_solve(chol, q, r):
+    """``r <- (L L^T)^{-1} r`` for the first ``q`` entries, ``L = chol[:q, :q]``."""
+    for a in range(q):
+        s = r[a]
+        for b in range(a):
+            s -= chol[a, b] * r[b]
+        r[a] = s / chol[a, a]
+    for a in range(q - 1, -1, -1):
+        s = r[a]
+        for b in range(a + 1, q):
+            s -= chol[b, a] * r[b]
+        r[a] = s / chol[a, a]
+
+
+def qp_drop(first, second, gx, gy, active, lam, q, l, chol):
+    """Remove the ``l``-th active row (``q`` of them) and refactor the rows after it."""
+    for a in range(l, q - 1):
+        active[a] = active[a + 1]
+        lam[a] = lam[a + 1]
+    for a in range(l, q - 1):
+        qp_cholesky_row(first, second, gx, gy, active, a, chol)
+
+
+def qp_warm_start(first, second, gx, gy, hb, x0, x, active, lam, chol, r, q):
+    """Make ``active[:q]`` (a guess, say the previous step's active rows) a start for
+    :func:`qp_project`: drop rows dependent on the ones before them, then, while the KKT solve
+    on the set gives a multiplier below 0, drop the most negative; ``x`` is the minimizer with the
+    rows left held as equalities (multipliers ``lam[:q] >= 0``): the optimum of the QP of those
+    rows alone, where the dual method may start. Returns the rows left."""
+    kept = 0
+    for a in range(q):
+        active[kept] = active[a]
+        if qp_cholesky_row(first, second, gx, gy, active, kept, chol) > QP_INDEPENDENT:
+            kept += 1
+    q = kept
+    while True:
+        for a in range(q):
+            k = active[a]
+            r[a] = qp_row_dot(first, second, gx, gy, k, x0) - hb[k]
+        qp_gram_solve(chol, q, r)
+        l = -1
+        lowest = 0.0
+        for a in range(q):
+            lam[a] = r[a]
+            if r[a] < lowest:
+                lowest = r[a]
+                l = a
+        if l < 0:
+            break
+        qp_drop(first, second, gx, gy, active, lam, q, l, chol)
+        q -= 1
+    for c in range(x0.shape[0]):
+        x[c] = x0[c]
+    for a in range(q):
+        qp_row_add(first, second, gx, gy, active[a], -lam[a], x)
+    return q
+
+
+def qp_project(first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, slack0, near, max_iter, q):
+    """``min 1/2 |x - x0|^2  s.t.  a_k . x <= hb_k`` (unit rows ``k < m``): the dual
+    active-set method of Goldfarb and Idnani (Math. Programming 27, 1983) with the identity
+    Hessian, then the KKT solve on the final active set. Returns ``(code, q)``: code 0 optimal
+    and certified (:data:`QP_CERTIFY`), 1 the rows are empty (the method's certificate),
+    3 not certified within ``max_iter`` steps; ``active[:q]``/``lam[:q]`` the active rows and
+    their multipliers.
+
+    Start at ``x0`` (or, given ``q > 0`` rows ``active[:q]``, at :func:`qp_warm_start`'s point);
+    add the most violated row p, stepping ``x`` along the part of ``-a_p``
+    orthogonal to the active rows while every multiplier stays >= 0 (a multiplier that reaches
+    0 drops its row first), until row p holds. The objective rises at every step, so
+    ``|x - x0|`` only grows: a row whose slack at ``x0`` exceeds it holds, and only the rows
+    within ``reach`` (``near[:n_near]``) are scanned, the list rebuilt when ``|x - x0|`` passes it.
+    """
+    n = x0.shape[0]
+    for k in range(m):
+        slack0[k] = hb[k] - qp_row_dot(first, second, gx, gy, k, x0)
+    if q > 0:
+        q = qp_warm_start(first, second, gx, gy, hb, x0, x, active, lam, chol, r, q)
+    else:
+        for c in range(n):
+            x[c] = x0[c]
+    reach = -1.0
+    n_near = 0
+    steps = 0
+    while True:
+        moved = 0.0
+        for c in range(n):
+            moved += (x[c] - x0[c]) ** 2
+        moved = np.sqrt(moved)
+        if moved > reach:  # every row within twice the distance moved (at least 1) of binding at x0
+            reach = max(2.0 * moved, 1.0)
+            n_near = 0
+            for k in range(m):
+                if slack0[k] <= reach:
+                    near[n_near] = k
+                    n_near += 1
+        p = -1
+        worst = -QP_ADD
+        for s in range(n_near):
+            k = near[s]
+            value = hb[k] - qp_row_dot(first, second, gx, gy, k, x)
+            if value < worst:
+                worst = value
+                p = k
+        if p < 0:
+            break
+        lam_p = 0.0
+        while True:  # step until row p holds (full step) or a multiplier reaches 0 (drop)
+            steps += 1
+            if steps > max_iter:
+                return 3, q
+            for a in range(q):
+                r[a] = qp_rows_dot(first, second, gx, gy, active[a], p)
+            qp_gram_solve(chol, q, r)
+            for c in range(n):
+                w[c] = 0.0
+            qp_row_add(first, second, gx, gy, p, 1.0, w)
+            for a in range(q):
+                qp_row_add(first, second, gx, gy, active[a], -r[a], w)
+            ww = 0.0
+            for c in range(n):
+                ww += w[c] * w[c]
+            t1 = np.inf
+            l = -1
+            for a in range(q):
+                if r[a] > 0.0 and lam[a] / r[a] < t1:
+                    t1 = lam[a] / r[a]
+                    l = a
+            violation = qp_row_dot(first, second, gx, gy, p, x) - hb[p]
+            t2 = violation / ww if ww > QP_INDEPENDENT else np.inf
+            if l < 0 and t2 == np.inf:
+                return 1, q
+            t = min(t1, t2)
+            if t2 < np.inf:
+                for c in range(n):
+                    x[c] -= t * w[c]
+            for a in range(q):
+                lam[a] -= t * r[a]
+            lam_p += t
+            if t2 <= t1:
+                active[q] = p
+                lam[q] = lam_p
+                qp_cholesky_row(first, second, gx, gy, active, q, chol)
+                q += 1
+                break
+            qp_drop(first, second, gx, gy, active, lam, q, l, chol)
+            q -= 1
+    # the KKT solve on the active set: x = x0 - sum lam_a a_a with every active row held
+    for a in range(q):
+        k = active[a]
+        r[a] = qp_row_dot(first, second, gx, gy, k, x0) - hb[k]
+    qp_gram_solve(chol, q, r)
+    for c in range(n):
+        x[c] = x0[c]
+    for a in range(q):
+        lam[a] = r[a]
+        qp_row_add(first, second, gx, gy, active[a], -r[a], x)
+    for a in range(q):
+        if lam[a] < -QP_CERTIFY:
+            return 3, q
+    for k in range(m):
+        if qp_row_dot(first, second, gx, gy, k, x) - hb[k] > QP_CERTIFY:
+            return 3, q
+    return 0, q
+
+
+@kernel
+def centralized_qp(
+    positions, velocities, u_nom, t_c, t_gain, sampled, gamma, r_s, mass, radius, lim_a, lim_b, max_iter,
+    warm_keys, warm_count, u_out, code, max_violation, margin, n_rows, n_active,
+):  # fmt: skip
+    """The centralized QP of every env (:mod:`cbf_marl.centralized`): the pair rows (10) of the
+    pairs within ``radius`` and the limit rows, scaled as :func:`cbf_marl.centralized.pair_rows`
+    and its matrix, projected onto by :func:`qp_project`. Outputs per env: ``u_out``, ``code``
+    (0 certified optimal, else left to the caller), the largest unit-scaled violation, each
+    robot's lowest (10) over its pairs at ``u_out``, its pair rows and its active pair rows.
+
+    ``warm_keys (B, 2N + 1)``/``warm_count (B,)`` (or ``(0, 0)``/``(0,)``: none): each env's
+    active rows to start from, by key (pair (i, j): ``i N + j``; robot i's k-th limit row:
+    ``N^2 + i K + k``), overwritten with the final active rows (none where not certified)."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    warm = warm_keys.shape[0] > 0
+    n_lim = lim_b.shape[0]
+    n = 2 * n_agents
+    size = n_agents * (n_agents - 1) // 2 + n_agents * n_lim
+    for e in prange(n_envs):
+        first = np.empty(size, dtype=np.int64)
+        second = np.empty(size, dtype=np.int64)
+        gx = np.empty(size)
+        gy = np.empty(size)
+        hb = np.empty(size)
+        scale = np.empty(size)
+        key = np.empty(size, dtype=np.int64)
+        m = 0
+        for i in range(n_agents):
+            for j in range(i + 1, n_agents):
+                px = positions[e, j, 0] - positions[e, i, 0]
+                py = positions[e, j, 1] - positions[e, i, 1]
+                d = distance(px, py)
+                if d > radius:
+                    continue
+                if d < COINCIDENT:
+                    d = COINCIDENT
+                    nx = 1.0
+                    ny = 0.0
+                else:
+                    nx, ny = unit(px, py, d)
+                vx = velocities[e, j, 0] - velocities[e, i, 0]
+                vy = velocities[e, j, 1] - velocities[e, i, 1]
+                du, nx, ny, bend = frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
+                bound = pair_condition(du, nx, ny, vx, vy, 0.0, 0.0, bend, t_c, t_gain, gamma, r_s, mass)
+                ax, ay = input_gain(nx, ny, t_gain, mass)
+                s = np.sqrt(2.0) * distance(ax, ay)
+                first[m] = i
+                second[m] = j
+                gx[m] = ax / s
+                gy[m] = ay / s
+                hb[m] = bound / s
+                scale[m] = s
+                key[m] = i * n_agents + j
+                m += 1
+        n_pair_rows = m
+        for i in range(n_agents):
+            for k in range(n_lim):
+                first[m] = i
+                second[m] = -1
+                gx[m] = lim_a[k, 0]
+                gy[m] = lim_a[k, 1]
+                hb[m] = lim_b[k]
+                scale[m] = 1.0
+                key[m] = n_agents * n_agents + i * n_lim + k
+                m += 1
+        x0 = np.empty(n)
+        for i in range(n_agents):
+            x0[2 * i] = u_nom[e, i, 0]
+            x0[2 * i + 1] = u_nom[e, i, 1]
+        x = np.empty(n)
+        active = np.empty(n + 1, dtype=np.int64)
+        lam = np.empty(n + 1)
+        chol = np.empty((n + 1, n + 1))
+        r = np.empty(n + 1)
+        w = np.empty(n)
+        slack0 = np.empty(max(m, 1))
+        near = np.empty(max(m, 1), dtype=np.int64)
+        q = 0
+        if warm:  # the rows of the warm set that exist now, in key order
+            for a in range(warm_count[e]):
+                k = np.searchsorted(key[:m], warm_keys[e, a])
+                if k < m and key[k] == warm_keys[e, a]:
+                    active[q] = k
+                    q += 1
+        if m == 0:
+            code[e] = 0
+            for c in range(n):
+                x[c] = x0[c]
+        else:
+            result, q = qp_project(
+                first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, slack0, near, max_iter, q
+            )
+            code[e] = result
+        if warm:
+            warm_count[e] = q if code[e] == 0 else 0
+            for a in range(q):
+                warm_keys[e, a] = key[active[a]]
+        worst = 0.0
+        for i in range(n_agents):
+            u_out[e, i, 0] = x[2 * i]
+            u_out[e, i, 1] = x[2 * i + 1]
+            margin[e, i] = np.inf
+            n_rows[e, i] = 0
+            n_active[e, i] = 0
+        for k in range(m):
+            excess = qp_row_dot(first, second, gx, gy, k, x) - hb[k]
+            worst = max(worst, excess)
+            if k < n_pair_rows:
+                i = first[k]
+                j = second[k]
+                value = -excess * scale[k]
+                bound = hb[k] * scale[k]
+                margin[e, i] = min(margin[e, i], value)
+                margin[e, j] = min(margin[e, j], value)
+                n_rows[e, i] += 1
+                n_rows[e, j] += 1
+                if abs(value) <= ACTIVE * (1.0 + abs(bound)):
+                    n_active[e, i] += 1
+                    n_active[e, j] += 1
+        max_violation[e] = worst

@@ -7,9 +7,14 @@ input-limit rows of each robot when given. It needs every robot's state and inpu
 so it is **not decentralized**: it is what the decentralized schemes are measured against
 (their rows, added in pairs, imply (10); this QP asks for (10) and nothing more).
 
-Solved through qpsolvers with a sparse back end (``"clarabel"`` by default, interior point,
+Solved by ``solver="exact"`` (the default): Goldfarb and Idnani's dual active-set method, one
+env per iteration of a compiled loop over envs (numba back end), the pair rows built in the
+loop from :mod:`cbf_marl._formulas` and the answer certified by the KKT conditions to
+round-off; an env it does not certify (among them every env without a solution) goes to
+clarabel. Or through qpsolvers with a sparse back end by name (``"clarabel"``, interior point,
 then polished onto its active set by one dense KKT solve, exact to round-off), one env at a
-time: the envs are a loop, the robots never are.
+time: the envs are a loop, the robots never are. The two agree to round-off
+(``tests/test_centralized.py``); the qpsolvers path is the reference and the cross-check.
 Theorem 2's brake input ``-m (gamma + 1/T_c) v_i`` satisfies every asymmetric row and so (10)
 for every pair at distance >= r_s: without input limits the QP is feasible wherever every
 pair is at least r_s apart.
@@ -24,30 +29,34 @@ from functools import cache
 import numpy as np
 
 from cbf_marl._formulas import ACTIVE, COINCIDENT, distance, frame, input_gain, pair_condition, unit
+from cbf_marl.backends.base import Backend
 from cbf_marl.cbf import brake_input
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams
 from cbf_marl.qp import RELAX_WEIGHT, Status, check_fallback
 
-__all__ = ["CentralizedResult", "PairRows", "pair_rows", "solve", "solver_names"]
+__all__ = ["CentralizedResult", "PairRows", "WarmStart", "pair_rows", "solve", "solver_names"]
 
-DEFAULT_SOLVER = "clarabel"
+EXACT = "exact"
+"""The project's own solver: a dual active-set method compiled over envs
+(:func:`cbf_marl._kernel_source.qp_project`, numba back end), certified by the KKT conditions;
+an env it does not certify, and every env on the numpy back end, goes to :data:`BACKUP_SOLVER`."""
+BACKUP_SOLVER = "clarabel"
+DEFAULT_SOLVER = EXACT
 SOLVER_OPTIONS: dict[str, dict] = {}
 """Back-end options used when none are given (none: the back end's defaults; the solution is
 polished onto its active set, :func:`_polish`)."""
 
 
 @cache
-def check_solver(solver: object, *, exact_means_default: bool = False) -> str:
-    """``solver`` if it is a sparse qpsolvers back end (:func:`solver_names`), else
-    :class:`UnknownNameError`; with ``exact_means_default``, ``"exact"`` is :data:`DEFAULT_SOLVER`."""
-    if exact_means_default and solver == "exact":
-        return DEFAULT_SOLVER
-    if not isinstance(solver, str) or solver not in solver_names():
-        also = " ('exact' means clarabel)" if exact_means_default else ""
+def check_solver(solver: object) -> str:
+    """``solver`` if it is ``"exact"`` or a sparse qpsolvers back end (:func:`solver_names`),
+    else :class:`UnknownNameError`."""
+    names = (EXACT, *solver_names())
+    if not isinstance(solver, str) or solver not in names:
         raise UnknownNameError(
-            f"solver: the centralized QP needs a sparse qpsolvers back end, one of "
-            f"{', '.join(map(repr, solver_names()))}{also}; got {solver!r}"
+            f"solver: the centralized QP takes 'exact' (the compiled dual active-set method) or a sparse "
+            f"qpsolvers back end, one of {', '.join(map(repr, names))}; got {solver!r}"
         )
     return solver
 
@@ -122,6 +131,8 @@ class CentralizedResult:
         n_rows: ``(B, N)`` pairs (rows) each robot is in.
         n_active: ``(B, N)`` of those, the ones active at ``u`` (to ``ACTIVE (1 + |bound|)``).
         fallback: name of the fallback used, or None. n_fallback: envs that needed it.
+        n_backup: envs ``solver="exact"`` left to :data:`BACKUP_SOLVER` (not certified by the
+            compiled method; every env without a solution is among them).
     """
 
     u: np.ndarray
@@ -135,6 +146,7 @@ class CentralizedResult:
     n_active: np.ndarray
     fallback: str | None
     n_fallback: int
+    n_backup: int = 0
 
 
 def _matrix(rows: PairRows, n_agents: int, limit_rows: tuple[np.ndarray, np.ndarray] | None):
@@ -288,6 +300,51 @@ def _pair_report(rows: PairRows, u: np.ndarray, n_agents: int) -> tuple[np.ndarr
     return margin, n_active
 
 
+class WarmStart:
+    """Each env's active rows of its last centralized QP, where ``solver="exact"`` starts the next.
+
+    Speed only: from any start the compiled method ends at the QP's unique optimum, certified by
+    the KKT conditions; a start from the previous step's active rows (which change little from
+    step to step) saves most of its active-set steps. Kept by
+    :class:`~cbf_marl.shield.ShieldedEngine` and forgotten for an env when it resets, so an
+    episode does not depend on the one before (its round-off included).
+
+    Attributes:
+        keys: ``(B, 2N + 1)`` int64 row keys (pair (i, j): ``i N + j``; robot i's k-th limit row:
+            ``N^2 + i K + k``). count: ``(B,)`` how many of each env's are set.
+    """
+
+    def __init__(self, n_envs: int, n_agents: int):
+        self.keys = np.zeros((n_envs, 2 * n_agents + 1), dtype=np.int64)
+        self.count = np.zeros(n_envs, dtype=np.int64)
+
+    def forget(self, envs: np.ndarray | None = None) -> None:
+        """Start the given envs (None: all) from no active rows."""
+        self.count[slice(None) if envs is None else envs] = 0
+
+    def take(self, envs: np.ndarray) -> WarmStart:
+        """A copy for the envs ``envs`` (give it back with :meth:`put`)."""
+        sub = WarmStart(0, 0)
+        sub.keys, sub.count = self.keys[envs], self.count[envs]
+        return sub
+
+    def put(self, envs: np.ndarray, sub: WarmStart) -> None:
+        self.keys[envs], self.count[envs] = sub.keys, sub.count
+
+
+def _unit_limit_rows(limit_rows: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """Input-limit rows ``(a (K, 2), b (K,))`` scaled to unit normals (every row of the QP is unit)."""
+    if limit_rows is None:
+        return None
+    a, b = (np.asarray(x, dtype=np.float64) for x in limit_rows)
+    if a.ndim != 2 or a.shape[1] != 2 or b.shape != a.shape[:1]:
+        raise InvalidArgumentError(f"limit_rows must be (a (K, 2), b (K,)), got shapes {a.shape}, {b.shape}")
+    norm = distance(a[:, 0], a[:, 1])
+    if not np.all(norm > 0) or not np.all(np.isfinite(b)):
+        raise InvalidArgumentError("limit_rows: every row needs a nonzero normal a_k and a finite b_k")
+    return a / norm[:, None], b / norm
+
+
 def solve(
     u_nominal: np.ndarray,
     positions: np.ndarray,
@@ -300,6 +357,8 @@ def solve(
     tol: float = 1e-6,
     on_infeasible: str = "relax",
     solver_options: dict | None = None,
+    compute: str | Backend = "auto",
+    warm: WarmStart | None = None,
 ) -> CentralizedResult:
     """Solve the centralized QP of every env. Arguments are ``(B, N, 2)`` (true state).
 
@@ -309,17 +368,26 @@ def solve(
         params: the CBF parameters.
         radius: None (every pair, as the paper) or a sensing radius: the pairs closer than it.
         limit_rows: per-robot input rows ``(a (K, 2), b (K,))`` (see
-            :func:`cbf_marl.shield.input_limit_rows`), or None.
-        solver: a sparse qpsolvers back end (:func:`solver_names`; default clarabel).
+            :func:`cbf_marl.shield.input_limit_rows`; scaled to unit normals), or None.
+        solver: ``"exact"`` (default: the compiled dual active-set method over every env at
+            once, :func:`cbf_marl._kernel_source.qp_project`, certified by the KKT conditions to
+            :data:`POLISH_TOL`; envs it does not certify, among them every env without a
+            solution, and every env on the numpy back end go to :data:`BACKUP_SOLVER`, counted
+            in ``n_backup``) or a sparse qpsolvers back end (:func:`solver_names`), polished.
         tol: an env is feasible when the returned input violates no unit-scaled row by more.
         on_infeasible: input of an env without a solution: ``"relax"`` (the least-violation
             QP, penalty :data:`cbf_marl.qp.RELAX_WEIGHT` on squared scaled violations, as the
             decentralized schemes' fallback), ``"brake"``
             (Theorem 2's ``-m (gamma + 1/T_c) v_i`` for every robot), ``"nominal"`` or
             ``"raise"`` (:class:`~cbf_marl.errors.InfeasibleQPError`).
-        solver_options: keyword arguments for the back end (None: :data:`SOLVER_OPTIONS`).
+        solver_options: keyword arguments for the qpsolvers back end (None: :data:`SOLVER_OPTIONS`).
+        compute: the back end that runs ``"exact"`` (``"auto"``, ``"numba"``, ``"numpy"``: the
+            qpsolvers path, the reference).
+        warm: each env's start for ``"exact"`` (:class:`WarmStart`, updated in place), or None.
     """
     import scipy.sparse as sp
+
+    from cbf_marl import backends
 
     check_solver(solver)
     check_fallback(on_infeasible)
@@ -329,31 +397,48 @@ def solve(
             "u_nominal, positions, velocities must all have shape (B, N, 2), got "
             f"{u_nominal.shape}, {np.shape(positions)}, {np.shape(velocities)}"
         )
-    options = dict(SOLVER_OPTIONS.get(solver, {}) if solver_options is None else solver_options)
+    limit_rows = _unit_limit_rows(limit_rows)
     n_envs, n_agents = u_nominal.shape[:2]
+    if warm is not None and warm.keys.shape != (n_envs, 2 * n_agents + 1):
+        raise InvalidArgumentError(
+            f"warm: a WarmStart for {n_envs} envs of {n_agents} robots, got keys of shape {warm.keys.shape}"
+        )
     u = u_nominal.copy()
     status = np.zeros(n_envs, dtype=np.int8)
-    words: list[str] = []
+    words = ["no rows"] * n_envs
     worst = np.zeros(n_envs)
     margin = np.full((n_envs, n_agents), np.inf)
     n_rows = np.zeros((n_envs, n_agents), dtype=np.int64)
     n_active = np.zeros((n_envs, n_agents), dtype=np.int64)
+    todo: np.ndarray | range = range(n_envs)
+    step = None
+    if solver == EXACT:
+        step = backends.resolve(compute).centralized_qp(
+            u_nominal, np.asarray(positions, dtype=np.float64), np.asarray(velocities, dtype=np.float64),
+            params, radius, limit_rows, warm,
+        )  # fmt: skip
+        solver = BACKUP_SOLVER
+    if step is not None:
+        u[step.certified] = step.u[step.certified]
+        worst[:], margin[:], n_rows[:], n_active[:] = step.max_violation, step.margin, step.n_rows, step.n_active
+        words = [EXACT if ok else "" for ok in step.certified]
+        todo = np.flatnonzero(~step.certified)
+    options = dict(SOLVER_OPTIONS.get(solver, {}) if solver_options is None else solver_options)
     failed: list[int] = []
     eye = sp.eye(2 * n_agents, format="csc")
-    for env in range(n_envs):  # one sparse QP per env; inside it, every robot at once
+    for env in todo:  # one sparse QP per env; inside it, every robot at once
         rows = pair_rows(positions[env], velocities[env], params, radius)
         n_rows[env] = np.bincount(rows.first, minlength=n_agents) + np.bincount(rows.second, minlength=n_agents)
         u0 = u_nominal[env].reshape(-1)
         G, h = _matrix(rows, n_agents, limit_rows)
         if h.size == 0:
-            words.append("no rows")
+            words[env] = "no rows"
             continue
-        u[env], status[env], word = _solve_env(
+        u[env], status[env], words[env] = _solve_env(
             eye, u0, G, h, solver, options, tol, on_infeasible, velocities[env], params
         )
-        words.append(word)
         if status[env] != Status.OPTIMAL:
-            failed.append(env)
+            failed.append(int(env))
         worst[env] = max(0.0, float(np.max(G @ u[env].reshape(-1) - h)))
         margin[env], n_active[env] = _pair_report(rows, u[env], n_agents)
     if failed and on_infeasible == "raise":
@@ -375,4 +460,5 @@ def solve(
         n_active=n_active,
         fallback=on_infeasible if failed else None,
         n_fallback=len(failed),
+        n_backup=0 if step is None else len(todo),
     )

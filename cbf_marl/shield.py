@@ -182,7 +182,7 @@ class CBFShield:
         self.params = params if dt is None else params.replace(dt=dt)
         self.intervention_penalty = check_number("intervention_penalty", intervention_penalty, minimum=0.0)
         if self.scheme == CENTRALIZED:
-            self.solver = centralized.check_solver(solver, exact_means_default=True)
+            self.solver = centralized.check_solver(solver)
         else:
             self.solver = qp.check_solver(solver)
         self.cost_every = check_count("cost_every", cost_every, 0, "steps; 0: never")
@@ -225,16 +225,22 @@ class CBFShield:
         return None if self.neighbors is None or isinstance(self.neighbors, np.ndarray) else float(self.neighbors)
 
     def reference(
-        self, positions: np.ndarray, velocities: np.ndarray, u_nominal: np.ndarray
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        u_nominal: np.ndarray,
+        warm: centralized.WarmStart | None = None,
     ) -> centralized.CentralizedResult:
         """The centralized QP of every env on the true state ``(B, N, 2)`` (what
-        ``scheme="centralized"`` applies and ``cost_every`` measures against)."""
+        ``scheme="centralized"`` applies and ``cost_every`` measures against), started from
+        ``warm`` (:class:`~cbf_marl.centralized.WarmStart`; speed only) when given."""
         if isinstance(self.neighbors, np.ndarray):
             raise InvalidArgumentError("neighbors: the centralized QP takes a sensing radius or None, not a mask")
         solver = self.solver if self.scheme == CENTRALIZED else centralized.DEFAULT_SOLVER
         return centralized.solve(
             u_nominal, positions, velocities, self.params, radius=self.radius,
             limit_rows=self._limit_rows, solver=solver, tol=self.tol, on_infeasible=self.on_infeasible,
+            compute=self.backend, warm=warm,
         )  # fmt: skip
 
     def constraints(self, sensed: Sensed) -> Constraints:
@@ -265,19 +271,22 @@ class CBFShield:
             u_nominal, rows, solver=self.solver, tol=self.tol, on_infeasible=self.on_infeasible, compute=self.backend
         )
 
-    def __call__(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
+    def __call__(
+        self, sensed: Sensed, u_nominal: np.ndarray, warm: centralized.WarmStart | None = None
+    ) -> ShieldOutput:
         """Filter ``u_nominal (B, N, 2)`` given ``sensed``: every robot's QP is asked for the
         liveness method's reference input (the policy's action under ``"none"``); the
-        correction is measured from the policy's action."""
+        correction is measured from the policy's action. ``warm``: where the centralized QP
+        starts (``scheme="centralized"``; speed only)."""
         u_ref = liveness_module.reference(self.liveness, sensed, u_nominal, self.params, self.radius)
-        out = self._filter(sensed, u_ref)
+        out = self._filter(sensed, u_ref, warm)
         if u_ref is not u_nominal:
             out.u_nominal, out.u_reference = u_nominal, u_ref
         return out
 
-    def _filter(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
+    def _filter(self, sensed: Sensed, u_nominal: np.ndarray, warm: centralized.WarmStart | None) -> ShieldOutput:
         if self.scheme == CENTRALIZED:
-            return self._call_centralized(sensed, u_nominal)
+            return self._call_centralized(sensed, u_nominal, warm)
         if self.fused:
             fused = self._call_fused(sensed, u_nominal)
             if fused is not None:
@@ -288,10 +297,12 @@ class CBFShield:
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
         return ShieldOutput(u, u_nominal, result, _margin(rows, u), fallback_used, constraints=rows)
 
-    def _call_centralized(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput:
+    def _call_centralized(
+        self, sensed: Sensed, u_nominal: np.ndarray, warm: centralized.WarmStart | None
+    ) -> ShieldOutput:
         """One QP per env; every robot of an env shares its feasibility and status. The margin
         is each robot's lowest (10) over its pairs."""
-        ref = self.reference(sensed.positions, sensed.velocities, u_nominal)
+        ref = self.reference(sensed.positions, sensed.velocities, u_nominal, warm)
         shape = ref.margin.shape
         feasible = np.broadcast_to(ref.feasible[:, None], shape).copy()
         result = qp.QPResult(
@@ -414,10 +425,15 @@ class ShieldedEngine:
         self.last: ShieldOutput | None = None
         self.last_centralized: np.ndarray | None = None
         self.last_cost_ratio: np.ndarray | None = None  # (B,) NaN where not measured this step
+        uses_qp = shield is not None and (shield.scheme == CENTRALIZED or shield.cost_every > 0)
+        self.warm = centralized.WarmStart(engine.n_envs, engine.n_agents) if uses_qp else None
+        """Where each env's centralized QP starts (its last active rows), forgotten on reset."""
 
     def reset(self, seeds=None, env_ids=None, **state) -> None:
         self.engine.reset(seeds, env_ids, **state)
         self.stats.reset(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
+        if self.warm is not None:
+            self.warm.forget(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
 
     def step(self, u_nominal: np.ndarray) -> tuple[StepResult, ShieldOutput | None]:
         """One step of every env with the policy's actions ``u_nominal (B, N, 2)``."""
@@ -426,7 +442,7 @@ class ShieldedEngine:
             return self.engine.step(u_nominal), None
         engine, shield = self.engine, self.shield
         sensed = engine.sense()
-        out = shield(sensed, u_nominal)
+        out = shield(sensed, u_nominal, self.warm if shield.scheme == CENTRALIZED else None)
         if shield.cost_every:
             self._measure_cost(sensed, u_nominal, out)
         margin = out.centralized_margin
@@ -478,5 +494,10 @@ class ShieldedEngine:
         if out.reference is not None:  # the scheme is the centralized QP itself
             reference = out.reference.correction[due]
         else:
-            reference = self.shield.reference(sensed.positions[due], sensed.velocities[due], u_nominal[due]).correction
+            assert self.warm is not None
+            warm = self.warm.take(due)
+            reference = self.shield.reference(
+                sensed.positions[due], sensed.velocities[due], u_nominal[due], warm
+            ).correction
+            self.warm.put(due, warm)
         self.last_cost_ratio[due] = self.stats.record_cost(due, cost, reference)

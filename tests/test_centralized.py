@@ -141,7 +141,7 @@ def test_centralized_scheme_applies_the_qp_and_maps_feasibility_to_every_robot()
         positions, velocities = engine.positions, engine.velocities
         _, out = shielded.step(u_nom)
         direct = centralized.solve(u_nom, positions, velocities, scenario.cbf)
-        np.testing.assert_array_equal(out.u, direct.u)
+        np.testing.assert_allclose(out.u, direct.u, rtol=0, atol=1e-10)  # warm-started: to round-off
         assert out.result.feasible.shape == (3, 10) and out.result.feasible.all()
         assert np.all((shielded.last_cost_ratio == 1.0) | np.isnan(shielded.last_cost_ratio))
     assert shielded.stats.pair_violation_steps.sum() == 0
@@ -166,10 +166,10 @@ def test_input_limits_and_infeasible_envs_are_reported_and_fall_back():
 
 
 def test_mistakes_name_the_argument():
-    expected = r"solver: the centralized QP needs a sparse .*\('exact' means clarabel\); got 'daqp'"
+    expected = r"solver: the centralized QP takes 'exact' .* sparse qpsolvers back end, one of .*; got 'daqp'"
     with pytest.raises(UnknownNameError, match=expected):
         CBFShield("centralized", PARAMS, solver="daqp")
-    with pytest.raises(UnknownNameError, match="sparse qpsolvers back end"):
+    with pytest.raises(UnknownNameError, match="sparse qpsolvers back end, one of 'exact', 'clarabel'"):
         centralized.solve(np.zeros((1, 2, 2)), np.zeros((1, 2, 2)), np.zeros((1, 2, 2)), PARAMS, solver="nope")
     with pytest.raises(InvalidArgumentError, match="cost_every must be an integer >= 0"):
         CBFShield("asymmetric", PARAMS, cost_every=-1)
@@ -209,9 +209,9 @@ def test_constraint_generation_is_the_full_qp(monkeypatch):
     for _ in range(120):  # into the crowd at the centre
         shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
     u_nom = 3.0 * scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
-    grown = centralized.solve(u_nom, engine.positions, engine.velocities, scenario.cbf)
+    grown = centralized.solve(u_nom, engine.positions, engine.velocities, scenario.cbf, solver="clarabel")
     monkeypatch.setattr(centralized, "WORKING_SET_MIN_ROWS", 10**9)
-    full = centralized.solve(u_nom, engine.positions, engine.velocities, scenario.cbf)
+    full = centralized.solve(u_nom, engine.positions, engine.velocities, scenario.cbf, solver="clarabel")
     assert grown.feasible.all() and full.feasible.all() and (full.n_active.sum(axis=-1) > 0).all()
     np.testing.assert_allclose(grown.u, full.u, atol=1e-9)
     np.testing.assert_allclose(grown.correction, full.correction, rtol=1e-7)

@@ -17,10 +17,10 @@ from collections.abc import Callable
 
 from cbf_marl import _compiled
 from cbf_marl._validation import check_choice
-from cbf_marl.backends.base import Advanced, Backend, FusedStep
+from cbf_marl.backends.base import Advanced, Backend, CentralizedStep, FusedStep
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 
-__all__ = ["BACKENDS", "COMPUTES", "Advanced", "Backend", "FusedStep", "available", "resolve"]
+__all__ = ["BACKENDS", "COMPUTES", "Advanced", "Backend", "CentralizedStep", "FusedStep", "available", "resolve"]
 
 
 def _numpy() -> Backend:

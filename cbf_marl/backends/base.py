@@ -15,12 +15,15 @@ module with a class implementing :class:`Backend` and one entry in
 
 from __future__ import annotations
 
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
+
+if TYPE_CHECKING:
+    from cbf_marl.centralized import WarmStart
 
 
 class FusedStep(NamedTuple):
@@ -64,6 +67,26 @@ class Advanced(NamedTuple):
     success: np.ndarray
     finite: np.ndarray
     nearest: np.ndarray | None
+
+
+class CentralizedStep(NamedTuple):
+    """What :meth:`Backend.centralized_qp` returns for every env.
+
+    Attributes:
+        u: ``(B, N, 2)`` the solution where ``certified``.
+        certified: ``(B,)`` bool, ``u`` is the QP's solution to round-off (the KKT conditions hold
+            to :data:`cbf_marl.centralized.POLISH_TOL`); the caller solves the others another way.
+        max_violation: ``(B,)`` largest unit-scaled row violation at ``u`` (0 if none).
+        margin: ``(B, N)`` each robot's lowest (10) over its pairs at ``u`` (``+inf`` with none).
+        n_rows: ``(B, N)`` pairs each robot is in. n_active: ``(B, N)`` of those, active at ``u``.
+    """
+
+    u: np.ndarray
+    certified: np.ndarray
+    max_violation: np.ndarray
+    margin: np.ndarray
+    n_rows: np.ndarray
+    n_active: np.ndarray
 
 
 @runtime_checkable
@@ -138,6 +161,22 @@ class Backend(Protocol):
     ) -> np.ndarray:
         """``(B,)`` each env's lowest (10) over its pairs (within ``radius``; None: every pair)
         with the applied ``inputs``; ``+inf`` where no pair counts."""
+        ...
+
+    def centralized_qp(
+        self,
+        u_nominal: np.ndarray,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        params: CBFParams,
+        radius: float | None,
+        limit_rows: tuple[np.ndarray, np.ndarray] | None,
+        warm: WarmStart | None,
+    ) -> CentralizedStep | None:
+        """The centralized QP (:mod:`cbf_marl.centralized`) of every env, from ``(B, N, 2)``
+        inputs and true state, pair rows within ``radius`` (None: every pair) and unit
+        ``limit_rows``, starting from (and updating) ``warm``; None if this back end leaves it
+        to the qpsolvers path."""
         ...
 
     def k_nearest(self, positions: np.ndarray, k: int) -> np.ndarray | None:

@@ -13,7 +13,7 @@ import numpy as np
 
 from cbf_marl import _compiled
 from cbf_marl._compiled import GRID_MIN_AGENTS, grid
-from cbf_marl.backends.base import Advanced, FusedStep
+from cbf_marl.backends.base import Advanced, CentralizedStep, FusedStep
 from cbf_marl.backends.numpy import ENUMERATE_MAX_ROWS, least_violation_lp
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
@@ -21,6 +21,10 @@ from cbf_marl.schemes import Scheme
 _NO_NOISE = np.zeros((0, 0, 0, 2))
 _NO_GRID = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 2), dtype=np.int64), 1)
 _NO_LIMITS = (np.zeros((0, 2)), np.zeros(0))
+_NO_WARM, _NO_COUNT = np.zeros((0, 0), dtype=np.int64), np.zeros(0, dtype=np.int64)
+QP_MAX_STEPS_PER_INPUT = 10
+"""The centralized kernel gives up (leaving the env to the qpsolvers path) after this many
+active-set steps per input dimension, plus 100."""
 
 
 def _flat(*arrays: np.ndarray) -> list[np.ndarray]:
@@ -151,6 +155,26 @@ class NumbaBackend:
         out = np.empty(n_envs)
         self._kernel("centralized_margin", n_envs * n_agents**2 // 2 if n_envs > 1 else 0)(*flat, *terms, out)
         return out.reshape(shape)
+
+    def centralized_qp(self, u_nominal, positions, velocities, params, radius, limit_rows, warm):
+        u0, p, v = _flat(u_nominal, positions, velocities)
+        n_envs, n_agents = p.shape[:2]
+        lim_a, lim_b = _NO_LIMITS if limit_rows is None else limit_rows
+        u = np.empty_like(u0)
+        code = np.empty(n_envs, dtype=np.int64)
+        worst = np.empty(n_envs)
+        margin = np.empty((n_envs, n_agents))
+        n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
+        n_active = np.empty((n_envs, n_agents), dtype=np.int64)
+        work = n_envs * n_agents * n_agents * 8 if n_envs > 1 else 0  # a dense pair set and its QP steps
+        self._kernel("centralized_qp", work)(
+            p, v, u0, *params.terms(), np.inf if radius is None else float(radius),
+            np.ascontiguousarray(lim_a, dtype=np.float64), np.ascontiguousarray(lim_b, dtype=np.float64),
+            QP_MAX_STEPS_PER_INPUT * 2 * n_agents + 100,
+            *((_NO_WARM, _NO_COUNT) if warm is None else (warm.keys, warm.count)),
+            u, code, worst, margin, n_rows, n_active,
+        )  # fmt: skip
+        return CentralizedStep(u, code == 0, worst, margin, n_rows, n_active)
 
     def k_nearest(self, positions, k):
         n_envs, n_agents = positions.shape[:2]

@@ -426,6 +426,9 @@ class NumpyBackend:
             condition = np.where(pairwise_distance(positions) <= radius, condition, np.inf)
         return condition.min(axis=(-2, -1))
 
+    def centralized_qp(self, u_nominal, positions, velocities, params, radius, limit_rows, warm):
+        return None  # the reference: the centralized QP through qpsolvers, one env at a time
+
     def k_nearest(self, positions, k):
         return None  # the engine sorts the sensed distances
 
