@@ -1,73 +1,169 @@
-"""The centralized QP per env-step: time, pair rows and active rows, on crowded states.
+"""The centralized QP's solvers side by side, on the same crowded trajectories.
 
-States: ``antipodal_swap`` (every pair, as the paper) and ``random_goals`` (sensing radius 1 m)
-run under the asymmetric filter until the robots crowd each other, with their nominal inputs.
-For each N: the time of :func:`cbf_marl.centralized.solve` per env (best of ``--repeats``),
-with constraint generation (the default above 200 rows) and with all rows at once, and the
-decentralized asymmetric shield on the same states for scale. Prints a table; asserts nothing.
+For each case: ``antipodal_swap`` (every pair, as the paper; the sampled rows, the library's
+default) is run under the asymmetric filter into the crowd (``--warmup`` steps), then
+``--steps`` steps under ``scheme="centralized"`` are recorded (states and nominal inputs).
+Every solver then solves the same recorded steps, and prints robot-steps/s (robots x steps
+filtered per second):
 
-    python benchmarks/bench_centralized.py [--n 8 20 100 300] [--envs 8] [--repeats 3]
+- ``exact warm``: ``solver="exact"`` (the compiled dual active-set method), each env starting
+  from its previous step's active rows, as :class:`~cbf_marl.shield.ShieldedEngine` runs it;
+- ``exact cold``: the same method from no active rows (what a one-off call costs);
+- ``clarabel``: the qpsolvers path (interior point, polished), one env at a time;
+- ``proxsuite``: batched dense ProxQP (``BatchQP`` + ``solve_in_parallel`` on every CPU,
+  ``eps_abs`` 1e-9, its matrices built in numpy), when proxsuite is installed; its Python
+  set-up is timed apart from its solve;
+- ``asymmetric``: the decentralized shield on the same states, for scale.
+
+Sections: ``batch`` (N = 20 at B = 1, 64, 1024) and ``size`` (N = 100 and 300, per env-step,
+against the asymmetric shield). ``--busy`` runs every section again beside one competing busy
+process. Solvers slower than ``--budget`` seconds per case are timed on fewer steps (said in
+the table). Asserts nothing about time; checks that every solver found the same inputs.
+
+    python benchmarks/bench_centralized.py [--sections batch size] [--busy] [--steps 20]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import time
 
 import numpy as np
-from bench_qp import best_of  # this folder is on the path when a benchmark runs as a script
+from bench_contention import Busy  # this folder is on the path when a benchmark runs as a script
 
 from cbf_marl import centralized
-from cbf_marl.engine import RendezvousEngine
+from cbf_marl.engine import RendezvousEngine, Sensed
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
 
-def crowded(name: str, n_agents: int, envs: int, steps: int):
-    scenario = make_scenario(name, n_agents=n_agents)
-    radius = getattr(scenario, "sensing_radius", None)
+def record(n_agents: int, envs: int, warmup: int, steps: int):
+    """``(params, [(positions, velocities, goals, u_nominal)] * steps)`` along a centralized run."""
+    scenario = make_scenario("antipodal_swap", n_agents=n_agents)
+    params = scenario.cbf.replace(dt=scenario.dt)
     engine = RendezvousEngine(scenario, envs)
-    shielded = ShieldedEngine(engine, CBFShield("asymmetric", scenario.cbf, neighbors=radius))
+    shielded = ShieldedEngine(engine, CBFShield("asymmetric", params))
     shielded.reset(list(range(envs)))
-    for _ in range(steps):
+    for _ in range(warmup):
         shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
-    u_nom = scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
-    return scenario, radius, engine, shielded, u_nom
+    shielded = ShieldedEngine(engine, CBFShield("centralized", params))
+    states = []
+    for _ in range(steps):
+        u_nom = scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
+        states.append((engine.positions.copy(), engine.velocities.copy(), engine.goals.copy(), u_nom))
+        shielded.step(u_nom)
+    return params, states
+
+
+def proxsuite_solve(params, p, v, u_nom):
+    """Batched dense ProxQP on every env of one step: ``(u, setup seconds, solve seconds)``."""
+    from proxsuite import proxqp
+
+    start = time.perf_counter()
+    batch = proxqp.dense.BatchQP()
+    n_envs, n_agents = u_nom.shape[:2]
+    for env in range(n_envs):
+        rows = centralized.pair_rows(p[env], v[env], params)
+        G, h = centralized._matrix(rows, n_agents, None)
+        qp = batch.init_qp_in_place(2 * n_agents, 0, h.size)
+        qp.settings.eps_abs = 1e-9
+        qp.settings.verbose = False
+        qp.init(np.eye(2 * n_agents), -u_nom[env].ravel(), None, None, G.toarray(), np.full(h.size, -1e20), h)
+    setup = time.perf_counter() - start
+    start = time.perf_counter()
+    proxqp.dense.solve_in_parallel(batch, len(os.sched_getaffinity(0)))
+    solve = time.perf_counter() - start
+    u = np.stack([batch.get(env).results.x.reshape(n_agents, 2) for env in range(n_envs)])
+    return u, setup, solve
+
+
+def have_proxsuite() -> bool:
+    try:
+        import proxsuite  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run_case(n_agents: int, envs: int, args) -> dict[str, tuple[float, int, float]]:
+    """Each solver's ``(robot-steps/s, steps timed, largest input difference from exact warm)``."""
+    params, states = record(n_agents, envs, args.warmup, args.steps)
+    robots = envs * n_agents
+    out: dict[str, tuple[float, int, float]] = {}
+    warm = centralized.WarmStart(envs, n_agents)
+    centralized.solve(*(states[0][3], states[0][0], states[0][1]), params, warm=centralized.WarmStart(envs, n_agents))
+    reference, seconds = [], 0.0
+    for p, v, _, u in states:  # exact warm: the whole run
+        start = time.perf_counter()
+        result = centralized.solve(u, p, v, params, warm=warm)
+        seconds += time.perf_counter() - start
+        reference.append(result.u)
+    out["exact warm"] = (robots * len(states) / seconds, len(states), 0.0)
+
+    def timed(name, solve_one):
+        seconds, done, worst = 0.0, 0, 0.0
+        for k, (p, v, goals, u) in enumerate(states):
+            start = time.perf_counter()
+            u_out = solve_one(p, v, goals, u)
+            seconds += time.perf_counter() - start
+            done += 1
+            if u_out is not None:
+                worst = max(worst, float(np.abs(u_out - reference[k]).max()))
+            if seconds > args.budget:
+                break
+        out[name] = (robots * done / seconds, done, worst)
+
+    timed("exact cold", lambda p, v, g, u: centralized.solve(u, p, v, params).u)
+    timed("clarabel", lambda p, v, g, u: centralized.solve(u, p, v, params, solver="clarabel").u)
+    if have_proxsuite() and n_agents <= 100:
+        setups = []
+
+        def prox(p, v, g, u):
+            u_out, setup, _ = proxsuite_solve(params, p, v, u)
+            setups.append(setup)
+            return u_out
+
+        timed("proxsuite", prox)
+        rate, done, worst = out["proxsuite"]
+        setup_share = sum(setups) / (robots * done / rate)
+        out["proxsuite solve only"] = (rate / max(1e-12, 1.0 - setup_share), done, worst)
+    shield = CBFShield("asymmetric", params)
+    shield(Sensed(states[0][0], states[0][1], None, None, states[0][2]), states[0][3])  # compile, warm caches
+    timed("asymmetric", lambda p, v, g, u: (shield(Sensed(p, v, None, None, g), u), None)[1])
+    return out
+
+
+def print_rows(label: str, n_agents: int, envs: int, out: dict[str, tuple[float, int, float]]) -> None:
+    warm = out["exact warm"][0]
+    for name, (rate, done, worst) in out.items():
+        ratio = warm / rate
+        print(f"| {label} | {n_agents} | {envs} | {name} | {rate:,.0f} | {done} | {worst:.1e} | {ratio:.2f} |")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--n", type=int, nargs="+", default=[8, 20, 100, 300])
-    parser.add_argument("--envs", type=int, default=8)
-    parser.add_argument("--steps", type=int, default=400, help="shielded steps before timing (crowding)")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sections", nargs="+", default=["batch", "size"], choices=["batch", "size"])
+    parser.add_argument("--busy", action="store_true", help="also run beside one competing busy process")
+    parser.add_argument("--steps", type=int, default=20, help="recorded centralized steps per case")
+    parser.add_argument("--warmup", type=int, default=150, help="asymmetric steps into the crowd first")
+    parser.add_argument("--budget", type=float, default=10.0, help="seconds per solver per case (then fewer steps)")
     args = parser.parse_args()
-    columns = ["scenario", "N", "pair rows", "active rows", "centralized ms/env", "all rows at once ms/env",
-               "asymmetric shield ms/env"]  # fmt: skip
-    print("| " + " | ".join(columns) + " |")
-    print("|---|---|---|---|---|---|---|")
-    for name in ("antipodal_swap", "random_goals"):
-        for n in args.n:
-            scenario, radius, engine, shielded, u_nom = crowded(name, n, args.envs, args.steps)
-            p, v = engine.positions, engine.velocities
-
-            def solve(p=p, v=v, u=u_nom, params=scenario.cbf, radius=radius):
-                return centralized.solve(u, p, v, params, radius=radius)
-
-            result = solve()
-            seconds = best_of(solve, args.repeats)
-            default_rows = centralized.WORKING_SET_MIN_ROWS
-            centralized.WORKING_SET_MIN_ROWS = 10**12
-            try:
-                all_rows = best_of(solve, args.repeats)
-            finally:
-                centralized.WORKING_SET_MIN_ROWS = default_rows
-            shield, sensed = shielded.shield, engine.sense()
-            decentralized = best_of(lambda s=shield, x=sensed, u=u_nom: s(x, u), args.repeats)
-            pairs = int(result.n_rows.sum()) // 2
-            active = int(result.n_active.sum()) // 2 / args.envs
-            print(f"| {name} | {n} | {pairs // args.envs} | {active:.0f} | {1e3 * seconds / args.envs:.2f} | "
-                  f"{1e3 * all_rows / args.envs:.2f} | {1e3 * decentralized / args.envs:.3f} |")  # fmt: skip
-            assert np.all(result.feasible), "a crowded safe state must be feasible"
+    cases = []
+    if "batch" in args.sections:
+        cases += [(20, 1), (20, 64), (20, 1024)]
+    if "size" in args.sections:
+        cases += [(100, 4), (300, 1)]
+    print("| machine | N | B | solver | robot-steps/s | steps timed | max input diff vs exact warm | exact warm / it |")
+    print("|---|---|---|---|---|---|---|---|")
+    for busy in (False, True) if args.busy else (False,):
+        for n_agents, envs in cases:
+            if busy:
+                with Busy(1):
+                    out = run_case(n_agents, envs, args)
+            else:
+                out = run_case(n_agents, envs, args)
+            print_rows("1 busy process" if busy else "as is", n_agents, envs, out)
 
 
 if __name__ == "__main__":

@@ -288,3 +288,49 @@ def triple_support(akx, aky, alx, aly, amx, amy, bk, bl, bm):
     l2 = l2 / total
     valid = spans & (l0 >= BARYCENTRIC) & (l1 >= BARYCENTRIC) & (l2 >= BARYCENTRIC)
     return valid, -(l0 * bk + l1 * bl + l2 * bm)
+
+
+# ----------------------------------------------------------------------------- the relax fallback
+
+RELAX_ITERATIONS = 100
+"""Damped Newton iterations of the relax fallback at most (a robot is done much sooner)."""
+RELAX_HALVINGS = 30
+"""Step sizes ``1, 1/2, ..., 2^-(RELAX_HALVINGS - 1)`` of its line search."""
+ARMIJO = 1e-4
+"""Sufficient decrease of its line search: ``F(u + s d) <= F(u) + ARMIJO s (grad F . d)``."""
+
+
+def relax_start(ux, uy, u0x, u0y):
+    """The relax objective ``F`` and its gradient and Hessian ``(f, g0, g1, h00, h01, h11)`` at
+    ``u`` before any row: ``|u - u0|^2``, ``2 (u - u0)``, ``2 I``. Rows join by :func:`relax_row`
+    and :func:`relax_penalty`, in row order on both paths."""
+    dx = ux - u0x
+    dy = uy - u0y
+    two = 2.0 + 0.0 * dx
+    return dx * dx + dy * dy, 2.0 * dx, 2.0 * dy, two, 0.0 * dx, two
+
+
+def relax_penalty(f, excess, weight):
+    """``F`` with one more row's penalty ``weight excess^2`` added."""
+    return f + weight * excess * excess
+
+
+def relax_excess(ax, ay, b, ux, uy, applies):
+    """A unit row's violation at ``u`` where positive and the row applies, else 0: the
+    relax penalty's term is ``weight`` times its square."""
+    return applies * np.maximum(violation(ax, ay, b, ux, uy), 0.0)
+
+
+def relax_row(ax, ay, excess, weight, g0, g1, h00, h01, h11):
+    """The gradient ``(g0, g1)`` and Hessian ``(h00, h01, h11)`` of the relax objective
+    ``F(u) = |u - u0|^2 + weight sum_k excess_k^2`` with one more row added (its excess >= 0)."""
+    pull = 2.0 * weight * excess
+    on = 2.0 * weight * (excess > 0.0)
+    return g0 + pull * ax, g1 + pull * ay, h00 + on * ax * ax, h01 + on * ax * ay, h11 + on * ay * ay
+
+
+def newton_2x2(h00, h01, h11, g0, g1):
+    """The Newton step ``-H^{-1} g`` of a symmetric positive definite 2 x 2 ``H``, in closed form
+    (one definition for both paths: the same bits, unlike a LAPACK solve)."""
+    det = h00 * h11 - h01 * h01
+    return (h01 * g1 - h11 * g0) / det, (h01 * g0 - h00 * g1) / det

@@ -613,6 +613,8 @@ QP_ADD = 1e-11
 """The centralized solver adds a unit-scaled row violated by more than this."""
 QP_INDEPENDENT = 1e-14
 """A row whose squared distance from the span of the active rows is below this is dependent."""
+QP_BLOCKS = 64
+"""The centralized kernel's envs in this many blocks (each allocates its scratch once)."""
 QP_CERTIFY = 1e-9
 """Certified optimal: no unit-scaled row violated by more, no multiplier below ``-QP_CERTIFY``
 (as :data:`cbf_marl.centralized.POLISH_TOL`, which the qpsolvers path is polished to)."""
@@ -733,8 +735,9 @@ def qp_warm_start(first, second, gx, gy, hb, x0, x, active, lam, chol, r, q):
 def qp_project(first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, slack0, near, max_iter, q):
     """``min 1/2 |x - x0|^2  s.t.  a_k . x <= hb_k`` (unit rows ``k < m``): the dual
     active-set method of Goldfarb and Idnani (Math. Programming 27, 1983) with the identity
-    Hessian, then the KKT solve on the final active set. Returns ``(code, q)``: code 0 optimal
-    and certified (:data:`QP_CERTIFY`), 1 the rows are empty (the method's certificate),
+    Hessian, then the KKT solve on the final active set. Returns ``(code, q)``: code 0 the
+    multipliers are >= 0 (to :data:`QP_CERTIFY`; with every row held at ``x``, which the caller
+    checks, ``x`` is certified optimal), 1 the rows are empty (the method's certificate),
     3 not certified within ``max_iter`` steps; ``active[:q]``/``lam[:q]`` the active rows and
     their multipliers.
 
@@ -832,10 +835,7 @@ def qp_project(first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, sla
     for a in range(q):
         if lam[a] < -QP_CERTIFY:
             return 3, q
-    for k in range(m):
-        if qp_row_dot(first, second, gx, gy, k, x) - hb[k] > QP_CERTIFY:
-            return 3, q
-    return 0, q
+    return 0, q  # the caller checks every row at x (the other half of the certificate)
 
 
 @kernel
@@ -857,7 +857,8 @@ def centralized_qp(
     n_lim = lim_b.shape[0]
     n = 2 * n_agents
     size = n_agents * (n_agents - 1) // 2 + n_agents * n_lim
-    for e in prange(n_envs):
+    n_blocks = min(n_envs, QP_BLOCKS)
+    for block in prange(n_blocks):  # scratch once per block of envs, not per env
         first = np.empty(size, dtype=np.int64)
         second = np.empty(size, dtype=np.int64)
         gx = np.empty(size)
@@ -865,97 +866,157 @@ def centralized_qp(
         hb = np.empty(size)
         scale = np.empty(size)
         key = np.empty(size, dtype=np.int64)
-        m = 0
-        for i in range(n_agents):
-            for j in range(i + 1, n_agents):
-                px = positions[e, j, 0] - positions[e, i, 0]
-                py = positions[e, j, 1] - positions[e, i, 1]
-                d = distance(px, py)
-                if d > radius:
-                    continue
-                if d < COINCIDENT:
-                    d = COINCIDENT
-                    nx = 1.0
-                    ny = 0.0
-                else:
-                    nx, ny = unit(px, py, d)
-                vx = velocities[e, j, 0] - velocities[e, i, 0]
-                vy = velocities[e, j, 1] - velocities[e, i, 1]
-                du, nx, ny, bend = frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
-                bound = pair_condition(du, nx, ny, vx, vy, 0.0, 0.0, bend, t_c, t_gain, gamma, r_s, mass)
-                ax, ay = input_gain(nx, ny, t_gain, mass)
-                s = np.sqrt(2.0) * distance(ax, ay)
-                first[m] = i
-                second[m] = j
-                gx[m] = ax / s
-                gy[m] = ay / s
-                hb[m] = bound / s
-                scale[m] = s
-                key[m] = i * n_agents + j
-                m += 1
-        n_pair_rows = m
-        for i in range(n_agents):
-            for k in range(n_lim):
-                first[m] = i
-                second[m] = -1
-                gx[m] = lim_a[k, 0]
-                gy[m] = lim_a[k, 1]
-                hb[m] = lim_b[k]
-                scale[m] = 1.0
-                key[m] = n_agents * n_agents + i * n_lim + k
-                m += 1
         x0 = np.empty(n)
-        for i in range(n_agents):
-            x0[2 * i] = u_nom[e, i, 0]
-            x0[2 * i + 1] = u_nom[e, i, 1]
         x = np.empty(n)
         active = np.empty(n + 1, dtype=np.int64)
         lam = np.empty(n + 1)
         chol = np.empty((n + 1, n + 1))
         r = np.empty(n + 1)
         w = np.empty(n)
-        slack0 = np.empty(max(m, 1))
-        near = np.empty(max(m, 1), dtype=np.int64)
-        q = 0
-        if warm:  # the rows of the warm set that exist now, in key order
-            for a in range(warm_count[e]):
-                k = np.searchsorted(key[:m], warm_keys[e, a])
-                if k < m and key[k] == warm_keys[e, a]:
-                    active[q] = k
-                    q += 1
-        if m == 0:
-            code[e] = 0
-            for c in range(n):
-                x[c] = x0[c]
-        else:
-            result, q = qp_project(
-                first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, slack0, near, max_iter, q
-            )
-            code[e] = result
-        if warm:
-            warm_count[e] = q if code[e] == 0 else 0
-            for a in range(q):
-                warm_keys[e, a] = key[active[a]]
-        worst = 0.0
-        for i in range(n_agents):
-            u_out[e, i, 0] = x[2 * i]
-            u_out[e, i, 1] = x[2 * i + 1]
-            margin[e, i] = np.inf
-            n_rows[e, i] = 0
-            n_active[e, i] = 0
-        for k in range(m):
-            excess = qp_row_dot(first, second, gx, gy, k, x) - hb[k]
-            worst = max(worst, excess)
-            if k < n_pair_rows:
-                i = first[k]
-                j = second[k]
-                value = -excess * scale[k]
-                bound = hb[k] * scale[k]
-                margin[e, i] = min(margin[e, i], value)
-                margin[e, j] = min(margin[e, j], value)
-                n_rows[e, i] += 1
-                n_rows[e, j] += 1
-                if abs(value) <= ACTIVE * (1.0 + abs(bound)):
-                    n_active[e, i] += 1
-                    n_active[e, j] += 1
-        max_violation[e] = worst
+        slack0 = np.empty(max(size, 1))
+        near = np.empty(max(size, 1), dtype=np.int64)
+        for e in range(block, n_envs, n_blocks):
+            m = 0
+            for i in range(n_agents):
+                for j in range(i + 1, n_agents):
+                    px = positions[e, j, 0] - positions[e, i, 0]
+                    py = positions[e, j, 1] - positions[e, i, 1]
+                    d = distance(px, py)
+                    if d > radius:
+                        continue
+                    if d < COINCIDENT:
+                        d = COINCIDENT
+                        nx = 1.0
+                        ny = 0.0
+                    else:
+                        nx, ny = unit(px, py, d)
+                    vx = velocities[e, j, 0] - velocities[e, i, 0]
+                    vy = velocities[e, j, 1] - velocities[e, i, 1]
+                    du, nx, ny, bend = frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
+                    bound = pair_condition(du, nx, ny, vx, vy, 0.0, 0.0, bend, t_c, t_gain, gamma, r_s, mass)
+                    ax, ay = input_gain(nx, ny, t_gain, mass)
+                    s = np.sqrt(2.0) * distance(ax, ay)
+                    first[m] = i
+                    second[m] = j
+                    gx[m] = ax / s
+                    gy[m] = ay / s
+                    hb[m] = bound / s
+                    scale[m] = s
+                    key[m] = i * n_agents + j
+                    m += 1
+            n_pair_rows = m
+            for i in range(n_agents):
+                for k in range(n_lim):
+                    first[m] = i
+                    second[m] = -1
+                    gx[m] = lim_a[k, 0]
+                    gy[m] = lim_a[k, 1]
+                    hb[m] = lim_b[k]
+                    scale[m] = 1.0
+                    key[m] = n_agents * n_agents + i * n_lim + k
+                    m += 1
+            for i in range(n_agents):
+                x0[2 * i] = u_nom[e, i, 0]
+                x0[2 * i + 1] = u_nom[e, i, 1]
+            q = 0
+            if warm:  # the rows of the warm set that exist now, in key order
+                for a in range(warm_count[e]):
+                    k = np.searchsorted(key[:m], warm_keys[e, a])
+                    if k < m and key[k] == warm_keys[e, a]:
+                        active[q] = k
+                        q += 1
+            if m == 0:
+                code[e] = 0
+                for c in range(n):
+                    x[c] = x0[c]
+            else:
+                result, q = qp_project(
+                    first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, slack0, near, max_iter, q
+                )
+                code[e] = result
+            worst = 0.0
+            for i in range(n_agents):
+                u_out[e, i, 0] = x[2 * i]
+                u_out[e, i, 1] = x[2 * i + 1]
+                margin[e, i] = np.inf
+                n_rows[e, i] = 0
+                n_active[e, i] = 0
+            for k in range(m):
+                excess = qp_row_dot(first, second, gx, gy, k, x) - hb[k]
+                worst = max(worst, excess)
+                if k < n_pair_rows:
+                    i = first[k]
+                    j = second[k]
+                    value = -excess * scale[k]
+                    bound = hb[k] * scale[k]
+                    margin[e, i] = min(margin[e, i], value)
+                    margin[e, j] = min(margin[e, j], value)
+                    n_rows[e, i] += 1
+                    n_rows[e, j] += 1
+                    if abs(value) <= ACTIVE * (1.0 + abs(bound)):
+                        n_active[e, i] += 1
+                        n_active[e, j] += 1
+            max_violation[e] = worst
+            if worst > QP_CERTIFY:  # the rows' half of the certificate (qp_project checked the multipliers)
+                code[e] = 3
+            if warm:
+                warm_count[e] = q if code[e] == 0 else 0
+                for a in range(q):
+                    warm_keys[e, a] = key[active[a]]
+
+
+# ----- the relax fallback: damped Newton on each robot without a solution -----
+
+
+def relax_value(a_hat, b_hat, mask, weight, r, ux, uy, u0x, u0y):
+    """The relax objective ``F`` of robot r at ``u`` (rows in order, as the numpy path)."""
+    f, _, _, _, _, _ = relax_start(ux, uy, u0x, u0y)
+    for k in range(b_hat.shape[1]):
+        f = relax_penalty(f, relax_excess(a_hat[r, k, 0], a_hat[r, k, 1], b_hat[r, k], ux, uy, mask[r, k]), weight)
+    return f
+
+
+@kernel
+def relax(u0, a_hat, b_hat, mask, weight, u_out):
+    """Each robot's minimiser of ``|u - u0|^2 + weight sum_k max(0, a_k . u - b_k)^2`` (unit
+    rows): :meth:`cbf_marl.backends.numpy.NumpyBackend.relax`'s damped Newton, step for step."""
+    n_robots, n_rows = b_hat.shape
+    for r in prange(n_robots):
+        u0x = u0[r, 0]
+        u0y = u0[r, 1]
+        ux = u0x
+        uy = u0y
+        for _ in range(RELAX_ITERATIONS):
+            f, g0, g1, h00, h01, h11 = relax_start(ux, uy, u0x, u0y)
+            for k in range(n_rows):
+                excess = relax_excess(a_hat[r, k, 0], a_hat[r, k, 1], b_hat[r, k], ux, uy, mask[r, k])
+                f = relax_penalty(f, excess, weight)
+                g0, g1, h00, h01, h11 = relax_row(a_hat[r, k, 0], a_hat[r, k, 1], excess, weight, g0, g1, h00, h01, h11)
+            d0, d1 = newton_2x2(h00, h01, h11, g0, g1)
+            slope = g0 * d0 + g1 * d1
+            size = 1.0
+            first = RELAX_HALVINGS - 1
+            for h in range(RELAX_HALVINGS):
+                if relax_value(a_hat, b_hat, mask, weight, r, ux + size * d0, uy + size * d1, u0x, u0y) <= (
+                    f + ARMIJO * size * slope
+                ):
+                    first = h
+                    break
+                if h < RELAX_HALVINGS - 1:
+                    size *= 0.5
+            nx = ux + size * d0
+            ny = uy + size * d1
+            same = first == 0
+            for k in range(n_rows):
+                if not same:
+                    break
+                before = relax_excess(a_hat[r, k, 0], a_hat[r, k, 1], b_hat[r, k], ux, uy, mask[r, k]) > 0.0
+                after = relax_excess(a_hat[r, k, 0], a_hat[r, k, 1], b_hat[r, k], nx, ny, mask[r, k]) > 0.0
+                same = before == after
+            tiny = max(abs(d0), abs(d1)) <= 1e-15 * (1.0 + max(abs(ux), abs(uy)))
+            ux = nx
+            uy = ny
+            if same or tiny:
+                break
+        u_out[r, 0] = ux
+        u_out[r, 1] = uy

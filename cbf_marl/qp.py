@@ -32,10 +32,10 @@ from functools import cache
 import numpy as np
 
 from cbf_marl import backends
-from cbf_marl._formulas import is_active, violation
+from cbf_marl._formulas import is_active
 from cbf_marl._validation import as_float_array, check_choice, check_tolerance
 from cbf_marl.backends import Backend
-from cbf_marl.backends.numpy import CHUNK, row_violation
+from cbf_marl.backends.numpy import row_violation
 from cbf_marl.cbf import Constraints
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError
 
@@ -133,63 +133,6 @@ def _count_active(u, a_hat, b_hat, mask):
     return (mask & active).sum(axis=-1)
 
 
-_STEP_SIZES = 0.5 ** np.arange(30)
-
-
-def _relax_objective(u, u0, a_hat, b_hat, mask, weight):
-    """``|u - u0|^2 + weight * sum max(0, a.u - b)^2`` for ``u (R, S, 2)`` candidates."""
-    viol = violation(a_hat[:, None, :, 0], a_hat[:, None, :, 1], b_hat[:, None, :], u[..., 0, None], u[..., 1, None])
-    viol = np.where(mask[:, None, :] & (viol > 0), viol, 0.0)
-    step = u - u0[:, None, :]
-    return np.einsum("rsk,rsk->rs", step, step) + weight * np.einsum("rsm,rsm->rs", viol, viol)
-
-
-def _relax_chunk(u0, a_hat, b_hat, mask, weight: float):
-    """Minimise ``F(u) = |u - u0|^2 + weight * sum_k max(0, a_k . u - b_k)^2`` (scaled rows).
-
-    ``F`` is strictly convex and piecewise quadratic. Damped Newton: the Newton step of the
-    currently violated rows, halved until ``F`` decreases (Armijo); a robot is done when a
-    full step keeps its set of violated rows, which makes the step exact. Deterministic.
-    """
-    u = u0.copy()
-    todo = np.arange(u0.shape[0])
-    eye = np.eye(2)
-    for _ in range(100):
-        a_t, b_t, m_t, u0_t, u_t = a_hat[todo], b_hat[todo], mask[todo], u0[todo], u[todo]
-        viol = np.where(m_t, row_violation(u_t, a_t, b_t, m_t), 0.0)
-        w = weight * (viol > 0)
-        grad = 2.0 * (u_t - u0_t) + 2.0 * np.einsum("rm,rm,rmi->ri", w, viol, a_t)
-        hess = 2.0 * (eye + np.einsum("rm,rmi,rmj->rij", w, a_t, a_t))
-        direction = -np.linalg.solve(hess, grad[..., None])[..., 0]
-        f_now = _relax_objective(u_t[:, None, :], u0_t, a_t, b_t, m_t, weight)[:, 0]
-        slope = np.einsum("rk,rk->r", grad, direction)
-        # the full step first (almost always taken); the shorter ones only where it is not
-        full = u_t + _STEP_SIZES[0] * direction
-        first = np.zeros(todo.size, dtype=np.intp)
-        short = np.flatnonzero(
-            _relax_objective(full[:, None, :], u0_t, a_t, b_t, m_t, weight)[:, 0]
-            > f_now + 1e-4 * _STEP_SIZES[0] * slope
-        )
-        if short.size:
-            trial = u_t[short, None, :] + _STEP_SIZES[None, :, None] * direction[short, None, :]
-            f_trial = _relax_objective(trial, u0_t[short], a_t[short], b_t[short], m_t[short], weight)
-            accept = f_trial <= f_now[short, None] + 1e-4 * _STEP_SIZES[None, :] * slope[short, None]
-            first[short] = np.where(accept.any(axis=-1), accept.argmax(axis=-1), len(_STEP_SIZES) - 1)
-        u[todo] = u_t + _STEP_SIZES[first][:, None] * direction
-        new_viol = np.where(m_t, row_violation(u[todo], a_t, b_t, m_t), 0.0)
-        same = ((new_viol > 0) == (viol > 0)).all(axis=-1) & (first == 0)
-        tiny = np.abs(direction).max(axis=-1) <= 1e-15 * (1.0 + np.abs(u_t).max(axis=-1))
-        todo = todo[~(same | tiny)]
-        if todo.size == 0:
-            break
-    return u
-
-
-def _chunks(n: int):
-    for start in range(0, n, CHUNK):
-        yield slice(start, min(n, start + CHUNK))
-
-
 def _solve_exact(u0, rows: _UnitRows, tol, backend: Backend):
     """Flat ``(R, ...)`` exact solve: ``u, feasible, max_violation, n_active`` (``n_active`` None
     when the back end did not count it)."""
@@ -228,7 +171,9 @@ def solver_names() -> tuple[str, ...]:
     return ("exact", *_qpsolvers_names())
 
 
-def _fallback_inputs(on_infeasible, failed, u0, rows: _UnitRows, brake, relax_weight, least, tol, batch_shape):
+def _fallback_inputs(
+    on_infeasible, failed, u0, rows: _UnitRows, brake, relax_weight, least, tol, batch_shape, backend: Backend
+):
     """The inputs of the robots ``failed`` (flat indices), which have no solution: by
     ``on_infeasible``, or :class:`InfeasibleQPError` naming them for ``"raise"``."""
     if on_infeasible == "raise":
@@ -243,10 +188,7 @@ def _fallback_inputs(on_infeasible, failed, u0, rows: _UnitRows, brake, relax_we
         return brake[failed]
     if on_infeasible == "nominal":
         return u0[failed]
-    out = np.empty((failed.size, 2))
-    for part in _chunks(failed.size):  # relax
-        out[part] = _relax_chunk(u0[failed[part]], *rows.take(failed[part]), relax_weight)
-    return out
+    return backend.relax(u0[failed], *rows.take(failed), relax_weight)
 
 
 def check_solver(solver: object) -> str:
@@ -361,7 +303,9 @@ def solve(
         fallback = on_infeasible
         brake = constraints.brake
         brake = None if brake is None else np.broadcast_to(brake, u_nominal.shape).reshape(-1, 2)
-        u[failed] = _fallback_inputs(on_infeasible, failed, u0, rows, brake, relax_weight, least, tol, batch_shape)
+        u[failed] = _fallback_inputs(
+            on_infeasible, failed, u0, rows, brake, relax_weight, least, tol, batch_shape, backend
+        )
 
     if n_active is None:
         n_active = _count_active(u, *rows.full())

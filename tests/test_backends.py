@@ -24,6 +24,8 @@ METHODS = (
     "nearest_distance",
     "nearest_held",
     "centralized_margin",
+    "centralized_qp",
+    "relax",
     "k_nearest",
     "advance",
 )

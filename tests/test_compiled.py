@@ -245,3 +245,25 @@ def test_compiled_engine_step_equals_numpy(scenario, kwargs):
             np.testing.assert_array_equal(np.asarray(b), np.asarray(a), err_msg=name)
         np.testing.assert_array_equal(engines["numba"].positions, engines["numpy"].positions)
         np.testing.assert_array_equal(engines["numba"].velocities, engines["numpy"].velocities)
+
+
+@pytest.mark.parametrize("weight", [1e6, 1.0])
+def test_compiled_relax_equals_numpy_bit_for_bit(weight):
+    """The relax fallback's damped Newton: the numpy path (vectorized over robots, rows in
+    order) and the kernel (robot by robot) run the same formulas, so the same bits; and the
+    answer is the minimiser (the gradient of F vanishes)."""
+    rng = np.random.default_rng(11)
+    n_robots, n_rows = 4000, 12
+    angle = rng.uniform(0, 2 * np.pi, (n_robots, n_rows))
+    a_hat = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    b_hat = rng.normal(-0.5, 1.0, (n_robots, n_rows))  # mostly empty polygons
+    mask = rng.random((n_robots, n_rows)) < 0.8
+    u0 = rng.normal(0.0, 3.0, (n_robots, 2))
+    numpy_u = backends.resolve("numpy").relax(u0, a_hat, b_hat, mask, weight)
+    numba_u = backends.resolve("numba").relax(u0, a_hat, b_hat, mask, weight)
+    np.testing.assert_array_equal(numba_u, numpy_u)
+    excess = np.where(mask, np.maximum(np.einsum("rmk,rk->rm", a_hat, numba_u) - b_hat, 0.0), 0.0)
+    grad = 2 * (numba_u - u0) + 2 * weight * np.einsum("rm,rmk->rk", excess, a_hat)
+    moved = excess.any(axis=-1)
+    assert moved.sum() > 1000
+    assert np.all(np.linalg.norm(grad, axis=-1) <= 1e-6 * (1 + np.linalg.norm(numba_u - u0, axis=-1)))

@@ -119,6 +119,14 @@ class Backend(Protocol):
         """``(R,)`` exact ``min_u max_k (a_k . u - b_k)`` of unit rows (``-inf``: unbounded)."""
         ...
 
+    def relax(
+        self, u0: np.ndarray, a_hat: np.ndarray, b_hat: np.ndarray, mask: np.ndarray, weight: float
+    ) -> np.ndarray:
+        """``(R, 2)`` each robot's minimiser of ``|u - u0|^2 + weight sum_k max(0, a_k . u - b_k)^2``
+        over unit rows ``(R, M, 2)``, ``(R, M)``, ``mask (R, M)``: the relax fallback
+        (:func:`cbf_marl.backends.numpy.relax_damped_newton`)."""
+        ...
+
     def shield_step(
         self,
         positions: np.ndarray,

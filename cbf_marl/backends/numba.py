@@ -79,6 +79,15 @@ class NumbaBackend:
             out[few] = result
         return out
 
+    def relax(self, u0, a_hat, b_hat, mask, weight):
+        out = np.empty_like(u0)
+        if u0.shape[0]:
+            self._kernel("relax", u0.shape[0] * mask.shape[1] * 8)(
+                np.ascontiguousarray(u0), np.ascontiguousarray(a_hat), np.ascontiguousarray(b_hat),
+                np.ascontiguousarray(mask), float(weight), out,
+            )  # fmt: skip
+        return out
+
     def shield_step(
         self,
         positions: np.ndarray,

@@ -14,8 +14,11 @@ from functools import cache
 import numpy as np
 
 from cbf_marl._formulas import (
+    ARMIJO,
     COINCIDENT,
     PARALLEL,
+    RELAX_HALVINGS,
+    RELAX_ITERATIONS,
     clip_to_interval,
     distance,
     double_integrator,
@@ -24,8 +27,13 @@ from cbf_marl._formulas import (
     held_lower_bound,
     held_squared_minimum,
     line_cut,
+    newton_2x2,
     opposite_support,
     pair_condition,
+    relax_excess,
+    relax_penalty,
+    relax_row,
+    relax_start,
     round_off,
     triple_support,
     unit,
@@ -376,6 +384,66 @@ def least_violation_enumerate(a_hat, b_hat, mask):
 # ----------------------------------------------------------------------------- the back end
 
 
+_STEP_SIZES = 0.5 ** np.arange(RELAX_HALVINGS)
+
+
+def _relax_objective(u, u0, a_hat, b_hat, mask, weight):
+    """The relax objective ``F`` at ``u (R, ..., 2)`` (candidates per robot), rows in order."""
+    extra = (slice(None),) + (None,) * (u.ndim - 2)
+    f = relax_start(u[..., 0], u[..., 1], u0[extra + (0,)], u0[extra + (1,)])[0]
+    for k in range(b_hat.shape[1]):
+        excess = relax_excess(
+            a_hat[extra + (k, 0)], a_hat[extra + (k, 1)], b_hat[extra + (k,)], u[..., 0], u[..., 1], mask[extra + (k,)]
+        )
+        f = relax_penalty(f, excess, weight)
+    return f
+
+
+def relax_damped_newton(u0, a_hat, b_hat, mask, weight: float):
+    """Each robot's minimiser of ``F(u) = |u - u0|^2 + weight sum_k max(0, a_k . u - b_k)^2``
+    (unit rows ``(R, M, ...)``): the relax fallback.
+
+    ``F`` is strictly convex and piecewise quadratic. Damped Newton: the Newton step of the
+    currently violated rows (:func:`cbf_marl._formulas.newton_2x2`), halved until ``F``
+    decreases by :data:`~cbf_marl._formulas.ARMIJO` of the slope; a robot is done when a full
+    step keeps its set of violated rows, which makes the step exact. Deterministic, and
+    vectorized over robots with the rows added one at a time in order, so the compiled kernel
+    (``_kernel_source.relax``, robot by robot over the same formulas) gives the same bits.
+    """
+    u = u0.copy()
+    todo = np.arange(u0.shape[0])
+    for _ in range(RELAX_ITERATIONS):
+        a_t, b_t, m_t, u0_t, u_t = a_hat[todo], b_hat[todo], mask[todo], u0[todo], u[todo]
+        f_now, g0, g1, h00, h01, h11 = relax_start(u_t[:, 0], u_t[:, 1], u0_t[:, 0], u0_t[:, 1])
+        violated = np.empty(b_t.shape, dtype=bool)
+        for k in range(b_t.shape[1]):
+            excess = relax_excess(a_t[:, k, 0], a_t[:, k, 1], b_t[:, k], u_t[:, 0], u_t[:, 1], m_t[:, k])
+            f_now = relax_penalty(f_now, excess, weight)
+            g0, g1, h00, h01, h11 = relax_row(a_t[:, k, 0], a_t[:, k, 1], excess, weight, g0, g1, h00, h01, h11)
+            violated[:, k] = excess > 0.0
+        d0, d1 = newton_2x2(h00, h01, h11, g0, g1)
+        direction = np.stack([d0, d1], axis=-1)
+        slope = g0 * d0 + g1 * d1
+        # the full step first (almost always taken); the shorter ones only where it is not
+        first = np.zeros(todo.size, dtype=np.intp)
+        full = u_t + _STEP_SIZES[0] * direction
+        short = np.flatnonzero(_relax_objective(full, u0_t, a_t, b_t, m_t, weight) > f_now + ARMIJO * 1.0 * slope)
+        if short.size:
+            trial = u_t[short, None, :] + _STEP_SIZES[None, :, None] * direction[short, None, :]
+            f_trial = _relax_objective(trial, u0_t[short], a_t[short], b_t[short], m_t[short], weight)
+            accept = f_trial <= f_now[short, None] + ARMIJO * _STEP_SIZES[None, :] * slope[short, None]
+            first[short] = np.where(accept.any(axis=-1), accept.argmax(axis=-1), RELAX_HALVINGS - 1)
+        new = u_t + _STEP_SIZES[first][:, None] * direction
+        u[todo] = new
+        after = relax_excess(a_t[..., 0], a_t[..., 1], b_t, new[:, None, 0], new[:, None, 1], m_t) > 0.0
+        same = (after == violated).all(axis=-1) & (first == 0)
+        tiny = np.maximum(np.abs(d0), np.abs(d1)) <= 1e-15 * (1.0 + np.maximum(np.abs(u_t[:, 0]), np.abs(u_t[:, 1])))
+        todo = todo[~(same | tiny)]
+        if todo.size == 0:
+            break
+    return u
+
+
 class NumpyBackend:
     """The reference back end: numpy on whole arrays (see :class:`~cbf_marl.backends.base.Backend`).
 
@@ -410,6 +478,13 @@ class NumpyBackend:
 
     def least_violation(self, a_hat, b_hat, mask):
         return least_violation_enumerate(a_hat, b_hat, mask)
+
+    def relax(self, u0, a_hat, b_hat, mask, weight):
+        out = np.empty_like(u0)
+        for start in range(0, u0.shape[0], CHUNK):
+            part = slice(start, min(u0.shape[0], start + CHUNK))
+            out[part] = relax_damped_newton(u0[part], a_hat[part], b_hat[part], mask[part], weight)
+        return out
 
     def shield_step(self, positions, velocities, p_noise, v_noise, u_nominal, *, scheme, params, radius, limit_rows):
         return None  # rows, then project: the shield composes them
