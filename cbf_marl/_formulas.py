@@ -331,6 +331,10 @@ def relax_row(ax, ay, excess, weight, g0, g1, h00, h01, h11):
 
 def newton_2x2(h00, h01, h11, g0, g1):
     """The Newton step ``-H^{-1} g`` of a symmetric positive definite 2 x 2 ``H``, in closed form
-    (one definition for both paths: the same bits, unlike a LAPACK solve)."""
-    det = h00 * h11 - h01 * h01
-    return (h01 * g1 - h11 * g0) / det, (h01 * g0 - h00 * g1) / det
+    (one definition for both paths: the same bits, unlike a LAPACK solve): elimination on
+    ``h00`` (the Schur complement ``h11 - h01^2 / h00``), backward stable for a positive
+    definite ``H`` without pivoting. (The determinant formula is not: with the relax weight
+    1e6 its cancellation left gradients 1e-5 from zero.)"""
+    ratio = h01 / h00
+    d1 = (ratio * g0 - g1) / (h11 - ratio * h01)
+    return -(g0 + h01 * d1) / h00, d1
