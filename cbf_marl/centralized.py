@@ -29,7 +29,7 @@ from functools import cache
 import numpy as np
 
 from cbf_marl._formulas import ACTIVE, COINCIDENT, distance, frame, input_gain, pair_condition, unit
-from cbf_marl.backends.base import Backend
+from cbf_marl.backends.base import Backend, WarmStart
 from cbf_marl.cbf import brake_input
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams
@@ -298,38 +298,6 @@ def _pair_report(rows: PairRows, u: np.ndarray, n_agents: int) -> tuple[np.ndarr
         rows.second[active], minlength=n_agents
     )
     return margin, n_active
-
-
-class WarmStart:
-    """Each env's active rows of its last centralized QP, where ``solver="exact"`` starts the next.
-
-    Speed only: from any start the compiled method ends at the QP's unique optimum, certified by
-    the KKT conditions; a start from the previous step's active rows (which change little from
-    step to step) saves most of its active-set steps. Kept by
-    :class:`~cbf_marl.shield.ShieldedEngine` and forgotten for an env when it resets, so an
-    episode does not depend on the one before (its round-off included).
-
-    Attributes:
-        keys: ``(B, 2N + 1)`` int64 row keys (pair (i, j): ``i N + j``; robot i's k-th limit row:
-            ``N^2 + i K + k``). count: ``(B,)`` how many of each env's are set.
-    """
-
-    def __init__(self, n_envs: int, n_agents: int):
-        self.keys = np.zeros((n_envs, 2 * n_agents + 1), dtype=np.int64)
-        self.count = np.zeros(n_envs, dtype=np.int64)
-
-    def forget(self, envs: np.ndarray | None = None) -> None:
-        """Start the given envs (None: all) from no active rows."""
-        self.count[slice(None) if envs is None else envs] = 0
-
-    def take(self, envs: np.ndarray) -> WarmStart:
-        """A copy for the envs ``envs`` (give it back with :meth:`put`)."""
-        sub = WarmStart(0, 0)
-        sub.keys, sub.count = self.keys[envs], self.count[envs]
-        return sub
-
-    def put(self, envs: np.ndarray, sub: WarmStart) -> None:
-        self.keys[envs], self.count[envs] = sub.keys, sub.count
 
 
 def _unit_limit_rows(limit_rows: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray] | None:
