@@ -559,6 +559,30 @@ def held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, known):
     return min(known, squared_distance(qx, qy), held_squared_minimum(px, py, vx, vy, ax, ay, dt))
 
 
+@kernel
+def held_closest(positions, velocities, inputs, mass, dt, limit, env_idx, robot_idx, out):
+    """Robot ``robot_idx[k]`` of env ``env_idx[k]``: its closest approach over the held step to
+    every robot j (``out[k, j]``), exact where :func:`held_lower_bound` allows it below
+    ``limit``, else ``inf``; as :meth:`cbf_marl.backends.numpy.NumpyBackend.held_closest`."""
+    n_agents = positions.shape[1]
+    for k in prange(env_idx.shape[0]):
+        e = env_idx[k]
+        i = robot_idx[k]
+        for j in range(n_agents):
+            out[k, j] = np.inf
+            if j == i:
+                continue
+            px = positions[e, j, 0] - positions[e, i, 0]
+            py = positions[e, j, 1] - positions[e, i, 1]
+            vx = velocities[e, j, 0] - velocities[e, i, 0]
+            vy = velocities[e, j, 1] - velocities[e, i, 1]
+            ax = (inputs[e, j, 0] - inputs[e, i, 0]) / mass
+            ay = (inputs[e, j, 1] - inputs[e, i, 1]) / mass
+            qx, qy = held_offset(px, py, vx, vy, ax, ay, dt)
+            if held_lower_bound(px, py, qx, qy, ax, ay, dt) < limit:
+                out[k, j] = np.sqrt(held_squared_minimum(px, py, vx, vy, ax, ay, dt))
+
+
 def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out):
     """``out[e, i]``: robot i's closest approach to any other robot of env e over the held step:
     the squared distances at the step's end (each pair once), then the exact minimum between the

@@ -23,6 +23,7 @@ METHODS = (
     "shield_step",
     "nearest_distance",
     "nearest_held",
+    "held_closest",
     "centralized_margin",
     "centralized_qp",
     "relax",

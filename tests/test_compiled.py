@@ -267,3 +267,26 @@ def test_compiled_relax_equals_numpy_bit_for_bit(weight):
     moved = excess.any(axis=-1)
     assert moved.sum() > 1000
     assert np.all(np.linalg.norm(grad, axis=-1) <= 1e-6 * (1 + np.linalg.norm(numba_u - u0, axis=-1)))
+
+
+def test_compiled_held_closest_equals_numpy():
+    """The collision count's closest approaches between the samples, compiled and numpy, on a
+    crowded symmetric run (pairs closing fast, many below r_s)."""
+    scenario = make_scenario("paper_2d", n_agents=12, gamma=5.0)
+    engine = RendezvousEngine(scenario, 4, compute="numpy")
+    shielded = ShieldedEngine(engine, CBFShield("none", scenario.cbf, compute="numpy"))
+    shielded.reset([0, 1, 2, 3])
+    checked = 0
+    for _ in range(150):
+        before = engine.positions, engine.velocities
+        u = 4.0 * scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
+        shielded.step(u)
+        env_idx, robot_idx = np.nonzero(np.ones((4, 12), dtype=bool))
+        limit = 3.0 * scenario.cbf.r_s
+        args = (*before, u, env_idx, robot_idx)
+        numpy_out = backends.resolve("numpy").held_closest(*args, limit=limit, mass=scenario.cbf.mass, dt=scenario.dt)
+        numba_out = backends.resolve("numba").held_closest(*args, limit=limit, mass=scenario.cbf.mass, dt=scenario.dt)
+        np.testing.assert_allclose(numba_out, numpy_out, rtol=1e-14, atol=0)
+        np.testing.assert_array_equal(np.isinf(numba_out), np.isinf(numpy_out))
+        checked += int(np.isfinite(numpy_out).sum())
+    assert checked > 100

@@ -188,6 +188,17 @@ class Backend(Protocol):
         minimum between the samples (:func:`cbf_marl._formulas.held_squared_minimum`)."""
         ...
 
+    def held_closest(
+        self, positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray,
+        env_idx: np.ndarray, robot_idx: np.ndarray, *, limit: float, mass: float, dt: float,
+    ) -> np.ndarray:  # fmt: skip
+        """``(K, N)`` the closest approach over a step ``dt`` (``inputs`` held) of robot
+        ``robot_idx[k]`` of env ``env_idx[k]`` to every robot of its env, exact
+        (:func:`cbf_marl._formulas.held_squared_minimum`) where the chord bound
+        (:func:`~cbf_marl._formulas.held_lower_bound`) allows it below ``limit``, else ``inf``
+        (and ``inf`` for the robot itself): what the collision count needs."""
+        ...
+
     def centralized_margin(
         self,
         positions: np.ndarray,

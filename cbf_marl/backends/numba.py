@@ -151,6 +151,14 @@ class NumbaBackend:
         )
         return out.reshape(positions.shape[:-1])
 
+    def held_closest(self, positions, velocities, inputs, env_idx, robot_idx, *, limit, mass, dt):
+        p, v, u = _flat(positions, velocities, inputs)
+        out = np.empty((env_idx.size, p.shape[1]))
+        self._kernel("held_closest", env_idx.size * p.shape[1] * 20)(
+            p, v, u, mass, dt, float(limit), env_idx.astype(np.int64), robot_idx.astype(np.int64), out
+        )
+        return out
+
     def centralized_margin(self, positions, velocities, inputs, params, radius):
         shape = positions.shape[:-2]
         flat = _flat(positions, velocities, inputs)

@@ -25,6 +25,7 @@ from cbf_marl._formulas import (
     foot,
     frame,
     held_lower_bound,
+    held_offset,
     held_squared_minimum,
     line_cut,
     newton_2x2,
@@ -494,6 +495,19 @@ class NumpyBackend:
 
     def nearest_held(self, positions, velocities, inputs, new_positions, *, mass, dt):
         return nearest_held(positions, velocities, inputs, new_positions, mass, dt)
+
+    def held_closest(self, positions, velocities, inputs, env_idx, robot_idx, *, limit, mass, dt):
+        rows = np.arange(env_idx.size)
+        p = positions[env_idx] - positions[env_idx, robot_idx][:, None, :]
+        v = velocities[env_idx] - velocities[env_idx, robot_idx][:, None, :]
+        a = (inputs[env_idx] - inputs[env_idx, robot_idx][:, None, :]) / mass
+        qx, qy = held_offset(p[..., 0], p[..., 1], v[..., 0], v[..., 1], a[..., 0], a[..., 1], dt)  # the step's end
+        near = held_lower_bound(p[..., 0], p[..., 1], qx, qy, a[..., 0], a[..., 1], dt) < limit
+        near[rows, robot_idx] = False
+        closest = np.full(near.shape, np.inf)  # the exact minimum only where the chord bound allows a hit
+        pn, vn, an = p[near], v[near], a[near]
+        closest[near] = np.sqrt(held_squared_minimum(pn[:, 0], pn[:, 1], vn[:, 0], vn[:, 1], an[:, 0], an[:, 1], dt))
+        return closest
 
     def centralized_margin(self, positions, velocities, inputs, params, radius):
         condition = centralized_condition(positions, velocities, inputs, params)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_marl._formulas import held_lower_bound, held_offset, held_squared_minimum
+from cbf_marl.backends import Backend
 from cbf_marl.cbf import norm
 from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import Scenario
@@ -190,7 +190,7 @@ class _Record:
         if result.collision.any():
             sc = engine.scenario
             self.collided |= _colliding_pairs(
-                before, result.applied, result.collision, engine.collision_limit, sc.cbf.mass, sc.dt
+                before, result.applied, result.collision, engine.collision_limit, sc.cbf.mass, sc.dt, engine.backend
             )  # fmt: skip
         self.returns += result.rewards
         self.correction += out.correction.mean(axis=-1)
@@ -244,6 +244,7 @@ def _colliding_pairs(
     limit: float,
     mass: float,
     dt: float,
+    backend: Backend,
 ) -> set[tuple[int, int, int]]:
     """``(env, i, j)`` with ``i < j`` of every pair whose closest approach over the step just taken
     (from the state ``before``, ``inputs`` held, :func:`~cbf_marl._formulas.held_squared_minimum`)
@@ -251,16 +252,7 @@ def _colliding_pairs(
     can be in one, so only their pairs are computed: memory O(colliding robots x N), not O(B N^2)."""
     positions, velocities = before
     env_idx, robot_idx = np.nonzero(colliding)
-    rows = np.arange(env_idx.size)
-    p = positions[env_idx] - positions[env_idx, robot_idx][:, None, :]
-    v = velocities[env_idx] - velocities[env_idx, robot_idx][:, None, :]
-    a = (inputs[env_idx] - inputs[env_idx, robot_idx][:, None, :]) / mass
-    qx, qy = held_offset(p[..., 0], p[..., 1], v[..., 0], v[..., 1], a[..., 0], a[..., 1], dt)  # at the step's end
-    near = held_lower_bound(p[..., 0], p[..., 1], qx, qy, a[..., 0], a[..., 1], dt) < limit
-    near[rows, robot_idx] = False
-    closest = np.full(near.shape, np.inf)  # the exact minimum only where the chord bound allows a hit
-    pn, vn, an = p[near], v[near], a[near]
-    closest[near] = np.sqrt(held_squared_minimum(pn[:, 0], pn[:, 1], vn[:, 0], vn[:, 1], an[:, 0], an[:, 1], dt))
+    closest = backend.held_closest(positions, velocities, inputs, env_idx, robot_idx, limit=limit, mass=mass, dt=dt)
     hit, other = np.nonzero(closest < limit)
     first, second = np.minimum(robot_idx[hit], other), np.maximum(robot_idx[hit], other)
     return set(zip(env_idx[hit].tolist(), first.tolist(), second.tolist(), strict=True))
