@@ -142,10 +142,14 @@ def kernels() -> ModuleType:
     """The compiled module for the schemes registered now (built on first use, then cached)."""
     if not HAVE_NUMBA:
         raise MissingDependencyError("the compiled kernels need numba", extra="fast")
+    count = schemes.registered_count()
+    if _latest is not None and _latest[0] == count:  # every call of a step: skip the key
+        return _latest[1]
     registered = schemes.all_schemes()
     key = tuple(s.name for s in registered)
     module = _modules.get(key)
     if module is not None:
+        _remember(count, module)
         return module
     with _lock:
         if key in _modules:
@@ -164,7 +168,16 @@ def kernels() -> ModuleType:
         sys.modules[name] = module
         spec.loader.exec_module(module)
         _modules[key] = module
+        _remember(count, module)
         return module
+
+
+_latest: tuple[int, ModuleType] | None = None
+
+
+def _remember(count: int, module: ModuleType) -> None:
+    global _latest
+    _latest = (count, module)
 
 
 def available_cpus() -> int:

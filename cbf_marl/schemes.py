@@ -70,6 +70,11 @@ def get(name: str) -> Scheme:
     return _REGISTRY[name]
 
 
+def registered_count() -> int:
+    """How many schemes are registered (the registry only grows: a count names its state)."""
+    return len(_REGISTRY)
+
+
 def all_schemes() -> tuple[Scheme, ...]:
     """Every registered :class:`Scheme`, in code order."""
     return tuple(_REGISTRY.values())

@@ -59,6 +59,8 @@ def resolve(compute: str | Backend) -> Backend:
         MissingDependencyError: ``"numba"`` without numba installed.
     """
     if not isinstance(compute, str):
+        if any(compute is made for made in _made.values()):  # the common case, without the Protocol check
+            return compute
         if isinstance(compute, Backend):
             return compute
         raise InvalidArgumentError(
