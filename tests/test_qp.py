@@ -241,3 +241,30 @@ def test_least_violation_lp_of_many_robots_is_each_robots_own():
     assert values[0] == -np.inf and values[1] == -np.inf
     for r in range(2, n_robots):
         assert values[r] == pytest.approx(least_violation_lp(a[r][mask[r]], b[r][mask[r]]), abs=1e-9)
+
+
+@pytest.mark.parametrize("compute", ["numpy", "numba"])
+def test_least_violation_of_many_rows_by_generation_is_the_lp(compute):
+    """Above 40 rows each back end grows a working set on its own exact enumeration; every value
+    must be HiGHS's block LP on all rows (to its 1e-9 tolerance), unbounded robots included."""
+    from cbf_marl import backends
+    from cbf_marl.backends.numpy import least_violation_lp as block_lp
+
+    if compute not in backends.available():
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(5)
+    n_robots, n_rows = 200, 99
+    angle = rng.uniform(0, 2 * np.pi, (n_robots, n_rows))
+    angle[:20] = rng.uniform(0, 0.9 * np.pi, (20, n_rows))  # every normal in one half-plane: unbounded
+    a = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    b = rng.normal(0.2, 0.5, (n_robots, n_rows)) * rng.uniform(0.1, 5.0, (n_robots, n_rows))
+    mask = rng.random((n_robots, n_rows)) < 0.9
+    values = backends.resolve(compute).least_violation(a, b, mask)
+    expected = block_lp(a, b, mask)
+    assert np.isneginf(expected[:20]).all() and np.isfinite(expected[20:]).all()
+    np.testing.assert_array_equal(np.isneginf(values), np.isneginf(expected))
+    finite = np.isfinite(expected)
+    np.testing.assert_allclose(
+        values[finite], expected[finite], rtol=0, atol=1e-8 * (1 + np.abs(expected[finite])).max()
+    )
+    assert (expected[finite] > 0).sum() > 100  # most polygons empty: the values the no-solution test reads

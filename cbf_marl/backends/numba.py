@@ -14,7 +14,7 @@ import numpy as np
 from cbf_marl import _compiled
 from cbf_marl._compiled import GRID_MIN_AGENTS, grid
 from cbf_marl.backends.base import Advanced, CentralizedStep, FusedStep
-from cbf_marl.backends.numpy import ENUMERATE_MAX_ROWS, least_violation_lp
+from cbf_marl.backends.numpy import ENUMERATE_MAX_ROWS, least_violation_generated
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
 
@@ -67,7 +67,9 @@ class NumbaBackend:
             return out
         many = mask.sum(axis=-1) > ENUMERATE_MAX_ROWS
         if many.any():
-            out[many] = least_violation_lp(a_hat[many], b_hat[many], mask[many])
+            out[many] = least_violation_generated(
+                a_hat[many], b_hat[many], mask[many], self.least_violation, self.project
+            )
         few = ~many
         if few.any():
             result = np.empty(int(few.sum()))

@@ -354,6 +354,70 @@ def least_violation_lp(a_hat, b_hat, mask):
     return out
 
 
+LEAST_GENERATION_ROUNDS = 8
+"""Rounds of :func:`least_violation_generated` before its robots left go to HiGHS."""
+
+
+def least_violation_generated(a_hat, b_hat, mask, few, project):
+    """``min_u max_k (a_k . u - b_k)`` for robots with more rows than the enumeration takes, by
+    constraint generation on it: each robot starts from its :data:`_LP_START_ROWS` rows of
+    smallest ``b`` (the ones that can bind); ``few(a, b, mask)`` (the back end's enumeration,
+    exact) gives the value ``t`` on those rows, ``project`` a point ``u`` of the polygon
+    ``a . u <= b + t (1 + 1e-9)`` of them; if ``u`` keeps every other row within that too, ``t``
+    is the full value (a subset's value never exceeds it, and ``u`` attains ``t`` on all rows, to
+    the 1e-9 relative slack, as HiGHS's tolerances); else the rows ``u`` violates join (and where
+    the subset's value is unbounded, twice as many rows by ``b``). Robots whose working rows
+    exceed :data:`ENUMERATE_MAX_ROWS` or not done in :data:`LEAST_GENERATION_ROUNDS` rounds go
+    to :func:`least_violation_lp` (HiGHS)."""
+    n_robots = a_hat.shape[0]
+    out = np.full(n_robots, -np.inf)
+    keyed = np.where(mask, b_hat, np.inf)
+    rank = np.argsort(np.argsort(keyed, axis=-1, kind="stable"), axis=-1, kind="stable")
+    working = mask & (rank < _LP_START_ROWS)
+    todo = np.flatnonzero(mask.any(axis=-1))
+    to_lp: list[np.ndarray] = []
+    for _ in range(LEAST_GENERATION_ROUNDS):
+        if todo.size == 0:
+            break
+        counts = working[todo].sum(axis=-1)
+        over = counts > ENUMERATE_MAX_ROWS
+        to_lp.append(todo[over])
+        todo = todo[~over]
+        if todo.size == 0:
+            break
+        width = int(working[todo].sum(axis=-1).max())
+        pick = np.argsort(~working[todo], axis=-1, kind="stable")[:, :width]  # each robot's working rows first
+        a_w = np.take_along_axis(a_hat[todo], pick[..., None], axis=1)
+        b_w = np.take_along_axis(b_hat[todo], pick, axis=1)
+        m_w = np.take_along_axis(working[todo], pick, axis=1)
+        t = few(a_w, b_w, m_w)
+        bounded = np.isfinite(t)
+        slack = 1e-9 * (1.0 + np.abs(np.where(bounded, t, 0.0)))
+        t_safe = np.where(bounded, t, 0.0)
+        u, found, _ = project(np.zeros((todo.size, 2)), a_w, b_w + (t_safe + slack)[:, None], m_w, 1.0)
+        usable = bounded & found
+        # an unbounded subset (its normals in one half-plane): the next rows by b join, twice as many
+        grow = ~bounded
+        working[todo[grow]] |= mask[todo[grow]] & (rank[todo[grow]] < 2 * counts[~over][grow, None])
+        to_lp.append(todo[~usable & ~grow])
+        excess = a_hat[todo, :, 0] * u[:, None, 0] + a_hat[todo, :, 1] * u[:, None, 1] - b_hat[todo] - t_safe[:, None]
+        violated = mask[todo] & ~working[todo] & (excess > 2.0 * slack[:, None]) & usable[:, None]
+        done = usable & ~violated.any(axis=-1)
+        out[todo[done]] = t[done]
+        working[todo] |= violated
+        todo = todo[(usable & ~done) | grow]
+    to_lp.append(todo)
+    rest = np.concatenate(to_lp) if to_lp else np.zeros(0, dtype=np.intp)
+    if rest.size:
+        out[rest] = least_violation_lp(a_hat[rest], b_hat[rest], mask[rest])
+    return out
+
+
+def _project_rows(u0, a_hat, b_hat, mask, scale):
+    """:meth:`NumpyBackend.project` as a function (for :func:`least_violation_generated`)."""
+    return NumpyBackend().project(u0, a_hat, b_hat, mask, scale)
+
+
 def least_violation_enumerate(a_hat, b_hat, mask):
     """:func:`_least_violation_chunk` for ``(R, M)`` rows, in chunks of robots with similar row
     counts, each trimmed to its own rows, so memory stays bounded for up to hundreds of rows."""
@@ -368,7 +432,9 @@ def least_violation_enumerate(a_hat, b_hat, mask):
     counts = mask.sum(axis=-1)
     many = np.flatnonzero(counts > ENUMERATE_MAX_ROWS)
     if many.size:
-        out[many] = least_violation_lp(a_hat[many], b_hat[many], mask[many])
+        out[many] = least_violation_generated(
+            a_hat[many], b_hat[many], mask[many], least_violation_enumerate, _project_rows
+        )
     by_count = np.argsort(-counts, kind="stable")  # most rows first: a chunk's first is its largest
     by_count = by_count[counts[by_count] <= ENUMERATE_MAX_ROWS]
     start = 0
