@@ -152,13 +152,18 @@ def test_many_rows_use_the_lp_path_and_agree():
         assert res.max_violation[i, 0] == pytest.approx(max(least_violation_lp(ai, bi), 0.0), abs=1e-8)
 
 
-def test_colliding_pairs_equal_every_pair_checked():
+@pytest.mark.parametrize("compute", ["numpy", "numba"])
+def test_colliding_pairs_equal_every_pair_checked(compute):
     """The runner's collision count looks only at robots whose closest approach over the step is
     below the limit: on random crowded states it finds exactly the pairs a check of every pair's
-    closest approach between the samples finds, including pairs apart at both samples."""
+    closest approach between the samples finds, including pairs apart at both samples (on each
+    back end's ``held_closest``)."""
     from cbf_marl._formulas import held_squared_minimum
-    from cbf_marl.backends import resolve
+    from cbf_marl.backends import available, resolve
     from cbf_marl.experiments.runner import _colliding_pairs
+
+    if compute not in available():
+        pytest.skip("numba is not installed")
 
     rng = np.random.default_rng(3)
     found = between = 0
@@ -169,7 +174,7 @@ def test_colliding_pairs_equal_every_pair_checked():
         inputs = rng.normal(0.0, 10.0, size=(5, n_agents, 2))
         after = positions + velocities * dt + inputs * dt * dt / 2
         nearest = resolve("numpy").nearest_held(positions, velocities, inputs, after, mass=mass, dt=dt)
-        pairs = _colliding_pairs((positions, velocities), inputs, nearest < limit, limit, mass, dt)
+        pairs = _colliding_pairs((positions, velocities), inputs, nearest < limit, limit, mass, dt, resolve(compute))
         p = positions[:, None] - positions[:, :, None]
         v = velocities[:, None] - velocities[:, :, None]
         a = (inputs[:, None] - inputs[:, :, None]) / mass
