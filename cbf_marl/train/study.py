@@ -212,7 +212,7 @@ def study(config: StudyConfig | None = None, *, progress=print) -> list[dict]:
         for (trained, deployed), group in groups.items():
             rows.append({"scenario": name, "n_agents": group[0]["n_agents"], "trained": trained, "deployed": deployed}
                         | _pooled(group))  # fmt: skip
-        progress(f"evaluated {len(policies)} policies behind {len(groups) // len(labels)} cells in {name}")
+        progress(f"evaluated {len(policies)} policies behind {len({d for _, d in groups})} cells in {name}")
     elapsed = time.perf_counter() - started
     write_csv(out / "study.csv", rows, STUDY_COLUMNS)
     write_csv(out / "study_seeds.csv", per_seed, SEED_COLUMNS)
