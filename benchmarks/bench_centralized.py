@@ -92,7 +92,8 @@ def run_case(n_agents: int, envs: int, args) -> dict[str, tuple[float, int, floa
     robots = envs * n_agents
     out: dict[str, tuple[float, int, float]] = {}
     warm = centralized.WarmStart(envs, n_agents)
-    centralized.solve(*(states[0][3], states[0][0], states[0][1]), params, warm=centralized.WarmStart(envs, n_agents))
+    p0, v0, _, u0 = states[0]
+    centralized.solve(u0, p0, v0, params, warm=centralized.WarmStart(envs, n_agents))  # compile
     reference, seconds = [], 0.0
     for p, v, _, u in states:  # exact warm: the whole run
         start = time.perf_counter()

@@ -293,6 +293,13 @@ _LP_FLOOR = -1e12  # t >= this in the block LP, so a robot whose worst violation
 _LP_START_ROWS = 12  # rows per robot in the first working set of the least-violation LP
 
 
+def _rank_by_bound(b_hat, mask):
+    """``(R, M)`` each applying row's rank among its robot's rows by ``b`` (smallest first: the
+    rows that can bind); the constraint generations start from the lowest ranks."""
+    keyed = np.where(mask, b_hat, np.inf)
+    return np.argsort(np.argsort(keyed, axis=-1, kind="stable"), axis=-1, kind="stable")
+
+
 def _block_lp(a_hat, b_hat, mask):
     """One HiGHS LP for every robot: ``(t (R,), u (R, 2))`` or None if HiGHS fails."""
     import scipy.sparse as sp
@@ -330,8 +337,7 @@ def least_violation_lp(a_hat, b_hat, mask):
     out = np.full(n_robots, -np.inf)
     if not mask.any():
         return out
-    keyed = np.where(mask, b_hat, np.inf)
-    rank = np.argsort(np.argsort(keyed, axis=-1, kind="stable"), axis=-1, kind="stable")
+    rank = _rank_by_bound(b_hat, mask)
     working = mask & (rank < _LP_START_ROWS)
     for _ in range(mask.shape[1]):
         solved = _block_lp(a_hat, b_hat, working)
@@ -371,8 +377,7 @@ def least_violation_generated(a_hat, b_hat, mask, few, project):
     to :func:`least_violation_lp` (HiGHS)."""
     n_robots = a_hat.shape[0]
     out = np.full(n_robots, -np.inf)
-    keyed = np.where(mask, b_hat, np.inf)
-    rank = np.argsort(np.argsort(keyed, axis=-1, kind="stable"), axis=-1, kind="stable")
+    rank = _rank_by_bound(b_hat, mask)
     working = mask & (rank < _LP_START_ROWS)
     todo = np.flatnonzero(mask.any(axis=-1))
     to_lp: list[np.ndarray] = []
@@ -400,8 +405,8 @@ def least_violation_generated(a_hat, b_hat, mask, few, project):
         grow = ~bounded
         working[todo[grow]] |= mask[todo[grow]] & (rank[todo[grow]] < 2 * counts[~over][grow, None])
         to_lp.append(todo[~usable & ~grow])
-        excess = a_hat[todo, :, 0] * u[:, None, 0] + a_hat[todo, :, 1] * u[:, None, 1] - b_hat[todo] - t_safe[:, None]
-        violated = mask[todo] & ~working[todo] & (excess > 2.0 * slack[:, None]) & usable[:, None]
+        excess = row_violation(u, a_hat[todo], b_hat[todo] + t_safe[:, None], mask[todo])  # -inf where masked
+        violated = ~working[todo] & (excess > 2.0 * slack[:, None]) & usable[:, None]
         done = usable & ~violated.any(axis=-1)
         out[todo[done]] = t[done]
         working[todo] |= violated
