@@ -139,10 +139,9 @@ class RightHandRule:
     def __call__(self, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None) -> np.ndarray:
         size = norm(u_nominal)
         heading = u_nominal / np.maximum(size, 1e-12)[..., None]
-        speed = norm(sensed.v_self)
-        away = norm(sensed.goal_offset)
         reach = self.reach * params.r_s
-        slow = np.clip(1.0 - speed / self.slow_speed, 0.0, 1.0) * np.clip((away - reach) / params.r_s, 0.0, 1.0)
+        away = np.clip((norm(sensed.goal_offset) - reach) / params.r_s, 0.0, 1.0)
+        slow = np.clip(1.0 - self._speed(sensed, heading) / self.slow_speed, 0.0, 1.0) * away
         active = np.flatnonzero((slow * size).reshape(-1) > 0.0)  # only slow robots away from their goal
         turn = np.zeros(u_nominal.shape)
         flat = turn.reshape(-1, 2)
@@ -152,9 +151,17 @@ class RightHandRule:
             flat[rows] = self._turn(sensed, heading, params.r_s, radius, rows)
         return u_nominal + (self.gain * size * slow)[..., None] * turn
 
+    def _speed(self, sensed: Sensed, heading: np.ndarray) -> np.ndarray:
+        """``(B, N)`` the speed that counts as moving: ``|v_i|``."""
+        return norm(sensed.v_self)
+
+    def _blocks(self, v_neighbours: np.ndarray, n: np.ndarray) -> np.ndarray | float:
+        """``(R, N)`` how much each neighbour in the way counts (1: every one)."""
+        return 1.0
+
     def _turn(self, sensed: Sensed, heading, r_s: float, radius: float | None, active: np.ndarray) -> np.ndarray:
-        """``(R, 2)`` ``sum_j w(d_ij) max(0, n_ij . heading_i) R n_ij`` of the robots ``active``
-        (flat indices ``e N + i``), from what each senses: O(R N) memory."""
+        """``(R, 2)`` ``sum_j w(d_ij) max(0, n_ij . heading_i) blocks_ij R n_ij`` of the robots
+        ``active`` (flat indices ``e N + i``), from what each senses: O(R N) memory."""
         n_agents = sensed.positions.shape[1]
         env, robot = np.divmod(active, n_agents)
         p_rel = sensed.positions[env] - sensed.positions[env, robot][:, None, :]  # (R, N, 2)
@@ -167,7 +174,55 @@ class RightHandRule:
         near = np.clip((self.reach * r_s - d) / ((self.reach - 1.0) * r_s), 0.0, 1.0)
         n = p_rel / np.where(np.isfinite(d) & (d > 0.0), d, 1.0)[..., None]
         ahead = np.maximum(0.0, np.einsum("rjk,rk->rj", n, heading.reshape(-1, 2)[active]))
-        return np.einsum("rj,rjk->rk", near * ahead, right_of(n))
+        v_nb = sensed.velocities[env]  # (R, N, 2) the neighbours' velocities as robot i senses them
+        if sensed.v_noise is not None:
+            v_nb = v_nb + sensed.v_noise[env, robot]
+        return np.einsum("rj,rjk->rk", near * ahead * self._blocks(v_nb, n), right_of(n))
+
+
+@dataclass(frozen=True)
+class Roundabout(RightHandRule):
+    """The right-hand rule, kept on while a robot slides round a crowd, and turned only by
+    neighbours that block.
+
+    Two changes to :class:`RightHandRule` (same turn, same safety argument):
+
+    - *slow* is measured as progress toward the goal, ``v_i . u_i / |u_i|``, not as speed: a robot
+      that slides sideways round a crowd (fast, but not toward its goal) keeps turning right, so
+      the roundabout the rule starts keeps turning instead of stalling each time a robot picks up
+      speed; a robot moving toward its goal is left alone, as before.
+    - a neighbour in the way counts only as much as it *blocks*: when it stands
+      (``clip(1 - |v_j| / move_speed, 0, 1)``) or comes toward the robot
+      (``clip(-v_j . n_ij / move_speed, 0, 1)``), the two added and capped at 1; a neighbour that
+      moves across or away (a crossing flow, a leader) clears the way by itself, and turning for
+      it only lengthens the path.
+
+    It is the rotational ("gyroscopic") steering of Chang, Shadden, Marsden and Olfati-Saber
+    ("Collision avoidance for multiple agent systems", CDC 2003) applied to the reference of a
+    CBF-QP, gated by Grover, Liu and Sycara's deadlock condition, and the roundabout of Wang,
+    Ames and Egerstedt's consistent perturbations; robots use what they sense (neighbours'
+    positions and velocities within the sensing radius, their own velocity and goal direction).
+
+    Attributes:
+        gain, reach, slow_speed: as :class:`RightHandRule` (defaults 4, 5, 0.1 m/s).
+        move_speed: a neighbour slower than this counts as standing, one coming toward the robot
+            at this speed fully blocks (m/s).
+    """
+
+    gain: float = 4.0
+    move_speed: float = 0.1
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_positive("Roundabout.move_speed", self.move_speed)
+
+    def _speed(self, sensed: Sensed, heading: np.ndarray) -> np.ndarray:
+        return np.einsum("...k,...k->...", sensed.v_self, heading)
+
+    def _blocks(self, v_neighbours: np.ndarray, n: np.ndarray) -> np.ndarray:
+        standing = np.clip(1.0 - norm(v_neighbours) / self.move_speed, 0.0, 1.0)
+        coming = np.clip(-np.einsum("rjk,rjk->rj", v_neighbours, n) / self.move_speed, 0.0, 1.0)
+        return np.minimum(1.0, standing + coming)
 
 
 register(
@@ -175,6 +230,12 @@ register(
     RightHandRule(),
     summary="slow robots turn right of the neighbours in their way (a roundabout)",
     source="Wang, Ames, Egerstedt 2017 (consistent perturbation); Grover, Liu, Sycara (deadlock condition)",
+)
+register(
+    "roundabout",
+    Roundabout(),
+    summary="robots that make no progress turn right of the neighbours that block them (a lasting roundabout)",
+    source="Chang, Shadden, Marsden, Olfati-Saber 2003 (gyroscopic steering); Wang, Ames, Egerstedt 2017",
 )
 
 
@@ -189,4 +250,4 @@ def reference(name: str, sensed: Sensed, u_nominal: np.ndarray, params: CBFParam
     return get(name).reference(sensed, u_nominal, params, radius)
 
 
-__all__ = ["Liveness", "RightHandRule", "cells", "get", "names", "reference", "register", "right_of"]
+__all__ = ["Liveness", "RightHandRule", "Roundabout", "cells", "get", "names", "reference", "register", "right_of"]

@@ -27,9 +27,9 @@ def _sensed(positions, velocities, goals=((5.0, 0.0), (-5.0, 0.0))):
 
 
 def test_the_registry_and_its_errors():
-    assert liveness.names()[:2] == ("none", "right_hand")
-    with pytest.raises(UnknownNameError, match="liveness must be one of 'none', 'right_hand'"):
-        CBFShield("asymmetric", PARAMS, liveness="roundabout")
+    assert liveness.names()[:3] == ("none", "right_hand", "roundabout")
+    with pytest.raises(UnknownNameError, match="liveness must be one of 'none', 'right_hand', 'roundabout'"):
+        CBFShield("asymmetric", PARAMS, liveness="left_hand")
     with pytest.raises(InvalidArgumentError, match="needs a filter"):
         CBFShield("none", PARAMS, liveness="right_hand")
     with pytest.raises(UnknownNameError, match="already registered"):
