@@ -72,18 +72,19 @@ def test_the_filter_solves_the_same_qp_for_the_reference():
     np.testing.assert_allclose(with_method.correction, np.linalg.norm(with_method.u - u_nom, axis=-1))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(
     seed=st.integers(0, 2**32 - 1),
     n=st.integers(3, 30),
     gamma=st.floats(0.3, 20.0),
     radius=st.one_of(st.none(), st.floats(0.15, 2.0)),
     scheme=st.sampled_from(["asymmetric", "need_share"]),
+    method=st.sampled_from(liveness.names()[1:]),
 )
-def test_with_a_liveness_method_every_qp_has_a_solution_and_10_holds(seed, n, gamma, radius, scheme):
+def test_with_a_liveness_method_every_qp_has_a_solution_and_10_holds(seed, n, gamma, radius, scheme, method):
     """Safety by construction, on random states in the safe set (every distance >= r_s), random
     goals and a random sensing radius: no no-solution robot and (10) >= -1e-9 for every pair that
-    has rows, with the right-hand rule turning the references of the slow robots."""
+    has rows, with every registered method turning the references of the slow robots."""
     rng = np.random.default_rng(seed)
     params = PARAMS.replace(gamma=gamma)
     side = 0.12 * np.sqrt(n) + 0.2
@@ -98,7 +99,7 @@ def test_with_a_liveness_method_every_qp_has_a_solution_and_10_holds(seed, n, ga
     goals = rng.uniform(-2 * side, 2 * side, (n, 2))
     sensed = Sensed(positions[None], velocities[None], None, None, goals[None])
     u_nom = make_scenario("antipodal_swap").nominal_input(positions, velocities, goals)[None]
-    shield = CBFShield(scheme, params, neighbors=radius, liveness="right_hand", compute="numpy")
+    shield = CBFShield(scheme, params, neighbors=radius, liveness=method, compute="numpy")
     out = shield(sensed, u_nom)
     assert out.result.feasible.all() and not out.fallback_used.any()
     condition = cbf.centralized_condition(positions, velocities, out.u[0], params)
@@ -117,3 +118,44 @@ def test_the_right_hand_rule_resolves_the_antipodal_deadlock():
     assert not plain.success.any() and plain.deadlocked.min() > 0
     assert live.success.all() and live.deadlocked.max() == 0
     assert live.no_solution_episodes == 0 and int(live.collisions.sum()) == 0
+
+
+def test_the_roundabout_against_its_formula():
+    """The roundabout turns as the right-hand rule (gain 4) but counts progress toward the goal,
+    not speed, and only neighbours that stand or come toward the robot."""
+    u = np.array([[[1.0, 0.0], [-1.0, 0.0]]])
+    rule = liveness.Roundabout()
+    at_rest = rule(_sensed([[-0.1, 0], [0.1, 0]], [[0, 0], [0, 0]]), u, PARAMS, None)
+    np.testing.assert_allclose(at_rest[0], [[1.0, -4 * 0.625], [-1.0, 4 * 0.625]], rtol=1e-12)
+    # sliding sideways at 0.5 m/s (no progress toward +x): still turns, unlike the right-hand rule
+    sliding = _sensed([[-0.1, 0], [0.1, 0]], [[0, -0.5], [0, 0]])
+    assert rule(sliding, u, PARAMS, None)[0, 0, 1] == pytest.approx(-4 * 0.625)
+    np.testing.assert_array_equal(liveness.RightHandRule()(sliding, u, PARAMS, None)[0, 0], u[0, 0])
+    # a neighbour moving across at 0.5 m/s does not block; one coming at 0.05 m/s (and moving, so
+    # not standing) blocks by half
+    across = _sensed([[-0.1, 0], [0.1, 0]], [[0, 0], [0, 0.5]])
+    np.testing.assert_array_equal(rule(across, u, PARAMS, None)[0, 0], u[0, 0])
+    coming = _sensed([[-0.1, 0], [0.1, 0]], [[0, 0], [-0.05, 0.3]])
+    assert rule(coming, u, PARAMS, None)[0, 0, 1] == pytest.approx(-4 * 0.625 * 0.5)
+    home = _sensed([[-0.1, 0], [0.1, 0]], [[0, 0], [0, 0]], goals=((0.2, 0), (-0.2, 0)))
+    np.testing.assert_array_equal(rule(home, u, PARAMS, None), u)
+    with pytest.raises(InvalidArgumentError, match="Roundabout.move_speed"):
+        liveness.Roundabout(move_speed=0.0)
+
+
+@pytest.mark.parametrize("scheme, share", [("asymmetric", 0.5), ("need_share", 1.0)])
+def test_a_follower_cruises_at_most_the_splits_share_of_the_pair_slack(scheme, share):
+    """Two robots in file, both moving at V along the line (the leader ahead at d): the pair
+    condition (10) leaves them free (no relative velocity), but the follower's own row keeps it
+    from coasting once V > share S / (1 + gamma T_c), S = gamma (d - r_s): a brake-certified
+    split (sigma_ij >= 0) bounds a robot's own speed toward a neighbour, whatever the neighbour
+    does. Checked on both sides of the bound, with the shield's rows."""
+    d = 0.24
+    bound = share * PARAMS.gamma * (d - PARAMS.r_s) / (1 + PARAMS.gamma * PARAMS.t_c)
+    shield = CBFShield(scheme, PARAMS, compute="numpy")
+    for speed, brakes in ((0.98 * bound, False), (1.02 * bound, True)):
+        sensed = _sensed([[0.0, 0.0], [d, 0.0]], [[speed, 0.0], [speed, 0.0]], goals=((5.0, 0.0), (5.24, 0.0)))
+        out = shield(sensed, np.zeros((1, 2, 2)))  # ask both to coast
+        assert (out.u[0, 0, 0] < -1e-9) == brakes
+        np.testing.assert_array_equal(out.u[0, 1], [0.0, 0.0])  # the leader is free
+        assert cbf.centralized_condition(sensed.positions[0], sensed.velocities[0], np.zeros((2, 2)), PARAMS).min() > 0

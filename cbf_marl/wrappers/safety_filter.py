@@ -52,7 +52,7 @@ class SafetyFilter(BaseParallelWrapper):
             radius in m; a bool mask), ``u_max`` (input limit as 16-gon rows), ``tol`` (the
             no-solution threshold), ``cost_every`` (every this many steps, solve the centralized QP
             on the same state on the side and report the cost of decentralization, ``cost_ratio``
-            below), ``liveness`` (a :mod:`cbf_marl.liveness` method, ``"none"`` or ``"right_hand"``),
+            below), ``liveness`` (a :mod:`cbf_marl.liveness` method: ``"none"``, ``"right_hand"``, ``"roundabout"``),
             ``intervention_penalty`` (``lam``: each robot's reward loses ``lam |u - u_nom|^2``, the
             shield's squared correction of its action, a shield-aware reward), ``compute``.
 
