@@ -68,9 +68,10 @@ def test_the_copy_keeps_every_option():
         tol=1e-5,
         compute="numpy",
         cost_every=3,
+        liveness="roundabout",
     )
     shield = copy.deepcopy(env).shield
-    for name in ("scheme", "on_infeasible", "neighbors", "u_max", "tol", "compute", "solver", "cost_every"):
+    for name in ("scheme", "on_infeasible", "neighbors", "u_max", "tol", "compute", "solver", "cost_every", "liveness"):
         assert getattr(shield, name) == getattr(env.shield, name), name
     assert shield.params == env.shield.params
     assert copy.deepcopy(env).unwrapped.scenario == env.unwrapped.scenario
@@ -208,3 +209,30 @@ def test_a_copied_centralized_filter_and_goal_scenario_still_filter(how):
     np.testing.assert_array_equal(states, reference)
     assert closest == closest_reference >= 0.08 - 1e-4
     assert copied.stats.pair_violation_steps.sum() == 0 and copied.stats.cost_steps[0] == 40
+
+
+@pytest.mark.parametrize("how", list(COPIES))
+def test_a_copied_filter_with_a_liveness_method_still_filters_and_turns(how):
+    """A liveness method travels with the copy: the copy's antipodal swap (N = 8, behind (42) +
+    roundabout) is the original's step for step, every robot gets through (behind (42) alone
+    they stop), and no pair comes closer than r_s (the sampled rows: round-off only)."""
+    def make(liveness):
+        scenario = make_scenario("antipodal_swap", n_agents=8, max_cycles=645)
+        return SafetyFilter(rendezvous_v0.parallel_env(scenario=scenario), scheme="asymmetric", liveness=liveness)
+
+    env = make("roundabout")
+    copied = COPIES[how](env)
+    assert copied.shield.liveness == "roundabout"
+    reference, closest_reference = pd_episode(env)
+    states, closest = pd_episode(copied)
+    np.testing.assert_array_equal(states, reference)
+    assert closest == closest_reference >= R_S * (1 - 1e-10)
+    assert copied.stats.no_solution_steps.sum() == 0
+    stuck, _ = pd_episode(make("none"))
+    assert _farthest_from_goal(states[-1], 8) <= R_S < _farthest_from_goal(stuck[-1], 8)
+
+
+def _farthest_from_goal(state: np.ndarray, n: int) -> float:
+    """The largest distance of a robot from its goal in an env state (positions, velocities, goals, step)."""
+    positions, goals = state[: 2 * n].reshape(n, 2), state[4 * n : 6 * n].reshape(n, 2)
+    return float(np.linalg.norm(positions - goals, axis=-1).max())
