@@ -216,6 +216,7 @@ def test_a_copied_filter_with_a_liveness_method_still_filters_and_turns(how):
     """A liveness method travels with the copy: the copy's antipodal swap (N = 8, behind (42) +
     roundabout) is the original's step for step, every robot gets through (behind (42) alone
     they stop), and no pair comes closer than r_s (the sampled rows: round-off only)."""
+
     def make(liveness):
         scenario = make_scenario("antipodal_swap", n_agents=8, max_cycles=645)
         return SafetyFilter(rendezvous_v0.parallel_env(scenario=scenario), scheme="asymmetric", liveness=liveness)
