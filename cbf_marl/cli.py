@@ -90,7 +90,7 @@ def _benchmark(args: argparse.Namespace) -> int:
     from cbf_marl.experiments.tables import markdown_table
 
     changes = {"scenario": args.scenario, "out": Path(args.out), "seed": args.seed, "run": _run_options(args)}
-    for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles", "liveness", "discrete_time"):
+    for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles", "liveness", "discrete_time", "gamma"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     if args.neighbors is not None:
@@ -343,6 +343,7 @@ def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
     )  # fmt: skip
     be.add_argument("--liveness", nargs="+", choices=liveness_names(), default=None, help="liveness methods (none)")
     be.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence of the episode seeds")
+    be.add_argument("--gamma", type=float, default=None, help="CBF gamma of every filter (default: the scenario's, 1)")
     be.add_argument("--cost-every", type=_count(0), default=None, help="cost of decentralization every k steps (10)")
     be.add_argument(
         "--neighbors", type=_radius_or_all, default=None, help="sensing radius in m, or 'all' (default: the scenario's)"

@@ -6,6 +6,7 @@ import json
 import pytest
 
 from cbf_marl import cli
+from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.experiments.benchmark import BENCHMARK_COLUMNS, BenchmarkConfig, benchmark
 from cbf_marl.experiments.executors import RunOptions
 from cbf_marl.experiments.runner import run_episodes
@@ -51,3 +52,23 @@ def test_benchmark_cli_writes_the_table(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| 4 | asymmetric | none | 2 |" in out and "| 4 | centralized | none | 2 |" in out
     assert (tmp_path / "benchmark_crossing_flows.md").read_text().count("\n") == 4
+
+
+def test_benchmark_gamma_reaches_every_filter(tmp_path):
+    """``gamma`` is the CBF gain of the filters' rows and the centralized QP's: the rows are the
+    episodes run directly at that gamma, and a bad gamma fails before any work."""
+    config = BenchmarkConfig(scenario="crossing_flows", out=tmp_path, n_agents=(8,), trials=2, max_cycles=150,
+                             schemes=("asymmetric",), cost_every=0, gamma=5.0,
+                             run=RunOptions(chunk_size=2, workers=1))  # fmt: skip
+    (row,) = benchmark(config, progress=False)
+    from cbf_marl.experiments.executors import episode_chunks
+
+    seeds = episode_chunks(0, 2, 2)[0]
+    sc = make_scenario("crossing_flows", n_agents=8, max_cycles=150, gamma=5.0)
+    assert sc.cbf.gamma == 5.0
+    direct = run_episodes(sc, "asymmetric", seeds=seeds)
+    default = run_episodes(make_scenario("crossing_flows", n_agents=8, max_cycles=150), "asymmetric", seeds=seeds)
+    assert row["min_distance"] == direct.min_distance != default.min_distance
+    assert json.loads((tmp_path / "benchmark_crossing_flows.json").read_text())["config"]["gamma"] == 5.0
+    with pytest.raises(InvalidArgumentError, match="gamma"):
+        benchmark(BenchmarkConfig(scenario="crossing_flows", out=tmp_path, gamma=-1.0), progress=False)

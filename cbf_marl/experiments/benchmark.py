@@ -58,6 +58,9 @@ class BenchmarkConfig:
             ``sensing_radius`` if it has one, else every robot), None (every robot) or metres.
         discrete_time: the filters' sampled-data rows for the scenario's ``dt`` (default) or,
             False, the paper's continuous-time rows (the centralized QP's too).
+        gamma: the CBF gain gamma of every filter and of the centralized QP; None (default) the
+            scenario's (1 for the goal scenarios). The cruise limit of the decentralized splits
+            grows with it (docs/liveness.md).
         run: how the episodes run (:class:`~cbf_marl.experiments.executors.RunOptions`);
             checkpoints go to ``out/chunks_<scenario>``.
     """
@@ -73,6 +76,7 @@ class BenchmarkConfig:
     neighbors: str | float | None = "scenario"
     liveness: Sequence[str] = ("none",)
     discrete_time: bool = True
+    gamma: float | None = None
     run: RunOptions = field(default_factory=RunOptions)
 
     @classmethod
@@ -136,7 +140,9 @@ def benchmark_chunks(config: BenchmarkConfig) -> list[Chunk]:
             "compute": config.run.compute, "cost_every": config.cost_every, "neighbors": _radius(config, n),
             "discrete_time": bool(config.discrete_time),
         }  # fmt: skip
-        changes = {"n_agents": int(n)}
+        changes: dict = {"n_agents": int(n)}
+        if config.gamma is not None:
+            changes["gamma"] = float(config.gamma)
         if config.max_cycles is not None:
             changes["max_cycles"] = episode_steps(config, n)
         for scheme, method in _cells(config):
@@ -211,8 +217,9 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
         check_choice("schemes", scheme, filter_schemes())
     for method in config.liveness:
         check_choice("liveness", method, liveness.names())
+    gamma = {} if config.gamma is None else {"gamma": config.gamma}
     for n in config.n_agents:
-        make_scenario(config.scenario, n_agents=int(n))  # a bad name or N fails before any work
+        make_scenario(config.scenario, n_agents=int(n), **gamma)  # a bad name, N or gamma fails before any work
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     chunks = benchmark_chunks(config)
