@@ -32,7 +32,7 @@ from functools import cache
 import numpy as np
 
 from cbf_marl import backends
-from cbf_marl._formulas import is_active
+from cbf_marl._formulas import is_active, round_off
 from cbf_marl._validation import as_float_array, check_choice, check_tolerance
 from cbf_marl.backends import Backend
 from cbf_marl.backends.numpy import row_violation
@@ -133,6 +133,26 @@ def _count_active(u, a_hat, b_hat, mask):
     return (mask & active).sum(axis=-1)
 
 
+def _project_relaxed(u0, a_hat, b_hat, mask, least, tol, backend: Backend) -> np.ndarray:
+    """``u0`` projected onto each polygon relaxed by twice its least violation ``least`` plus the
+    geometry's round-off (capped at ``tol``): the input that breaks no row by more than that.
+
+    Relaxing every row by the whole ``tol`` instead (what this replaced) let an input break its
+    rows by up to ``tol`` where a polygon was empty by round-off only, as happens at ``d = r_s``
+    to a pair whose split leaves a robot exactly the brake's bound (need_share in a dense crowd):
+    repeated every step, those ``1e-6`` (unit rows) took the pair ``7e-8`` m inside ``r_s`` in 12
+    steps. Twice the least violation keeps the relaxed polygon a polygon (at exactly ``least`` it
+    can be a single point, which the geometry's round-off may miss); robots whose relaxed polygon
+    is still empty get the ``tol`` relaxation."""
+    largest_b = np.where(mask, np.abs(b_hat), 0.0).max(axis=-1, initial=0.0)
+    relax = np.minimum(tol, least + round_off(u0[:, 0], u0[:, 1], largest_b))
+    u, found = backend.project(u0, a_hat, b_hat + relax[:, None], mask, 1.0)[:2]
+    if not found.all():
+        missed = ~found
+        u[missed] = backend.project(u0[missed], a_hat[missed], b_hat[missed] + tol, mask[missed], 1.0)[0]
+    return u
+
+
 def _solve_exact(u0, rows: _UnitRows, tol, backend: Backend):
     """Flat ``(R, ...)`` exact solve: ``u, feasible, max_violation, n_active`` (``n_active`` None
     when the back end did not count it)."""
@@ -147,9 +167,9 @@ def _solve_exact(u0, rows: _UnitRows, tol, backend: Backend):
     least[empty_idx] = np.maximum(backend.least_violation(a_hat, b_hat, mask), 0.0)
     near = least[empty_idx] <= tol
     within = empty_idx[near]
-    if within.size:  # empty by at most tol: feasible, projected onto the tol-relaxed polygon
+    if within.size:  # empty by at most tol: feasible, projected onto the polygon relaxed by what it needs
         a_w, b_w, mask_w = a_hat[near], b_hat[near], mask[near]
-        u[within] = backend.project(u0[within], a_w, b_w + tol, mask_w, 1.0)[0]
+        u[within] = _project_relaxed(u0[within], a_w, b_w, mask_w, least[within], tol, backend)
         if n_active is not None:
             n_active[within] = _count_active(u[within], a_w, b_w, mask_w)
     feasible[empty_idx] = least[empty_idx] <= tol

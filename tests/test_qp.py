@@ -268,3 +268,38 @@ def test_least_violation_of_many_rows_by_generation_is_the_lp(compute):
         values[finite], expected[finite], rtol=0, atol=1e-8 * (1 + np.abs(expected[finite])).max()
     )
     assert (expected[finite] > 0).sum() > 100  # most polygons empty: the values the no-solution test reads
+
+
+@pytest.mark.parametrize("compute", ["numpy", "numba"])
+@pytest.mark.parametrize("gap", [1e-9, 3e-7])
+def test_a_polygon_empty_by_less_than_tol_breaks_its_rows_only_by_what_it_must(compute, gap):
+    """A strip ``-gap/2 <= x <= -gap/2`` (empty by ``gap``, well below ``tol``) and a nominal input
+    far to one side: the robot counts as feasible, and its input breaks a row by about the least
+    violation ``gap / 2``, not by ``tol`` (which, repeated every step, took a pinned pair of a
+    dense crowd 7e-8 m inside ``r_s``)."""
+    a = np.array([[[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]]])
+    b = np.array([[-gap / 2, -gap / 2, 5.0]])
+    mask = np.ones((1, 3), dtype=bool)
+    for u0 in ([3.0, 1.0], [-3.0, 1.0], [0.0, 9.0]):
+        res = qp.solve(np.array([u0]), Constraints(a, b, mask), compute=compute)
+        assert res.feasible.all()
+        assert res.max_violation[0] == pytest.approx(gap / 2, rel=1e-6)
+        worst = (np.einsum("mk,k->m", a[0], res.u[0]) - b[0]).max()
+        round_off = 1e-12 * (1 + abs(u0[0]) + abs(u0[1]) + 5.0)  # the exact geometry's slack
+        assert gap / 2 * (1 - 1e-6) <= worst <= gap / 2 + 1.01 * round_off
+        assert res.u[0, 1] == pytest.approx(min(u0[1], 5.0))
+
+
+@pytest.mark.slow
+def test_a_dense_need_share_crowd_keeps_r_s_to_round_off():
+    """The episode that found it: antipodal_swap, N = 100, gamma = 5, need_share, seed 1749966339
+    (a chunk of the liveness benchmark): robots pinned between neighbours at exactly ``r_s``.
+    With the whole-``tol`` relaxation it had 21 collision pairs (``r_s - 7e-8`` m) and then
+    no-solution steps; now no pair comes closer than ``r_s`` beyond round-off."""
+    from cbf_marl.experiments.runner import run_episodes
+    from cbf_marl.scenarios import make_scenario
+
+    scenario = make_scenario("antipodal_swap", n_agents=100, gamma=5.0)
+    batch = run_episodes(scenario, "need_share", seeds=[1749966339], steps=837, cost_every=0)
+    assert batch.no_solution_episodes == 0 and int(batch.collisions.sum()) == 0
+    assert batch.min_distance >= 0.08 * (1 - 1e-10)
