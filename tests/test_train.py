@@ -146,6 +146,7 @@ def test_a_killed_training_run_resumes_from_its_checkpoint(tmp_path):
     import subprocess
     import sys
     import time
+    import zipfile
 
     from stable_baselines3 import PPO
 
@@ -167,6 +168,12 @@ def test_a_killed_training_run_resumes_from_its_checkpoint(tmp_path):
     assert 0 < done < 7680
     truncated = out / "checkpoints" / "model_99999_steps.zip"  # what a kill while SB3 writes one leaves
     truncated.write_bytes(first.read_bytes()[:1000])
+    assert latest_checkpoint(out / "checkpoints") == first
+    truncated.unlink()
+    with zipfile.ZipFile(first) as archive:  # cut off after policy.pth: reads as that inner zip
+        inner = archive.read("policy.pth")
+    truncated.write_bytes(first.read_bytes()[:64] + inner)
+    assert zipfile.ZipFile(truncated).testzip() is None and "data" not in zipfile.ZipFile(truncated).namelist()
     assert latest_checkpoint(out / "checkpoints") == first
     truncated.unlink()
     path = train(TrainConfig(out=str(out), n_agents=3, n_envs=2, timesteps=7680, checkpoint_every=768, resume=True))

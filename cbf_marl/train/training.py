@@ -121,7 +121,11 @@ def make_vec_env(config: TrainConfig):
 def latest_checkpoint(folder: Path) -> Path | None:
     """The newest complete ``model_<steps>_steps.zip`` SB3's ``CheckpointCallback`` wrote in
     ``folder`` (the most steps), or None. SB3 writes a checkpoint in place, so a run killed while
-    writing one leaves it truncated: such a file is skipped (named on stderr) for the one before."""
+    writing one leaves it truncated: such a file is skipped (named on stderr) for the one before.
+
+    Complete means a readable zip with SB3's ``data`` and ``policy.pth`` members: a file cut off
+    after ``policy.pth`` (itself a zip, stored) ends in that inner archive's directory, which
+    reads as a valid zip of the policy's tensors, without ``data``."""
     found = []
     for path in folder.glob("model_*_steps.zip"):
         middle = path.stem[len("model_") : -len("_steps")]
@@ -130,7 +134,7 @@ def latest_checkpoint(folder: Path) -> Path | None:
     for _, path in sorted(found, reverse=True):
         try:
             with zipfile.ZipFile(path) as archive:
-                if archive.testzip() is None:
+                if {"data", "policy.pth"} <= set(archive.namelist()) and archive.testzip() is None:
                     return path
         except (zipfile.BadZipFile, OSError):
             pass
