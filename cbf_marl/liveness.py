@@ -155,8 +155,9 @@ class RightHandRule:
         """``(B, N)`` the speed that counts as moving: ``|v_i|``."""
         return norm(sensed.v_self)
 
-    def _blocks(self, v_neighbours: np.ndarray, n: np.ndarray) -> np.ndarray | float:
-        """``(R, N)`` how much each neighbour in the way counts (1: every one)."""
+    def _blocks(self, sensed: Sensed, env: np.ndarray, robot: np.ndarray, n: np.ndarray) -> np.ndarray | float:
+        """``(R, N)`` how much each neighbour in the way of robot ``(env, robot)`` counts, ``n``
+        the sensed directions to them (1: every one)."""
         return 1.0
 
     def _turn(self, sensed: Sensed, heading, r_s: float, radius: float | None, active: np.ndarray) -> np.ndarray:
@@ -174,10 +175,7 @@ class RightHandRule:
         near = np.clip((self.reach * r_s - d) / ((self.reach - 1.0) * r_s), 0.0, 1.0)
         n = p_rel / np.where(np.isfinite(d) & (d > 0.0), d, 1.0)[..., None]
         ahead = np.maximum(0.0, np.einsum("rjk,rk->rj", n, heading.reshape(-1, 2)[active]))
-        v_nb = sensed.velocities[env]  # (R, N, 2) the neighbours' velocities as robot i senses them
-        if sensed.v_noise is not None:
-            v_nb = v_nb + sensed.v_noise[env, robot]
-        return np.einsum("rj,rjk->rk", near * ahead * self._blocks(v_nb, n), right_of(n))
+        return np.einsum("rj,rjk->rk", near * ahead * self._blocks(sensed, env, robot, n), right_of(n))
 
 
 @dataclass(frozen=True)
@@ -219,9 +217,12 @@ class Roundabout(RightHandRule):
     def _speed(self, sensed: Sensed, heading: np.ndarray) -> np.ndarray:
         return np.einsum("...k,...k->...", sensed.v_self, heading)
 
-    def _blocks(self, v_neighbours: np.ndarray, n: np.ndarray) -> np.ndarray:
-        standing = np.clip(1.0 - norm(v_neighbours) / self.move_speed, 0.0, 1.0)
-        coming = np.clip(-np.einsum("rjk,rjk->rj", v_neighbours, n) / self.move_speed, 0.0, 1.0)
+    def _blocks(self, sensed: Sensed, env: np.ndarray, robot: np.ndarray, n: np.ndarray) -> np.ndarray:
+        v_nb = sensed.velocities[env]  # (R, N, 2) the neighbours' velocities as robot i senses them
+        if sensed.v_noise is not None:
+            v_nb = v_nb + sensed.v_noise[env, robot]
+        standing = np.clip(1.0 - norm(v_nb) / self.move_speed, 0.0, 1.0)
+        coming = np.clip(-np.einsum("rjk,rjk->rj", v_nb, n) / self.move_speed, 0.0, 1.0)
         return np.minimum(1.0, standing + coming)
 
 

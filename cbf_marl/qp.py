@@ -32,10 +32,10 @@ from functools import cache
 import numpy as np
 
 from cbf_marl import backends
-from cbf_marl._formulas import is_active, round_off
+from cbf_marl._formulas import is_active
 from cbf_marl._validation import as_float_array, check_choice, check_tolerance
 from cbf_marl.backends import Backend
-from cbf_marl.backends.numpy import row_violation
+from cbf_marl.backends.numpy import round_off_slack, row_violation
 from cbf_marl.cbf import Constraints
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError
 
@@ -134,18 +134,16 @@ def _count_active(u, a_hat, b_hat, mask):
 
 
 def _project_relaxed(u0, a_hat, b_hat, mask, least, tol, backend: Backend) -> np.ndarray:
-    """``u0`` projected onto each polygon relaxed by twice its least violation ``least`` plus the
-    geometry's round-off (capped at ``tol``): the input that breaks no row by more than that.
+    """``u0`` projected onto each polygon relaxed by its least violation ``least`` plus the exact
+    geometry's round-off (capped at ``tol``): the input nearest ``u0`` that breaks no row by more.
 
     Relaxing every row by the whole ``tol`` instead (what this replaced) let an input break its
     rows by up to ``tol`` where a polygon was empty by round-off only, as happens at ``d = r_s``
     to a pair whose split leaves a robot exactly the brake's bound (need_share in a dense crowd):
     repeated every step, those ``1e-6`` (unit rows) took the pair ``7e-8`` m inside ``r_s`` in 12
-    steps. Twice the least violation keeps the relaxed polygon a polygon (at exactly ``least`` it
-    can be a single point, which the geometry's round-off may miss); robots whose relaxed polygon
-    is still empty get the ``tol`` relaxation."""
-    largest_b = np.where(mask, np.abs(b_hat), 0.0).max(axis=-1, initial=0.0)
-    relax = np.minimum(tol, least + round_off(u0[:, 0], u0[:, 1], largest_b))
+    steps. Robots whose relaxed polygon the geometry still finds empty (it can shrink to a point)
+    get the ``tol`` relaxation."""
+    relax = np.minimum(tol, least + round_off_slack(u0, b_hat, mask))
     u, found = backend.project(u0, a_hat, b_hat + relax[:, None], mask, 1.0)[:2]
     if not found.all():
         missed = ~found

@@ -178,7 +178,8 @@ def _line_interval(foot, tangent, a_hat, b_hat, mask, slack):
     return t_lo, t_hi, ~blocked & (t_lo <= t_hi + slack[:, None])
 
 
-def _slack(u0, b_hat, mask):
+def round_off_slack(u0, b_hat, mask):
+    """``(R,)`` the exact geometry's absolute slack of each robot (:func:`~cbf_marl._formulas.round_off`)."""
     return round_off(u0[:, 0], u0[:, 1], np.where(mask, np.abs(b_hat), 0.0).max(axis=-1, initial=0.0))
 
 
@@ -196,7 +197,7 @@ def project_enumerate(u0, a_hat, b_hat, mask):
     all rows leave there; the nearest such point is the projection (O(M^2) per robot).
     Returns ``(u (R, 2), found (R,))``; ``found`` is False where the polygon is empty.
     """
-    slack = _slack(u0, b_hat, mask)
+    slack = round_off_slack(u0, b_hat, mask)
     lines = row_violation(u0, a_hat, b_hat, mask) > 0  # only violated rows' lines can hold the solution
     feet, tangent = _foot(a_hat, b_hat, u0)  # (R, K, 2) projection onto line k
     t_lo, t_hi, ok = _line_interval(feet, tangent, a_hat, b_hat, mask, slack)
@@ -221,7 +222,7 @@ def project_incremental(u0, a_hat, b_hat, mask):
     no row is violated, ``u`` is feasible and optimal for a superset of the polygon, hence
     optimal. Each pass takes a new row, so at most M passes; robots that are done drop out.
     """
-    slack = _slack(u0, b_hat, mask)
+    slack = round_off_slack(u0, b_hat, mask)
     u = u0.copy()
     alive = np.ones(u0.shape[0], dtype=bool)
     taken = np.zeros(mask.shape, dtype=bool)
