@@ -169,15 +169,25 @@ def held_slope(px, py, vx, vy, ax, ay, t):
 
 
 def held_descent(px, py, vx, vy, ax, ay, lo, hi):
-    """A time in ``[lo, hi]`` where :func:`held_slope` goes from negative to non-negative, found by
-    :data:`HOLD_BISECTIONS` bisection steps; on a piece where the slope is monotone and increasing
-    it is the one minimum of ``|p(t)|`` there, elsewhere some time of the piece (a valid candidate)."""
+    """The time of the least distance on ``[lo, hi]``, a piece where :func:`held_slope` is
+    monotone: ``lo`` where the slope is already non-negative there (the distance grows from
+    ``lo``), ``hi`` where it is still negative at ``hi`` (the distance falls up to ``hi``), else
+    (a sign change from negative to non-negative: the one minimum of an increasing piece) the time
+    of the change, by :data:`HOLD_BISECTIONS` bisection steps. On a decreasing piece the result is
+    an end, a valid candidate. Only pieces with a sign change bisect (22 of the 17,043 pieces
+    that :func:`held_lower_bound` let through in 80 steps of five symmetric ``paper_2d``
+    episodes), and none at all when no element of the call has one."""
+    falling = held_slope(px, py, vx, vy, ax, ay, lo) < 0.0
+    change = falling & (held_slope(px, py, vx, vy, ax, ay, hi) >= 0.0)
+    end = lo + falling * (hi - lo)
+    if not np.any(change):
+        return end
     for _ in range(HOLD_BISECTIONS):
         mid = 0.5 * (lo + hi)
         down = held_slope(px, py, vx, vy, ax, ay, mid) < 0.0
         lo = lo + down * (mid - lo)
         hi = mid + down * (hi - mid)
-    return 0.5 * (lo + hi)
+    return end + change * (0.5 * (lo + hi) - end)
 
 
 def held_squared_minimum(px, py, vx, vy, ax, ay, dt):

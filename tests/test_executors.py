@@ -66,6 +66,32 @@ def test_resume_skips_finished_chunks(tmp_path, monkeypatch):
     assert len(calls.read_text().split()) == 4
 
 
+def test_meanwhile_sees_every_result_so_far_and_the_workers_go_on(tmp_path, monkeypatch):
+    """``meanwhile`` runs in this process after each result with all results so far (resumed
+    ones included), on a pool too, where a slow call does not lose results."""
+    monkeypatch.setattr(sys.modules[__name__], "CALLS", tmp_path / "calls")
+    chunks = small_chunks()
+    seen: list[list[str]] = []
+    run_chunks(chunks, fn=counting, meanwhile=lambda results: seen.append(sorted(results)))
+    assert seen == [["c0"], ["c0", "c1"], ["c0", "c1", "c2"], ["c0", "c1", "c2", "c3"]]
+    folder = tmp_path / "ck"
+    run_chunks(chunks[:2], checkpoint_dir=folder, fn=counting)
+    seen.clear()
+    run_chunks(chunks, checkpoint_dir=folder, resume=True, fn=counting, meanwhile=lambda r: seen.append(sorted(r)))
+    assert seen == [["c0", "c1", "c2"], ["c0", "c1", "c2", "c3"]]
+    seen.clear()
+
+    def slow_first(results):
+        if len(results) == 1:
+            import time
+
+            time.sleep(3.0)
+        seen.append(sorted(results))
+
+    out = run_chunks(chunks, LocalExecutor(2), fn=counting, meanwhile=slow_first)
+    assert out == {"c0": 1, "c1": 3, "c2": 5, "c3": 7} and len(seen) == 4
+
+
 def test_checkpoints_are_data_checked_on_load(tmp_path, capsys):
     """A checkpoint is an npz or JSON file that names its chunk: never unpickled, never merged
     when damaged or foreign (those chunks run again, with a line naming the file)."""

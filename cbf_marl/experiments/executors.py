@@ -275,8 +275,13 @@ def run_chunks(
     overwrite: bool = False,
     fn: Callable = run_chunk,
     on_result: Callable[[Chunk], None] | None = None,
+    meanwhile: Callable[[dict[str, object]], None] | None = None,
 ) -> dict[str, object]:
     """Run ``chunks`` on ``executor`` (default :class:`LocalExecutor`) and return ``{chunk.key: result}``.
+
+    ``on_result(chunk)`` is called as each result arrives; ``meanwhile(results)`` after it, with
+    every result so far (resumed ones included): work of this process that overlaps the
+    executor's (its workers go on with the chunks already handed out while it runs).
 
     With ``checkpoint_dir`` every result is written there as it arrives (:func:`save_result`).
     ``resume=True`` loads the ones already there that belong to these chunks (each file is
@@ -333,6 +338,8 @@ def run_chunks(
             save_result(checkpoint_dir, chunk, result)
         if on_result is not None:
             on_result(chunk)
+        if meanwhile is not None:
+            meanwhile(results)
     return results
 
 
@@ -391,9 +398,10 @@ class RunOptions:
         *,
         executor=None,
         on_result: Callable[[Chunk], None] | None = None,
+        meanwhile: Callable[[dict[str, object]], None] | None = None,
     ) -> dict[str, object]:
         """:func:`run_chunks` with these options (``executor``: one already made from them)."""
         return run_chunks(
             chunks, executor or self.make_executor(), checkpoint_dir=checkpoint_dir, resume=self.resume,
-            overwrite=self.overwrite, on_result=on_result,
+            overwrite=self.overwrite, on_result=on_result, meanwhile=meanwhile,
         )  # fmt: skip

@@ -57,9 +57,11 @@ class _Progress:
 
     def say(self, text: str) -> None:
         if self.enabled:
-            print(
-                f"cbf-marl reproduce [{time.perf_counter() - self.started:5.1f} s]: {text}", file=sys.stderr, flush=True
-            )
+            line = f"cbf-marl reproduce [{time.perf_counter() - self.started:5.1f} s]: {text}"
+            if self.bar is not None:  # a line of its own above the bar
+                self.bar.write(line, file=sys.stderr)
+            else:
+                print(line, file=sys.stderr, flush=True)
 
     def chunks(self, chunks: Sequence[Chunk]) -> _Progress:
         if self.enabled:
@@ -482,56 +484,96 @@ def _versions() -> dict[str, str]:
     return versions
 
 
+@dataclass
+class _Meanwhile:
+    """The main process's own work (figures, tables), done while the executor's workers run the
+    chunks: each task as soon as the results it needs are in (``needs``: chunk keys), the rest
+    after the last; :func:`run_chunks`'s ``meanwhile``. With one worker in this process it all
+    runs between the chunks, in the same total time."""
+
+    tasks: list[tuple[frozenset[str], Any]] = field(default_factory=list)
+
+    def add(self, needs: Sequence[Chunk], task) -> None:
+        self.tasks.append((frozenset(c.key for c in needs), task))
+
+    def __call__(self, results: dict) -> None:
+        while True:
+            ready = next(((n, t) for n, t in self.tasks if n <= results.keys()), None)
+            if ready is None:
+                return
+            self.tasks.remove(ready)
+            ready[1](results)
+
+
 def reproduce(config: ReproduceConfig) -> dict:
-    """Run everything and write it into ``config.out``. Returns the summary (also ``summary.json``)."""
+    """Run everything and write it into ``config.out``. Returns the summary (also ``summary.json``).
+
+    The figures of the single-env experiments (Figs. 2-3, 10-13) are drawn, and Table 3 with
+    Figs. 5-7 written, in this process while the executor's workers run the sweeps' chunks."""
     progress = _Progress(config.progress)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     scenario_2d = make_scenario("paper_2d")
-    chunks = table3_chunks(config)
-    if config.sweep:
-        chunks += sensitivity_chunks(config) + perturbation_chunks(config)
+    table_chunks = table3_chunks(config)
+    sweep_chunks = sensitivity_chunks(config) + perturbation_chunks(config) if config.sweep else []
+    chunks = table_chunks + sweep_chunks
     progress.say("warming up the compute back end (numba compiles its kernels on a first run: a few seconds)")
     run_episodes(scenario_2d, "symmetric", seeds=[0], steps=2, compute=config.run.compute)  # compiles here, once
     executor = config.run.make_executor()
     where = f"{executor.name} executor" + (f", {executor.workers} worker(s)" if hasattr(executor, "workers") else "")
-    summary: dict = {"config": config_record(config)}
-    progress.say("Figs. 2-3 (paper_1d) and 10-13 (robot_experiment: sensing noise, delay, lag, saturation)")
-    summary["paper_1d"] = figures_1d(out, seed=config.seed, compute=config.run.compute)
-    summary["robot_experiment"] = figures_robot_experiment(out, seed=config.seed, compute=config.run.compute)
-    summary["robot_effects"] = robot_effects(out, seed=config.seed, compute=config.run.compute)
+    parts: dict[str, Any] = {}
+    meanwhile = _Meanwhile()
+
+    def figures(_results: dict) -> None:
+        progress.say("Figs. 2-3 (paper_1d) and 10-13 (robot_experiment: sensing noise, delay, lag, saturation)")
+        parts["paper_1d"] = figures_1d(out, seed=config.seed, compute=config.run.compute)
+        parts["robot_experiment"] = figures_robot_experiment(out, seed=config.seed, compute=config.run.compute)
+        parts["robot_effects"] = robot_effects(out, seed=config.seed, compute=config.run.compute)
+
+    def tables(results: dict) -> None:
+        progress.say("Table 3 is in: writing it and Figs. 5-7")
+        rows, margins = table3(config, results)
+        write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
+        (out / "table3.md").write_text(markdown_table(rows, TABLE3_MD_COLUMNS) + "\n")
+        plot_margins(margins["centralized"], out / "fig5_7_centralized_margin.png", scenario_2d.dt)
+        plot_margins(margins["decentralized"], out / "fig5_7_decentralized_margin.png", scenario_2d.dt, "decentralized")
+        parts["table3"] = rows
+        parts["decentralized_below_zero"] = below_zero(margins["decentralized"], scenario_2d.dt)
+        if config.cost_every:
+            costs = cost_table(rows, margins)
+            write_csv(out / "cost_of_decentralization.csv", costs, COST_COLUMNS)
+            (out / "cost_of_decentralization.md").write_text(markdown_table(costs, COST_COLUMNS) + "\n")
+            plot_cost(margins["cost"], out / "cost_of_decentralization.png", config.cost_every)
+            parts["cost_of_decentralization"] = costs
+
+    def sweeps(results: dict) -> None:
+        sweep_rows = sensitivity(config, results)
+        write_csv(out / "sensitivity.csv", sweep_rows, list(sweep_rows[0]))
+        (out / "sensitivity.md").write_text(sweep_markdown(sweep_rows, config) + "\n")
+        parts["sensitivity"] = sweep_rows
+        cells, fits = perturbation_fit(config, results)
+        write_csv(out / "perturbation.csv", cells, list(cells[0]))
+        write_csv(out / "perturbation_fit.csv", fits, list(fits[0]))
+        parts["perturbation_fit"] = fits
+
+    meanwhile.add([], figures)
+    meanwhile.add(table_chunks, tables)
+    if config.sweep:
+        meanwhile.add(sweep_chunks, sweeps)
     progress.say(
         f"Table 3{' and the sweeps' if config.sweep else ''}: {len(chunks)} chunks, "
         f"{sum(len(c.seeds) for c in chunks)} episodes of {scenario_2d.max_cycles} steps, on the {where}"
     )
     with progress.chunks(chunks):
-        results = config.run.run(chunks, out / "chunks", executor=executor, on_result=progress)
-    progress.say(f"writing the tables, Figs. 5-7 and report.md to {out}")
-    rows, margins = table3(config, results)
-    write_csv(out / "table3.csv", rows, TABLE3_COLUMNS)
-    (out / "table3.md").write_text(markdown_table(rows, TABLE3_MD_COLUMNS) + "\n")
-    plot_margins(margins["centralized"], out / "fig5_7_centralized_margin.png", scenario_2d.dt)
-    plot_margins(margins["decentralized"], out / "fig5_7_decentralized_margin.png", scenario_2d.dt, "decentralized")
-    summary["table3"] = rows
-    summary["decentralized_below_zero"] = below_zero(margins["decentralized"], scenario_2d.dt)
-    if config.cost_every:
-        costs = cost_table(rows, margins)
-        write_csv(out / "cost_of_decentralization.csv", costs, COST_COLUMNS)
-        (out / "cost_of_decentralization.md").write_text(markdown_table(costs, COST_COLUMNS) + "\n")
-        plot_cost(margins["cost"], out / "cost_of_decentralization.png", config.cost_every)
-        summary["cost_of_decentralization"] = costs
-    if config.sweep:
-        sweep_rows = sensitivity(config, results)
-        write_csv(out / "sensitivity.csv", sweep_rows, list(sweep_rows[0]))
-        (out / "sensitivity.md").write_text(sweep_markdown(sweep_rows, config) + "\n")
-        summary["sensitivity"] = sweep_rows
-        cells, fits = perturbation_fit(config, results)
-        write_csv(out / "perturbation.csv", cells, list(cells[0]))
-        write_csv(out / "perturbation_fit.csv", fits, list(fits[0]))
-        summary["perturbation_fit"] = fits
+        results = config.run.run(chunks, out / "chunks", executor=executor, on_result=progress, meanwhile=meanwhile)
+    meanwhile(results)  # what is left (all of it when every chunk was resumed)
+    progress.say(f"writing report.md to {out}")
+    order = ("paper_1d", "robot_experiment", "robot_effects", "table3", "decentralized_below_zero",
+             "cost_of_decentralization", "sensitivity", "perturbation_fit")  # fmt: skip
+    summary: dict = {"config": config_record(config), **{key: parts[key] for key in order if key in parts}}
     summary["run_time_s"] = time.perf_counter() - started
     summary["versions"] = _versions()
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
-    (out / "report.md").write_text(report_markdown(summary, config, rows))
+    (out / "report.md").write_text(report_markdown(summary, config, summary["table3"]))
     return summary
