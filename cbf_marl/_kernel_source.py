@@ -125,6 +125,79 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
     return ux, uy, True
 
 
+def robot_candidates(
+    positions, velocities, p_noise, v_noise, e, i, order, sorted_keys, cells, n_y, scheme, t_c, sampled, gamma, r_s,
+    cj, cpx, cpy, cvx, cvy, cd, cdd, cnx, cny, cbend, cb,
+):  # fmt: skip
+    """Robot i of env e: its candidates ``cj`` (every robot in order, or with a grid (``order``
+    not ``(0, 0)``) those of the 3 x 3 cells around its own), their relative position and
+    velocity (plus the sensing noise when ``p_noise`` is not ``(0, 0, 0, 2)``), distance
+    ``cd``, the frame of :func:`frame` (``cdd``, ``cnx``, ``cny``, ``cbend``) and the rows'
+    right-hand sides ``cb`` (unscaled) of scheme ``scheme``. Returns the number of candidates."""
+    n_agents = positions.shape[1]
+    vix = velocities[e, i, 0]
+    viy = velocities[e, i, 1]
+    pix = positions[e, i, 0]
+    piy = positions[e, i, 1]
+    n_c = 0
+    if order.shape[0] > 0:
+        for q in range(3):
+            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
+            for s in range(start, stop):
+                j = order[e, s]
+                cj[n_c] = j
+                cpx[n_c] = positions[e, j, 0] - pix
+                cpy[n_c] = positions[e, j, 1] - piy
+                cvx[n_c] = velocities[e, j, 0] - vix
+                cvy[n_c] = velocities[e, j, 1] - viy
+                n_c += 1
+    else:  # every robot a candidate, in order: a loop the compiler vectorizes
+        for j in range(n_agents):
+            cj[j] = j
+            cpx[j] = positions[e, j, 0] - pix
+            cpy[j] = positions[e, j, 1] - piy
+            cvx[j] = velocities[e, j, 0] - vix
+            cvy[j] = velocities[e, j, 1] - viy
+        n_c = n_agents
+    if p_noise.shape[0] > 0:
+        for c in range(n_c):
+            cpx[c] += p_noise[e, i, cj[c], 0]
+            cpy[c] += p_noise[e, i, cj[c], 1]
+            cvx[c] += v_noise[e, i, cj[c], 0]
+            cvy[c] += v_noise[e, i, cj[c], 1]
+    for c in range(n_c):  # no branches: the compiler vectorizes this loop
+        d = distance(cpx[c], cpy[c])
+        tiny = d < COINCIDENT  # as cbf.rows(on_coincident="fixed"): n = +-x, d = COINCIDENT
+        cd[c] = d
+        dd = COINCIDENT if tiny else d
+        nx, ny = unit(cpx[c], cpy[c], dd)
+        nx = (1.0 if cj[c] > i else -1.0) if tiny else nx
+        ny = 0.0 if tiny else ny
+        cdd[c], cnx[c], cny[c], cbend[c] = frame(cpx[c], cpy[c], cvx[c], cvy[c], dd, nx, ny, t_c, sampled)
+    scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, cbend, t_c, gamma, r_s, cb)
+    return n_c
+
+
+def robot_rows(cj, cd, cnx, cny, cb, n_c, i, radius, norm, lim_a, lim_b, ax, ay, bb):
+    """Robot i's unit rows into ``ax``, ``ay``, ``bb``: its candidates' within ``radius`` (not
+    itself), right-hand sides divided by the rows' common ``norm``, then the limit rows.
+    Returns ``(m, n_cbf)``: rows in all, CBF rows first."""
+    m = 0
+    for c in range(n_c):
+        if cj[c] != i and cd[c] <= radius:
+            ax[m] = cnx[c]
+            ay[m] = cny[c]
+            bb[m] = cb[c] / norm
+            m += 1
+    n_cbf = m
+    for q in range(lim_b.shape[0]):
+        ax[m] = lim_a[q, 0]
+        ay[m] = lim_a[q, 1]
+        bb[m] = lim_b[q]
+        m += 1
+    return m, n_cbf
+
+
 @kernel
 def shield(
     positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, t_gain, sampled, gamma, r_s, mass, radius,
@@ -176,46 +249,10 @@ def shield(
         for r in range(block * per_block, min(n_robots, (block + 1) * per_block)):
             e = r // n_agents
             i = r - e * n_agents
-            vix = velocities[e, i, 0]
-            viy = velocities[e, i, 1]
-            pix = positions[e, i, 0]
-            piy = positions[e, i, 1]
-            n_c = 0
-            if use_grid:
-                for q in range(3):
-                    start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
-                    for s in range(start, stop):
-                        j = order[e, s]
-                        cj[n_c] = j
-                        cpx[n_c] = positions[e, j, 0] - pix
-                        cpy[n_c] = positions[e, j, 1] - piy
-                        cvx[n_c] = velocities[e, j, 0] - vix
-                        cvy[n_c] = velocities[e, j, 1] - viy
-                        n_c += 1
-            else:  # every robot a candidate, in order: a loop the compiler vectorizes
-                for j in range(n_agents):
-                    cj[j] = j
-                    cpx[j] = positions[e, j, 0] - pix
-                    cpy[j] = positions[e, j, 1] - piy
-                    cvx[j] = velocities[e, j, 0] - vix
-                    cvy[j] = velocities[e, j, 1] - viy
-                n_c = n_agents
-            if noisy:
-                for c in range(n_c):
-                    cpx[c] += p_noise[e, i, cj[c], 0]
-                    cpy[c] += p_noise[e, i, cj[c], 1]
-                    cvx[c] += v_noise[e, i, cj[c], 0]
-                    cvy[c] += v_noise[e, i, cj[c], 1]
-            for c in range(n_c):  # no branches: the compiler vectorizes this loop
-                d = distance(cpx[c], cpy[c])
-                tiny = d < COINCIDENT  # as cbf.rows(on_coincident="fixed"): n = +-x, d = COINCIDENT
-                cd[c] = d
-                dd = COINCIDENT if tiny else d
-                nx, ny = unit(cpx[c], cpy[c], dd)
-                nx = (1.0 if cj[c] > i else -1.0) if tiny else nx
-                ny = 0.0 if tiny else ny
-                cdd[c], cnx[c], cny[c], cbend[c] = frame(cpx[c], cpy[c], cvx[c], cvy[c], dd, nx, ny, t_c, sampled)
-            scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, cbend, t_c, gamma, r_s, cb)
+            n_c = robot_candidates(
+                positions, velocities, p_noise, v_noise, e, i, order, sorted_keys, cells, n_y, scheme, t_c, sampled,
+                gamma, r_s, cj, cpx, cpy, cvx, cvy, cd, cdd, cnx, cny, cbend, cb,
+            )  # fmt: skip
             if reuse:
                 start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
                 for j in range(i + 1, n_agents):
@@ -226,19 +263,7 @@ def shield(
                     pairs[4, start + j] = cvx[j]
                     pairs[5, start + j] = cvy[j]
                     pairs[6, start + j] = cbend[j]
-            m = 0
-            for c in range(n_c):
-                if cj[c] != i and cd[c] <= radius:
-                    ax[m] = cnx[c]
-                    ay[m] = cny[c]
-                    bb[m] = cb[c] / norm
-                    m += 1
-            n_cbf = m
-            for q in range(n_lim):
-                ax[m] = lim_a[q, 0]
-                ay[m] = lim_a[q, 1]
-                bb[m] = lim_b[q]
-                m += 1
+            m, n_cbf = robot_rows(cj, cd, cnx, cny, cb, n_c, i, radius, norm, lim_a, lim_b, ax, ay, bb)
             ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken, excess)
             u_out[e, i, 0] = ux
             u_out[e, i, 1] = uy
@@ -258,6 +283,84 @@ def shield(
                         positions, velocities, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius
                     )
                 env_margin[e] = lowest
+
+
+@kernel
+def shield_empty(
+    positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, t_gain, sampled, gamma, r_s, mass, radius,
+    lim_a, lim_b, order, sorted_keys, cells, n_y, env_idx, robot_idx, tol, max_rows, fallback, weight,
+    u_out, feasible, least, n_active, margin, solved,
+):  # fmt: skip
+    """The robots ``(env_idx[k], robot_idx[k])`` whose polygon :func:`shield` (same arguments up
+    to ``n_y``) found empty, as :func:`cbf_marl.qp.solve` does them: their rows again, the least
+    worst violation ``least[k]`` (:func:`rows_least_violation`, at least 0); at most ``tol``: a
+    solution, the input nearest ``u_nom`` that breaks no row by more than it plus round-off
+    (``tol`` where that polygon is still empty); else none (``feasible[k]`` False) and the
+    fallback: ``fallback`` 1 :func:`relax_rows` with ``weight``, 2 ``u_nom``. Then ``n_active``
+    and ``margin`` at the input. ``solved[k]`` False: more than ``max_rows`` rows, left to the
+    caller (whose least violation goes by constraint generation or HiGHS there)."""
+    n_agents = positions.shape[1]
+    size = n_agents - 1 + lim_b.shape[0]
+    norm = 2.0 * t_gain / mass
+    n = env_idx.shape[0]
+    for block in prange((n + BLOCK - 1) // BLOCK):
+        ax = np.empty(size)
+        ay = np.empty(size)
+        bb = np.empty(size)
+        lifted = np.empty(size)
+        taken = np.empty(size, dtype=np.int64)
+        excess = np.empty(size)
+        cj = np.empty(n_agents, dtype=np.int64)
+        cpx = np.empty(n_agents)
+        cpy = np.empty(n_agents)
+        cvx = np.empty(n_agents)
+        cvy = np.empty(n_agents)
+        cd = np.empty(n_agents)
+        cdd = np.empty(n_agents)
+        cnx = np.empty(n_agents)
+        cny = np.empty(n_agents)
+        cbend = np.empty(n_agents)
+        cb = np.empty(n_agents)
+        for k in range(block * BLOCK, min(n, (block + 1) * BLOCK)):
+            e = env_idx[k]
+            i = robot_idx[k]
+            n_c = robot_candidates(
+                positions, velocities, p_noise, v_noise, e, i, order, sorted_keys, cells, n_y, scheme, t_c, sampled,
+                gamma, r_s, cj, cpx, cpy, cvx, cvy, cd, cdd, cnx, cny, cbend, cb,
+            )  # fmt: skip
+            m, n_cbf = robot_rows(cj, cd, cnx, cny, cb, n_c, i, radius, norm, lim_a, lim_b, ax, ay, bb)
+            solved[k] = m <= max_rows
+            if m > max_rows:
+                continue
+            u0x = u_nom[e, i, 0]
+            u0y = u_nom[e, i, 1]
+            worst = max(rows_least_violation(ax, ay, bb, m), 0.0)
+            least[k] = worst
+            feasible[k] = worst <= tol
+            if worst <= tol:  # empty by round-off: rows relaxed by what they need
+                largest = 0.0
+                for q in range(m):
+                    largest = max(largest, abs(bb[q]))
+                relax = min(tol, worst + round_off(u0x, u0y, largest))
+                for q in range(m):
+                    lifted[q] = bb[q] + relax
+                ux, uy, found = project(ax, ay, lifted, m, u0x, u0y, taken, excess)
+                if not found:
+                    for q in range(m):
+                        lifted[q] = bb[q] + tol
+                    ux, uy, found = project(ax, ay, lifted, m, u0x, u0y, taken, excess)
+            elif fallback == 1:
+                ux, uy = relax_rows(ax, ay, bb, m, weight, u0x, u0y)
+            else:
+                ux, uy = u0x, u0y
+            u_out[k, 0] = ux
+            u_out[k, 1] = uy
+            active = 0
+            for q in range(m):  # as the shield kernel: the slack of each row, unscaled
+                active += is_active(ax[q], ay[q], bb[q], ux, uy)
+                excess[q] = -violation(ax[q], ay[q], bb[q], ux, uy) * (norm if q < n_cbf else 1.0)
+            n_active[k] = active
+            margin[k] = smallest(excess, m)
 
 
 def kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, radius):
@@ -345,34 +448,46 @@ def dense_rows(positions, velocities, mask, scheme, t_c, t_gain, sampled, gamma,
             b[e, i, j] = scheme_rhs(scheme, du, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s)
 
 
-@kernel
-def least_violation(a_hat, b_hat, mask, out):
-    """Exact ``min_u max_k (a_k . u - b_k)`` per robot from the dual LP's vertices, as
-    :func:`cbf_marl.qp._least_violation_chunk` (``-inf`` where unbounded)."""
-    n_robots, n_cols = mask.shape
-    for r in prange(n_robots):
-        best = -np.inf
-        for k in range(n_cols):
-            if not mask[r, k]:
-                continue
-            for q in range(k + 1, n_cols):
-                if not mask[r, q]:
-                    continue
-                valid, value = opposite_support(
-                    a_hat[r, k, 0], a_hat[r, k, 1], a_hat[r, q, 0], a_hat[r, q, 1], b_hat[r, k], b_hat[r, q]
-                )
+def rows_least_violation(ax, ay, bb, m):
+    """Exact ``min_u max_{k < m} (a_k . u - b_k)`` of unit rows from the dual LP's vertices
+    (:func:`opposite_support`, :func:`triple_support`), as
+    :func:`cbf_marl.backends.numpy._least_violation_chunk` (``-inf`` where unbounded)."""
+    best = -np.inf
+    for k in range(m):
+        for q in range(k + 1, m):
+            valid, value = opposite_support(ax[k], ay[k], ax[q], ay[q], bb[k], bb[q])
+            if valid:
+                best = max(best, value)
+            for w in range(q + 1, m):
+                valid, value = triple_support(ax[k], ay[k], ax[q], ay[q], ax[w], ay[w], bb[k], bb[q], bb[w])
                 if valid:
                     best = max(best, value)
-                for w in range(q + 1, n_cols):
-                    if not mask[r, w]:
-                        continue
-                    valid, value = triple_support(
-                        a_hat[r, k, 0], a_hat[r, k, 1], a_hat[r, q, 0], a_hat[r, q, 1], a_hat[r, w, 0],
-                        a_hat[r, w, 1], b_hat[r, k], b_hat[r, q], b_hat[r, w],
-                    )  # fmt: skip
-                    if valid:
-                        best = max(best, value)
-        out[r] = best
+    return best
+
+
+def take_rows(a, b, mask, r, ax, ay, bb):
+    """Robot r's applying rows of ``(R, M, 2)``, ``(R, M)``, ``mask (R, M)``, in order, into
+    ``ax``, ``ay``, ``bb``; returns their count."""
+    m = 0
+    for k in range(mask.shape[1]):
+        if mask[r, k]:
+            ax[m] = a[r, k, 0]
+            ay[m] = a[r, k, 1]
+            bb[m] = b[r, k]
+            m += 1
+    return m
+
+
+@kernel
+def least_violation(a_hat, b_hat, mask, out):
+    """:func:`rows_least_violation` of each robot's rows ``(R, M, 2)``, ``(R, M)``, ``mask``."""
+    n_robots, n_cols = mask.shape
+    for block in prange((n_robots + BLOCK - 1) // BLOCK):
+        ax = np.empty(n_cols)
+        ay = np.empty(n_cols)
+        bb = np.empty(n_cols)
+        for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+            out[r] = rows_least_violation(ax, ay, bb, take_rows(a_hat, b_hat, mask, r, ax, ay, bb))
 
 
 @kernel
@@ -992,55 +1107,62 @@ def centralized_qp(
 # ----- the relax fallback: damped Newton on each robot without a solution -----
 
 
-def relax_value(a_hat, b_hat, mask, weight, r, ux, uy, u0x, u0y):
-    """The relax objective ``F`` of robot r at ``u`` (rows in order, as the numpy path)."""
+def relax_value(ax, ay, bb, m, weight, ux, uy, u0x, u0y):
+    """The relax objective ``F`` at ``u`` of unit rows ``k < m`` (in order, as the numpy path)."""
     f, _, _, _, _, _ = relax_start(ux, uy, u0x, u0y)
-    for k in range(b_hat.shape[1]):
-        f = relax_penalty(f, relax_excess(a_hat[r, k, 0], a_hat[r, k, 1], b_hat[r, k], ux, uy, mask[r, k]), weight)
+    for k in range(m):
+        f = relax_penalty(f, relax_excess(ax[k], ay[k], bb[k], ux, uy, True), weight)
     return f
+
+
+def relax_rows(ax, ay, bb, m, weight, u0x, u0y):
+    """The minimiser of ``|u - u0|^2 + weight sum_{k < m} max(0, a_k . u - b_k)^2`` (unit rows):
+    :meth:`cbf_marl.backends.numpy.NumpyBackend.relax`'s damped Newton, step for step (a row
+    that does not apply adds exactly nothing there, so leaving it out gives the same bits)."""
+    ux = u0x
+    uy = u0y
+    for _ in range(RELAX_ITERATIONS):
+        f, g0, g1, h00, h01, h11 = relax_start(ux, uy, u0x, u0y)
+        for k in range(m):
+            excess = relax_excess(ax[k], ay[k], bb[k], ux, uy, True)
+            f = relax_penalty(f, excess, weight)
+            g0, g1, h00, h01, h11 = relax_row(ax[k], ay[k], excess, weight, g0, g1, h00, h01, h11)
+        d0, d1 = newton_2x2(h00, h01, h11, g0, g1)
+        slope = g0 * d0 + g1 * d1
+        size = 1.0
+        first = RELAX_HALVINGS - 1
+        for h in range(RELAX_HALVINGS):
+            trial = relax_value(ax, ay, bb, m, weight, ux + size * d0, uy + size * d1, u0x, u0y)
+            if trial <= f + ARMIJO * size * slope:
+                first = h
+                break
+            if h < RELAX_HALVINGS - 1:
+                size *= 0.5
+        nx = ux + size * d0
+        ny = uy + size * d1
+        same = first == 0
+        for k in range(m):
+            if not same:
+                break
+            before = relax_excess(ax[k], ay[k], bb[k], ux, uy, True) > 0.0
+            after = relax_excess(ax[k], ay[k], bb[k], nx, ny, True) > 0.0
+            same = before == after
+        tiny = max(abs(d0), abs(d1)) <= 1e-15 * (1.0 + max(abs(ux), abs(uy)))
+        ux = nx
+        uy = ny
+        if same or tiny:
+            break
+    return ux, uy
 
 
 @kernel
 def relax(u0, a_hat, b_hat, mask, weight, u_out):
-    """Each robot's minimiser of ``|u - u0|^2 + weight sum_k max(0, a_k . u - b_k)^2`` (unit
-    rows): :meth:`cbf_marl.backends.numpy.NumpyBackend.relax`'s damped Newton, step for step."""
-    n_robots, n_rows = b_hat.shape
-    for r in prange(n_robots):
-        u0x = u0[r, 0]
-        u0y = u0[r, 1]
-        ux = u0x
-        uy = u0y
-        for _ in range(RELAX_ITERATIONS):
-            f, g0, g1, h00, h01, h11 = relax_start(ux, uy, u0x, u0y)
-            for k in range(n_rows):
-                excess = relax_excess(a_hat[r, k, 0], a_hat[r, k, 1], b_hat[r, k], ux, uy, mask[r, k])
-                f = relax_penalty(f, excess, weight)
-                g0, g1, h00, h01, h11 = relax_row(a_hat[r, k, 0], a_hat[r, k, 1], excess, weight, g0, g1, h00, h01, h11)
-            d0, d1 = newton_2x2(h00, h01, h11, g0, g1)
-            slope = g0 * d0 + g1 * d1
-            size = 1.0
-            first = RELAX_HALVINGS - 1
-            for h in range(RELAX_HALVINGS):
-                if relax_value(a_hat, b_hat, mask, weight, r, ux + size * d0, uy + size * d1, u0x, u0y) <= (
-                    f + ARMIJO * size * slope
-                ):
-                    first = h
-                    break
-                if h < RELAX_HALVINGS - 1:
-                    size *= 0.5
-            nx = ux + size * d0
-            ny = uy + size * d1
-            same = first == 0
-            for k in range(n_rows):
-                if not same:
-                    break
-                before = relax_excess(a_hat[r, k, 0], a_hat[r, k, 1], b_hat[r, k], ux, uy, mask[r, k]) > 0.0
-                after = relax_excess(a_hat[r, k, 0], a_hat[r, k, 1], b_hat[r, k], nx, ny, mask[r, k]) > 0.0
-                same = before == after
-            tiny = max(abs(d0), abs(d1)) <= 1e-15 * (1.0 + max(abs(ux), abs(uy)))
-            ux = nx
-            uy = ny
-            if same or tiny:
-                break
-        u_out[r, 0] = ux
-        u_out[r, 1] = uy
+    """:func:`relax_rows` of each robot's rows ``(R, M, 2)``, ``(R, M)``, ``mask``."""
+    n_robots, n_cols = mask.shape
+    for block in prange((n_robots + BLOCK - 1) // BLOCK):
+        ax = np.empty(n_cols)
+        ay = np.empty(n_cols)
+        bb = np.empty(n_cols)
+        for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+            m = take_rows(a_hat, b_hat, mask, r, ax, ay, bb)
+            u_out[r, 0], u_out[r, 1] = relax_rows(ax, ay, bb, m, weight, u0[r, 0], u0[r, 1])

@@ -290,3 +290,56 @@ def test_compiled_held_closest_equals_numpy():
         np.testing.assert_array_equal(np.isinf(numba_out), np.isinf(numpy_out))
         checked += int(np.isfinite(numpy_out).sum())
     assert checked > 100
+
+
+def _squeezed(speed: float):
+    """Three robots on a line, the outer two closing on the middle one at ``speed``: under the
+    symmetric scheme the middle robot's two rows are antiparallel, its polygon a strip that is
+    empty once ``speed`` is large enough, by a least violation that grows with it."""
+    from cbf_marl.scenarios import CustomScenario
+
+    scenario = CustomScenario(
+        positions=((-0.2, 0.0), (0.0, 0.0), (0.2, 0.0)),
+        velocities=((speed, 0.0), (0.0, 0.0), (-speed, 0.0)),
+        cbf=make_scenario("paper_2d", gamma=1.0).cbf,
+    )
+    engine = RendezvousEngine(scenario, 1)
+    engine.reset([0])
+    return scenario, engine.sense()
+
+
+@pytest.mark.parametrize("target", [5e-7, 1e-3])
+@pytest.mark.parametrize("fallback", ["relax", "nominal"])
+def test_kernel_solves_the_empty_polygons_as_qp_solve(monkeypatch, target, fallback):
+    """The robots the fused step finds empty are solved in the kernel (``shield_empty``), not by
+    rows rebuilt in numpy: least violation, verdict, input and margin as the numpy reference, on
+    a polygon empty by less than ``tol`` (the relaxed projection: a solution) and by more (the
+    fallback). The closing speed giving a least violation of ``target`` is found by bisection."""
+    u_nom = np.array([[[0.0, 0.0], [0.3, 0.1], [0.0, 0.0]]])
+
+    def least(speed):
+        scenario, sensed = _squeezed(speed)
+        return CBFShield("symmetric", scenario.cbf, compute="numpy")(sensed, u_nom).result.max_violation[0, 1]
+
+    low, high = 0.0, 5.0
+    assert least(low) == 0.0 and least(high) > target
+    for _ in range(80):
+        mid = 0.5 * (low + high)
+        low, high = (mid, high) if least(mid) < target else (low, mid)
+    scenario, sensed = _squeezed(high)
+    ref = CBFShield("symmetric", scenario.cbf, compute="numpy", on_infeasible=fallback)(sensed, u_nom)
+    monkeypatch.setattr(CBFShield, "_subset_rows", lambda *a, **k: pytest.fail("rows rebuilt in numpy"))
+    fast = CBFShield("symmetric", scenario.cbf, compute="numba", on_infeasible=fallback)(sensed, u_nom)
+    assert ref.result.max_violation[0, 1] == pytest.approx(target, rel=1e-6)
+    np.testing.assert_array_equal(fast.result.feasible, ref.result.feasible)
+    assert bool(ref.result.feasible[0, 1]) == (target <= 1e-6)
+    np.testing.assert_allclose(fast.result.max_violation, ref.result.max_violation, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(fast.u, ref.u, atol=1e-9)
+    np.testing.assert_allclose(fast.margin, ref.margin, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(fast.result.n_active, ref.result.n_active)
+    assert fast.result.n_fallback == ref.result.n_fallback == int(target > 1e-6)
+    assert fast.result.fallback == ref.result.fallback
+    if target > 1e-6 and fallback == "nominal":
+        np.testing.assert_array_equal(fast.u[0, 1], u_nom[0, 1])
+    if target <= 1e-6:  # the input breaks its rows by no more than the least violation and round-off
+        assert -fast.margin[0, 1] <= 1.01 * target * (2 * scenario.cbf.t_gain / scenario.cbf.mass) + 1e-12

@@ -44,6 +44,27 @@ class FusedStep(NamedTuple):
     env_margin: np.ndarray | None
 
 
+class EmptyStep(NamedTuple):
+    """What :meth:`Backend.shield_empty` returns for the ``R`` robots it was given.
+
+    Attributes:
+        u: ``(R, 2)`` a solution where ``feasible``, else the fallback's input.
+        feasible: ``(R,)`` bool, the least worst violation is at most ``tol``.
+        least: ``(R,)`` the least worst violation of the unit rows, at least 0.
+        n_active: ``(R,)`` rows active at ``u``. margin: ``(R,)`` ``min_k (b_k - a_k . u)``
+            in the rows' own units.
+        solved: ``(R,)`` bool; False where the robot has more rows than the back end's exact
+            enumeration takes: the caller solves it (the other fields are unset there).
+    """
+
+    u: np.ndarray
+    feasible: np.ndarray
+    least: np.ndarray
+    n_active: np.ndarray
+    margin: np.ndarray
+    solved: np.ndarray
+
+
 class Advanced(NamedTuple):
     """What :meth:`Backend.advance` returns: one step of the double integrator (1).
 
@@ -173,6 +194,32 @@ class Backend(Protocol):
         sensing noise ``(B, N, N, 2)`` (or None), a sensing ``radius`` (``inf``: every robot) and
         input-limit rows ``(a (K, 2), b (K,))``; None if this back end has no fused step (the
         caller then builds the rows and calls :meth:`project`)."""
+        ...
+
+    def shield_empty(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        p_noise: np.ndarray | None,
+        v_noise: np.ndarray | None,
+        u_nominal: np.ndarray,
+        env_idx: np.ndarray,
+        robot_idx: np.ndarray,
+        *,
+        scheme: Scheme,
+        params: CBFParams,
+        radius: float,
+        limit_rows: tuple[np.ndarray, np.ndarray] | None,
+        tol: float,
+        fallback: str,
+        weight: float,
+    ) -> EmptyStep | None:
+        """The robots ``(env_idx[r], robot_idx[r])`` whose polygon :meth:`shield_step` (same
+        arguments) found empty, as :func:`cbf_marl.qp.solve` does them: the least worst
+        violation; within ``tol`` the input nearest ``u_nominal`` that breaks no row by more
+        (plus round-off), else ``fallback`` (``"relax"`` with ``weight``, or ``"nominal"``).
+        None if this back end has no such step (the caller builds their rows and calls
+        :func:`~cbf_marl.qp.solve`)."""
         ...
 
     def nearest_distance(self, positions: np.ndarray) -> np.ndarray:

@@ -562,6 +562,9 @@ class NumpyBackend:
     def shield_step(self, positions, velocities, p_noise, v_noise, u_nominal, *, scheme, params, radius, limit_rows):
         return None  # rows, then project: the shield composes them
 
+    def shield_empty(self, positions, velocities, p_noise, v_noise, u_nominal, env_idx, robot_idx, **kwargs):
+        return None  # no fused step, so no robots left from one
+
     def nearest_distance(self, positions):
         return pairwise_distance(positions).min(axis=-1)
 
