@@ -125,83 +125,11 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
     return ux, uy, True
 
 
-def robot_candidates(
-    positions, velocities, p_noise, v_noise, e, i, order, sorted_keys, cells, n_y, scheme, t_c, sampled, gamma, r_s,
-    cj, cpx, cpy, cvx, cvy, cd, cdd, cnx, cny, cbend, cb,
-):  # fmt: skip
-    """Robot i of env e: its candidates ``cj`` (every robot in order, or with a grid (``order``
-    not ``(0, 0)``) those of the 3 x 3 cells around its own), their relative position and
-    velocity (plus the sensing noise when ``p_noise`` is not ``(0, 0, 0, 2)``), distance
-    ``cd``, the frame of :func:`frame` (``cdd``, ``cnx``, ``cny``, ``cbend``) and the rows'
-    right-hand sides ``cb`` (unscaled) of scheme ``scheme``. Returns the number of candidates."""
-    n_agents = positions.shape[1]
-    vix = velocities[e, i, 0]
-    viy = velocities[e, i, 1]
-    pix = positions[e, i, 0]
-    piy = positions[e, i, 1]
-    n_c = 0
-    if order.shape[0] > 0:
-        for q in range(3):
-            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
-            for s in range(start, stop):
-                j = order[e, s]
-                cj[n_c] = j
-                cpx[n_c] = positions[e, j, 0] - pix
-                cpy[n_c] = positions[e, j, 1] - piy
-                cvx[n_c] = velocities[e, j, 0] - vix
-                cvy[n_c] = velocities[e, j, 1] - viy
-                n_c += 1
-    else:  # every robot a candidate, in order: a loop the compiler vectorizes
-        for j in range(n_agents):
-            cj[j] = j
-            cpx[j] = positions[e, j, 0] - pix
-            cpy[j] = positions[e, j, 1] - piy
-            cvx[j] = velocities[e, j, 0] - vix
-            cvy[j] = velocities[e, j, 1] - viy
-        n_c = n_agents
-    if p_noise.shape[0] > 0:
-        for c in range(n_c):
-            cpx[c] += p_noise[e, i, cj[c], 0]
-            cpy[c] += p_noise[e, i, cj[c], 1]
-            cvx[c] += v_noise[e, i, cj[c], 0]
-            cvy[c] += v_noise[e, i, cj[c], 1]
-    for c in range(n_c):  # no branches: the compiler vectorizes this loop
-        d = distance(cpx[c], cpy[c])
-        tiny = d < COINCIDENT  # as cbf.rows(on_coincident="fixed"): n = +-x, d = COINCIDENT
-        cd[c] = d
-        dd = COINCIDENT if tiny else d
-        nx, ny = unit(cpx[c], cpy[c], dd)
-        nx = (1.0 if cj[c] > i else -1.0) if tiny else nx
-        ny = 0.0 if tiny else ny
-        cdd[c], cnx[c], cny[c], cbend[c] = frame(cpx[c], cpy[c], cvx[c], cvy[c], dd, nx, ny, t_c, sampled)
-    scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, cbend, t_c, gamma, r_s, cb)
-    return n_c
-
-
-def robot_rows(cj, cd, cnx, cny, cb, n_c, i, radius, norm, lim_a, lim_b, ax, ay, bb):
-    """Robot i's unit rows into ``ax``, ``ay``, ``bb``: its candidates' within ``radius`` (not
-    itself), right-hand sides divided by the rows' common ``norm``, then the limit rows.
-    Returns ``(m, n_cbf)``: rows in all, CBF rows first."""
-    m = 0
-    for c in range(n_c):
-        if cj[c] != i and cd[c] <= radius:
-            ax[m] = cnx[c]
-            ay[m] = cny[c]
-            bb[m] = cb[c] / norm
-            m += 1
-    n_cbf = m
-    for q in range(lim_b.shape[0]):
-        ax[m] = lim_a[q, 0]
-        ay[m] = lim_a[q, 1]
-        bb[m] = lim_b[q]
-        m += 1
-    return m, n_cbf
-
-
 @kernel
 def shield(
     positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, t_gain, sampled, gamma, r_s, mass, radius,
-    lim_a, lim_b, order, sorted_keys, cells, n_y, u_out, empty, n_rows, n_active, margin, env_margin,
+    lim_a, lim_b, order, sorted_keys, cells, n_y, tol, max_rows, fallback, weight,
+    u_out, empty, feasible, least, n_rows, n_active, margin, env_margin,
 ):  # fmt: skip
     """Rows and QP of every robot of every env, fused (no ``(B, N, N)`` temporaries).
 
@@ -209,7 +137,11 @@ def shield(
     ``scheme``: a registry code (:attr:`cbf_marl.schemes.Scheme.code`). With a sensing radius,
     ``order``/``sorted_keys``/``cells`` are a uniform grid of cell size >= radius: robot i
     looks only at the 3 x 3 cells around its own; ``(0, 0)`` arrays mean every robot.
-    Outputs: ``u_out``, ``empty`` (polygon empty: left to the caller), ``n_rows``,
+    A robot whose polygon is empty is solved here as :func:`cbf_marl.qp.solve` does it
+    (:func:`solve_empty`: ``tol``; ``fallback`` 1 relax with ``weight``, 2 nominal) when it has
+    at most ``max_rows`` rows and ``fallback`` is not 0; else it is left to the caller.
+    Outputs: ``u_out``, ``empty`` (left to the caller), ``feasible``, ``least`` (the least
+    worst violation of the unit rows, 0 where the polygon is not empty), ``n_rows``,
     ``n_active``, ``margin`` (``min_k (b_k - a_k . u)`` in unscaled units), and, when
     ``env_margin`` has length B (N <= BLOCK: a block holds whole envs), each env's lowest (10)
     on the true state with ``u_out`` (:func:`env_centralized_margin`), in the same parallel
@@ -233,6 +165,7 @@ def shield(
         bb = np.empty(size)
         taken = np.empty(size, dtype=np.int64)
         excess = np.empty(size)
+        lifted = np.empty(size)
         # robot i's candidates j, then their pair terms: one branch-free loop the compiler vectorizes
         cj = np.empty(n_agents, dtype=np.int64)
         cpx = np.empty(n_agents)
@@ -249,10 +182,46 @@ def shield(
         for r in range(block * per_block, min(n_robots, (block + 1) * per_block)):
             e = r // n_agents
             i = r - e * n_agents
-            n_c = robot_candidates(
-                positions, velocities, p_noise, v_noise, e, i, order, sorted_keys, cells, n_y, scheme, t_c, sampled,
-                gamma, r_s, cj, cpx, cpy, cvx, cvy, cd, cdd, cnx, cny, cbend, cb,
-            )  # fmt: skip
+            vix = velocities[e, i, 0]
+            viy = velocities[e, i, 1]
+            pix = positions[e, i, 0]
+            piy = positions[e, i, 1]
+            n_c = 0
+            if use_grid:
+                for q in range(3):
+                    start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
+                    for s in range(start, stop):
+                        j = order[e, s]
+                        cj[n_c] = j
+                        cpx[n_c] = positions[e, j, 0] - pix
+                        cpy[n_c] = positions[e, j, 1] - piy
+                        cvx[n_c] = velocities[e, j, 0] - vix
+                        cvy[n_c] = velocities[e, j, 1] - viy
+                        n_c += 1
+            else:  # every robot a candidate, in order: a loop the compiler vectorizes
+                for j in range(n_agents):
+                    cj[j] = j
+                    cpx[j] = positions[e, j, 0] - pix
+                    cpy[j] = positions[e, j, 1] - piy
+                    cvx[j] = velocities[e, j, 0] - vix
+                    cvy[j] = velocities[e, j, 1] - viy
+                n_c = n_agents
+            if noisy:
+                for c in range(n_c):
+                    cpx[c] += p_noise[e, i, cj[c], 0]
+                    cpy[c] += p_noise[e, i, cj[c], 1]
+                    cvx[c] += v_noise[e, i, cj[c], 0]
+                    cvy[c] += v_noise[e, i, cj[c], 1]
+            for c in range(n_c):  # no branches: the compiler vectorizes this loop
+                d = distance(cpx[c], cpy[c])
+                tiny = d < COINCIDENT  # as cbf.rows(on_coincident="fixed"): n = +-x, d = COINCIDENT
+                cd[c] = d
+                dd = COINCIDENT if tiny else d
+                nx, ny = unit(cpx[c], cpy[c], dd)
+                nx = (1.0 if cj[c] > i else -1.0) if tiny else nx
+                ny = 0.0 if tiny else ny
+                cdd[c], cnx[c], cny[c], cbend[c] = frame(cpx[c], cpy[c], cvx[c], cvy[c], dd, nx, ny, t_c, sampled)
+            scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, cbend, t_c, gamma, r_s, cb)
             if reuse:
                 start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
                 for j in range(i + 1, n_agents):
@@ -263,8 +232,27 @@ def shield(
                     pairs[4, start + j] = cvx[j]
                     pairs[5, start + j] = cvy[j]
                     pairs[6, start + j] = cbend[j]
-            m, n_cbf = robot_rows(cj, cd, cnx, cny, cb, n_c, i, radius, norm, lim_a, lim_b, ax, ay, bb)
+            m = 0
+            for c in range(n_c):
+                if cj[c] != i and cd[c] <= radius:
+                    ax[m] = cnx[c]
+                    ay[m] = cny[c]
+                    bb[m] = cb[c] / norm
+                    m += 1
+            n_cbf = m
+            for q in range(n_lim):
+                ax[m] = lim_a[q, 0]
+                ay[m] = lim_a[q, 1]
+                bb[m] = lim_b[q]
+                m += 1
             ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken, excess)
+            feasible[e, i] = found
+            least[e, i] = 0.0
+            if not found and fallback > 0 and m <= max_rows:  # no solution: as qp.solve does it
+                ux, uy, feasible[e, i], least[e, i] = solve_empty(
+                    ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], tol, fallback, weight, lifted, taken, excess
+                )
+                found = True
             u_out[e, i, 0] = ux
             u_out[e, i, 1] = uy
             empty[e, i] = not found
@@ -285,82 +273,31 @@ def shield(
                 env_margin[e] = lowest
 
 
-@kernel
-def shield_empty(
-    positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, t_gain, sampled, gamma, r_s, mass, radius,
-    lim_a, lim_b, order, sorted_keys, cells, n_y, env_idx, robot_idx, tol, max_rows, fallback, weight,
-    u_out, feasible, least, n_active, margin, solved,
-):  # fmt: skip
-    """The robots ``(env_idx[k], robot_idx[k])`` whose polygon :func:`shield` (same arguments up
-    to ``n_y``) found empty, as :func:`cbf_marl.qp.solve` does them: their rows again, the least
-    worst violation ``least[k]`` (:func:`rows_least_violation`, at least 0); at most ``tol``: a
-    solution, the input nearest ``u_nom`` that breaks no row by more than it plus round-off
-    (``tol`` where that polygon is still empty); else none (``feasible[k]`` False) and the
-    fallback: ``fallback`` 1 :func:`relax_rows` with ``weight``, 2 ``u_nom``. Then ``n_active``
-    and ``margin`` at the input. ``solved[k]`` False: more than ``max_rows`` rows, left to the
-    caller (whose least violation goes by constraint generation or HiGHS there)."""
-    n_agents = positions.shape[1]
-    size = n_agents - 1 + lim_b.shape[0]
-    norm = 2.0 * t_gain / mass
-    n = env_idx.shape[0]
-    for block in prange((n + BLOCK - 1) // BLOCK):
-        ax = np.empty(size)
-        ay = np.empty(size)
-        bb = np.empty(size)
-        lifted = np.empty(size)
-        taken = np.empty(size, dtype=np.int64)
-        excess = np.empty(size)
-        cj = np.empty(n_agents, dtype=np.int64)
-        cpx = np.empty(n_agents)
-        cpy = np.empty(n_agents)
-        cvx = np.empty(n_agents)
-        cvy = np.empty(n_agents)
-        cd = np.empty(n_agents)
-        cdd = np.empty(n_agents)
-        cnx = np.empty(n_agents)
-        cny = np.empty(n_agents)
-        cbend = np.empty(n_agents)
-        cb = np.empty(n_agents)
-        for k in range(block * BLOCK, min(n, (block + 1) * BLOCK)):
-            e = env_idx[k]
-            i = robot_idx[k]
-            n_c = robot_candidates(
-                positions, velocities, p_noise, v_noise, e, i, order, sorted_keys, cells, n_y, scheme, t_c, sampled,
-                gamma, r_s, cj, cpx, cpy, cvx, cvy, cd, cdd, cnx, cny, cbend, cb,
-            )  # fmt: skip
-            m, n_cbf = robot_rows(cj, cd, cnx, cny, cb, n_c, i, radius, norm, lim_a, lim_b, ax, ay, bb)
-            solved[k] = m <= max_rows
-            if m > max_rows:
-                continue
-            u0x = u_nom[e, i, 0]
-            u0y = u_nom[e, i, 1]
-            worst = max(rows_least_violation(ax, ay, bb, m), 0.0)
-            least[k] = worst
-            feasible[k] = worst <= tol
-            if worst <= tol:  # empty by round-off: rows relaxed by what they need
-                largest = 0.0
-                for q in range(m):
-                    largest = max(largest, abs(bb[q]))
-                relax = min(tol, worst + round_off(u0x, u0y, largest))
-                for q in range(m):
-                    lifted[q] = bb[q] + relax
-                ux, uy, found = project(ax, ay, lifted, m, u0x, u0y, taken, excess)
-                if not found:
-                    for q in range(m):
-                        lifted[q] = bb[q] + tol
-                    ux, uy, found = project(ax, ay, lifted, m, u0x, u0y, taken, excess)
-            elif fallback == 1:
-                ux, uy = relax_rows(ax, ay, bb, m, weight, u0x, u0y)
-            else:
-                ux, uy = u0x, u0y
-            u_out[k, 0] = ux
-            u_out[k, 1] = uy
-            active = 0
-            for q in range(m):  # as the shield kernel: the slack of each row, unscaled
-                active += is_active(ax[q], ay[q], bb[q], ux, uy)
-                excess[q] = -violation(ax[q], ay[q], bb[q], ux, uy) * (norm if q < n_cbf else 1.0)
-            n_active[k] = active
-            margin[k] = smallest(excess, m)
+def solve_empty(ax, ay, bb, m, u0x, u0y, tol, fallback, weight, lifted, taken, excess):
+    """A robot whose unit rows ``k < m`` leave no input, as :func:`cbf_marl.qp.solve` does it:
+    the least worst violation (:func:`rows_least_violation`, at least 0); at most ``tol``, a
+    solution: the input nearest ``u0`` that breaks no row by more than it plus round-off (by
+    ``tol`` where that polygon is still empty), as :func:`cbf_marl.qp._project_relaxed`; else
+    none, and the fallback's input: ``fallback`` 1 :func:`relax_rows` with ``weight``, 2 ``u0``.
+    Returns ``(ux, uy, feasible, least)``; ``lifted``, ``taken``, ``excess``: scratch."""
+    worst = max(rows_least_violation(ax, ay, bb, m), 0.0)
+    if worst > tol:
+        if fallback == 1:
+            ux, uy = relax_rows(ax, ay, bb, m, weight, u0x, u0y)
+            return ux, uy, False, worst
+        return u0x, u0y, False, worst
+    largest = 0.0
+    for k in range(m):
+        largest = max(largest, abs(bb[k]))
+    relax = min(tol, worst + round_off(u0x, u0y, largest))
+    for k in range(m):
+        lifted[k] = bb[k] + relax
+    ux, uy, found = project(ax, ay, lifted, m, u0x, u0y, taken, excess)
+    if not found:
+        for k in range(m):
+            lifted[k] = bb[k] + tol
+        ux, uy, found = project(ax, ay, lifted, m, u0x, u0y, taken, excess)
+    return ux, uy, True, worst
 
 
 def kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, radius):

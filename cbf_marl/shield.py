@@ -320,31 +320,43 @@ class CBFShield:
         return out
 
     def _call_fused(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput | None:
-        """The back end's fused step for every robot (None if it has none); robots with an
-        empty polygon go through :func:`qp.solve`."""
+        """The back end's fused step for every robot (None if it has none); the robots it
+        leaves (an empty polygon it did not solve) go through :func:`qp.solve`."""
         n_envs, n_agents = u_nominal.shape[:2]
         radius = np.inf if self.neighbors is None else float(self.neighbors)
         step = self.backend.shield_step(
             sensed.positions, sensed.velocities, sensed.p_noise, sensed.v_noise, u_nominal,
             scheme=schemes.get(self.scheme), params=self.params, radius=radius, limit_rows=self._limit_rows,
+            tol=self.tol, fallback=self.on_infeasible, weight=qp.RELAX_WEIGHT,
         )  # fmt: skip
         if step is None:
             return None
-        u, empty, n_rows, n_active, margin, env_margin = step
-        feasible = np.ones((n_envs, n_agents), dtype=bool)
-        max_violation = np.zeros((n_envs, n_agents))
-        status = np.zeros((n_envs, n_agents), dtype=np.int8)
-        fallback, n_fallback = None, 0
-        env_idx, robot_idx = np.nonzero(empty) if empty.any() else (np.zeros(0, dtype=np.intp),) * 2
-        if env_idx.size:  # empty polygons: exact least violation and fallback
-            sub, sub_margin = self._solve_empty(sensed, u_nominal, env_idx, robot_idx, radius)
+        u, empty, feasible, max_violation, n_rows, n_active, margin, env_margin = step
+        status = np.zeros((n_envs, n_agents), dtype=np.int8)  # qp.Status.OPTIMAL
+        n_fallback, fallback = 0, None
+        if not feasible.all():  # the back end's fallback, and the robots it left
+            status[~feasible] = qp.Status.INFEASIBLE
+            n_fallback = int((~feasible).sum())
+            fallback = self.on_infeasible
+        if n_fallback and empty.any():  # polygons the back end left: exact least violation and fallback
+            env_idx, robot_idx = np.nonzero(empty)
+            n_fallback -= env_idx.size
+            rows = self._subset_rows(sensed, env_idx, robot_idx)
+            try:
+                sub = self._solve(u_nominal[env_idx, robot_idx], rows)
+            except InfeasibleQPError as error:
+                robots: list[tuple[int, ...]] = [(int(env_idx[r]), int(robot_idx[r])) for (r,) in error.robots]
+                raise InfeasibleQPError(
+                    f"no input satisfies the CBF rows of {len(robots)} robot(s) (env, robot): {robots[:10]}", robots
+                ) from error
             u[env_idx, robot_idx] = sub.u
             feasible[env_idx, robot_idx] = sub.feasible
             max_violation[env_idx, robot_idx] = sub.max_violation
             n_active[env_idx, robot_idx] = sub.n_active
             status[env_idx, robot_idx] = sub.status
-            margin[env_idx, robot_idx] = sub_margin
-            fallback, n_fallback = sub.fallback, sub.n_fallback
+            margin[env_idx, robot_idx] = _margin(rows, sub.u)
+            n_fallback += sub.n_fallback
+            fallback = self.on_infeasible if n_fallback else None
             if env_margin is not None:  # these envs' inputs changed: their (10) again
                 envs = np.unique(env_idx)
                 env_margin[envs] = cbf.centralized_margin(
@@ -364,46 +376,6 @@ class CBFShield:
         out = ShieldOutput(u, u_nominal, result, margin, ~feasible, build=lambda: self.constraints(sensed))
         out.centralized_margin = env_margin
         return out
-
-    def _solve_empty(
-        self, sensed: Sensed, u_nominal: np.ndarray, env_idx: np.ndarray, robot_idx: np.ndarray, radius: float
-    ) -> tuple[qp.QPResult, np.ndarray]:
-        """The robots ``(env_idx[r], robot_idx[r])`` whose polygon the fused step found empty, as
-        :func:`qp.solve` does them: ``(QPResult (R, ...), margin (R,))``. The back end's
-        :meth:`~cbf_marl.backends.base.Backend.shield_empty` where it has one; the robots it
-        leaves (and every robot without it) through their rows and :func:`qp.solve`."""
-        n = env_idx.size
-        step = self.backend.shield_empty(
-            sensed.positions, sensed.velocities, sensed.p_noise, sensed.v_noise, u_nominal, env_idx, robot_idx,
-            scheme=schemes.get(self.scheme), params=self.params, radius=radius, limit_rows=self._limit_rows,
-            tol=self.tol, fallback=self.on_infeasible, weight=qp.RELAX_WEIGHT,
-        )  # fmt: skip
-        if step is None:
-            u, feasible, least = np.empty((n, 2)), np.empty(n, dtype=bool), np.empty(n)
-            n_active, margin, solved = np.empty(n, dtype=np.int64), np.empty(n), np.zeros(n, dtype=bool)
-        else:
-            u, feasible, least, n_active, margin, solved = step
-        status = np.where(feasible, qp.Status.OPTIMAL, qp.Status.INFEASIBLE).astype(np.int8)
-        n_rows = np.zeros(n, dtype=np.int64)  # not read: the fused step counted the rows
-        left = np.flatnonzero(~solved)
-        fallback = self.on_infeasible if (solved & ~feasible).any() else None
-        n_fallback = int((solved & ~feasible).sum())
-        if left.size:
-            rows = self._subset_rows(sensed, env_idx[left], robot_idx[left])
-            try:
-                sub = self._solve(u_nominal[env_idx[left], robot_idx[left]], rows)
-            except InfeasibleQPError as error:
-                robots: list[tuple[int, ...]] = [
-                    (int(env_idx[left[r]]), int(robot_idx[left[r]])) for (r,) in error.robots
-                ]
-                raise InfeasibleQPError(
-                    f"no input satisfies the CBF rows of {len(robots)} robot(s) (env, robot): {robots[:10]}", robots
-                ) from error
-            u[left], feasible[left], least[left] = sub.u, sub.feasible, sub.max_violation
-            n_active[left], status[left], margin[left] = sub.n_active, sub.status, _margin(rows, sub.u)
-            fallback, n_fallback = fallback or sub.fallback, n_fallback + sub.n_fallback
-        result = qp.QPResult(u, feasible, least, n_rows, n_active, status, fallback, n_fallback)
-        return result, margin
 
     def _subset_rows(self, sensed: Sensed, env_idx: np.ndarray, robot_idx: np.ndarray) -> Constraints:
         """Rows of the robots ``(env_idx[r], robot_idx[r])`` only, ``(R, N)`` candidates each."""

@@ -21,7 +21,6 @@ METHODS = (
     "project",
     "least_violation",
     "shield_step",
-    "shield_empty",
     "nearest_distance",
     "nearest_held",
     "held_closest",

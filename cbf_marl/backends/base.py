@@ -27,8 +27,13 @@ class FusedStep(NamedTuple):
     """What :meth:`Backend.shield_step` returns for every robot of every env.
 
     Attributes:
-        u: ``(B, N, 2)`` each robot's QP solution (not a solution where ``empty``).
-        empty: ``(B, N)`` bool, the robot's polygon is empty: the caller solves it exactly.
+        u: ``(B, N, 2)`` each robot's QP solution, or its fallback's input where it has none
+            (not set where ``empty``).
+        empty: ``(B, N)`` bool, the robot's polygon is empty and the back end left it to the
+            caller (more rows than its exact least violation takes, or a fallback it has not).
+        feasible: ``(B, N)`` bool, a solution within ``tol`` (False where ``empty``).
+        least: ``(B, N)`` the least worst violation of the unit rows (0 where the polygon is
+            not empty; not set where ``empty``).
         n_rows: ``(B, N)`` rows of each robot (CBF rows within the radius, then limit rows).
         n_active: ``(B, N)`` rows active at ``u`` (within :data:`cbf_marl._formulas.ACTIVE`).
         margin: ``(B, N)`` ``min_k (b_k - a_k . u)`` in the rows' own units (``inf`` with none).
@@ -38,31 +43,12 @@ class FusedStep(NamedTuple):
 
     u: np.ndarray
     empty: np.ndarray
+    feasible: np.ndarray
+    least: np.ndarray
     n_rows: np.ndarray
     n_active: np.ndarray
     margin: np.ndarray
     env_margin: np.ndarray | None
-
-
-class EmptyStep(NamedTuple):
-    """What :meth:`Backend.shield_empty` returns for the ``R`` robots it was given.
-
-    Attributes:
-        u: ``(R, 2)`` a solution where ``feasible``, else the fallback's input.
-        feasible: ``(R,)`` bool, the least worst violation is at most ``tol``.
-        least: ``(R,)`` the least worst violation of the unit rows, at least 0.
-        n_active: ``(R,)`` rows active at ``u``. margin: ``(R,)`` ``min_k (b_k - a_k . u)``
-            in the rows' own units.
-        solved: ``(R,)`` bool; False where the robot has more rows than the back end's exact
-            enumeration takes: the caller solves it (the other fields are unset there).
-    """
-
-    u: np.ndarray
-    feasible: np.ndarray
-    least: np.ndarray
-    n_active: np.ndarray
-    margin: np.ndarray
-    solved: np.ndarray
 
 
 class Advanced(NamedTuple):
@@ -189,37 +175,16 @@ class Backend(Protocol):
         params: CBFParams,
         radius: float,
         limit_rows: tuple[np.ndarray, np.ndarray] | None,
-    ) -> FusedStep | None:
-        """Rows of ``scheme`` and every robot's QP in one pass, from the state ``(B, N, 2)`` with
-        sensing noise ``(B, N, N, 2)`` (or None), a sensing ``radius`` (``inf``: every robot) and
-        input-limit rows ``(a (K, 2), b (K,))``; None if this back end has no fused step (the
-        caller then builds the rows and calls :meth:`project`)."""
-        ...
-
-    def shield_empty(
-        self,
-        positions: np.ndarray,
-        velocities: np.ndarray,
-        p_noise: np.ndarray | None,
-        v_noise: np.ndarray | None,
-        u_nominal: np.ndarray,
-        env_idx: np.ndarray,
-        robot_idx: np.ndarray,
-        *,
-        scheme: Scheme,
-        params: CBFParams,
-        radius: float,
-        limit_rows: tuple[np.ndarray, np.ndarray] | None,
         tol: float,
         fallback: str,
         weight: float,
-    ) -> EmptyStep | None:
-        """The robots ``(env_idx[r], robot_idx[r])`` whose polygon :meth:`shield_step` (same
-        arguments) found empty, as :func:`cbf_marl.qp.solve` does them: the least worst
-        violation; within ``tol`` the input nearest ``u_nominal`` that breaks no row by more
-        (plus round-off), else ``fallback`` (``"relax"`` with ``weight``, or ``"nominal"``).
-        None if this back end has no such step (the caller builds their rows and calls
-        :func:`~cbf_marl.qp.solve`)."""
+    ) -> FusedStep | None:
+        """Rows of ``scheme`` and every robot's QP in one pass, from the state ``(B, N, 2)`` with
+        sensing noise ``(B, N, N, 2)`` (or None), a sensing ``radius`` (``inf``: every robot) and
+        input-limit rows ``(a (K, 2), b (K,))``; robots without a solution as
+        :func:`cbf_marl.qp.solve` does them (``tol``, the ``on_infeasible`` ``fallback``, the
+        relax ``weight``) or left to the caller (``empty``). None if this back end has no fused
+        step (the caller then builds the rows and calls :meth:`project`)."""
         ...
 
     def nearest_distance(self, positions: np.ndarray) -> np.ndarray:

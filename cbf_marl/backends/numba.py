@@ -13,7 +13,7 @@ import numpy as np
 
 from cbf_marl import _compiled
 from cbf_marl._compiled import GRID_MIN_AGENTS, grid
-from cbf_marl.backends.base import Advanced, CentralizedStep, EmptyStep, FusedStep
+from cbf_marl.backends.base import Advanced, CentralizedStep, FusedStep
 from cbf_marl.backends.numpy import ENUMERATE_MAX_ROWS, least_violation_generated
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
@@ -32,25 +32,8 @@ def _flat(*arrays: np.ndarray) -> list[np.ndarray]:
     return [np.ascontiguousarray(x, dtype=np.float64).reshape(-1, *x.shape[-2:]) for x in arrays]
 
 
-_KERNEL_FALLBACKS = {"relax": 1, "nominal": 2}  # the shield_empty kernel's fallback codes
-
-
-def _shield_arguments(positions, velocities, p_noise, v_noise, u_nominal, scheme, params, radius, limit_rows):
-    """The ``shield`` and ``shield_empty`` kernels' first arguments (state, noise, nominal
-    inputs, scheme, parameters, radius, limit rows, grid), and the candidates of a robot. With a
-    finite radius, no noise and at least :data:`~cbf_marl._compiled.GRID_MIN_AGENTS` robots,
-    each robot looks up its candidates in a uniform grid of cell size ``radius``."""
-    n_agents = u_nominal.shape[1]
-    cells, candidates = _NO_GRID, n_agents
-    if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
-        cells, candidates = grid(positions, radius), min(n_agents, 32)  # about the neighbours in 3 x 3 cells
-    arguments = (
-        np.ascontiguousarray(positions), np.ascontiguousarray(velocities),
-        _NO_NOISE if p_noise is None else p_noise, _NO_NOISE if v_noise is None else v_noise,
-        np.ascontiguousarray(u_nominal, dtype=np.float64), scheme.code, *params.terms(),
-        float(radius), *(limit_rows or _NO_LIMITS), *cells,
-    )  # fmt: skip
-    return arguments, candidates
+_KERNEL_FALLBACKS = {"relax": 1, "nominal": 2}
+"""The fallbacks the shield kernel applies itself, by code (0: it leaves the robot to the caller)."""
 
 
 class NumbaBackend:
@@ -123,47 +106,38 @@ class NumbaBackend:
         params: CBFParams,
         radius: float,
         limit_rows: tuple[np.ndarray, np.ndarray] | None,
+        tol: float,
+        fallback: str,
+        weight: float,
     ) -> FusedStep:
-        """The ``shield`` kernel (candidates from a grid as :func:`_shield_arguments` says); the
-        env margin comes with the step up to ``_kernel_source.BLOCK`` robots (a block holds
-        whole envs)."""
+        """The ``shield`` kernel. With a finite radius, no noise and at least
+        :data:`~cbf_marl._compiled.GRID_MIN_AGENTS` robots, each robot looks up its candidates in
+        a uniform grid of cell size ``radius``; the env margin comes with the step up to
+        ``_kernel_source.BLOCK`` robots (a block holds whole envs). Robots without a solution
+        are solved in the kernel for the fallbacks ``"relax"`` and ``"nominal"`` and up to
+        :data:`~cbf_marl.backends.numpy.ENUMERATE_MAX_ROWS` rows; the others are left ``empty``."""
         n_envs, n_agents = u_nominal.shape[:2]
         u = np.empty((n_envs, n_agents, 2))
         empty = np.empty((n_envs, n_agents), dtype=np.bool_)
+        feasible = np.empty((n_envs, n_agents), dtype=np.bool_)
+        least = np.empty((n_envs, n_agents))
         n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
         n_active = np.empty((n_envs, n_agents), dtype=np.int64)
         margin = np.empty((n_envs, n_agents))
         env_margin = np.empty(n_envs if n_agents <= _compiled.BLOCK else 0)
-        arguments, candidates = _shield_arguments(
-            positions, velocities, p_noise, v_noise, u_nominal, scheme, params, radius, limit_rows
-        )
-        kernel = self._kernel("shield", n_envs * n_agents * candidates)
-        kernel(*arguments, u, empty, n_rows, n_active, margin, env_margin)
-        return FusedStep(u, empty, n_rows, n_active, margin, env_margin if env_margin.size else None)
-
-    def shield_empty(
-        self, positions, velocities, p_noise, v_noise, u_nominal, env_idx, robot_idx, *, scheme, params, radius,
-        limit_rows, tol, fallback, weight,
-    ):  # fmt: skip
-        """The ``shield_empty`` kernel, for the fallbacks ``"relax"`` and ``"nominal"`` (others:
-        None); a robot with more than :data:`~cbf_marl.backends.numpy.ENUMERATE_MAX_ROWS` rows
-        is left unsolved."""
-        if fallback not in _KERNEL_FALLBACKS:
-            return None
-        n = env_idx.size
-        u = np.empty((n, 2))
-        feasible = np.empty(n, dtype=np.bool_)
-        least, margin = np.empty(n), np.empty(n)
-        n_active = np.empty(n, dtype=np.int64)
-        solved = np.empty(n, dtype=np.bool_)
-        arguments, candidates = _shield_arguments(
-            positions, velocities, p_noise, v_noise, u_nominal, scheme, params, radius, limit_rows
-        )
-        self._kernel("shield_empty", n * candidates**3 // 6)(  # the least violation's triples
-            *arguments, env_idx.astype(np.int64), robot_idx.astype(np.int64), float(tol), ENUMERATE_MAX_ROWS,
-            _KERNEL_FALLBACKS[fallback], float(weight), u, feasible, least, n_active, margin, solved,
+        cells, candidates = _NO_GRID, n_agents
+        if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
+            cells, candidates = grid(positions, radius), min(n_agents, 32)  # about the neighbours in 3 x 3 cells
+        self._kernel("shield", n_envs * n_agents * candidates)(
+            np.ascontiguousarray(positions), np.ascontiguousarray(velocities),
+            _NO_NOISE if p_noise is None else p_noise, _NO_NOISE if v_noise is None else v_noise,
+            np.ascontiguousarray(u_nominal, dtype=np.float64), scheme.code, *params.terms(),
+            float(radius), *(limit_rows or _NO_LIMITS), *cells,
+            float(tol), ENUMERATE_MAX_ROWS, _KERNEL_FALLBACKS.get(fallback, 0), float(weight),
+            u, empty, feasible, least, n_rows, n_active, margin, env_margin,
         )  # fmt: skip
-        return EmptyStep(u, feasible, least, n_active, margin, solved)
+        env_margin_out = env_margin if env_margin.size else None
+        return FusedStep(u, empty, feasible, least, n_rows, n_active, margin, env_margin_out)
 
     def nearest_distance(self, positions):
         (flat,) = _flat(positions)

@@ -559,11 +559,8 @@ class NumpyBackend:
             out[part] = relax_damped_newton(u0[part], a_hat[part], b_hat[part], mask[part], weight)
         return out
 
-    def shield_step(self, positions, velocities, p_noise, v_noise, u_nominal, *, scheme, params, radius, limit_rows):
+    def shield_step(self, positions, velocities, p_noise, v_noise, u_nominal, **options):
         return None  # rows, then project: the shield composes them
-
-    def shield_empty(self, positions, velocities, p_noise, v_noise, u_nominal, env_idx, robot_idx, **kwargs):
-        return None  # no fused step, so no robots left from one
 
     def nearest_distance(self, positions):
         return pairwise_distance(positions).min(axis=-1)
