@@ -86,9 +86,8 @@ def plot_margins(margins: dict, path: Path, dt: float, kind: str = "centralized"
 
     schemes = sorted({s for s, _ in margins}, key=SCHEMES.index)
     gammas = sorted({g for _, g in margins})
-    fig, axes = plt.subplots(
-        len(schemes), len(gammas), figsize=(4 * len(gammas), 2.8 * len(schemes)), sharex=True, squeeze=False
-    )
+    width, height = 4 * len(gammas), 2.8 * len(schemes)
+    fig, axes = plt.subplots(len(schemes), len(gammas), figsize=(width, height), sharex=True, squeeze=False)
     for r, scheme in enumerate(schemes):
         for c, gamma in enumerate(gammas):
             ax = axes[r, c]
@@ -103,7 +102,9 @@ def plot_margins(margins: dict, path: Path, dt: float, kind: str = "centralized"
                 ax.set_ylabel(MARGIN_LABELS[kind][0], fontsize=8)
             if r == len(schemes) - 1:
                 ax.set_xlabel("time (s)")
-    fig.suptitle(f"{MARGIN_LABELS[kind][1]}, every trial overlaid")
-    fig.tight_layout()
+    fig.suptitle(f"{MARGIN_LABELS[kind][1]}, every trial overlaid", y=1 - 0.2 / height)
+    # margins fixed in inches: tight_layout measures every tick label of the 24 panels, 40 % of the figure's time
+    fig.subplots_adjust(left=0.8 / width, right=1 - 0.15 / width, bottom=0.5 / height, top=1 - 0.75 / height,
+                        hspace=0.3, wspace=0.22)  # fmt: skip
     fig.savefig(path, dpi=110)
     plt.close(fig)
