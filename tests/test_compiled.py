@@ -311,7 +311,7 @@ def _squeezed(speed: float):
 @pytest.mark.parametrize("target", [5e-7, 1e-3])
 @pytest.mark.parametrize("fallback", ["relax", "nominal"])
 def test_kernel_solves_the_empty_polygons_as_qp_solve(monkeypatch, target, fallback):
-    """The robots the fused step finds empty are solved in the kernel (``shield_empty``), not by
+    """The robots the fused step finds empty are solved in the shield kernel (``solve_empty``), not by
     rows rebuilt in numpy: least violation, verdict, input and margin as the numpy reference, on
     a polygon empty by less than ``tol`` (the relaxed projection: a solution) and by more (the
     fallback). The closing speed giving a least violation of ``target`` is found by bisection."""
