@@ -212,6 +212,13 @@ def one_thread_environment():
             os.environ.pop(key, None)
 
 
+def compiled_before(name: str) -> bool:
+    """Whether numba's on-disk cache holds kernel ``name`` of the current kernel module (an
+    earlier run compiled it): a hint for what to compile ahead, never read for correctness."""
+    path = Path(kernels().__file__ or "")
+    return any((path.parent / "__pycache__").glob(f"{path.stem}.{name}-*.nbi"))
+
+
 def pick(name: str, work: int):
     """Kernel ``name``, parallel when ``work`` (pair evaluations) reaches :data:`PARALLEL_MIN_WORK`."""
     module = kernels()

@@ -343,3 +343,12 @@ def test_kernel_solves_the_empty_polygons_as_qp_solve(monkeypatch, target, fallb
         np.testing.assert_array_equal(fast.u[0, 1], u_nom[0, 1])
     if target <= 1e-6:  # the input breaks its rows by no more than the least violation and round-off
         assert -fast.margin[0, 1] <= 1.01 * target * (2 * scenario.cbf.t_gain / scenario.cbf.mass) + 1e-12
+
+
+def test_compiled_before_reads_the_kernel_cache():
+    """The warm-up's hint: a kernel that has run is in numba's cache, a name that is no kernel is not."""
+    from cbf_marl.experiments.runner import run_episodes
+
+    run_episodes(make_scenario("paper_2d"), "asymmetric", seeds=[0], steps=1)
+    assert _compiled.compiled_before("shield") and _compiled.compiled_before("advance")
+    assert not _compiled.compiled_before("no_such_kernel")

@@ -43,7 +43,7 @@ from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.experiments.tables import config_record, markdown_table, wilson_interval, write_csv
 from cbf_marl.params import collision_limit
 from cbf_marl.scenarios import PERTURBATIONS, Scenario, make_scenario
-from cbf_marl.shield import CBFShield, ShieldedEngine
+from cbf_marl.shield import CENTRALIZED, CBFShield, ShieldedEngine
 
 
 @dataclass
@@ -484,6 +484,30 @@ def _versions() -> dict[str, str]:
     return versions
 
 
+def _compile_centralized(compute: str) -> None:
+    """Two steps of the centralized QP's column (a process of its own in :func:`_warm_up`)."""
+    run_episodes(make_scenario("paper_2d"), "centralized", seeds=[0], steps=2, compute=compute, cost_every=1)
+
+
+def _warm_up(config: ReproduceConfig) -> None:
+    """Compile (or load) the kernels before the workers start, so that they load them from the
+    cache instead of each compiling them: the filter's in this process and, when the cache does
+    not hold it yet, the centralized QP's in a second process at the same time (numba compiles
+    in one thread; on an empty cache 14 s and 9 s, one after the other 23 s)."""
+    import multiprocessing
+
+    helper = None
+    centralized = config.cost_every or CENTRALIZED in config.schemes
+    compiled = _compiled.HAVE_NUMBA and config.run.compute != "numpy"
+    if centralized and compiled and not _compiled.compiled_before("centralized_qp"):
+        context = multiprocessing.get_context("spawn")
+        helper = context.Process(target=_compile_centralized, args=(config.run.compute,))
+        helper.start()
+    run_episodes(make_scenario("paper_2d"), "symmetric", seeds=[0], steps=2, compute=config.run.compute)
+    if helper is not None:
+        helper.join()
+
+
 @dataclass
 class _Meanwhile:
     """The main process's own work (figures, tables), done while the executor's workers run the
@@ -518,8 +542,8 @@ def reproduce(config: ReproduceConfig) -> dict:
     table_chunks = table3_chunks(config)
     sweep_chunks = sensitivity_chunks(config) + perturbation_chunks(config) if config.sweep else []
     chunks = table_chunks + sweep_chunks
-    progress.say("warming up the compute back end (numba compiles its kernels on a first run: a few seconds)")
-    run_episodes(scenario_2d, "symmetric", seeds=[0], steps=2, compute=config.run.compute)  # compiles here, once
+    progress.say("warming up the compute back end (numba compiles its kernels on a first run: about 15 s)")
+    _warm_up(config)
     executor = config.run.make_executor()
     where = f"{executor.name} executor" + (f", {executor.workers} worker(s)" if hasattr(executor, "workers") else "")
     parts: dict[str, Any] = {}
