@@ -277,6 +277,19 @@ def cross2(px, py, qx, qy):
     return px * qy - py * qx
 
 
+ENUMERATE_MAX_ROWS = 40
+"""Rows up to which a robot's least violation enumerates the dual LP's vertices (O(M^3)); above
+it, constraint generation on the enumeration (working sets of at most this many rows)."""
+LEAST_START_ROWS = 12
+"""Rows of a robot's first working set in the least violation's constraint generation (its
+rows of smallest ``b``: the ones that can bind); also the HiGHS LP's first working set."""
+LEAST_GENERATION_ROUNDS = 8
+"""Rounds of the constraint generation before a robot goes to HiGHS."""
+LEAST_GENERATION_SLACK = 1e-9
+"""Relative slack of the generation's check: a point of the working rows relaxed by their value
+``t (1 + this)`` that keeps every other row within twice that attains ``t`` (HiGHS's tolerance)."""
+
+
 def opposite_support(akx, aky, alx, aly, bk, bl):
     """A two-row vertex of the least-violation dual LP: ``(valid, value)``, valid when the unit
     normals are antiparallel; then ``min_u max(a_k.u - b_k, a_l.u - b_l) = -(b_k + b_l) / 2``."""

@@ -128,7 +128,7 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
 @kernel
 def shield(
     positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, t_gain, sampled, gamma, r_s, mass, radius,
-    lim_a, lim_b, order, sorted_keys, cells, n_y, tol, max_rows, fallback, weight,
+    lim_a, lim_b, order, sorted_keys, cells, n_y, tol, fallback, weight,
     u_out, empty, feasible, least, n_rows, n_active, margin, env_margin,
 ):  # fmt: skip
     """Rows and QP of every robot of every env, fused (no ``(B, N, N)`` temporaries).
@@ -138,8 +138,8 @@ def shield(
     ``order``/``sorted_keys``/``cells`` are a uniform grid of cell size >= radius: robot i
     looks only at the 3 x 3 cells around its own; ``(0, 0)`` arrays mean every robot.
     A robot whose polygon is empty is solved here as :func:`cbf_marl.qp.solve` does it
-    (:func:`solve_empty`: ``tol``; ``fallback`` 1 relax with ``weight``, 2 nominal) when it has
-    at most ``max_rows`` rows and ``fallback`` is not 0; else it is left to the caller.
+    (:func:`solve_empty`: ``tol``; ``fallback`` 1 relax with ``weight``, 2 nominal) unless
+    ``fallback`` is 0 or its least violation needs HiGHS; then it is left to the caller.
     Outputs: ``u_out``, ``empty`` (left to the caller), ``feasible``, ``least`` (the least
     worst violation of the unit rows, 0 where the polygon is not empty), ``n_rows``,
     ``n_active``, ``margin`` (``min_k (b_k - a_k . u)`` in unscaled units), and, when
@@ -248,11 +248,10 @@ def shield(
             ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken, excess)
             feasible[e, i] = found
             least[e, i] = 0.0
-            if not found and fallback > 0 and m <= max_rows:  # no solution: as qp.solve does it
-                ux, uy, feasible[e, i], least[e, i] = solve_empty(
+            if not found and fallback > 0:  # no solution: as qp.solve does it
+                ux, uy, feasible[e, i], least[e, i], found = solve_empty(
                     ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], tol, fallback, weight, lifted, taken, excess
                 )
-                found = True
             u_out[e, i, 0] = ux
             u_out[e, i, 1] = uy
             empty[e, i] = not found
@@ -275,17 +274,26 @@ def shield(
 
 def solve_empty(ax, ay, bb, m, u0x, u0y, tol, fallback, weight, lifted, taken, excess):
     """A robot whose unit rows ``k < m`` leave no input, as :func:`cbf_marl.qp.solve` does it:
-    the least worst violation (:func:`rows_least_violation`, at least 0); at most ``tol``, a
-    solution: the input nearest ``u0`` that breaks no row by more than it plus round-off (by
-    ``tol`` where that polygon is still empty), as :func:`cbf_marl.qp._project_relaxed`; else
-    none, and the fallback's input: ``fallback`` 1 :func:`relax_rows` with ``weight``, 2 ``u0``.
-    Returns ``(ux, uy, feasible, least)``; ``lifted``, ``taken``, ``excess``: scratch."""
-    worst = max(rows_least_violation(ax, ay, bb, m), 0.0)
+    the least worst violation (:func:`rows_least_violation`, or above
+    :data:`ENUMERATE_MAX_ROWS` rows :func:`rows_least_violation_generated`; at least 0); at most
+    ``tol``, a solution: the input nearest ``u0`` that breaks no row by more than it plus
+    round-off (by ``tol`` where that polygon is still empty), as
+    :func:`cbf_marl.qp._project_relaxed`; else none, and the fallback's input: ``fallback`` 1
+    :func:`relax_rows` with ``weight``, 2 ``u0``. Returns ``(ux, uy, feasible, least, solved)``,
+    ``solved`` False (nothing else set) where the generation leaves the least violation to
+    HiGHS; ``lifted``, ``taken``, ``excess``: scratch of length >= m."""
+    if m <= ENUMERATE_MAX_ROWS:
+        worst = rows_least_violation(ax, ay, bb, m)
+    else:
+        worst = rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess)
+        if np.isnan(worst):
+            return u0x, u0y, False, 0.0, False
+    worst = max(worst, 0.0)
     if worst > tol:
         if fallback == 1:
             ux, uy = relax_rows(ax, ay, bb, m, weight, u0x, u0y)
-            return ux, uy, False, worst
-        return u0x, u0y, False, worst
+            return ux, uy, False, worst, True
+        return u0x, u0y, False, worst, True
     largest = 0.0
     for k in range(m):
         largest = max(largest, abs(bb[k]))
@@ -297,7 +305,56 @@ def solve_empty(ax, ay, bb, m, u0x, u0y, tol, fallback, weight, lifted, taken, e
         for k in range(m):
             lifted[k] = bb[k] + tol
         ux, uy, found = project(ax, ay, lifted, m, u0x, u0y, taken, excess)
-    return ux, uy, True, worst
+    return ux, uy, True, worst, True
+
+
+def rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess):
+    """:func:`rows_least_violation` of more rows than it should enumerate, by constraint
+    generation on it, step for step as :func:`cbf_marl.backends.numpy.least_violation_generated`:
+    the :data:`LEAST_START_ROWS` rows of smallest ``b`` first; the value ``t`` of the working
+    rows (in row order), a point of them relaxed by ``t`` plus :data:`LEAST_GENERATION_SLACK`
+    (:func:`project` from 0); rows it breaks by more than twice the slack join, and where ``t``
+    is unbounded the next rows by ``b``, twice as many. Returns ``t`` once the point keeps every
+    row, NaN (HiGHS's, in the caller) after :data:`LEAST_GENERATION_ROUNDS` rounds, a working set
+    over :data:`ENUMERATE_MAX_ROWS` rows, or no point. ``lifted``, ``taken``, ``excess``:
+    scratch of length >= m."""
+    rank = np.empty(m, dtype=np.int64)
+    by_bound = np.argsort(bb[:m], kind="mergesort")  # stable: ties by row, as the numpy path
+    for r in range(m):
+        rank[by_bound[r]] = r
+    working = rank < LEAST_START_ROWS
+    wx = np.empty(m)
+    wy = np.empty(m)
+    wb = np.empty(m)
+    for _ in range(LEAST_GENERATION_ROUNDS):
+        count = 0
+        for k in range(m):  # the working rows, in row order
+            if working[k]:
+                wx[count] = ax[k]
+                wy[count] = ay[k]
+                wb[count] = bb[k]
+                count += 1
+        if count > ENUMERATE_MAX_ROWS:
+            return np.nan
+        t = rows_least_violation(wx, wy, wb, count)
+        if not np.isfinite(t):  # unbounded on these rows: twice as many by b
+            for k in range(m):
+                working[k] = working[k] or rank[k] < 2 * count
+            continue
+        slack = LEAST_GENERATION_SLACK * (1.0 + abs(t))
+        for q in range(count):
+            lifted[q] = wb[q] + (t + slack)
+        ux, uy, found = project(wx, wy, lifted, count, 0.0, 0.0, taken, excess)
+        if not found:
+            return np.nan
+        done = True
+        for k in range(m):
+            if not working[k] and violation(ax[k], ay[k], bb[k] + t, ux, uy) > 2.0 * slack:
+                working[k] = True
+                done = False
+        if done:
+            return t
+    return np.nan
 
 
 def kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, radius):

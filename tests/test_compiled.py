@@ -352,3 +352,38 @@ def test_compiled_before_reads_the_kernel_cache():
     run_episodes(make_scenario("paper_2d"), "asymmetric", seeds=[0], steps=1)
     assert _compiled.compiled_before("shield") and _compiled.compiled_before("advance")
     assert not _compiled.compiled_before("no_such_kernel")
+
+
+def test_kernel_generates_the_least_violation_of_many_rows_as_numpy():
+    """Robots with more than ENUMERATE_MAX_ROWS rows and no solution: the shield kernel's
+    constraint generation (``rows_least_violation_generated``) gives the numpy path's verdicts,
+    least violations and inputs, and leaves only robots the generation does not settle (HiGHS's)
+    to ``qp.solve``."""
+    from cbf_marl._formulas import ENUMERATE_MAX_ROWS
+
+    sc = make_scenario("antipodal_swap", n_agents=60)
+    engine = RendezvousEngine(sc, 2)
+    engine.reset([0, 1])
+    shields = [CBFShield("symmetric", sc.cbf, compute=b) for b in ("numpy", "numba")]
+    left: list[int] = []
+    original = CBFShield._subset_rows
+
+    def counted(self, sensed, env_idx, robot_idx):
+        left.append(env_idx.size)
+        return original(self, sensed, env_idx, robot_idx)
+
+    CBFShield._subset_rows = counted  # type: ignore[method-assign]
+    many = 0
+    try:
+        for _ in range(70):
+            u_nom = sc.nominal_input(engine.positions, engine.velocities, engine.goals)
+            ref, fast = (shield(engine.sense(), u_nom) for shield in shields)
+            np.testing.assert_array_equal(fast.result.feasible, ref.result.feasible)
+            np.testing.assert_allclose(fast.result.max_violation, ref.result.max_violation, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(fast.u, ref.u, atol=1e-8, rtol=1e-8)
+            many += int((~ref.result.feasible & (ref.result.n_rows > ENUMERATE_MAX_ROWS)).sum())
+            engine.step(ref.u)
+    finally:
+        CBFShield._subset_rows = original  # type: ignore[method-assign]
+    assert many > 50  # robots of 59 rows without a solution
+    assert sum(left) < 0.1 * many  # most settled in the kernel

@@ -13,8 +13,9 @@ import numpy as np
 
 from cbf_marl import _compiled
 from cbf_marl._compiled import GRID_MIN_AGENTS, grid
+from cbf_marl._formulas import ENUMERATE_MAX_ROWS
 from cbf_marl.backends.base import Advanced, CentralizedStep, FusedStep
-from cbf_marl.backends.numpy import ENUMERATE_MAX_ROWS, least_violation_generated
+from cbf_marl.backends.numpy import least_violation_generated
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
 
@@ -114,8 +115,9 @@ class NumbaBackend:
         :data:`~cbf_marl._compiled.GRID_MIN_AGENTS` robots, each robot looks up its candidates in
         a uniform grid of cell size ``radius``; the env margin comes with the step up to
         ``_kernel_source.BLOCK`` robots (a block holds whole envs). Robots without a solution
-        are solved in the kernel for the fallbacks ``"relax"`` and ``"nominal"`` and up to
-        :data:`~cbf_marl.backends.numpy.ENUMERATE_MAX_ROWS` rows; the others are left ``empty``."""
+        are solved in the kernel for the fallbacks ``"relax"`` and ``"nominal"``, except the
+        few whose least violation its constraint generation does not settle (HiGHS's, in the
+        caller); the others are left ``empty``."""
         n_envs, n_agents = u_nominal.shape[:2]
         u = np.empty((n_envs, n_agents, 2))
         empty = np.empty((n_envs, n_agents), dtype=np.bool_)
@@ -133,7 +135,7 @@ class NumbaBackend:
             _NO_NOISE if p_noise is None else p_noise, _NO_NOISE if v_noise is None else v_noise,
             np.ascontiguousarray(u_nominal, dtype=np.float64), scheme.code, *params.terms(),
             float(radius), *(limit_rows or _NO_LIMITS), *cells,
-            float(tol), ENUMERATE_MAX_ROWS, _KERNEL_FALLBACKS.get(fallback, 0), float(weight),
+            float(tol), _KERNEL_FALLBACKS.get(fallback, 0), float(weight),
             u, empty, feasible, least, n_rows, n_active, margin, env_margin,
         )  # fmt: skip
         env_margin_out = env_margin if env_margin.size else None

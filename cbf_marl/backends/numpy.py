@@ -16,6 +16,10 @@ import numpy as np
 from cbf_marl._formulas import (
     ARMIJO,
     COINCIDENT,
+    ENUMERATE_MAX_ROWS,
+    LEAST_GENERATION_ROUNDS,
+    LEAST_GENERATION_SLACK,
+    LEAST_START_ROWS,
     PARALLEL,
     RELAX_HALVINGS,
     RELAX_ITERATIONS,
@@ -286,12 +290,10 @@ def _least_violation_chunk(a_hat, b_hat, mask):
 
 
 _TRIPLE_BUDGET = 1_000_000  # (robot, triple) pairs per chunk of the dual enumeration
-ENUMERATE_MAX_ROWS = 40  # above this many rows the least violation comes from HiGHS instead
 
 
 _LP_FLOOR = -1e12  # t >= this in the block LP, so a robot whose worst violation is unbounded below cannot
 # make the whole LP unbounded; such a robot's value is -inf
-_LP_START_ROWS = 12  # rows per robot in the first working set of the least-violation LP
 
 
 def _rank_by_bound(b_hat, mask):
@@ -339,7 +341,7 @@ def least_violation_lp(a_hat, b_hat, mask):
     if not mask.any():
         return out
     rank = _rank_by_bound(b_hat, mask)
-    working = mask & (rank < _LP_START_ROWS)
+    working = mask & (rank < LEAST_START_ROWS)
     for _ in range(mask.shape[1]):
         solved = _block_lp(a_hat, b_hat, working)
         if solved is None:  # not expected: the LP is bounded and feasible
@@ -361,13 +363,9 @@ def least_violation_lp(a_hat, b_hat, mask):
     return out
 
 
-LEAST_GENERATION_ROUNDS = 8
-"""Rounds of :func:`least_violation_generated` before its robots left go to HiGHS."""
-
-
 def least_violation_generated(a_hat, b_hat, mask, few, project):
     """``min_u max_k (a_k . u - b_k)`` for robots with more rows than the enumeration takes, by
-    constraint generation on it: each robot starts from its :data:`_LP_START_ROWS` rows of
+    constraint generation on it: each robot starts from its :data:`LEAST_START_ROWS` rows of
     smallest ``b`` (the ones that can bind); ``few(a, b, mask)`` (the back end's enumeration,
     exact) gives the value ``t`` on those rows, ``project`` a point ``u`` of the polygon
     ``a . u <= b + t (1 + 1e-9)`` of them; if ``u`` keeps every other row within that too, ``t``
@@ -379,7 +377,7 @@ def least_violation_generated(a_hat, b_hat, mask, few, project):
     n_robots = a_hat.shape[0]
     out = np.full(n_robots, -np.inf)
     rank = _rank_by_bound(b_hat, mask)
-    working = mask & (rank < _LP_START_ROWS)
+    working = mask & (rank < LEAST_START_ROWS)
     todo = np.flatnonzero(mask.any(axis=-1))
     to_lp: list[np.ndarray] = []
     for _ in range(LEAST_GENERATION_ROUNDS):
@@ -398,7 +396,7 @@ def least_violation_generated(a_hat, b_hat, mask, few, project):
         m_w = np.take_along_axis(working[todo], pick, axis=1)
         t = few(a_w, b_w, m_w)
         bounded = np.isfinite(t)
-        slack = 1e-9 * (1.0 + np.abs(np.where(bounded, t, 0.0)))
+        slack = LEAST_GENERATION_SLACK * (1.0 + np.abs(np.where(bounded, t, 0.0)))
         t_safe = np.where(bounded, t, 0.0)
         u, found, _ = project(np.zeros((todo.size, 2)), a_w, b_w + (t_safe + slack)[:, None], m_w, 1.0)
         usable = bounded & found
