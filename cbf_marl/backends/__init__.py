@@ -20,7 +20,9 @@ from cbf_marl._validation import check_choice
 from cbf_marl.backends.base import Advanced, Backend, CentralizedStep, FusedStep
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 
-__all__ = ["BACKENDS", "COMPUTES", "Advanced", "Backend", "CentralizedStep", "FusedStep", "available", "resolve"]
+__all__ = [
+    "BACKENDS", "COMPUTES", "Advanced", "Backend", "CentralizedStep", "FusedStep", "available", "compiles", "resolve",
+]  # fmt: skip
 
 
 def _numpy() -> Backend:
@@ -48,6 +50,11 @@ _made: dict[str, Backend] = {}
 def available() -> tuple[str, ...]:
     """The back ends that run here (``"numba"`` only with numba installed)."""
     return tuple(name for name in BACKENDS if name != "numba" or _compiled.HAVE_NUMBA)
+
+
+def compiles(compute: str | Backend) -> bool:
+    """Whether the back end of ``compute`` runs numba's kernels (compiled on a first run)."""
+    return resolve(compute).name == "numba"
 
 
 def resolve(compute: str | Backend) -> Backend:

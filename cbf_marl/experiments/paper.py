@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from cbf_marl import _compiled, cbf
+from cbf_marl import _compiled, backends, cbf
 from cbf_marl.engine import RendezvousEngine
 from cbf_marl.experiments.executors import Chunk, chunk_seeds, concatenate, episode_chunks
 from cbf_marl.experiments.paper_plots import plot_bounds, plot_cost, plot_margins
@@ -498,8 +498,7 @@ def _warm_up(config: ReproduceConfig) -> None:
 
     helper = None
     centralized = config.cost_every or CENTRALIZED in config.schemes
-    compiled = _compiled.HAVE_NUMBA and config.run.compute != "numpy"
-    if centralized and compiled and not _compiled.compiled_before("centralized_qp"):
+    if centralized and backends.compiles(config.run.compute) and not _compiled.compiled_before("centralized_qp"):
         context = multiprocessing.get_context("spawn")
         helper = context.Process(target=_compile_centralized, args=(config.run.compute,))
         helper.start()
