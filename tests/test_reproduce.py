@@ -149,3 +149,21 @@ def test_perturbation_and_robot_effect_tables(tiny_run):
     headings.append("The cost of decentralization (not in the paper)")
     for heading in [*headings, "What real robots add", "fig5_7_decentralized_margin.png"]:
         assert heading in report
+
+
+@pytest.mark.slow
+def test_a_resumed_run_writes_every_table_and_figure(tmp_path):
+    """Every chunk resumed: the figures and tables drawn while the workers would run are made
+    after the (empty) run, the same table as the first run's."""
+    from dataclasses import replace
+
+    run = RunOptions(chunk_size=1, workers=1)
+    config = ReproduceConfig(out=tmp_path, trials=2, sweep=False, progress=False, run=run)
+    reproduce(config)
+    first = (tmp_path / "table3.csv").read_bytes()
+    for name in ("table3.csv", "fig5_7_centralized_margin.png", "fig2_3_bounds_1d.png", "report.md"):
+        (tmp_path / name).unlink()
+    reproduce(replace(config, run=RunOptions(chunk_size=1, workers=1, resume=True)))
+    assert (tmp_path / "table3.csv").read_bytes() == first
+    assert (tmp_path / "fig5_7_centralized_margin.png").stat().st_size > 0
+    assert (tmp_path / "fig2_3_bounds_1d.png").stat().st_size > 0 and (tmp_path / "report.md").exists()
