@@ -251,6 +251,12 @@ def round_off(u0x, u0y, largest_b):
     return SLACK * (1.0 + abs(u0x) + abs(u0y) + largest_b)
 
 
+def tol_relaxation(least, slack, tol):
+    """How far a polygon empty by its least violation ``least`` (at most ``tol``) is relaxed to
+    be solved: by ``least`` plus the geometry's round-off ``slack``, never by more than ``tol``."""
+    return np.minimum(tol, least + slack)
+
+
 def foot(ax, ay, b, u0x, u0y):
     """``u0`` projected onto the line ``a . u = b`` of a unit row: ``(fx, fy)``."""
     excess = violation(ax, ay, b, u0x, u0y)

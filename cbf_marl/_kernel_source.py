@@ -297,7 +297,7 @@ def solve_empty(ax, ay, bb, m, u0x, u0y, tol, fallback, weight, lifted, taken, e
     largest = 0.0
     for k in range(m):
         largest = max(largest, abs(bb[k]))
-    relax = min(tol, worst + round_off(u0x, u0y, largest))
+    relax = tol_relaxation(worst, round_off(u0x, u0y, largest), tol)
     for k in range(m):
         lifted[k] = bb[k] + relax
     ux, uy, found = project(ax, ay, lifted, m, u0x, u0y, taken, excess)
@@ -474,14 +474,23 @@ def take_rows(a, b, mask, r, ax, ay, bb):
 
 @kernel
 def least_violation(a_hat, b_hat, mask, out):
-    """:func:`rows_least_violation` of each robot's rows ``(R, M, 2)``, ``(R, M)``, ``mask``."""
+    """Each robot's least violation of its rows ``(R, M, 2)``, ``(R, M)``, ``mask``:
+    :func:`rows_least_violation`, above :data:`ENUMERATE_MAX_ROWS` rows
+    :func:`rows_least_violation_generated` (NaN where it leaves the robot to HiGHS)."""
     n_robots, n_cols = mask.shape
     for block in prange((n_robots + BLOCK - 1) // BLOCK):
         ax = np.empty(n_cols)
         ay = np.empty(n_cols)
         bb = np.empty(n_cols)
+        lifted = np.empty(n_cols)
+        taken = np.empty(n_cols, dtype=np.int64)
+        excess = np.empty(n_cols)
         for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
-            out[r] = rows_least_violation(ax, ay, bb, take_rows(a_hat, b_hat, mask, r, ax, ay, bb))
+            m = take_rows(a_hat, b_hat, mask, r, ax, ay, bb)
+            if m <= ENUMERATE_MAX_ROWS:
+                out[r] = rows_least_violation(ax, ay, bb, m)
+            else:
+                out[r] = rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess)
 
 
 @kernel

@@ -32,7 +32,7 @@ from functools import cache
 import numpy as np
 
 from cbf_marl import backends
-from cbf_marl._formulas import is_active
+from cbf_marl._formulas import is_active, tol_relaxation
 from cbf_marl._validation import as_float_array, check_choice, check_tolerance
 from cbf_marl.backends import Backend
 from cbf_marl.backends.numpy import round_off_slack, row_violation
@@ -143,7 +143,7 @@ def _project_relaxed(u0, a_hat, b_hat, mask, least, tol, backend: Backend) -> np
     repeated every step, those ``1e-6`` (unit rows) took the pair ``7e-8`` m inside ``r_s`` in 12
     steps. Robots whose relaxed polygon the geometry still finds empty (it can shrink to a point)
     get the ``tol`` relaxation."""
-    relax = np.minimum(tol, least + round_off_slack(u0, b_hat, mask))
+    relax = tol_relaxation(least, round_off_slack(u0, b_hat, mask), tol)
     u, found = backend.project(u0, a_hat, b_hat + relax[:, None], mask, 1.0)[:2]
     if not found.all():
         missed = ~found

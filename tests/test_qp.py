@@ -268,6 +268,8 @@ def test_least_violation_of_many_rows_by_generation_is_the_lp(compute):
         values[finite], expected[finite], rtol=0, atol=1e-8 * (1 + np.abs(expected[finite])).max()
     )
     assert (expected[finite] > 0).sum() > 100  # most polygons empty: the values the no-solution test reads
+    if compute == "numba":  # the kernel's generation is the numpy path's, step for step
+        np.testing.assert_array_equal(values, backends.resolve("numpy").least_violation(a, b, mask))
 
 
 @pytest.mark.parametrize("compute", ["numpy", "numba"])

@@ -15,7 +15,7 @@ from cbf_marl import _compiled
 from cbf_marl._compiled import GRID_MIN_AGENTS, grid
 from cbf_marl._formulas import ENUMERATE_MAX_ROWS
 from cbf_marl.backends.base import Advanced, CentralizedStep, FusedStep
-from cbf_marl.backends.numpy import least_violation_generated
+from cbf_marl.backends.numpy import least_violation_lp
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
 
@@ -67,23 +67,18 @@ class NumbaBackend:
         return u, found, n_active
 
     def least_violation(self, a_hat, b_hat, mask):
+        """The ``least_violation`` kernel (enumeration, or constraint generation on it above
+        :data:`~cbf_marl._formulas.ENUMERATE_MAX_ROWS` rows); the robots it leaves, HiGHS's."""
         out = np.full(a_hat.shape[0], -np.inf)
         if a_hat.shape[0] == 0:
             return out
-        many = mask.sum(axis=-1) > ENUMERATE_MAX_ROWS
-        if many.any():
-            out[many] = least_violation_generated(
-                a_hat[many], b_hat[many], mask[many], self.least_violation, self.project
-            )
-        few = ~many
-        if few.any():
-            result = np.empty(int(few.sum()))
-            work = int(few.sum()) * mask.shape[1] ** 3 // 6
-            self._kernel("least_violation", work)(
-                np.ascontiguousarray(a_hat[few]), np.ascontiguousarray(b_hat[few]), np.ascontiguousarray(mask[few]),
-                result,
-            )  # fmt: skip
-            out[few] = result
+        rows = min(mask.shape[1], ENUMERATE_MAX_ROWS)
+        self._kernel("least_violation", a_hat.shape[0] * rows**3 // 6)(
+            np.ascontiguousarray(a_hat), np.ascontiguousarray(b_hat), np.ascontiguousarray(mask), out
+        )
+        left = np.isnan(out)
+        if left.any():
+            out[left] = least_violation_lp(a_hat[left], b_hat[left], mask[left])
         return out
 
     def relax(self, u0, a_hat, b_hat, mask, weight):
