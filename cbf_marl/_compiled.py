@@ -55,9 +55,21 @@ PARALLEL_MIN_WORK = 100_000
 Below it a thread pool's start and wake-up cost more than the loop (measured in
 ``benchmarks/bench_step.py``); a batch of one 20-robot env is 400, 256 of them 102,400."""
 
+HELPERS_WITHOUT_NRT = HAVE_NUMBA and hasattr(numba.core.cpu.CPUTargetOptions, "_nrt")
+"""Compile the helpers (every function but the kernels and the ones marked ``@allocates``)
+without numba's reference counting (its ``_nrt=False`` option, where this numba has it).
+
+With it, every call of a helper that takes arrays increments and decrements each array's
+reference count through the runtime, and numba does not prune those calls inside a loop with
+branches, nor inline the helper: measured, a scan of 190 rows through :func:`qp_row_dot`
+took 19 ns a row, 3.9 ns without (the loop written out by hand: 3.7 ns), and the centralized QP
+of ``benchmarks/bench_centralized.py`` (N = 20, one thread) 83-94 -> 31-37 us an env, the
+same bits. A helper borrows the arrays its kernel holds, so nothing is freed early."""
+
 _MARKER = "# ----- compiled source starts below this line -----"
 _HEADER = (
     "import numpy as np\nimport numba\n\nprange = numba.prange\n\n\ndef kernel(function):\n    return function\n\n"
+    "\ndef allocates(function):\n    return function\n\n"
 )
 _lock = threading.Lock()
 _modules: dict[tuple[str, ...], ModuleType] = {}
@@ -102,7 +114,9 @@ def _module_source(registered: tuple[schemes.Scheme, ...]) -> str:
             parts.append(text.replace(f"def {node.name}(", f"def {node.name}__parallel(", 1))
     helpers = _helper_names(formulas) + [f"scheme_{s.code}" for s in registered] + ["scheme_rhs", "scheme_rows"]
     helpers += [node.name for node in defined if node.name not in kernels]
-    jit = [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in helpers]
+    counted = _counted(defined, set(marked_names(loops, "allocates")))
+    lean = ", _nrt=False" if HELPERS_WITHOUT_NRT else ""
+    jit = [f"{n} = numba.njit(cache=True, error_model='numpy'{'' if n in counted else lean})({n})" for n in helpers]
     jit += [f"{n} = numba.njit(cache=True, error_model='numpy')({n})" for n in kernels]
     parallel = "numba.njit(parallel=True, cache=True, error_model='numpy')"
     jit += [f"{n}__parallel = {parallel}({n}__parallel)" for n in kernels]
@@ -113,11 +127,34 @@ def _module_source(registered: tuple[schemes.Scheme, ...]) -> str:
 def kernel_names(source: str | None = None) -> tuple[str, ...]:
     """The loops of :mod:`cbf_marl._kernel_source` marked ``@kernel`` (compiled serial and
     parallel), in source order: derived from the marks, never a list kept by hand."""
+    return marked_names(source, "kernel")
+
+
+def marked_names(source: str | None, mark: str) -> tuple[str, ...]:
+    """The functions of :mod:`cbf_marl._kernel_source` (or ``source``) decorated ``@mark``."""
     if source is None:
         source = inspect.getsource(_kernel_source).split(_MARKER, 1)[1]
     functions = [node for node in ast.parse(source).body if isinstance(node, ast.FunctionDef)]
-    marked = [f for f in functions if any(isinstance(d, ast.Name) and d.id == "kernel" for d in f.decorator_list)]
+    marked = [f for f in functions if any(isinstance(d, ast.Name) and d.id == mark for d in f.decorator_list)]
     return tuple(f.name for f in marked)
+
+
+def _counted(functions: list[ast.FunctionDef], allocating: set[str]) -> set[str]:
+    """The helpers that keep reference counting: the ones marked ``@allocates`` and every one
+    that calls such a helper, directly or through others (numba types a callee with its
+    caller's flags, so an allocating callee needs a counting caller)."""
+    calls = {f.name: {_called(n) for n in ast.walk(f)} for f in functions}
+    counted = set(allocating)
+    while True:
+        more = {name for name, called in calls.items() if name not in counted and called & counted}
+        if not more:
+            return counted
+        counted |= more
+
+
+def _called(node: ast.AST) -> str:
+    """The name a call calls (``""`` for other nodes)."""
+    return node.func.id if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) else ""
 
 
 def _helper_names(source: str) -> list[str]:

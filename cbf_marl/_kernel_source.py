@@ -6,7 +6,8 @@ compiles the result. The functions hold only loops, indexing and bookkeeping; ev
 they evaluate is a call into those modules, so there is no second copy of the math here.
 ``scheme_rhs(code, ...)`` is generated from the scheme registry. Each kernel is compiled
 twice, serial (``prange`` is ``range``) and parallel (``<name>__parallel``), when marked
-``@kernel``.
+``@kernel``. A helper that allocates (an array, a sort) is marked ``@allocates``; the others
+are compiled without numba's reference counting (see :mod:`cbf_marl._compiled`).
 """
 
 # ruff: noqa: F821 (names come from _formulas and the generated scheme dispatch)
@@ -21,7 +22,13 @@ prange = range
 def kernel(function):
     """Marks a loop as a kernel: :mod:`cbf_marl._compiled` compiles it serial and parallel
     (``<name>__parallel``) and the back end calls it; unmarked functions are helpers, compiled
-    serial and inlined by the callers. (The mark is the list: nothing else names the kernels.)"""
+    serial and called by the kernels. (The mark is the list: nothing else names the kernels.)"""
+    return function
+
+
+def allocates(function):
+    """Marks a helper that allocates (``np.empty``, a sort, an array expression): it keeps
+    numba's reference counting, which every other helper is compiled without."""
     return function
 
 
@@ -308,6 +315,7 @@ def solve_empty(ax, ay, bb, m, u0x, u0y, tol, fallback, weight, lifted, taken, e
     return ux, uy, True, worst, True
 
 
+@allocates
 def rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess):
     """:func:`rows_least_violation` of more rows than it should enumerate, by constraint
     generation on it, step for step as :func:`cbf_marl.backends.numpy.least_violation_generated`:

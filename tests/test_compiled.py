@@ -387,3 +387,35 @@ def test_kernel_generates_the_least_violation_of_many_rows_as_numpy():
         CBFShield._subset_rows = original  # type: ignore[method-assign]
     assert many > 50  # robots of 59 rows without a solution
     assert sum(left) < 0.1 * many  # most settled in the kernel
+
+
+def test_helpers_without_reference_counting_never_allocate():
+    """The helpers compiled without numba's reference counting (:data:`_compiled.HELPERS_WITHOUT_NRT`)
+    are the ones that neither allocate nor call, through any chain, a helper marked ``@allocates``;
+    an allocating helper left unmarked would fail to compile, so none is."""
+    import ast
+    import inspect
+
+    from cbf_marl import _kernel_source, schemes
+
+    loops = inspect.getsource(_kernel_source).split(_compiled._MARKER, 1)[1]
+    functions = [node for node in ast.parse(loops).body if isinstance(node, ast.FunctionDef)]
+    kernels = set(_compiled.kernel_names(loops))
+    counted = _compiled._counted(functions, set(_compiled.marked_names(loops, "allocates")))
+    allocating = {"empty", "zeros", "ones", "full", "empty_like", "zeros_like", "argsort", "sort", "array", "copy"}
+    text = _compiled._module_source(schemes.all_schemes())
+    assert "solve_empty" in counted and "rows_least_violation_generated" in counted  # the chain: caller counted too
+    for function in functions:
+        if function.name in kernels:
+            continue
+        lean = f"{function.name} = numba.njit(cache=True, error_model='numpy', _nrt=False)({function.name})"
+        if function.name in counted:
+            assert lean not in text
+            continue
+        calls = {
+            node.func.attr
+            for node in ast.walk(function)
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+        }
+        assert not calls & allocating, f"{function.name} allocates ({calls & allocating}): mark it @allocates"
+        assert (lean in text) == _compiled.HELPERS_WITHOUT_NRT, function.name
