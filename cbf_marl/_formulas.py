@@ -151,6 +151,18 @@ def double_integrator(p, v, u, mass, dt):
     return p + v * dt + acceleration * (0.5 * dt * dt), v + acceleration * dt
 
 
+HOLD_SCREEN = 1e-9
+"""The relative margin of :func:`held_screen`: far beyond the round-off of a closest approach."""
+
+
+def held_screen(known, reach):
+    """The squared end distance beyond which a pair cannot come within ``sqrt(known)`` during a
+    held step in which no robot strays more than ``reach / 2`` from its end position: the pair's
+    distance stays above its end distance less ``reach``. With the margin
+    :data:`HOLD_SCREEN`, a pair past it has its computed closest approach above ``known``."""
+    return (np.sqrt(known) * (1.0 + HOLD_SCREEN) + reach) ** 2
+
+
 HOLD_BISECTIONS = 48
 """Bisection steps of :func:`held_squared_minimum` on each monotone piece: the time of a minimum
 to ``dt / 2^48``, so the squared distance there to round-off (it is flat at a minimum)."""

@@ -744,17 +744,31 @@ def nearest_held_near(positions, velocities, inputs, mass, dt, new_p, cell, reac
         e = r // n_agents
         i = r - e * n_agents
         best = np.inf
+        far = np.inf
         for q in range(3):
             start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
             for s in range(start, stop):
                 j = order[e, s]
                 if j != i:
-                    best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, best)
+                    best, far = held_screened(positions, velocities, inputs, mass, dt, new_p, e, i, j, best, far, reach)
         if cell <= reach or best > (cell - reach) * (cell - reach):
             for j in range(n_agents):
                 if j != i:
-                    best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, best)
+                    best, far = held_screened(positions, velocities, inputs, mass, dt, new_p, e, i, j, best, far, reach)
         out[e, i] = np.sqrt(best)
+
+
+def held_screened(positions, velocities, inputs, mass, dt, new_p, e, i, j, known, far, reach):
+    """``(best, far)``: :func:`held_pair` of robots i and j, or ``known`` unchanged without it
+    where j ends farther from i than ``sqrt(far)`` (:func:`held_screen` of ``known``: then the
+    pair stays farther apart than ``sqrt(known)`` during the step, and :func:`held_pair` would
+    return ``known``); ``far`` again when the closest approach falls."""
+    if squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1]) > far:
+        return known, far
+    best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, known)
+    if best < known:
+        far = held_screen(best, reach)
+    return best, far
 
 
 # ----- the centralized QP: a dual active-set method (Goldfarb and Idnani) per env -----

@@ -196,13 +196,16 @@ def test_paper_rows_dip_between_samples_and_sampled_rows_do_not(compute):
     assert sampled.collisions.sum() == 0 and sampled.no_solution_steps.sum() == 0
 
 
-@pytest.mark.parametrize("n_agents", [12, 80])
-def test_back_ends_agree_on_the_closest_approach_between_samples(n_agents):
-    """numpy (dense, pruned by the chord bound) and numba (per env below 64 robots, a grid above)."""
+@pytest.mark.parametrize("n_agents, crowd", [(12, 0), (80, 0), (120, 100)])
+def test_back_ends_agree_on_the_closest_approach_between_samples(n_agents, crowd):
+    """numpy (dense, pruned by the chord bound) and numba (per env below 64 robots, a grid above,
+    its cells sized for the whole swarm: with ``crowd`` robots packed 20x closer than the rest,
+    each of them has the whole crowd in its cells and screens it by end distance)."""
     if "numba" not in available():
         pytest.skip("numba not installed")
     rng = np.random.default_rng(n_agents)
     p = rng.uniform(-1, 1, (3, n_agents, 2)) * np.sqrt(n_agents) * 0.1
+    p[:, :crowd] *= 0.05
     v = rng.normal(0, 1.0, (3, n_agents, 2))
     u = rng.normal(0, 30.0, (3, n_agents, 2))
     dt, mass = 0.025, 1.3
