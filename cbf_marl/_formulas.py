@@ -297,7 +297,15 @@ def cross2(px, py, qx, qy):
 
 ENUMERATE_MAX_ROWS = 40
 """Rows up to which a robot's least violation enumerates the dual LP's vertices (O(M^3)); above
-it, constraint generation on the enumeration (working sets of at most this many rows)."""
+it, constraint generation on the enumeration (working sets of at most
+:data:`LEAST_WORKING_MAX_ROWS` rows)."""
+
+LEAST_WORKING_MAX_ROWS = 64
+"""The most rows a working set of the constraint generation enumerates; a robot whose set grows
+past it goes to HiGHS. Measured: in a crowd of 100 (``antipodal_swap``, symmetric) the 12 rows of
+smallest ``b`` are often all on one side of the robot, the doubling that bounds them passes 40
+rows, and at a cap of 40 all 875 such robots of 5 episodes went to HiGHS (about 1 ms each, and the
+Python path around it); at 64, none (their sets stay under 60)."""
 LEAST_START_ROWS = 12
 """Rows of a robot's first working set in the least violation's constraint generation (its
 rows of smallest ``b``: the ones that can bind); also the HiGHS LP's first working set."""

@@ -324,7 +324,7 @@ def rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess):
     (:func:`project` from 0); rows it breaks by more than twice the slack join, and where ``t``
     is unbounded the next rows by ``b``, twice as many. Returns ``t`` once the point keeps every
     row, NaN (HiGHS's, in the caller) after :data:`LEAST_GENERATION_ROUNDS` rounds, a working set
-    over :data:`ENUMERATE_MAX_ROWS` rows, or no point. ``lifted``, ``taken``, ``excess``:
+    over :data:`LEAST_WORKING_MAX_ROWS` rows, or no point. ``lifted``, ``taken``, ``excess``:
     scratch of length >= m."""
     rank = np.empty(m, dtype=np.int64)
     by_bound = np.argsort(bb[:m], kind="mergesort")  # stable: ties by row, as the numpy path
@@ -342,7 +342,7 @@ def rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess):
                 wy[count] = ay[k]
                 wb[count] = bb[k]
                 count += 1
-        if count > ENUMERATE_MAX_ROWS:
+        if count > LEAST_WORKING_MAX_ROWS:
             return np.nan
         t = rows_least_violation(wx, wy, wb, count)
         if not np.isfinite(t):  # unbounded on these rows: twice as many by b

@@ -419,3 +419,35 @@ def test_helpers_without_reference_counting_never_allocate():
         }
         assert not calls & allocating, f"{function.name} allocates ({calls & allocating}): mark it @allocates"
         assert (lean in text) == _compiled.HELPERS_WITHOUT_NRT, function.name
+
+
+def test_least_violation_of_a_robot_pushed_from_one_side_first_needs_no_lp(monkeypatch):
+    """60 rows whose 30 of smallest ``b`` all face one way: the generation's start is unbounded
+    twice, its working set doubles to 48 rows (past the enumeration's 40, within
+    :data:`~cbf_marl._formulas.LEAST_WORKING_MAX_ROWS`) and is enumerated, on both back ends to
+    the bit, at HiGHS's value (computed apart), with HiGHS never called by either."""
+    from cbf_marl._formulas import ENUMERATE_MAX_ROWS, LEAST_WORKING_MAX_ROWS
+    from cbf_marl.backends import numba as numba_backend
+    from cbf_marl.backends import numpy as numpy_backend
+
+    rng = np.random.default_rng(11)
+    n_robots, half = 40, 30
+    angle = np.concatenate(
+        [rng.uniform(-0.5, 0.5, (n_robots, half)), np.pi + rng.uniform(-0.5, 0.5, (n_robots, half))], 1
+    )
+    a = np.stack([np.cos(angle), np.sin(angle)], -1)
+    b = np.concatenate([rng.uniform(-1.0, -0.9, (n_robots, half)), rng.uniform(-0.5, -0.4, (n_robots, half))], 1)
+    mask = np.ones(b.shape, dtype=bool)
+    assert ENUMERATE_MAX_ROWS < 48 <= LEAST_WORKING_MAX_ROWS  # the third working set: 12 -> 24 -> 48 rows
+    lp = numpy_backend.least_violation_lp(a, b, mask)
+
+    def no_lp(*args):
+        raise AssertionError("HiGHS called")
+
+    monkeypatch.setattr(numpy_backend, "least_violation_lp", no_lp)
+    monkeypatch.setattr(numba_backend, "least_violation_lp", no_lp)
+    ref = backends.resolve("numpy").least_violation(a, b, mask)
+    fast = backends.resolve("numba").least_violation(a, b, mask)
+    assert np.array_equal(fast, ref)
+    np.testing.assert_allclose(ref, lp, rtol=1e-9, atol=1e-12)
+    assert np.all(ref > 0.1)  # squeezed from both sides: no input keeps every row

@@ -20,6 +20,7 @@ from cbf_marl._formulas import (
     LEAST_GENERATION_ROUNDS,
     LEAST_GENERATION_SLACK,
     LEAST_START_ROWS,
+    LEAST_WORKING_MAX_ROWS,
     PARALLEL,
     RELAX_HALVINGS,
     RELAX_ITERATIONS,
@@ -372,7 +373,7 @@ def least_violation_generated(a_hat, b_hat, mask, few, project):
     is the full value (a subset's value never exceeds it, and ``u`` attains ``t`` on all rows, to
     the 1e-9 relative slack, as HiGHS's tolerances); else the rows ``u`` violates join (and where
     the subset's value is unbounded, twice as many rows by ``b``). Robots whose working rows
-    exceed :data:`ENUMERATE_MAX_ROWS` or not done in :data:`LEAST_GENERATION_ROUNDS` rounds go
+    exceed :data:`LEAST_WORKING_MAX_ROWS` or not done in :data:`LEAST_GENERATION_ROUNDS` rounds go
     to :func:`least_violation_lp` (HiGHS)."""
     n_robots = a_hat.shape[0]
     out = np.full(n_robots, -np.inf)
@@ -384,7 +385,7 @@ def least_violation_generated(a_hat, b_hat, mask, few, project):
         if todo.size == 0:
             break
         counts = working[todo].sum(axis=-1)
-        over = counts > ENUMERATE_MAX_ROWS
+        over = counts > LEAST_WORKING_MAX_ROWS
         to_lp.append(todo[over])
         todo = todo[~over]
         if todo.size == 0:
@@ -417,14 +418,22 @@ def least_violation_generated(a_hat, b_hat, mask, few, project):
     return out
 
 
+def _enumerate_working(a_hat, b_hat, mask):
+    """:func:`least_violation_enumerate` of a generation's working rows (at most
+    :data:`LEAST_WORKING_MAX_ROWS`: enumerated, never generated again)."""
+    return least_violation_enumerate(a_hat, b_hat, mask, limit=LEAST_WORKING_MAX_ROWS)
+
+
 def _project_rows(u0, a_hat, b_hat, mask, scale):
     """:meth:`NumpyBackend.project` as a function (for :func:`least_violation_generated`)."""
     return NumpyBackend().project(u0, a_hat, b_hat, mask, scale)
 
 
-def least_violation_enumerate(a_hat, b_hat, mask):
+def least_violation_enumerate(a_hat, b_hat, mask, limit=ENUMERATE_MAX_ROWS):
     """:func:`_least_violation_chunk` for ``(R, M)`` rows, in chunks of robots with similar row
-    counts, each trimmed to its own rows, so memory stays bounded for up to hundreds of rows."""
+    counts, each trimmed to its own rows, so memory stays bounded for up to hundreds of rows;
+    robots with more than ``limit`` rows by :func:`least_violation_generated`, whose working
+    sets it enumerates up to :data:`LEAST_WORKING_MAX_ROWS` rows (as the kernel does)."""
     n_robots = a_hat.shape[0]
     out = np.full(n_robots, -np.inf)
     if n_robots == 0:
@@ -434,13 +443,11 @@ def least_violation_enumerate(a_hat, b_hat, mask):
     b_hat = np.take_along_axis(b_hat, order, axis=1)
     mask = np.take_along_axis(mask, order, axis=1)
     counts = mask.sum(axis=-1)
-    many = np.flatnonzero(counts > ENUMERATE_MAX_ROWS)
+    many = np.flatnonzero(counts > limit)
     if many.size:
-        out[many] = least_violation_generated(
-            a_hat[many], b_hat[many], mask[many], least_violation_enumerate, _project_rows
-        )
+        out[many] = least_violation_generated(a_hat[many], b_hat[many], mask[many], _enumerate_working, _project_rows)
     by_count = np.argsort(-counts, kind="stable")  # most rows first: a chunk's first is its largest
-    by_count = by_count[counts[by_count] <= ENUMERATE_MAX_ROWS]
+    by_count = by_count[counts[by_count] <= limit]
     start = 0
     while start < by_count.size:
         m = int(counts[by_count[start]])
