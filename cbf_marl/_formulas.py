@@ -305,7 +305,7 @@ LEAST_WORKING_MAX_ROWS = 64
 past it goes to HiGHS. Measured: in a crowd of 100 (``antipodal_swap``, symmetric) the 12 rows of
 smallest ``b`` are often all on one side of the robot, the doubling that bounds them passes 40
 rows, and at a cap of 40 all 875 such robots of 5 episodes went to HiGHS (about 1 ms each, and the
-Python path around it); at 64, none (their sets stay under 60)."""
+Python path around it); at 64, one did."""
 LEAST_START_ROWS = 12
 """Rows of a robot's first working set in the least violation's constraint generation (its
 rows of smallest ``b``: the ones that can bind); also the HiGHS LP's first working set."""
