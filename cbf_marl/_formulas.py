@@ -339,6 +339,27 @@ def triple_support(akx, aky, alx, aly, amx, amy, bk, bl, bm):
     return valid, -(l0 * bk + l1 * bl + l2 * bm)
 
 
+# ----------------------------------------------------------------------------- the fallback policy
+
+WITHIN_TOL = 0
+"""A robot whose polygon is empty by at most ``tol`` has a solution: the relaxed projection."""
+FALLBACK_RELAX = 1
+"""``on_infeasible="relax"``: the relax fallback's minimiser (:func:`relax_start` ...)."""
+FALLBACK_NOMINAL = 2
+"""``on_infeasible="nominal"``: the reference input unchanged."""
+FALLBACK_BRAKE = 3
+"""``on_infeasible="brake"``: Theorem 2's brake input ``-brake_gain v_i``."""
+FALLBACK_RAISE = 4
+"""``on_infeasible="raise"``: the input is left as the reference and the caller raises."""
+
+
+def empty_action(least, tol, fallback):
+    """What a robot whose polygon is empty gets, from its least worst violation ``least`` and
+    the policy's ``fallback`` code: :data:`WITHIN_TOL` where ``least <= tol`` (a solution), else
+    ``fallback``. The one decision both back ends follow (:class:`cbf_marl.qp.FallbackPolicy`)."""
+    return fallback * (least > tol)
+
+
 # ----------------------------------------------------------------------------- the relax fallback
 
 RELAX_ITERATIONS = 100

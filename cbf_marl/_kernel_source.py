@@ -135,7 +135,7 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
 @kernel
 def shield(
     positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, t_gain, sampled, gamma, r_s, mass, radius,
-    lim_a, lim_b, order, sorted_keys, cells, n_y, tol, fallback, weight,
+    own_a, own_b, own_mask, lim_a, lim_b, order, sorted_keys, cells, n_y, tol, fallback, weight, brake_gain,
     u_out, empty, feasible, least, n_rows, n_active, margin, env_margin,
 ):  # fmt: skip
     """Rows and QP of every robot of every env, fused (no ``(B, N, N)`` temporaries).
@@ -144,9 +144,13 @@ def shield(
     ``scheme``: a registry code (:attr:`cbf_marl.schemes.Scheme.code`). With a sensing radius,
     ``order``/``sorted_keys``/``cells`` are a uniform grid of cell size >= radius: robot i
     looks only at the 3 x 3 cells around its own; ``(0, 0)`` arrays mean every robot.
-    A robot whose polygon is empty is solved here as :func:`cbf_marl.qp.solve` does it
-    (:func:`solve_empty`: ``tol``; ``fallback`` 1 relax with ``weight``, 2 nominal) unless
-    ``fallback`` is 0 or its least violation needs HiGHS; then it is left to the caller.
+    Each robot's rows are its pair rows (the sources' first), then its own-state rows
+    ``own_a (B, N, K, 2)``, ``own_b (B, N, K)`` where ``own_mask`` (unit rows of the state
+    sources; ``(0, 0, 0, ...)`` for none), then the rows every robot shares ``lim_a (L, 2)``,
+    ``lim_b (L,)`` (unit). A robot whose polygon is empty is solved here as
+    :func:`cbf_marl.qp.solve` does it (:func:`solve_empty`: ``tol``, the ``fallback`` code of
+    :func:`empty_action`, the relax ``weight``, the brake input ``-brake_gain v_i``) unless its
+    least violation needs HiGHS; then it is left to the caller (``empty``).
     Outputs: ``u_out``, ``empty`` (left to the caller), ``feasible``, ``least`` (the least
     worst violation of the unit rows, 0 where the polygon is not empty), ``n_rows``,
     ``n_active``, ``margin`` (``min_k (b_k - a_k . u)`` in unscaled units), and, when
@@ -156,7 +160,8 @@ def shield(
     """
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     n_lim = lim_b.shape[0]
-    size = n_agents - 1 + n_lim
+    n_own = own_b.shape[2] if own_b.shape[0] > 0 else 0
+    size = n_agents - 1 + n_own + n_lim
     norm = 2.0 * t_gain / mass
     noisy = p_noise.shape[0] > 0
     use_grid = order.shape[0] > 0
@@ -247,6 +252,12 @@ def shield(
                     bb[m] = cb[c] / norm
                     m += 1
             n_cbf = m
+            for q in range(n_own):
+                if own_mask[e, i, q]:
+                    ax[m] = own_a[e, i, q, 0]
+                    ay[m] = own_a[e, i, q, 1]
+                    bb[m] = own_b[e, i, q]
+                    m += 1
             for q in range(n_lim):
                 ax[m] = lim_a[q, 0]
                 ay[m] = lim_a[q, 1]
@@ -255,10 +266,11 @@ def shield(
             ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken, excess)
             feasible[e, i] = found
             least[e, i] = 0.0
-            if not found and fallback > 0:  # no solution: as qp.solve does it
+            if not found:  # no solution: as qp.solve does it
                 ux, uy, feasible[e, i], least[e, i], found = solve_empty(
-                    ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], tol, fallback, weight, lifted, taken, excess
-                )
+                    ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], -brake_gain * vix, -brake_gain * viy,
+                    tol, fallback, weight, lifted, taken, excess,
+                )  # fmt: skip
             u_out[e, i, 0] = ux
             u_out[e, i, 1] = uy
             empty[e, i] = not found
@@ -279,16 +291,17 @@ def shield(
                 env_margin[e] = lowest
 
 
-def solve_empty(ax, ay, bb, m, u0x, u0y, tol, fallback, weight, lifted, taken, excess):
+def solve_empty(ax, ay, bb, m, u0x, u0y, brake_x, brake_y, tol, fallback, weight, lifted, taken, excess):
     """A robot whose unit rows ``k < m`` leave no input, as :func:`cbf_marl.qp.solve` does it:
     the least worst violation (:func:`rows_least_violation`, or above
-    :data:`ENUMERATE_MAX_ROWS` rows :func:`rows_least_violation_generated`; at least 0); at most
-    ``tol``, a solution: the input nearest ``u0`` that breaks no row by more than it plus
-    round-off (by ``tol`` where that polygon is still empty), as
-    :func:`cbf_marl.qp._project_relaxed`; else none, and the fallback's input: ``fallback`` 1
-    :func:`relax_rows` with ``weight``, 2 ``u0``. Returns ``(ux, uy, feasible, least, solved)``,
-    ``solved`` False (nothing else set) where the generation leaves the least violation to
-    HiGHS; ``lifted``, ``taken``, ``excess``: scratch of length >= m."""
+    :data:`ENUMERATE_MAX_ROWS` rows :func:`rows_least_violation_generated`; at least 0), then
+    :func:`empty_action` with the policy's ``fallback`` code: within ``tol``, a solution: the
+    input nearest ``u0`` that breaks no row by more than the least violation plus round-off (by
+    ``tol`` where that polygon is still empty), as :func:`cbf_marl.qp._project_relaxed`; else
+    none, and the fallback's input: :func:`relax_rows` with ``weight``, ``u0``, the brake input
+    ``(brake_x, brake_y)``, or ``u0`` for the caller to raise. Returns ``(ux, uy, feasible,
+    least, solved)``, ``solved`` False (nothing else set) where the generation leaves the least
+    violation to HiGHS; ``lifted``, ``taken``, ``excess``: scratch of length >= m."""
     if m <= ENUMERATE_MAX_ROWS:
         worst = rows_least_violation(ax, ay, bb, m)
     else:
@@ -296,10 +309,13 @@ def solve_empty(ax, ay, bb, m, u0x, u0y, tol, fallback, weight, lifted, taken, e
         if np.isnan(worst):
             return u0x, u0y, False, 0.0, False
     worst = max(worst, 0.0)
-    if worst > tol:
-        if fallback == 1:
-            ux, uy = relax_rows(ax, ay, bb, m, weight, u0x, u0y)
-            return ux, uy, False, worst, True
+    action = empty_action(worst, tol, fallback)
+    if action == FALLBACK_RELAX:
+        ux, uy = relax_rows(ax, ay, bb, m, weight, u0x, u0y)
+        return ux, uy, False, worst, True
+    if action == FALLBACK_BRAKE:
+        return brake_x, brake_y, False, worst, True
+    if action != WITHIN_TOL:  # nominal, or raise (the caller raises)
         return u0x, u0y, False, worst, True
     largest = 0.0
     for k in range(m):

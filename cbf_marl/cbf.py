@@ -56,16 +56,18 @@ class Constraints:
     brake: np.ndarray | None = None
     row_norm: float | None = None
 
-    def append(self, a: np.ndarray, b: np.ndarray) -> Constraints:
-        """Return these constraints with extra rows ``a (..., N, K, 2)``, ``b (..., N, K)`` that apply
-        to every robot (used for input limits)."""
+    def append(self, a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> Constraints:
+        """Return these constraints with extra rows ``a (..., N, K, 2)``, ``b (..., N, K)`` (each
+        broadcast to every robot: ``a (K, 2)`` and ``b (K,)`` apply to all, as input limits do)
+        where ``mask (..., N, K)`` (None: every extra row applies)."""
         shape = self.b.shape[:-1]
         a = np.broadcast_to(a, (*shape, a.shape[-2], 2))
         b = np.broadcast_to(b, (*shape, b.shape[-1]))
+        mask = np.ones(b.shape, dtype=bool) if mask is None else np.broadcast_to(mask, b.shape)
         return Constraints(
             a=np.concatenate([self.a, a], axis=-2),
             b=np.concatenate([self.b, b], axis=-1),
-            mask=np.concatenate([self.mask, np.ones(b.shape, dtype=bool)], axis=-1),
+            mask=np.concatenate([self.mask, mask], axis=-1),
             brake=self.brake,
         )
 
@@ -118,11 +120,6 @@ def h_sampled(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.nda
     wherever ``d >= r_s``. Inputs ``(..., 2)``; returns ``(...)``."""
     qx, qy = witness(p_rel[..., 0], p_rel[..., 1], v_rel[..., 0], v_rel[..., 1], params.t_c, 1.0)
     return distance(qx, qy) - params.r_s
-
-
-def cross_term(p_rel: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
-    """``p_ij.y v_ij.x - p_ij.x v_ij.y`` of (13). Inputs ``(..., 2)``; returns ``(...)``."""
-    return p_rel[..., 1] * v_rel[..., 0] - p_rel[..., 0] * v_rel[..., 1]
 
 
 def lf_h(p_rel: np.ndarray, v_rel: np.ndarray, params: CBFParams) -> np.ndarray:

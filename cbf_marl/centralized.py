@@ -336,7 +336,7 @@ def solve(
         params: the CBF parameters.
         radius: None (every pair, as the paper) or a sensing radius: the pairs closer than it.
         limit_rows: per-robot input rows ``(a (K, 2), b (K,))`` (see
-            :func:`cbf_marl.shield.input_limit_rows`; scaled to unit normals), or None.
+            :class:`cbf_marl.sources.InputLimit`; scaled to unit normals), or None.
         solver: ``"exact"`` (default: the compiled dual active-set method over every env at
             once, :func:`cbf_marl._kernel_source.qp_project`, certified by the KKT conditions to
             :data:`POLISH_TOL`; envs it does not certify, among them every env without a

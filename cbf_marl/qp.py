@@ -32,15 +32,16 @@ from functools import cache
 import numpy as np
 
 from cbf_marl import backends
-from cbf_marl._formulas import is_active, tol_relaxation
+from cbf_marl._formulas import FALLBACK_BRAKE, FALLBACK_NOMINAL, FALLBACK_RAISE, is_active, tol_relaxation
 from cbf_marl._validation import as_float_array, check_choice, check_tolerance
 from cbf_marl.backends import Backend
+from cbf_marl.backends.base import FALLBACK_CODES, FallbackPolicy
 from cbf_marl.backends.numpy import round_off_slack, row_violation
 from cbf_marl.cbf import Constraints
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError
 
-FALLBACKS: tuple[str, ...] = ("relax", "brake", "nominal", "raise")
-"""What a robot whose QP has no solution gets (``on_infeasible``)."""
+FALLBACKS: tuple[str, ...] = tuple(FALLBACK_CODES)
+"""What a robot whose QP has no solution gets (``on_infeasible``): see :class:`FallbackPolicy`."""
 
 RELAX_WEIGHT = 1e6
 """Penalty weight on squared (unit-scaled) row violations of the ``"relax"`` fallback."""
@@ -79,6 +80,30 @@ class QPResult:
     status: np.ndarray
     fallback: str | None
     n_fallback: int
+
+    @classmethod
+    def build(cls, u, feasible, max_violation, n_rows, n_active, on_infeasible: str, status=None) -> QPResult:
+        """The result with the fallback's bookkeeping derived from ``feasible``: every robot
+        without a solution got ``on_infeasible``'s input (``status`` :attr:`Status.INFEASIBLE`
+        where not given), ``fallback`` names it when any did. The one place a result is made."""
+        if status is None:
+            status = np.where(feasible, Status.OPTIMAL, Status.INFEASIBLE).astype(np.int8)
+        n_fallback = int(feasible.size - np.count_nonzero(feasible))
+        return cls(
+            u=u, feasible=feasible, max_violation=max_violation, n_rows=n_rows, n_active=n_active, status=status,
+            fallback=on_infeasible if n_fallback else None, n_fallback=n_fallback,
+        )  # fmt: skip
+
+
+def infeasible_error(robots: list[tuple[int, ...]], least: np.ndarray, tol: float) -> InfeasibleQPError:
+    """The error of ``on_infeasible="raise"``, naming the robots without a solution (their
+    least worst violations ``least``)."""
+    return InfeasibleQPError(
+        f"no input satisfies the CBF rows of {len(robots)} robot(s) (index (..., robot)): "
+        f"{robots[:10]}{' ...' if len(robots) > 10 else ''}; least worst violation "
+        f"{np.max(least):.3g} > tol {tol:g}",
+        robots,
+    )
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -189,24 +214,18 @@ def solver_names() -> tuple[str, ...]:
     return ("exact", *_qpsolvers_names())
 
 
-def _fallback_inputs(
-    on_infeasible, failed, u0, rows: _UnitRows, brake, relax_weight, least, tol, batch_shape, backend: Backend
-):
-    """The inputs of the robots ``failed`` (flat indices), which have no solution: by
-    ``on_infeasible``, or :class:`InfeasibleQPError` naming them for ``"raise"``."""
-    if on_infeasible == "raise":
+def _fallback_inputs(policy: FallbackPolicy, failed, u0, rows: _UnitRows, brake, least, batch_shape, backend: Backend):
+    """The inputs of the robots ``failed`` (flat indices), which have no solution, as ``policy``
+    says, or :class:`InfeasibleQPError` naming them for ``"raise"``."""
+    code = policy.code
+    if code == FALLBACK_RAISE:
         robots = [tuple(int(i) for i in np.unravel_index(r, batch_shape)) for r in failed]
-        raise InfeasibleQPError(
-            f"no input satisfies the CBF rows of {len(robots)} robot(s) (index (..., robot)): "
-            f"{robots[:10]}{' ...' if len(robots) > 10 else ''}; least worst violation "
-            f"{least[failed].max():.3g} > tol {tol:g}",
-            robots,
-        )
-    if on_infeasible == "brake":
+        raise infeasible_error(robots, least[failed], policy.tol)
+    if code == FALLBACK_BRAKE:
         return brake[failed]
-    if on_infeasible == "nominal":
+    if code == FALLBACK_NOMINAL:
         return u0[failed]
-    return backend.relax(u0[failed], *rows.take(failed), relax_weight)
+    return backend.relax(u0[failed], *rows.take(failed), policy.weight)
 
 
 def check_solver(solver: object) -> str:
@@ -303,9 +322,9 @@ def solve(
     mask = np.asarray(constraints.mask, dtype=bool).reshape(-1, n_rows_total)
     rows = _UnitRows(a, b, mask, constraints.row_norm)
 
+    status = None
     if solver == "exact":
         u, feasible, least, n_active = _solve_exact(u0, rows, tol, backend)
-        status = np.where(feasible, Status.OPTIMAL, Status.INFEASIBLE).astype(np.int8)
     else:
         u, feasible, status = _solve_qpsolvers(u0, a, b, mask, solver, dict(solver_options or {}))
         n_active = None
@@ -316,26 +335,22 @@ def solve(
         least = np.where(np.isfinite(least), least, 0.0)
 
     failed = np.flatnonzero(~feasible)
-    fallback = None
     if failed.size:
-        fallback = on_infeasible
         brake = constraints.brake
         brake = None if brake is None else np.broadcast_to(brake, u_nominal.shape).reshape(-1, 2)
-        u[failed] = _fallback_inputs(
-            on_infeasible, failed, u0, rows, brake, relax_weight, least, tol, batch_shape, backend
-        )
+        policy = FallbackPolicy(on_infeasible, tol, relax_weight, np.nan)
+        u[failed] = _fallback_inputs(policy, failed, u0, rows, brake, least, batch_shape, backend)
 
     if n_active is None:
         n_active = _count_active(u, *rows.full())
     elif failed.size:
         n_active[failed] = _count_active(u[failed], *rows.take(failed))
-    return QPResult(
-        u=u.reshape(u_nominal.shape),
-        feasible=feasible.reshape(batch_shape),
-        max_violation=least.reshape(batch_shape),
-        n_rows=mask.sum(axis=-1).reshape(batch_shape),
-        n_active=n_active.reshape(batch_shape),
-        status=status.reshape(batch_shape),
-        fallback=fallback,
-        n_fallback=int(failed.size),
+    return QPResult.build(
+        u.reshape(u_nominal.shape),
+        feasible.reshape(batch_shape),
+        least.reshape(batch_shape),
+        mask.sum(axis=-1).reshape(batch_shape),
+        n_active.reshape(batch_shape),
+        on_infeasible,
+        None if status is None else status.reshape(batch_shape),
     )

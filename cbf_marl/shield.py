@@ -11,29 +11,25 @@ the SB3 VecEnv and the experiments all step through it.
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 
 import numpy as np
 
 from cbf_marl import backends, cbf, centralized, qp, schemes
 from cbf_marl import liveness as liveness_module
+from cbf_marl import sources as sources_module
 from cbf_marl._formulas import violation
 from cbf_marl._validation import check_choice, check_count, check_number, check_positive, check_tolerance
+from cbf_marl.backends.base import FallbackPolicy
 from cbf_marl.cbf import Constraints, norm
 from cbf_marl.engine import RendezvousEngine, Sensed, StepResult
-from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError
+from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.params import CBFParams
 from cbf_marl.report import ShieldReport, fallback_codes
+from cbf_marl.sources import Source
 from cbf_marl.stats import ShieldStats
 
-__all__ = [
-    "CENTRALIZED",
-    "CBFShield",
-    "ShieldOutput",
-    "ShieldStats",
-    "ShieldedEngine",
-    "filter_schemes",
-    "input_limit_rows",
-]
+__all__ = ["CENTRALIZED", "CBFShield", "ShieldOutput", "ShieldedEngine", "filter_schemes"]
 
 CENTRALIZED = "centralized"
 """The scheme name of the centralized QP (:mod:`cbf_marl.centralized`): not decentralized."""
@@ -59,17 +55,6 @@ def sampled_params(params: CBFParams, dt: float, discrete_time: bool) -> CBFPara
         return params.replace(dt=dt)
     except InvalidArgumentError as error:
         raise InvalidArgumentError(f"{error}; pass discrete_time=False for the paper's continuous-time rows") from None
-
-
-def input_limit_rows(u_max: float, sides: int = 16) -> tuple[np.ndarray, np.ndarray]:
-    """Rows ``a_k . u <= b_k`` of the regular ``sides``-gon inscribed in ``|u| <= u_max``.
-
-    Its vertices lie on the circle, so every input it admits has ``|u| <= u_max``, and it
-    admits every input with ``|u| <= u_max cos(pi / sides)``. Returns ``a (sides, 2)``, ``b (sides,)``.
-    """
-    angle = 2.0 * np.pi * np.arange(sides) / sides
-    a = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
-    return a, np.full(sides, u_max * np.cos(np.pi / sides))
 
 
 class ShieldOutput:
@@ -136,7 +121,11 @@ class CBFShield:
         neighbors: None (every robot, as the paper), a sensing radius (m, on sensed distances)
             or a bool mask ``(B, N, N)``.
         u_max: input limit ``|u_i| <= u_max`` as extra rows (a 16-gon inscribed in the disc,
-            see :func:`input_limit_rows`); with it no scheme is guaranteed feasible.
+            :class:`~cbf_marl.sources.InputLimit`, the last source); with it no scheme is
+            guaranteed feasible.
+        sources: more constraint sources (:mod:`cbf_marl.sources`: :class:`~cbf_marl.sources.StateSource`
+            and :class:`~cbf_marl.sources.SharedSource` objects) whose rows every robot's QP
+            keeps beside its pair rows; their rows come after the pair rows, in this order.
         measure_scheme: the rows reported under ``scheme="none"``.
         cost_every: every this many steps of each env (from its first), solve the centralized
             QP on the same state on the side (not applied) and record the cost of
@@ -174,6 +163,7 @@ class CBFShield:
         dt: float | None = None,
         intervention_penalty: float = 0.0,
         compute: str = "auto",
+        sources: Sequence[Source] | None = None,
     ):
         self.scheme = check_choice("scheme", scheme, filter_schemes())
         self.measure_scheme = schemes.get(measure_scheme).name
@@ -198,7 +188,13 @@ class CBFShield:
             check_positive("neighbors (sensing radius)", neighbors)
         self.neighbors = neighbors
         self.u_max = None if u_max is None else check_positive("u_max", u_max)
-        self._limit_rows = None if self.u_max is None else input_limit_rows(self.u_max)
+        extra = sources_module.check_sources(sources)
+        self.sources = extra + (() if self.u_max is None else (sources_module.InputLimit(self.u_max),))
+        """The sources of every robot's rows after its pair rows (``u_max``'s input limit last)."""
+        self._shared = sources_module.shared_rows(self.sources)
+        self._has_own = any(isinstance(x, sources_module.StateSource) for x in self.sources)
+        self.policy = FallbackPolicy(self.on_infeasible, self.tol, qp.RELAX_WEIGHT, self.params.brake_gain)
+        """What a robot without a solution gets (:class:`~cbf_marl.backends.base.FallbackPolicy`)."""
         self.backend = backends.resolve(compute)
         self.compute = self.backend.name
         self.liveness = liveness_module.get(liveness).name
@@ -236,34 +232,63 @@ class CBFShield:
         ``warm`` (:class:`~cbf_marl.centralized.WarmStart`; speed only) when given."""
         if isinstance(self.neighbors, np.ndarray):
             raise InvalidArgumentError("neighbors: the centralized QP takes a sensing radius or None, not a mask")
+        if self._has_own:
+            names = [x.name for x in self.sources if isinstance(x, sources_module.StateSource)]
+            raise InvalidArgumentError(
+                "sources: the centralized QP (scheme 'centralized' or cost_every) takes shared sources only, "
+                f"got state sources {names}"
+            )
         solver = self.solver if self.scheme == CENTRALIZED else centralized.DEFAULT_SOLVER
         return centralized.solve(
             u_nominal, positions, velocities, self.params, radius=self.radius,
-            limit_rows=self._limit_rows, solver=solver, tol=self.tol, on_infeasible=self.on_infeasible,
+            limit_rows=self._shared, solver=solver, tol=self.tol, on_infeasible=self.on_infeasible,
             compute=self.backend, warm=warm,
         )  # fmt: skip
 
     def constraints(self, sensed: Sensed) -> Constraints:
-        """Every robot's rows from what it senses, plus input-limit rows."""
+        """Every robot's rows from what it senses: its pair rows, then every source's."""
+        return self._rows(sensed)
+
+    def _rows(self, sensed: Sensed, env_idx: np.ndarray | None = None, robot_idx: np.ndarray | None = None):
+        """The rows of every robot (dense layout, ``(B, N, M)``), or of the robots
+        ``(env_idx[r], robot_idx[r])`` only (``(R, M)``): the one builder of the composed path.
+        Pair rows of :attr:`row_scheme` from what each robot senses, then the state sources' rows
+        (:func:`cbf_marl.sources.own_rows`), then the shared sources' rows."""
         n_agents = sensed.v_self.shape[-2]
-        eye = np.eye(n_agents, dtype=bool)
-        if self.neighbors is None:
-            mask = np.broadcast_to(~eye, sensed.p_rel.shape[:-1])
-        elif isinstance(self.neighbors, np.ndarray):
-            mask = np.broadcast_to(self.neighbors, sensed.p_rel.shape[:-1]) & ~eye
+        if env_idx is None:
+            p_rel, v_rel, v_self, self_index = sensed.p_rel, sensed.v_rel, sensed.v_self, None
+            mask = np.broadcast_to(~np.eye(n_agents, dtype=bool), p_rel.shape[:-1])
+            if isinstance(self.neighbors, np.ndarray):
+                mask = np.broadcast_to(self.neighbors, p_rel.shape[:-1]) & mask
         else:
-            mask = (cbf.norm(sensed.p_rel) <= self.neighbors) & ~eye
+            rows_r = np.arange(env_idx.size)
+            positions, velocities = sensed.positions[env_idx], sensed.velocities[env_idx]
+            p_rel = positions - positions[rows_r, robot_idx][:, None]
+            v_self = velocities[rows_r, robot_idx]
+            v_rel = velocities - v_self[:, None]
+            if sensed.p_noise is not None:
+                p_rel = p_rel + sensed.p_noise[env_idx, robot_idx]
+                v_rel = v_rel + sensed.v_noise[env_idx, robot_idx]
+            mask = np.ones(p_rel.shape[:-1], dtype=bool)
+            mask[rows_r, robot_idx] = False
+            if isinstance(self.neighbors, np.ndarray):
+                full = np.broadcast_to(self.neighbors, (*sensed.positions.shape[:-2], n_agents, n_agents))
+                mask &= full[env_idx, robot_idx]
+            self_index = robot_idx
+        if self.radius is not None:
+            mask = mask & (cbf.norm(p_rel) <= self.radius)
         rows = cbf.rows(
-            sensed.p_rel,
-            sensed.v_rel,
-            sensed.v_self,
-            mask,
-            scheme=self.row_scheme,
-            params=self.params,
-            on_coincident="fixed",
-        )
-        if self._limit_rows is not None:
-            rows = rows.append(*self._limit_rows)
+            p_rel, v_rel, v_self, mask, scheme=self.row_scheme, params=self.params, on_coincident="fixed",
+            self_index=self_index,
+        )  # fmt: skip
+        if self._has_own:
+            own = sources_module.own_rows(self.sources, sensed.positions, sensed.velocities, self.params)
+            assert own is not None
+            if env_idx is not None:
+                own = type(own)(own.a[env_idx, robot_idx], own.b[env_idx, robot_idx], own.mask[env_idx, robot_idx])
+            rows = rows.append(own.a, own.b, own.mask)
+        if self._shared is not None:
+            rows = rows.append(*self._shared)
         return rows
 
     def _solve(self, u_nominal: np.ndarray, rows: Constraints) -> qp.QPResult:
@@ -291,7 +316,7 @@ class CBFShield:
             fused = self._call_fused(sensed, u_nominal)
             if fused is not None:
                 return fused
-        rows = self.constraints(sensed)
+        rows = self._rows(sensed)
         result = self._solve(u_nominal, rows)
         u = u_nominal if self.scheme == "none" else result.u
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
@@ -305,104 +330,52 @@ class CBFShield:
         ref = self.reference(sensed.positions, sensed.velocities, u_nominal, warm)
         shape = ref.margin.shape
         feasible = np.broadcast_to(ref.feasible[:, None], shape).copy()
-        result = qp.QPResult(
-            u=ref.u,
-            feasible=feasible,
-            max_violation=np.broadcast_to(ref.max_violation[:, None], shape).copy(),
-            n_rows=ref.n_rows,
-            n_active=ref.n_active,
-            status=np.broadcast_to(ref.status[:, None], shape).copy(),
-            fallback=ref.fallback,
-            n_fallback=int((~feasible).sum()),
-        )
+        result = qp.QPResult.build(
+            ref.u, feasible, np.broadcast_to(ref.max_violation[:, None], shape).copy(), ref.n_rows, ref.n_active,
+            self.on_infeasible, np.broadcast_to(ref.status[:, None], shape).copy(),
+        )  # fmt: skip
         out = ShieldOutput(ref.u, u_nominal, result, ref.margin, ~feasible, build=lambda: self.constraints(sensed))
         out.reference = ref
         return out
 
     def _call_fused(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput | None:
-        """The back end's fused step for every robot (None if it has none); the robots it
-        leaves (an empty polygon it did not solve) go through :func:`qp.solve`."""
-        n_envs, n_agents = u_nominal.shape[:2]
-        radius = np.inf if self.neighbors is None else float(self.neighbors)
+        """The back end's fused step for every robot (None if it has none); the few robots it
+        leaves (a least violation its constraint generation does not settle) go through
+        :func:`qp.solve` on their rows from :meth:`_rows`."""
+        own = None
+        if self._has_own:
+            own = sources_module.own_rows(self.sources, sensed.positions, sensed.velocities, self.params)
         step = self.backend.shield_step(
             sensed.positions, sensed.velocities, sensed.p_noise, sensed.v_noise, u_nominal,
-            scheme=schemes.get(self.scheme), params=self.params, radius=radius, limit_rows=self._limit_rows,
-            tol=self.tol, fallback=self.on_infeasible, weight=qp.RELAX_WEIGHT,
+            scheme=schemes.get(self.scheme), params=self.params, radius=np.inf if self.radius is None else self.radius,
+            own_rows=own, shared_rows=self._shared, policy=self.policy,
         )  # fmt: skip
         if step is None:
             return None
         u, empty, feasible, max_violation, n_rows, n_active, margin, env_margin = step
-        status = np.zeros((n_envs, n_agents), dtype=np.int8)  # qp.Status.OPTIMAL
-        n_fallback, fallback = 0, None
-        if not feasible.all():  # the back end's fallback, and the robots it left
-            status[~feasible] = qp.Status.INFEASIBLE
-            n_fallback = int((~feasible).sum())
-            fallback = self.on_infeasible
-        if n_fallback and empty.any():  # polygons the back end left: exact least violation and fallback
+        if empty.any():  # polygons the back end left: exact least violation and fallback
             env_idx, robot_idx = np.nonzero(empty)
-            n_fallback -= env_idx.size
-            rows = self._subset_rows(sensed, env_idx, robot_idx)
-            try:
-                sub = self._solve(u_nominal[env_idx, robot_idx], rows)
-            except InfeasibleQPError as error:
-                robots: list[tuple[int, ...]] = [(int(env_idx[r]), int(robot_idx[r])) for (r,) in error.robots]
-                raise InfeasibleQPError(
-                    f"no input satisfies the CBF rows of {len(robots)} robot(s) (env, robot): {robots[:10]}", robots
-                ) from error
+            rows = self._rows(sensed, env_idx, robot_idx)
+            sub = self._solve(u_nominal[env_idx, robot_idx], rows)
             u[env_idx, robot_idx] = sub.u
             feasible[env_idx, robot_idx] = sub.feasible
             max_violation[env_idx, robot_idx] = sub.max_violation
             n_active[env_idx, robot_idx] = sub.n_active
-            status[env_idx, robot_idx] = sub.status
             margin[env_idx, robot_idx] = _margin(rows, sub.u)
-            n_fallback += sub.n_fallback
-            fallback = self.on_infeasible if n_fallback else None
             if env_margin is not None:  # these envs' inputs changed: their (10) again
                 envs = np.unique(env_idx)
                 env_margin[envs] = cbf.centralized_margin(
                     sensed.positions[envs], sensed.velocities[envs], u[envs], self.params,
                     compute=self.backend, radius=self.radius,
                 )  # fmt: skip
-        result = qp.QPResult(
-            u=u,
-            feasible=feasible,
-            max_violation=max_violation,
-            n_rows=n_rows,
-            n_active=n_active,
-            status=status,
-            fallback=fallback,
-            n_fallback=n_fallback,
-        )
+        if self.on_infeasible == "raise" and not feasible.all():
+            env_idx, robot_idx = np.nonzero(~feasible)
+            robots = [(int(e), int(i)) for e, i in zip(env_idx, robot_idx, strict=True)]
+            raise qp.infeasible_error(robots, max_violation[env_idx, robot_idx], self.tol)
+        result = qp.QPResult.build(u, feasible, max_violation, n_rows, n_active, self.on_infeasible)
         out = ShieldOutput(u, u_nominal, result, margin, ~feasible, build=lambda: self.constraints(sensed))
         out.centralized_margin = env_margin
         return out
-
-    def _subset_rows(self, sensed: Sensed, env_idx: np.ndarray, robot_idx: np.ndarray) -> Constraints:
-        """Rows of the robots ``(env_idx[r], robot_idx[r])`` only, ``(R, N)`` candidates each."""
-        positions, velocities = sensed.positions[env_idx], sensed.velocities[env_idx]
-        p_rel = positions - positions[np.arange(env_idx.size), robot_idx][:, None]
-        v_self = velocities[np.arange(env_idx.size), robot_idx]
-        v_rel = velocities - v_self[:, None]
-        if sensed.p_noise is not None:
-            p_rel = p_rel + sensed.p_noise[env_idx, robot_idx]
-            v_rel = v_rel + sensed.v_noise[env_idx, robot_idx]
-        mask = np.ones(p_rel.shape[:-1], dtype=bool)
-        mask[np.arange(env_idx.size), robot_idx] = False
-        if self.neighbors is not None:
-            mask &= cbf.norm(p_rel) <= float(self.neighbors)
-        rows = cbf.rows(
-            p_rel,
-            v_rel,
-            v_self,
-            mask,
-            scheme=self.row_scheme,
-            params=self.params,
-            on_coincident="fixed",
-            self_index=robot_idx,
-        )
-        if self._limit_rows is not None:
-            rows = rows.append(*self._limit_rows)
-        return rows
 
 
 def _margin(rows: Constraints, u: np.ndarray) -> np.ndarray:

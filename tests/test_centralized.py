@@ -11,7 +11,8 @@ from cbf_marl.errors import InfeasibleQPError
 from cbf_marl.experiments import run_episodes
 from cbf_marl.qp import Status
 from cbf_marl.scenarios import make_scenario
-from cbf_marl.shield import CBFShield, ShieldedEngine, input_limit_rows
+from cbf_marl.shield import CBFShield, ShieldedEngine
+from cbf_marl.sources import InputLimit
 from cbf_marl.wrappers import SafetyFilter
 
 PARAMS = CBFParams(gamma=1.0, t_c=0.025, r_s=0.08)
@@ -152,7 +153,7 @@ def test_input_limits_and_infeasible_envs_are_reported_and_fall_back():
     p = np.array([[[-0.05, 0.0], [0.05, 0.0]]])
     v = np.array([[[2.0, 0.0], [-2.0, 0.0]]])
     u_nom = np.zeros((1, 2, 2))
-    rows = input_limit_rows(0.5)
+    rows = InputLimit(0.5).rows()
     for fallback in ("relax", "brake", "nominal"):
         result = centralized.solve(u_nom, p, v, PARAMS, limit_rows=rows, on_infeasible=fallback)
         assert not result.feasible[0] and result.status[0] == Status.INFEASIBLE

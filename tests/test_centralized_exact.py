@@ -16,7 +16,8 @@ from cbf_marl import centralized
 from cbf_marl.backends import available
 from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import make_scenario
-from cbf_marl.shield import CBFShield, ShieldedEngine, input_limit_rows
+from cbf_marl.shield import CBFShield, ShieldedEngine
+from cbf_marl.sources import InputLimit
 
 pytestmark = pytest.mark.skipif("numba" not in available(), reason="the compiled solver needs numba")
 
@@ -63,7 +64,7 @@ CASES = [  # (scenario, N, envs, steps into the crowd, push on the nominal input
 @pytest.mark.parametrize(("name", "n", "envs", "steps", "push", "u_max", "radius", "dt_rows"), CASES)
 def test_exact_agrees_with_clarabel_and_quadprog(name, n, envs, steps, push, u_max, radius, dt_rows):
     params, p, v, u_nom = crowded(name, n, envs, steps, push, dt_rows)
-    limits = None if u_max is None else input_limit_rows(u_max)
+    limits = None if u_max is None else InputLimit(u_max).rows()
     exact = centralized.solve(u_nom, p, v, params, radius=radius, limit_rows=limits, compute="numba")
     clarabel = centralized.solve(u_nom, p, v, params, radius=radius, limit_rows=limits, solver="clarabel")
     dense, found = quadprog_inputs(u_nom, p, v, params, radius, limits)
@@ -83,7 +84,7 @@ def test_infeasible_envs_get_the_same_verdict_and_fallback():
     compiled method certifies none of those (they go to clarabel, counted in n_backup)."""
     params, p, v, u_nom = crowded("antipodal_swap", 12, 6, 120, 1.0)
     v = 3.0 * v  # closing faster than |u| <= 0.3 can stop
-    limits = input_limit_rows(0.3)
+    limits = InputLimit(0.3).rows()
     exact = centralized.solve(u_nom, p, v, params, limit_rows=limits, compute="numba")
     clarabel = centralized.solve(u_nom, p, v, params, limit_rows=limits, solver="clarabel")
     _, found = quadprog_inputs(u_nom, p, v, params, None, limits)

@@ -309,7 +309,7 @@ def _squeezed(speed: float):
 
 
 @pytest.mark.parametrize("target", [5e-7, 1e-3])
-@pytest.mark.parametrize("fallback", ["relax", "nominal"])
+@pytest.mark.parametrize("fallback", ["relax", "nominal", "brake"])
 def test_kernel_solves_the_empty_polygons_as_qp_solve(monkeypatch, target, fallback):
     """The robots the fused step finds empty are solved in the shield kernel (``solve_empty``), not by
     rows rebuilt in numpy: least violation, verdict, input and margin as the numpy reference, on
@@ -328,7 +328,13 @@ def test_kernel_solves_the_empty_polygons_as_qp_solve(monkeypatch, target, fallb
         low, high = (mid, high) if least(mid) < target else (low, mid)
     scenario, sensed = _squeezed(high)
     ref = CBFShield("symmetric", scenario.cbf, compute="numpy", on_infeasible=fallback)(sensed, u_nom)
-    monkeypatch.setattr(CBFShield, "_subset_rows", lambda *a, **k: pytest.fail("rows rebuilt in numpy"))
+    original = CBFShield._rows
+
+    def dense_only(self, sensed, env_idx=None, robot_idx=None):
+        assert env_idx is None, "rows rebuilt in numpy for the robots the kernel left"
+        return original(self, sensed)
+
+    monkeypatch.setattr(CBFShield, "_rows", dense_only)
     fast = CBFShield("symmetric", scenario.cbf, compute="numba", on_infeasible=fallback)(sensed, u_nom)
     assert ref.result.max_violation[0, 1] == pytest.approx(target, rel=1e-6)
     np.testing.assert_array_equal(fast.result.feasible, ref.result.feasible)
@@ -341,6 +347,8 @@ def test_kernel_solves_the_empty_polygons_as_qp_solve(monkeypatch, target, fallb
     assert fast.result.fallback == ref.result.fallback
     if target > 1e-6 and fallback == "nominal":
         np.testing.assert_array_equal(fast.u[0, 1], u_nom[0, 1])
+    if target > 1e-6 and fallback == "brake":  # Theorem 2's input, from the robot's own velocity
+        np.testing.assert_array_equal(fast.u[0, 1], -scenario.cbf.brake_gain * sensed.velocities[0, 1])
     if target <= 1e-6:  # the input breaks its rows by no more than the least violation and round-off
         assert -fast.margin[0, 1] <= 1.01 * target * (2 * scenario.cbf.t_gain / scenario.cbf.mass) + 1e-12
 
@@ -366,13 +374,14 @@ def test_kernel_generates_the_least_violation_of_many_rows_as_numpy():
     engine.reset([0, 1])
     shields = [CBFShield("symmetric", sc.cbf, compute=b) for b in ("numpy", "numba")]
     left: list[int] = []
-    original = CBFShield._subset_rows
+    original = CBFShield._rows
 
-    def counted(self, sensed, env_idx, robot_idx):
-        left.append(env_idx.size)
+    def counted(self, sensed, env_idx=None, robot_idx=None):
+        if env_idx is not None:
+            left.append(env_idx.size)
         return original(self, sensed, env_idx, robot_idx)
 
-    CBFShield._subset_rows = counted  # type: ignore[method-assign]
+    CBFShield._rows = counted  # type: ignore[method-assign]
     many = 0
     try:
         for _ in range(70):
@@ -384,7 +393,7 @@ def test_kernel_generates_the_least_violation_of_many_rows_as_numpy():
             many += int((~ref.result.feasible & (ref.result.n_rows > ENUMERATE_MAX_ROWS)).sum())
             engine.step(ref.u)
     finally:
-        CBFShield._subset_rows = original  # type: ignore[method-assign]
+        CBFShield._rows = original  # type: ignore[method-assign]
     assert many > 50  # robots of 59 rows without a solution
     assert sum(left) < 0.1 * many  # most settled in the kernel
 

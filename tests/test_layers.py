@@ -20,7 +20,7 @@ LAYERS = [
     ],  # fmt: skip
     ["cbf_marl.schemes", "cbf_marl._compiled"],
     ["cbf_marl.backends"],
-    ["cbf_marl.cbf", "cbf_marl.qp", "cbf_marl.dynamics", "cbf_marl.centralized"],
+    ["cbf_marl.cbf", "cbf_marl.qp", "cbf_marl.dynamics", "cbf_marl.centralized", "cbf_marl.sources"],
     ["cbf_marl.scenarios", "cbf_marl.stats", "cbf_marl.engine", "cbf_marl.report", "cbf_marl.liveness"],
     ["cbf_marl.shield"],
     ["cbf_marl.envs", "cbf_marl.render", "cbf_marl.wrappers", "cbf_marl.rendezvous_v0", "cbf_marl.policies"],

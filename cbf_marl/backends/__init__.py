@@ -14,6 +14,7 @@ extra) and ``"auto"`` (numba when installed). A new back end is one module and o
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from cbf_marl import _compiled
 from cbf_marl._validation import check_choice
@@ -21,7 +22,8 @@ from cbf_marl.backends.base import Advanced, Backend, CentralizedStep, FusedStep
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 
 __all__ = [
-    "BACKENDS", "COMPUTES", "Advanced", "Backend", "CentralizedStep", "FusedStep", "available", "compiles", "resolve",
+    "BACKENDS", "COMPUTES", "Advanced", "Backend", "CentralizedStep", "Entry", "FusedStep", "available", "best",
+    "compiles", "resolve",
 ]  # fmt: skip
 
 
@@ -37,24 +39,56 @@ def _numba() -> Backend:
     return NumbaBackend()  # MissingDependencyError without numba
 
 
-BACKENDS: dict[str, Callable[[], Backend]] = {"numpy": _numpy, "numba": _numba}
-"""Each back end's name and how to make it (a guarded import: an optional back end stays optional)."""
+@dataclass(frozen=True)
+class Entry:
+    """One back end of :data:`BACKENDS`: what it says of itself.
+
+    Attributes:
+        make: makes the back end (a guarded import: an optional back end stays optional).
+        available: whether it runs here (its dependency imports).
+        compiles: whether it runs compiled kernels, built on a first run (a warm-up helps).
+        preference: ``"auto"`` takes the available entry with the highest.
+        extra: the pip extra that installs its dependency ("" for none).
+    """
+
+    make: Callable[[], Backend]
+    available: Callable[[], bool]
+    compiles: bool = False
+    preference: int = 0
+    extra: str = ""
+
+
+BACKENDS: dict[str, Entry] = {
+    "numpy": Entry(_numpy, lambda: True),
+    "numba": Entry(_numba, lambda: _compiled.HAVE_NUMBA, compiles=True, preference=1, extra="fast"),
+}
+"""Each back end's name and entry; a new back end is one more entry."""
 
 COMPUTES: tuple[str, ...] = ("auto", *BACKENDS)
 """Values of every ``compute=`` option: ``"numpy"`` (the reference, no compiled code at all),
-``"numba"`` (compiled kernels; needs the ``fast`` extra) or ``"auto"`` (numba when installed)."""
+``"numba"`` (compiled kernels; needs the ``fast`` extra) or ``"auto"`` (the best available)."""
 
 _made: dict[str, Backend] = {}
 
 
 def available() -> tuple[str, ...]:
-    """The back ends that run here (``"numba"`` only with numba installed)."""
-    return tuple(name for name in BACKENDS if name != "numba" or _compiled.HAVE_NUMBA)
+    """The back ends that run here, by their entries' own test."""
+    return tuple(name for name, entry in BACKENDS.items() if entry.available())
+
+
+def best() -> str:
+    """The back end ``"auto"`` takes: the available one of highest preference."""
+    return max(available(), key=lambda name: BACKENDS[name].preference)
 
 
 def compiles(compute: str | Backend) -> bool:
-    """Whether the back end of ``compute`` runs numba's kernels (compiled on a first run)."""
-    return resolve(compute).name == "numba"
+    """Whether the back end of ``compute`` runs compiled kernels (built on a first run): its
+    entry says so (a back end object: its ``compiles`` attribute, False without one)."""
+    backend = resolve(compute)
+    entry = BACKENDS.get(backend.name)
+    if entry is not None and _made.get(backend.name) is backend:
+        return entry.compiles
+    return bool(getattr(backend, "compiles", False))
 
 
 def resolve(compute: str | Backend) -> Backend:
@@ -74,9 +108,9 @@ def resolve(compute: str | Backend) -> Backend:
             f"compute must be one of {', '.join(map(repr, COMPUTES))} or a Backend, got {type(compute).__name__}"
         )
     check_choice("compute", compute, COMPUTES)
-    name = ("numba" if _compiled.HAVE_NUMBA else "numpy") if compute == "auto" else compute
-    if name not in available():
-        raise MissingDependencyError(f"compute={name!r} needs {name}", extra="fast")
+    name = best() if compute == "auto" else compute
+    if not BACKENDS[name].available():
+        raise MissingDependencyError(f"compute={name!r} needs {name}", extra=BACKENDS[name].extra)
     if name not in _made:
-        _made[name] = BACKENDS[name]()
+        _made[name] = BACKENDS[name].make()
     return _made[name]

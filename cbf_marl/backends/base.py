@@ -19,8 +19,58 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+from cbf_marl._formulas import FALLBACK_BRAKE, FALLBACK_NOMINAL, FALLBACK_RAISE, FALLBACK_RELAX, empty_action
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
+
+FALLBACK_CODES: dict[str, int] = {
+    "relax": FALLBACK_RELAX,
+    "brake": FALLBACK_BRAKE,
+    "nominal": FALLBACK_NOMINAL,
+    "raise": FALLBACK_RAISE,
+}
+"""Each ``on_infeasible`` name and the code both back ends dispatch on (:func:`cbf_marl._formulas.empty_action`)."""
+
+
+class FallbackPolicy(NamedTuple):
+    """What a robot whose QP has no solution gets: the one policy every back end follows.
+
+    A robot whose polygon is empty by its least worst violation ``least`` (unit rows) has a
+    solution when ``least <= tol`` (the polygon relaxed by what it needs); otherwise it gets the
+    ``on_infeasible`` input: ``"relax"`` (``|u - u_ref|^2 + weight sum max(0, a.u - b)^2``),
+    ``"brake"`` (Theorem 2's ``-brake_gain v_i``), ``"nominal"`` (``u_ref``) or ``"raise"``
+    (:class:`~cbf_marl.errors.InfeasibleQPError`). :meth:`action` is the decision,
+    :func:`cbf_marl._formulas.empty_action`, which the compiled kernel calls too.
+
+    Attributes:
+        on_infeasible: one of :data:`FALLBACK_CODES`.
+        tol: the no-solution threshold (>= 0).
+        weight: the relax fallback's penalty weight.
+        brake_gain: ``CBFParams.brake_gain`` of the rows (the brake input is ``-brake_gain v_i``).
+    """
+
+    on_infeasible: str
+    tol: float
+    weight: float
+    brake_gain: float
+
+    @property
+    def code(self) -> int:
+        """The fallback's code (:data:`FALLBACK_CODES`)."""
+        return FALLBACK_CODES[self.on_infeasible]
+
+    def action(self, least: np.ndarray) -> np.ndarray:
+        """Per robot: :data:`~cbf_marl._formulas.WITHIN_TOL` (a solution) or the fallback's code."""
+        return empty_action(least, self.tol, self.code)
+
+
+class OwnRows(NamedTuple):
+    """Rows that depend on each robot's own state (the state sources of :mod:`cbf_marl.sources`),
+    scaled to unit normals: ``a (B, N, K, 2) . u_i <= b (B, N, K)`` where ``mask (B, N, K)``."""
+
+    a: np.ndarray
+    b: np.ndarray
+    mask: np.ndarray
 
 
 class FusedStep(NamedTuple):
@@ -30,11 +80,11 @@ class FusedStep(NamedTuple):
         u: ``(B, N, 2)`` each robot's QP solution, or its fallback's input where it has none
             (not set where ``empty``).
         empty: ``(B, N)`` bool, the robot's polygon is empty and the back end left it to the
-            caller (more rows than its exact least violation takes, or a fallback it has not).
+            caller (a least violation its constraint generation does not settle: HiGHS's).
         feasible: ``(B, N)`` bool, a solution within ``tol`` (False where ``empty``).
         least: ``(B, N)`` the least worst violation of the unit rows (0 where the polygon is
             not empty; not set where ``empty``).
-        n_rows: ``(B, N)`` rows of each robot (CBF rows within the radius, then limit rows).
+        n_rows: ``(B, N)`` rows of each robot (pair rows within the radius, own rows, shared rows).
         n_active: ``(B, N)`` rows active at ``u`` (within :data:`cbf_marl._formulas.ACTIVE`).
         margin: ``(B, N)`` ``min_k (b_k - a_k . u)`` in the rows' own units (``inf`` with none).
         env_margin: ``(B,)`` each env's lowest (10) with ``u`` on the true state (pairs within
@@ -174,16 +224,16 @@ class Backend(Protocol):
         scheme: Scheme,
         params: CBFParams,
         radius: float,
-        limit_rows: tuple[np.ndarray, np.ndarray] | None,
-        tol: float,
-        fallback: str,
-        weight: float,
+        own_rows: OwnRows | None,
+        shared_rows: tuple[np.ndarray, np.ndarray] | None,
+        policy: FallbackPolicy,
     ) -> FusedStep | None:
-        """Rows of ``scheme`` and every robot's QP in one pass, from the state ``(B, N, 2)`` with
-        sensing noise ``(B, N, N, 2)`` (or None), a sensing ``radius`` (``inf``: every robot) and
-        input-limit rows ``(a (K, 2), b (K,))``; robots without a solution as
-        :func:`cbf_marl.qp.solve` does them (``tol``, the ``on_infeasible`` ``fallback``, the
-        relax ``weight``) or left to the caller (``empty``). None if this back end has no fused
+        """Every robot's rows and QP in one pass: the pair rows of ``scheme`` from the state
+        ``(B, N, 2)`` with sensing noise ``(B, N, N, 2)`` (or None) within a sensing ``radius``
+        (``inf``: every robot), then ``own_rows`` (:class:`OwnRows`, or None), then the unit rows
+        every robot shares ``(a (K, 2), b (K,))`` (or None); robots without a solution as
+        ``policy`` says (:class:`FallbackPolicy`; ``"raise"``: ``u`` is ``u_nominal`` and the
+        caller raises) or left to the caller (``empty``). None if this back end has no fused
         step (the caller then builds the rows and calls :meth:`project`)."""
         ...
 

@@ -14,7 +14,7 @@ import numpy as np
 from cbf_marl import _compiled
 from cbf_marl._compiled import GRID_MIN_AGENTS, grid
 from cbf_marl._formulas import ENUMERATE_MAX_ROWS
-from cbf_marl.backends.base import Advanced, CentralizedStep, FusedStep
+from cbf_marl.backends.base import Advanced, CentralizedStep, FallbackPolicy, FusedStep, OwnRows
 from cbf_marl.backends.numpy import least_violation_lp
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
@@ -22,6 +22,7 @@ from cbf_marl.schemes import Scheme
 _NO_NOISE = np.zeros((0, 0, 0, 2))
 _NO_GRID = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 2), dtype=np.int64), 1)
 _NO_LIMITS = (np.zeros((0, 2)), np.zeros(0))
+_NO_OWN = (np.zeros((0, 0, 0, 2)), np.zeros((0, 0, 0)), np.zeros((0, 0, 0), dtype=np.bool_))
 _NO_WARM, _NO_COUNT = np.zeros((0, 0), dtype=np.int64), np.zeros(0, dtype=np.int64)
 QP_MAX_STEPS_PER_INPUT = 10
 """The centralized kernel gives up (leaving the env to the qpsolvers path) after this many
@@ -31,10 +32,6 @@ active-set steps per input dimension, plus 100."""
 def _flat(*arrays: np.ndarray) -> list[np.ndarray]:
     """C-contiguous float64 ``(B, N, 2)`` copies (views where they already are)."""
     return [np.ascontiguousarray(x, dtype=np.float64).reshape(-1, *x.shape[-2:]) for x in arrays]
-
-
-_KERNEL_FALLBACKS = {"relax": 1, "nominal": 2}
-"""The fallbacks the shield kernel applies itself, by code (0: it leaves the robot to the caller)."""
 
 
 class NumbaBackend:
@@ -101,18 +98,16 @@ class NumbaBackend:
         scheme: Scheme,
         params: CBFParams,
         radius: float,
-        limit_rows: tuple[np.ndarray, np.ndarray] | None,
-        tol: float,
-        fallback: str,
-        weight: float,
+        own_rows: OwnRows | None,
+        shared_rows: tuple[np.ndarray, np.ndarray] | None,
+        policy: FallbackPolicy,
     ) -> FusedStep:
         """The ``shield`` kernel. With a finite radius, no noise and at least
         :data:`~cbf_marl._compiled.GRID_MIN_AGENTS` robots, each robot looks up its candidates in
         a uniform grid of cell size ``radius``; the env margin comes with the step up to
         ``_kernel_source.BLOCK`` robots (a block holds whole envs). Robots without a solution
-        are solved in the kernel for the fallbacks ``"relax"`` and ``"nominal"``, except the
-        few whose least violation its constraint generation does not settle (HiGHS's, in the
-        caller); the others are left ``empty``."""
+        are solved in the kernel as ``policy`` says, except the few whose least violation its
+        constraint generation does not settle (HiGHS's), which are left ``empty``."""
         n_envs, n_agents = u_nominal.shape[:2]
         u = np.empty((n_envs, n_agents, 2))
         empty = np.empty((n_envs, n_agents), dtype=np.bool_)
@@ -129,8 +124,9 @@ class NumbaBackend:
             np.ascontiguousarray(positions), np.ascontiguousarray(velocities),
             _NO_NOISE if p_noise is None else p_noise, _NO_NOISE if v_noise is None else v_noise,
             np.ascontiguousarray(u_nominal, dtype=np.float64), scheme.code, *params.terms(),
-            float(radius), *(limit_rows or _NO_LIMITS), *cells,
-            float(tol), _KERNEL_FALLBACKS.get(fallback, 0), float(weight),
+            float(radius), *(_NO_OWN if own_rows is None else map(np.ascontiguousarray, own_rows)),
+            *(shared_rows or _NO_LIMITS), *cells,
+            float(policy.tol), policy.code, float(policy.weight), float(policy.brake_gain),
             u, empty, feasible, least, n_rows, n_active, margin, env_margin,
         )  # fmt: skip
         env_margin_out = env_margin if env_margin.size else None

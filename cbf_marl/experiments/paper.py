@@ -465,7 +465,7 @@ def robot_effects(out: Path, seed: int = 0, compute: str = "auto") -> list[dict]
 def _versions() -> dict[str, str]:
     versions = {"python": platform.python_version(), "platform": platform.platform()}
 
-    versions["compute"] = "numba kernels" if _compiled.HAVE_NUMBA else "numpy"  # what "auto" runs here
+    versions["compute"] = backends.best()  # what "auto" runs here
     for name in (
         "cbf-marl",
         "numpy",
