@@ -12,7 +12,11 @@ Robot ``i`` solves ``minimize 1/2 |u - u_nom|^2  subject to  a_ik . u <= b_ik`` 
 3. if no line has a non-empty interval the polygon is empty, and the least achievable worst
    violation ``min_u max_k (a_k . u - b_k)`` is computed exactly from the dual LP, whose
    optimum has a support of two antiparallel rows or three rows that surround the origin
-   (for robots with more than 40 rows, by scipy's HiGHS LP instead).
+   (for robots with more than :data:`~cbf_marl._formulas.ENUMERATE_MAX_ROWS` rows, by constraint
+   generation on that enumeration, and scipy's HiGHS LP for the few robots it does not settle);
+4. a robot whose least violation exceeds ``tol`` has no solution and gets its fallback, as the
+   one :class:`~cbf_marl.backends.base.FallbackPolicy` says (the compiled shield kernel follows
+   the same policy).
 
 The arithmetic runs on a compute back end (:mod:`cbf_marl.backends`, ``compute=``).
 

@@ -8,26 +8,32 @@ import cbf_marl
 
 PACKAGE = Path(cbf_marl.__file__).parent
 
-# lower layers never import higher ones (the same layer may import within itself, without cycles)
-LAYERS = [
-    [
-        "cbf_marl.errors",
-        "cbf_marl.params",
-        "cbf_marl._validation",
-        "cbf_marl._formulas",
-        "cbf_marl._kernel_source",
-        "cbf_marl._registration",
-    ],  # fmt: skip
-    ["cbf_marl.schemes", "cbf_marl._compiled"],
-    ["cbf_marl.backends"],
-    ["cbf_marl.cbf", "cbf_marl.qp", "cbf_marl.dynamics", "cbf_marl.centralized", "cbf_marl.sources"],
-    ["cbf_marl.scenarios", "cbf_marl.stats", "cbf_marl.engine", "cbf_marl.report", "cbf_marl.liveness"],
-    ["cbf_marl.shield"],
-    ["cbf_marl.envs", "cbf_marl.render", "cbf_marl.wrappers", "cbf_marl.rendezvous_v0", "cbf_marl.policies"],
-    ["cbf_marl.experiments"],
-    ["cbf_marl.train"],
-    ["cbf_marl.cli"],
-]
+ARCHITECTURE = PACKAGE.parent / "docs" / "architecture.md"
+
+
+def _doc_table(heading: str) -> list[list[str]]:
+    """The rows (cells) of the first Markdown table after the line that starts with ``heading``."""
+    lines = ARCHITECTURE.read_text().splitlines()
+    start = next(k for k, line in enumerate(lines) if line.startswith(heading))
+    rows, seen = [], False
+    for line in lines[start + 1 :]:
+        if line.startswith("|"):
+            seen = True
+            cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+            if not set(cells[0]) <= set("-: "):
+                rows.append(cells)
+        elif seen:
+            break
+    return rows[1:]  # without the header
+
+
+def _names(cell: str) -> list[str]:
+    return [f"cbf_marl.{name}" for name in re.findall(r"`([A-Za-z_0-9]+)`", cell)]
+
+
+# what docs/architecture.md says: lower layers never import higher ones; within a layer only the listed imports
+LAYERS = [_names(cells[1]) for cells in _doc_table("## Layers")]
+SAME_LAYER = {_names(cells[0])[0]: set(_names(cells[1])) for cells in _doc_table("Imports within a layer")}
 
 
 def module_name(path: Path) -> str:
@@ -72,6 +78,29 @@ def test_every_import_points_down():
         if layer(imported) > layer(importer)
     ]
     assert not wrong, "\n".join(wrong)
+
+
+def _top(module: str) -> str:
+    return ".".join(module.split(".")[:2])
+
+
+def test_imports_within_a_layer_are_the_documented_ones():
+    """Every import within a layer between two different modules is in docs/architecture.md's
+    list, and every listed one happens (the list is the map, kept true)."""
+    found: dict[str, set[str]] = {}
+    for importer, targets in imports().items():
+        for imported in targets:
+            if importer == "cbf_marl" or imported == "cbf_marl" or _top(imported) == _top(importer):
+                continue
+            if layer(imported) == layer(importer):
+                found.setdefault(_top(importer), set()).add(_top(imported))
+    assert found == SAME_LAYER
+
+
+def test_the_layer_table_covers_every_module():
+    assert len(LAYERS) == 10 and all(LAYERS)
+    for module in imports():
+        layer(module)  # asserts it has one
 
 
 def test_no_import_cycles():
