@@ -90,9 +90,10 @@ class QPResult:
         """The result with the fallback's bookkeeping derived from ``feasible``: every robot
         without a solution got ``on_infeasible``'s input (``status`` :attr:`Status.INFEASIBLE`
         where not given), ``fallback`` names it when any did. The one place a result is made."""
-        if status is None:
-            status = np.where(feasible, Status.OPTIMAL, Status.INFEASIBLE).astype(np.int8)
-        n_fallback = int(feasible.size - np.count_nonzero(feasible))
+        failed = ~feasible
+        if status is None:  # OPTIMAL 0 where feasible, INFEASIBLE 1 elsewhere
+            status = failed.astype(np.int8)
+        n_fallback = int(np.count_nonzero(failed))
         return cls(
             u=u, feasible=feasible, max_violation=max_violation, n_rows=n_rows, n_active=n_active, status=status,
             fallback=on_infeasible if n_fallback else None, n_fallback=n_fallback,

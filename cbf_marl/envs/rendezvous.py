@@ -294,14 +294,20 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         if missing:
             raise InvalidArgumentError(f"actions: missing for agent(s) {missing}")
         agents = self.agents
-        for agent in agents:
-            if np.iscomplexobj(actions[agent]):
-                raise InvalidArgumentError(f"actions[{agent!r}] must be real, got {actions[agent]!r}")
-        values = [np.asarray(actions[agent], dtype=np.float64) for agent in agents]
-        for agent, value in zip(agents, values, strict=True):
-            if value.shape != (2,):
-                raise InvalidArgumentError(f"actions[{agent!r}] must have shape (2,), got {value.shape}")
-        stacked = np.stack(values) if values else np.zeros((0, 2))
+        try:  # one array of every action; what is not a real (n, 2) array is named below, agent by agent
+            stacked = np.array([actions[agent] for agent in agents])
+        except (ValueError, TypeError):
+            stacked = None
+        if stacked is None or stacked.shape != (len(agents), 2) or stacked.dtype.kind not in "fiub":
+            for agent in agents:
+                if np.iscomplexobj(actions[agent]):
+                    raise InvalidArgumentError(f"actions[{agent!r}] must be real, got {actions[agent]!r}")
+            values = [np.asarray(actions[agent], dtype=np.float64) for agent in agents]
+            for agent, value in zip(agents, values, strict=True):
+                if value.shape != (2,):
+                    raise InvalidArgumentError(f"actions[{agent!r}] must have shape (2,), got {value.shape}")
+            stacked = np.stack(values) if values else np.zeros((0, 2))
+        stacked = stacked.astype(np.float64, copy=False)
         finite = np.asarray(np.isfinite(stacked).all(axis=1))
         inside = np.asarray((np.abs(stacked) <= self._bound_float32).all(axis=1))  # the float32 space's bound
         if not (finite.all() and inside.all()):
