@@ -256,8 +256,9 @@ class RendezvousEngine:
             dist = p_rel[..., 0] * p_rel[..., 0] + p_rel[..., 1] * p_rel[..., 1]
             dist[:, np.arange(n), np.arange(n)] = np.inf
             order = np.argsort(dist, axis=-1, kind="stable")[..., :present]
-            near_p = np.take_along_axis(p_rel, order[..., None], axis=2)
-            near_v = np.take_along_axis(sensed.v_rel, order[..., None], axis=2)
+            rows, robots = np.arange(self.n_envs)[:, None, None], np.arange(n)[None, :, None]
+            near_p = p_rel[rows, robots, order]
+            near_v = sensed.v_rel[rows, robots, order]
         else:
             near_p = near_v = np.zeros((self.n_envs, self.n_agents, 0, 2))
         return self.scenario.observation(sensed.goal_offset, sensed.v_self, near_p, near_v, k)

@@ -314,15 +314,17 @@ class Scenario:
         ``N - 1`` neighbours that exist are zeros. ``near_p``, ``near_v``: ``(B, N, k, 2)`` of
         the ``k = min(K, N - 1)`` nearest, nearest first (the engine finds them).
         """
-        parts = [goal_offset, v_self]
+        n_envs, n_agents = goal_offset.shape[:2]
+        out = np.zeros((n_envs, n_agents, self.observation_dim(k_neighbors)), dtype=np.float32)
+        out[..., 0:2] = goal_offset
+        out[..., 2:4] = v_self
         if k_neighbors:
-            n_envs, n_agents, present = near_p.shape[:3]
-            block = np.zeros((n_envs, n_agents, k_neighbors, 5))
+            present = near_p.shape[2]
+            block = out[..., 4:].reshape(n_envs, n_agents, k_neighbors, 5)
             block[:, :, :present, 0:2] = near_p
             block[:, :, :present, 2:4] = near_v
             block[:, :, :present, 4] = 1.0
-            parts.append(block.reshape(n_envs, n_agents, 5 * k_neighbors))
-        return np.concatenate(parts, axis=-1).astype(np.float32)
+        return out
 
     def reward(self, step: Transition, weights: RewardWeights) -> np.ndarray:
         """``(B, N)`` each robot's reward for one step (default: the dense rendezvous reward of

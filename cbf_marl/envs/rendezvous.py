@@ -329,7 +329,8 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         self._trail.append(self.engine.positions[0].copy())
         self._trail = self._trail[-200:]
         observations = self._observations()
-        rewards = {a: float(result.rewards[0, i]) for a, i in self._index.items()}
+        paid = result.rewards[0].tolist()
+        rewards = {a: paid[i] for a, i in self._index.items()}
         terminations = dict.fromkeys(self.agents, False)
         truncated = bool(result.truncated[0])
         truncations = dict.fromkeys(self.agents, truncated)
@@ -377,12 +378,13 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             goal, nearest, success = result.goal_distance[0], result.nearest_distance[0], bool(result.success[0])
         limit = engine.collision_limit
         step = int(engine.steps[0])
+        goal, near = np.asarray(goal).tolist(), np.asarray(nearest).tolist()
         return {
             a: {
-                "goal_distance": float(goal[i]),
-                "nearest_distance": float(nearest[i]),
-                "collision": bool(nearest[i] < limit),
-                "cost": float(nearest[i] < limit),
+                "goal_distance": goal[i],
+                "nearest_distance": near[i],
+                "collision": near[i] < limit,
+                "cost": float(near[i] < limit),
                 "success": success,
                 "step": step,
             }
