@@ -1,6 +1,6 @@
 """Filtered stepping speed: batched engine, PettingZoo SafetyFilter, scaling in N, Table 3 protocol.
 
-    python benchmarks/bench_step.py [--sections batch threads filter sampled scaling table3 parts]
+    python benchmarks/bench_step.py [--sections batch threads shield filter sampled scaling table3 parts]
 
 Prints tables; asserts nothing about time. "numba" rows use the compiled kernels (the default
 when numba is installed), "numpy" rows the reference implementation (``compute="numpy"``).
@@ -85,6 +85,33 @@ def section_threads() -> None:
             f"{batch * 20 / all_[0]:,.0f}, {batch * 20 / all_[1]:,.0f} | "
             f"{one[0] / all_[0]:.2f}x, {one[1] / all_[1]:.2f}x |"
         )
+
+
+def section_shield() -> None:
+    """The shield alone (``CBFShield.__call__``: rows, QP, fallbacks), N = 20, B = 1024, on one
+    congested state (paper_2d after 60 steps), best of 30 calls, one thread and two."""
+    if not _compiled.HAVE_NUMBA:
+        return
+    import numba
+
+    print("\n## The shield alone, asymmetric, N = 20, B = 1024 (paper_2d after 60 steps), best of 30\n")
+    print("| threads | ms per call | robot-steps/s |")
+    print("|---|---|---|")
+    scenario = make_scenario("paper_2d")
+    engine, shielded = warm_engine(scenario, 1024, "numba")
+    sensed, u_nominal = engine.sense(), scenario.nominal_input(engine.positions, engine.velocities)
+    threads = numba.get_num_threads()
+    for count in sorted({1, threads}):
+        numba.set_num_threads(count)
+        for _ in range(3):
+            shielded.shield(sensed, u_nominal)
+        best = np.inf
+        for _ in range(30):
+            start = time.perf_counter()
+            shielded.shield(sensed, u_nominal)
+            best = min(best, time.perf_counter() - start)
+        print(f"| {count} | {1e3 * best:.3f} | {1024 * 20 / best:,.0f} |")
+    numba.set_num_threads(threads)
 
 
 def section_filter() -> None:
@@ -230,7 +257,9 @@ def main() -> None:
     global COMPUTES
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
-        "--sections", nargs="+", default=["batch", "threads", "filter", "sampled", "scaling", "table3", "parts"]
+        "--sections",
+        nargs="+",
+        default=["batch", "threads", "shield", "filter", "sampled", "scaling", "table3", "parts"],
     )
     parser.add_argument("--computes", nargs="+", default=list(COMPUTES), choices=["numba", "numpy"])  # noqa: F823
     args = parser.parse_args()
