@@ -32,7 +32,7 @@ import time
 import numpy as np
 from bench_contention import Busy  # this folder is on the path when a benchmark runs as a script
 
-from cbf_marl import centralized
+from cbf_marl import backends, centralized
 from cbf_marl.engine import RendezvousEngine, Sensed
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
@@ -91,9 +91,9 @@ def run_case(n_agents: int, envs: int, args) -> dict[str, tuple[float, int, floa
     params, states = record(n_agents, envs, args.warmup, args.steps)
     robots = envs * n_agents
     out: dict[str, tuple[float, int, float]] = {}
-    warm = centralized.WarmStart(envs, n_agents)
+    warm = backends.resolve("numba").warm_start(envs, n_agents)
     p0, v0, _, u0 = states[0]
-    centralized.solve(u0, p0, v0, params, warm=centralized.WarmStart(envs, n_agents))  # compile
+    centralized.solve(u0, p0, v0, params, warm=backends.resolve("numba").warm_start(envs, n_agents))  # compile
     reference, seconds = [], 0.0
     for p, v, _, u in states:  # exact warm: the whole run
         start = time.perf_counter()

@@ -35,7 +35,7 @@ from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownName
 from cbf_marl.params import CBFParams
 from cbf_marl.qp import RELAX_WEIGHT, Status, check_fallback
 
-__all__ = ["CentralizedResult", "PairRows", "WarmStart", "pair_rows", "solve", "solver_names"]
+__all__ = ["CentralizedResult", "PairRows", "pair_rows", "solve", "solver_names"]
 
 EXACT = "exact"
 """The project's own solver: a dual active-set method compiled over envs
@@ -351,7 +351,8 @@ def solve(
         solver_options: keyword arguments for the qpsolvers back end (None: :data:`SOLVER_OPTIONS`).
         compute: the back end that runs ``"exact"`` (``"auto"``, ``"numba"``, ``"numpy"``: the
             qpsolvers path, the reference).
-        warm: each env's start for ``"exact"`` (:class:`WarmStart`, updated in place), or None.
+        warm: each env's start for ``"exact"`` (the back end's ``warm_start(B, N)``, updated in
+            place), or None.
     """
     import scipy.sparse as sp
 
@@ -367,10 +368,8 @@ def solve(
         )
     limit_rows = _unit_limit_rows(limit_rows)
     n_envs, n_agents = u_nominal.shape[:2]
-    if warm is not None and warm.keys.shape != (n_envs, 2 * n_agents + 1):
-        raise InvalidArgumentError(
-            f"warm: a WarmStart for {n_envs} envs of {n_agents} robots, got keys of shape {warm.keys.shape}"
-        )
+    if warm is not None:
+        warm.check(n_envs, n_agents)
     u = u_nominal.copy()
     status = np.zeros(n_envs, dtype=np.int8)
     words = ["no rows"] * n_envs

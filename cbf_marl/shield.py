@@ -20,7 +20,7 @@ from cbf_marl import liveness as liveness_module
 from cbf_marl import sources as sources_module
 from cbf_marl._formulas import violation
 from cbf_marl._validation import check_choice, check_count, check_number, check_positive, check_tolerance
-from cbf_marl.backends.base import FallbackPolicy
+from cbf_marl.backends.base import FallbackPolicy, WarmStart
 from cbf_marl.cbf import Constraints, norm
 from cbf_marl.engine import RendezvousEngine, Sensed, StepResult
 from cbf_marl.errors import InvalidArgumentError
@@ -225,11 +225,11 @@ class CBFShield:
         positions: np.ndarray,
         velocities: np.ndarray,
         u_nominal: np.ndarray,
-        warm: centralized.WarmStart | None = None,
+        warm: WarmStart | None = None,
     ) -> centralized.CentralizedResult:
         """The centralized QP of every env on the true state ``(B, N, 2)`` (what
         ``scheme="centralized"`` applies and ``cost_every`` measures against), started from
-        ``warm`` (:class:`~cbf_marl.centralized.WarmStart`; speed only) when given."""
+        ``warm`` (the back end's ``warm_start``; speed only) when given."""
         if isinstance(self.neighbors, np.ndarray):
             raise InvalidArgumentError("neighbors: the centralized QP takes a sensing radius or None, not a mask")
         if self._has_own:
@@ -296,9 +296,7 @@ class CBFShield:
             u_nominal, rows, solver=self.solver, tol=self.tol, on_infeasible=self.on_infeasible, compute=self.backend
         )
 
-    def __call__(
-        self, sensed: Sensed, u_nominal: np.ndarray, warm: centralized.WarmStart | None = None
-    ) -> ShieldOutput:
+    def __call__(self, sensed: Sensed, u_nominal: np.ndarray, warm: WarmStart | None = None) -> ShieldOutput:
         """Filter ``u_nominal (B, N, 2)`` given ``sensed``: every robot's QP is asked for the
         liveness method's reference input (the policy's action under ``"none"``); the
         correction is measured from the policy's action. ``warm``: where the centralized QP
@@ -309,7 +307,7 @@ class CBFShield:
             out.u_nominal, out.u_reference = u_nominal, u_ref
         return out
 
-    def _filter(self, sensed: Sensed, u_nominal: np.ndarray, warm: centralized.WarmStart | None) -> ShieldOutput:
+    def _filter(self, sensed: Sensed, u_nominal: np.ndarray, warm: WarmStart | None) -> ShieldOutput:
         if self.scheme == CENTRALIZED:
             return self._call_centralized(sensed, u_nominal, warm)
         if self.fused:
@@ -322,9 +320,7 @@ class CBFShield:
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
         return ShieldOutput(u, u_nominal, result, _margin(rows, u), fallback_used, constraints=rows)
 
-    def _call_centralized(
-        self, sensed: Sensed, u_nominal: np.ndarray, warm: centralized.WarmStart | None
-    ) -> ShieldOutput:
+    def _call_centralized(self, sensed: Sensed, u_nominal: np.ndarray, warm: WarmStart | None) -> ShieldOutput:
         """One QP per env; every robot of an env shares its feasibility and status. The margin
         is each robot's lowest (10) over its pairs."""
         ref = self.reference(sensed.positions, sensed.velocities, u_nominal, warm)
@@ -347,7 +343,7 @@ class CBFShield:
             own = sources_module.own_rows(self.sources, sensed.positions, sensed.velocities, self.params)
         step = self.backend.shield_step(
             sensed.positions, sensed.velocities, sensed.p_noise, sensed.v_noise, u_nominal,
-            scheme=schemes.get(self.scheme), params=self.params, radius=np.inf if self.radius is None else self.radius,
+            scheme=schemes.get(self.scheme), params=self.params, radius=self.radius,
             own_rows=own, shared_rows=self._shared, policy=self.policy,
         )  # fmt: skip
         if step is None:
@@ -404,7 +400,7 @@ class ShieldedEngine:
         self.last_centralized: np.ndarray | None = None
         self.last_cost_ratio: np.ndarray | None = None  # (B,) NaN where not measured this step
         uses_qp = shield is not None and (shield.scheme == CENTRALIZED or shield.cost_every > 0)
-        self.warm = centralized.WarmStart(engine.n_envs, engine.n_agents) if uses_qp else None
+        self.warm = shield.backend.warm_start(engine.n_envs, engine.n_agents) if uses_qp else None
         """Where each env's centralized QP starts (its last active rows), forgotten on reset."""
 
     def reset(self, seeds=None, env_ids=None, **state) -> None:

@@ -28,6 +28,7 @@ METHODS = (
     "centralized_qp",
     "relax",
     "k_nearest",
+    "warm_start",
     "advance",
 )
 

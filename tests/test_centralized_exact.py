@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cbf_marl import centralized
+from cbf_marl import backends, centralized
 from cbf_marl.backends import available
 from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import make_scenario
@@ -99,12 +99,12 @@ def test_a_warm_start_changes_only_round_off():
     """Right keys (the last step's active rows), stale keys, random keys: the same inputs."""
     params, p, v, u_nom = crowded("antipodal_swap", 20, 8, 150, 3.0)
     cold = centralized.solve(u_nom, p, v, params, compute="numba")
-    warm = centralized.WarmStart(8, 20)
+    warm = backends.resolve("numba").warm_start(8, 20)
     first = centralized.solve(u_nom, p, v, params, compute="numba", warm=warm)
     assert (warm.count > 0).all()
     again = centralized.solve(u_nom, p, v, params, compute="numba", warm=warm)  # from its own active rows
     rng = np.random.default_rng(0)
-    noise = centralized.WarmStart(8, 20)
+    noise = backends.resolve("numba").warm_start(8, 20)
     noise.keys[:] = rng.integers(0, 20 * 20, noise.keys.shape)
     noise.count[:] = rng.integers(0, 41, 8)
     random = centralized.solve(u_nom, p, v, params, compute="numba", warm=noise)
@@ -112,8 +112,8 @@ def test_a_warm_start_changes_only_round_off():
         assert result.n_backup == 0
         np.testing.assert_allclose(result.u, cold.u, rtol=0, atol=1e-10)
         np.testing.assert_array_equal(result.n_active, cold.n_active)
-    with pytest.raises(centralized.InvalidArgumentError, match="warm: a WarmStart for 8 envs of 20 robots"):
-        centralized.solve(u_nom, p, v, params, warm=centralized.WarmStart(8, 19))
+    with pytest.raises(centralized.InvalidArgumentError, match="warm: a warm start for 8 envs of 20 robots"):
+        centralized.solve(u_nom, p, v, params, warm=backends.resolve("numba").warm_start(8, 19))
 
 
 def test_the_shielded_engine_forgets_the_warm_start_on_reset():

@@ -113,11 +113,13 @@ QUOTED = [
         "docs/reproduction.md",
         "by a box of 0.003 (or 0.005 on positions only), which gives 32/50 50/50 50/50, then a Gaussian of 0.003 "
         "(25/50 50/50 50/50)",
-        lambda: [
-            next(r["counts"] for r in _rows(ROOT / FIT) if (r["perturbation"], r["size"]) == key)
-            for key in (("box", "0.003"), ("position_box", "0.005"), ("gaussian", "0.003"))
-        ]
-        + [[r["perturbation"], r["size"]] for r in _rows(ROOT / FIT)[:3]],
+        lambda: (
+            [
+                next(r["counts"] for r in _rows(ROOT / FIT) if (r["perturbation"], r["size"]) == key)
+                for key in (("box", "0.003"), ("position_box", "0.005"), ("gaussian", "0.003"))
+            ]
+            + [[r["perturbation"], r["size"]] for r in _rows(ROOT / FIT)[:3]]
+        ),
         ["32/50 50/50 50/50", "32/50 50/50 50/50", "25/50 50/50 50/50"]
         + [["box", "0.003"], ["position_box", "0.005"], ["gaussian", "0.003"]],  # the three best fits, in order
     ),

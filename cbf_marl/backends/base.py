@@ -20,6 +20,7 @@ from typing import NamedTuple, Protocol, runtime_checkable
 import numpy as np
 
 from cbf_marl._formulas import FALLBACK_BRAKE, FALLBACK_NOMINAL, FALLBACK_RAISE, FALLBACK_RELAX, empty_action
+from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
 
@@ -174,6 +175,14 @@ class WarmStart:
     def put(self, envs: np.ndarray, sub: WarmStart) -> None:
         self.keys[envs], self.count[envs] = sub.keys, sub.count
 
+    def check(self, n_envs: int, n_agents: int) -> None:
+        """Raise :class:`~cbf_marl.errors.InvalidArgumentError` unless made for ``n_envs`` envs
+        of ``n_agents`` robots."""
+        if self.keys.shape != (n_envs, 2 * n_agents + 1):
+            raise InvalidArgumentError(
+                f"warm: a warm start for {n_envs} envs of {n_agents} robots, got keys of shape {self.keys.shape}"
+            )
+
 
 @runtime_checkable
 class Backend(Protocol):
@@ -223,14 +232,14 @@ class Backend(Protocol):
         *,
         scheme: Scheme,
         params: CBFParams,
-        radius: float,
+        radius: float | None,
         own_rows: OwnRows | None,
         shared_rows: tuple[np.ndarray, np.ndarray] | None,
         policy: FallbackPolicy,
     ) -> FusedStep | None:
         """Every robot's rows and QP in one pass: the pair rows of ``scheme`` from the state
         ``(B, N, 2)`` with sensing noise ``(B, N, N, 2)`` (or None) within a sensing ``radius``
-        (``inf``: every robot), then ``own_rows`` (:class:`OwnRows`, or None), then the unit rows
+        (None: every robot, as in every method here), then ``own_rows`` (:class:`OwnRows`, or None), then the unit rows
         every robot shares ``(a (K, 2), b (K,))`` (or None); robots without a solution as
         ``policy`` says (:class:`FallbackPolicy`; ``"raise"``: ``u`` is ``u_nominal`` and the
         caller raises) or left to the caller (``empty``). None if this back end has no fused
@@ -287,6 +296,12 @@ class Backend(Protocol):
         inputs and true state, pair rows within ``radius`` (None: every pair) and unit
         ``limit_rows``, starting from (and updating) ``warm``; None if this back end leaves it
         to the qpsolvers path."""
+        ...
+
+    def warm_start(self, n_envs: int, n_agents: int) -> WarmStart:
+        """A fresh start for :meth:`centralized_qp` of ``n_envs`` envs of ``n_agents`` robots: an
+        object of the back end's own (opaque above it) with ``forget(envs)``, ``take(envs)``,
+        ``put(envs, sub)`` and ``check(n_envs, n_agents)``, as :class:`WarmStart`."""
         ...
 
     def k_nearest(self, positions: np.ndarray, k: int) -> np.ndarray | None:

@@ -14,7 +14,7 @@ import numpy as np
 from cbf_marl import _compiled
 from cbf_marl._compiled import GRID_MIN_AGENTS, grid
 from cbf_marl._formulas import ENUMERATE_MAX_ROWS
-from cbf_marl.backends.base import Advanced, CentralizedStep, FallbackPolicy, FusedStep, OwnRows
+from cbf_marl.backends.base import Advanced, CentralizedStep, FallbackPolicy, FusedStep, OwnRows, WarmStart
 from cbf_marl.backends.numpy import least_violation_lp
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
@@ -97,7 +97,7 @@ class NumbaBackend:
         *,
         scheme: Scheme,
         params: CBFParams,
-        radius: float,
+        radius: float | None,
         own_rows: OwnRows | None,
         shared_rows: tuple[np.ndarray, np.ndarray] | None,
         policy: FallbackPolicy,
@@ -109,6 +109,7 @@ class NumbaBackend:
         are solved in the kernel as ``policy`` says, except the few whose least violation its
         constraint generation does not settle (HiGHS's), which are left ``empty``."""
         n_envs, n_agents = u_nominal.shape[:2]
+        radius = np.inf if radius is None else float(radius)  # the kernel's "every robot"
         u = np.empty((n_envs, n_agents, 2))
         empty = np.empty((n_envs, n_agents), dtype=np.bool_)
         feasible = np.empty((n_envs, n_agents), dtype=np.bool_)
@@ -200,6 +201,9 @@ class NumbaBackend:
             u, code, worst, margin, n_rows, n_active,
         )  # fmt: skip
         return CentralizedStep(u, code == 0, worst, margin, n_rows, n_active)
+
+    def warm_start(self, n_envs, n_agents):
+        return WarmStart(n_envs, n_agents)
 
     def k_nearest(self, positions, k):
         n_envs, n_agents = positions.shape[:2]

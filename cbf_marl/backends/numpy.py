@@ -45,7 +45,7 @@ from cbf_marl._formulas import (
     unit,
     violation,
 )
-from cbf_marl.backends.base import Advanced
+from cbf_marl.backends.base import Advanced, WarmStart
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
 
@@ -594,6 +594,9 @@ class NumpyBackend:
 
     def centralized_qp(self, u_nominal, positions, velocities, params, radius, limit_rows, warm):
         return None  # the reference: the centralized QP through qpsolvers, one env at a time
+
+    def warm_start(self, n_envs, n_agents):
+        return WarmStart(n_envs, n_agents)
 
     def k_nearest(self, positions, k):
         return None  # the engine sorts the sensed distances
