@@ -140,6 +140,13 @@ def shield(
 ):  # fmt: skip
     """Rows and QP of every robot of every env, fused (no ``(B, N, N)`` temporaries).
 
+    Kept whole on purpose: split along its sources (gather the candidates, their pair terms, the
+    pair rows, the own and shared rows, the rows' activity and margin) into helpers, it ran
+    10-15 % slower at B = 1024, N = 20, one thread (8.8-9.5 against 7.8-8.2 ms a call), and
+    still 3-5 % with the own and shared rows alone in a helper (a numba call passes each array
+    as a struct of about seven words; 2026-12-18, ``benchmarks/bench_step.py --sections
+    shield``, interleaved). The sections below follow the sources in that order.
+
     ``p_noise``/``v_noise``: ``(B, N, N, 2)`` sensing noise or ``(0, 0, 0, 2)`` for none.
     ``scheme``: a registry code (:attr:`cbf_marl.schemes.Scheme.code`). With a sensing radius,
     ``order``/``sorted_keys``/``cells`` are a uniform grid of cell size >= radius: robot i
@@ -245,20 +252,20 @@ def shield(
                     pairs[5, start + j] = cvy[j]
                     pairs[6, start + j] = cbend[j]
             m = 0
-            for c in range(n_c):
+            for c in range(n_c):  # the pair source's unit rows: candidates within the radius, not itself
                 if cj[c] != i and cd[c] <= radius:
                     ax[m] = cnx[c]
                     ay[m] = cny[c]
                     bb[m] = cb[c] / norm
                     m += 1
             n_cbf = m
-            for q in range(n_own):
+            for q in range(n_own):  # the state sources' rows (cbf_marl.sources.own_rows), where they apply
                 if own_mask[e, i, q]:
                     ax[m] = own_a[e, i, q, 0]
                     ay[m] = own_a[e, i, q, 1]
                     bb[m] = own_b[e, i, q]
                     m += 1
-            for q in range(n_lim):
+            for q in range(n_lim):  # the shared sources' rows (input limits)
                 ax[m] = lim_a[q, 0]
                 ay[m] = lim_a[q, 1]
                 bb[m] = lim_b[q]
