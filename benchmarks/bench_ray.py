@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 from cbf_marl.experiments.executors import LocalExecutor, RayExecutor, run_chunks
-from cbf_marl.experiments.paper import ReproduceConfig, table3_chunks
+from cbf_marl.experiments.paper import table3_chunks
+from cbf_marl.experiments.paper_setup import ReproduceConfig
 
 
 def section_chunks(trials: int) -> None:

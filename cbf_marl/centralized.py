@@ -313,6 +313,56 @@ def _unit_limit_rows(limit_rows: tuple[np.ndarray, np.ndarray] | None) -> tuple[
     return a / norm[:, None], b / norm
 
 
+@dataclass
+class _Report:
+    """What :func:`solve` fills in for every env: inputs, status, the solver's word, the largest
+    violation, and per robot its lowest (10), pair rows and active pairs."""
+
+    u: np.ndarray
+    status: np.ndarray
+    words: list[str]
+    worst: np.ndarray
+    margin: np.ndarray
+    n_rows: np.ndarray
+    n_active: np.ndarray
+
+    @classmethod
+    def empty(cls, u_nominal: np.ndarray) -> _Report:
+        n_envs, n_agents = u_nominal.shape[:2]
+        return cls(
+            u_nominal.copy(), np.zeros(n_envs, dtype=np.int8), ["no rows"] * n_envs, np.zeros(n_envs),
+            np.full((n_envs, n_agents), np.inf), np.zeros((n_envs, n_agents), dtype=np.int64),
+            np.zeros((n_envs, n_agents), dtype=np.int64),
+        )  # fmt: skip
+
+
+def _solve_each(envs, u_nominal, positions, velocities, params, radius, limit_rows, solver, options, tol,
+                on_infeasible, out: _Report) -> list[int]:  # fmt: skip
+    """The envs ``envs`` one sparse QP each through qpsolvers (inside one, every robot at once),
+    into ``out``; returns the envs without a solution."""
+    import scipy.sparse as sp
+
+    n_agents = u_nominal.shape[1]
+    failed: list[int] = []
+    eye = sp.eye(2 * n_agents, format="csc")
+    for env in envs:
+        rows = pair_rows(positions[env], velocities[env], params, radius)
+        out.n_rows[env] = np.bincount(rows.first, minlength=n_agents) + np.bincount(rows.second, minlength=n_agents)
+        u0 = u_nominal[env].reshape(-1)
+        G, h = _matrix(rows, n_agents, limit_rows)
+        if h.size == 0:
+            out.words[env] = "no rows"
+            continue
+        out.u[env], out.status[env], out.words[env] = _solve_env(
+            eye, u0, G, h, solver, options, tol, on_infeasible, velocities[env], params
+        )
+        if out.status[env] != Status.OPTIMAL:
+            failed.append(int(env))
+        out.worst[env] = max(0.0, float(np.max(G @ out.u[env].reshape(-1) - h)))
+        out.margin[env], out.n_active[env] = _pair_report(rows, out.u[env], n_agents)
+    return failed
+
+
 def solve(
     u_nominal: np.ndarray,
     positions: np.ndarray,
@@ -354,8 +404,6 @@ def solve(
         warm: each env's start for ``"exact"`` (the back end's ``warm_start(B, N)``, updated in
             place), or None.
     """
-    import scipy.sparse as sp
-
     from cbf_marl import backends
 
     check_solver(solver)
@@ -370,13 +418,7 @@ def solve(
     n_envs, n_agents = u_nominal.shape[:2]
     if warm is not None:
         warm.check(n_envs, n_agents)
-    u = u_nominal.copy()
-    status = np.zeros(n_envs, dtype=np.int8)
-    words = ["no rows"] * n_envs
-    worst = np.zeros(n_envs)
-    margin = np.full((n_envs, n_agents), np.inf)
-    n_rows = np.zeros((n_envs, n_agents), dtype=np.int64)
-    n_active = np.zeros((n_envs, n_agents), dtype=np.int64)
+    out = _Report.empty(u_nominal)
     todo: np.ndarray | range = range(n_envs)
     step = None
     if solver == EXACT:
@@ -386,28 +428,16 @@ def solve(
         )  # fmt: skip
         solver = BACKUP_SOLVER
     if step is not None:
-        u[step.certified] = step.u[step.certified]
-        worst[:], margin[:], n_rows[:], n_active[:] = step.max_violation, step.margin, step.n_rows, step.n_active
-        words = [EXACT if ok else "" for ok in step.certified]
+        out.u[step.certified] = step.u[step.certified]
+        out.worst[:], out.margin[:] = step.max_violation, step.margin
+        out.n_rows[:], out.n_active[:] = step.n_rows, step.n_active
+        out.words[:] = [EXACT if ok else "" for ok in step.certified]
         todo = np.flatnonzero(~step.certified)
     options = dict(SOLVER_OPTIONS.get(solver, {}) if solver_options is None else solver_options)
-    failed: list[int] = []
-    eye = sp.eye(2 * n_agents, format="csc")
-    for env in todo:  # one sparse QP per env; inside it, every robot at once
-        rows = pair_rows(positions[env], velocities[env], params, radius)
-        n_rows[env] = np.bincount(rows.first, minlength=n_agents) + np.bincount(rows.second, minlength=n_agents)
-        u0 = u_nominal[env].reshape(-1)
-        G, h = _matrix(rows, n_agents, limit_rows)
-        if h.size == 0:
-            words[env] = "no rows"
-            continue
-        u[env], status[env], words[env] = _solve_env(
-            eye, u0, G, h, solver, options, tol, on_infeasible, velocities[env], params
-        )
-        if status[env] != Status.OPTIMAL:
-            failed.append(int(env))
-        worst[env] = max(0.0, float(np.max(G @ u[env].reshape(-1) - h)))
-        margin[env], n_active[env] = _pair_report(rows, u[env], n_agents)
+    failed = _solve_each(todo, u_nominal, positions, velocities, params, radius, limit_rows, solver, options, tol,
+                         on_infeasible, out)  # fmt: skip
+    u, status, words = out.u, out.status, out.words
+    worst, margin, n_rows, n_active = out.worst, out.margin, out.n_rows, out.n_active
     if failed and on_infeasible == "raise":
         raise InfeasibleQPError(
             f"the centralized QP of {len(failed)} env(s) {failed[:10]} has no solution "

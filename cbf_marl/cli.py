@@ -16,7 +16,8 @@ from cbf_marl.experiments.executors import EXECUTORS
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from cbf_marl.experiments.paper import ReproduceConfig, reproduce
+    from cbf_marl.experiments.paper import reproduce
+    from cbf_marl.experiments.paper_setup import ReproduceConfig
 
     base = ReproduceConfig.quick() if args.quick else ReproduceConfig()
     changes = {

@@ -189,7 +189,7 @@ def test_reproduce_quick_on_ray_gives_the_same_table3(tmp_path, ray_executor):
     subprocess.run([*base, "--out", str(tmp_path / "ray"), "--executor", "ray"], check=True, capture_output=True)
     local = (tmp_path / "local" / "table3.csv").read_bytes()
     assert local == (tmp_path / "ray" / "table3.csv").read_bytes()
-    from cbf_marl.experiments.paper import GAMMAS, ReproduceConfig
+    from cbf_marl.experiments.paper_setup import GAMMAS, ReproduceConfig
 
     quick = ReproduceConfig.quick()
     assert len(local.splitlines()) == 1 + len(GAMMAS) * (len(quick.schemes) + len(quick.sampled_schemes))

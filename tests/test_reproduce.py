@@ -5,8 +5,8 @@ import sys
 import pytest
 
 from cbf_marl.experiments.executors import RunOptions
-from cbf_marl.experiments.paper import PAPER_TABLE3, ReproduceConfig, reproduce
-from cbf_marl.experiments.paper_setup import SAMPLED_SCHEMES, SCHEMES
+from cbf_marl.experiments.paper import reproduce
+from cbf_marl.experiments.paper_setup import PAPER_TABLE3, SAMPLED_SCHEMES, SCHEMES, ReproduceConfig
 
 EXPECTED_FILES = [
     "fig2_3_bounds_1d.png", "fig2_3_bounds_1d.csv", "fig10_11_bounds_robot_experiment.png",

@@ -101,7 +101,21 @@ def evaluate(
         )
     run_kwargs = {"compute": run.compute, "discrete_time": bool(discrete_time), **run_kwargs}
     seeds = episode_chunks(seed, episodes, run.chunk_size)
-    n_chunks = len(seeds)
+    configs, chunks = _evaluation_chunks(policies, schemes, gammas, liveness, scenario, n_agents, seeds, run_kwargs)
+    results = run.run(chunks, None if checkpoint_dir is None else Path(checkpoint_dir))
+    rows = []
+    for config in configs:
+        tag = config[-1]
+        batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])  # type: ignore[misc]
+        rows.append(_evaluation_row(*config[:-1], batch))
+    if out is not None:
+        write_csv(out, rows, EVAL_COLUMNS)
+    return rows
+
+
+def _evaluation_chunks(policies, schemes, gammas, liveness, scenario, n_agents, seeds, run_kwargs):
+    """Every row's configuration ``(policy, scenario, N, scheme, liveness, gamma, tag)`` and the
+    chunks of its episodes (keys ``eval__<tag>__<chunk>``), in row order."""
     configs: list[tuple[str, str, int, str, str, float, str]] = []
     chunks: list[Chunk] = []
     cells = liveness_cells(schemes, liveness)
@@ -119,39 +133,36 @@ def evaluate(
                 tag = f"{len(configs):03d}"
                 configs.append((name, where, sc.n_agents, scheme, method, sc.cbf.gamma, tag))
                 kwargs = run_kwargs if method == "none" else {**run_kwargs, "liveness": method}
-                chunks += [Chunk(key=f"eval__{tag}__{c:03d}", scenario=where, scheme=scheme, seeds=tuple(seeds[c]),
+                chunks += [Chunk(key=f"eval__{tag}__{c:03d}", scenario=where, scheme=scheme, seeds=tuple(part),
                                  changes=changes, policy=str(name), run_kwargs=dict(kwargs))
-                           for c in range(n_chunks)]  # fmt: skip
-    checkpoints = None if checkpoint_dir is None else Path(checkpoint_dir)
-    results = run.run(chunks, checkpoints)
-    rows = []
-    for name, where, robots, scheme, method, gamma, tag in configs:
-        batch = concatenate([results[c.key] for c in chunks if c.key.startswith(f"eval__{tag}__")])  # type: ignore[misc]
-        reached = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]
-        n = batch.episodes
-        no_solution_low, no_solution_high = wilson_interval(batch.no_solution_episodes, n)
-        collided = int((batch.collisions > 0).sum())
-        collided_low, collided_high = wilson_interval(collided, n)
-        success_low, success_high = wilson_interval(int(batch.success.sum()), n)
-        rows.append({
-            "policy": str(name), "scenario": where, "n_agents": robots, "scheme": scheme, "liveness": method,
-            "gamma": gamma, "episodes": n, "no_solution_episodes": batch.no_solution_episodes,
-            "no_solution_low": no_solution_low * n, "no_solution_high": no_solution_high * n,
-            "infeasible_step_fraction": batch.infeasible_step_fraction,
-            "collisions": int(batch.collisions.sum()), "collision_episodes": collided,
-            "collision_episodes_low": collided_low * n, "collision_episodes_high": collided_high * n,
-            "min_distance": batch.min_distance,
-            "success_rate": float(batch.success.mean()), "success_low": success_low, "success_high": success_high,
-            "no_solution_95": f"[{no_solution_low * n:.1f}, {no_solution_high * n:.1f}]",
-            "collision_95": f"[{collided_low * n:.1f}, {collided_high * n:.1f}]",
-            "success_95": f"[{success_low:.2f}, {success_high:.2f}]",
-            "time_to_rendezvous": float(reached.mean()) if reached.size else float("nan"),
-            "mean_correction": float(batch.mean_correction.mean()),
-            "mean_return": float(batch.returns.mean()),
-            "pair_violation_fraction": batch.pair_violation_fraction,
-            "cost_ratio_median": batch.cost_quantile(0.5), "cost_ratio_p90": batch.cost_quantile(0.9),
-            "needless_fraction": batch.needless_fraction,
-        })  # fmt: skip
-    if out is not None:
-        write_csv(out, rows, EVAL_COLUMNS)
-    return rows
+                           for c, part in enumerate(seeds)]  # fmt: skip
+    return configs, chunks
+
+
+def _evaluation_row(name, where, robots, scheme, method, gamma, batch) -> dict:
+    """One row of :data:`EVAL_COLUMNS` from a cell's episodes (``batch``), with Wilson intervals."""
+    reached = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]
+    n = batch.episodes
+    no_solution_low, no_solution_high = wilson_interval(batch.no_solution_episodes, n)
+    collided = int((batch.collisions > 0).sum())
+    collided_low, collided_high = wilson_interval(collided, n)
+    success_low, success_high = wilson_interval(int(batch.success.sum()), n)
+    return {
+        "policy": str(name), "scenario": where, "n_agents": robots, "scheme": scheme, "liveness": method,
+        "gamma": gamma, "episodes": n, "no_solution_episodes": batch.no_solution_episodes,
+        "no_solution_low": no_solution_low * n, "no_solution_high": no_solution_high * n,
+        "infeasible_step_fraction": batch.infeasible_step_fraction,
+        "collisions": int(batch.collisions.sum()), "collision_episodes": collided,
+        "collision_episodes_low": collided_low * n, "collision_episodes_high": collided_high * n,
+        "min_distance": batch.min_distance,
+        "success_rate": float(batch.success.mean()), "success_low": success_low, "success_high": success_high,
+        "no_solution_95": f"[{no_solution_low * n:.1f}, {no_solution_high * n:.1f}]",
+        "collision_95": f"[{collided_low * n:.1f}, {collided_high * n:.1f}]",
+        "success_95": f"[{success_low:.2f}, {success_high:.2f}]",
+        "time_to_rendezvous": float(reached.mean()) if reached.size else float("nan"),
+        "mean_correction": float(batch.mean_correction.mean()),
+        "mean_return": float(batch.returns.mean()),
+        "pair_violation_fraction": batch.pair_violation_fraction,
+        "cost_ratio_median": batch.cost_quantile(0.5), "cost_ratio_p90": batch.cost_quantile(0.9),
+        "needless_fraction": batch.needless_fraction,
+    }  # fmt: skip
