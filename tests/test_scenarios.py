@@ -136,3 +136,36 @@ def test_safety_filter_holds_on_the_new_scenarios(name):
         observations, _, _, _, infos = env.step({a: pd(observations[a]) for a in env.agents})
         assert all(info["cbf"]["feasible"] for info in infos.values())
     assert env.stats.min_distance[0] >= env.unwrapped.scenario.cbf.r_s - 1e-6
+
+
+def test_a_new_scenario_is_one_class_and_one_entry(monkeypatch):
+    """docs/architecture.md's recipe, followed with a throwaway scenario: a frozen dataclass with
+    its ``nominal_state`` and one entry in ``SCENARIOS``; then the PettingZoo env (PettingZoo's
+    own API test, behind the filter), ``run_episodes`` and ``make_scenario`` take it by name, and
+    the asymmetric filter keeps its robots apart."""
+    from dataclasses import dataclass
+
+    from pettingzoo.test import parallel_api_test
+
+    from cbf_marl import scenarios
+
+    @dataclass(frozen=True)
+    class Square(scenarios.Scenario):
+        """Four robots at the corners of a square, driven to its centre."""
+
+        name = "square"
+        n_agents: int = 4
+        side: float = 1.0
+
+        def nominal_state(self):
+            half = self.side / 2
+            corners = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+            return corners + np.asarray(self.goal), np.zeros((4, 2))
+
+    monkeypatch.setitem(scenarios.SCENARIOS, "square", Square)
+    assert make_scenario("square", side=0.6).side == 0.6
+    parallel_api_test(SafetyFilter(rendezvous_v0.parallel_env(scenario="square")), num_cycles=40)
+    batch = run_episodes(make_scenario("square", gamma=5.0), "asymmetric", seeds=[0, 1, 2], steps=200)
+    assert batch.no_solution_steps.sum() == 0
+    assert batch.min_distance >= make_scenario("square").cbf.r_s - STRESS_TOLERANCE
+    assert batch.success.all()  # a square of four gathers: nothing blocks
