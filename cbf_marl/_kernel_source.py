@@ -473,6 +473,35 @@ def dense_rows(positions, velocities, mask, scheme, t_c, t_gain, sampled, gamma,
             b[e, i, j] = scheme_rhs(scheme, du, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s)
 
 
+@kernel
+def sensed_rows(p_rel, v_rel, v_self, mask, scheme, t_c, t_gain, sampled, gamma, r_s, mass, a, b):
+    """Rows of scheme ``scheme`` (a registry code) from what each robot senses, as
+    :func:`cbf_marl.backends.numpy.scheme_rows`: relative states ``p_rel``, ``v_rel`` ``(R, M, 2)``
+    of robot r's candidates, its own velocity ``v_self (R, 2)``, ``mask (R, M)`` (no coincident
+    pair where it holds); ``a (R, M, 2)``, ``b (R, M)``, zero where masked."""
+    n_robots, n_cols = mask.shape
+    norm = 2.0 * t_gain / mass
+    for r in prange(n_robots):
+        vix = v_self[r, 0]
+        viy = v_self[r, 1]
+        for k in range(n_cols):
+            a[r, k, 0] = 0.0
+            a[r, k, 1] = 0.0
+            b[r, k] = 0.0
+            if not mask[r, k]:
+                continue
+            px = p_rel[r, k, 0]
+            py = p_rel[r, k, 1]
+            d = distance(px, py)
+            nx, ny = unit(px, py, d)
+            vx = v_rel[r, k, 0]
+            vy = v_rel[r, k, 1]
+            du, nx, ny, bend = frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
+            a[r, k, 0] = norm * nx
+            a[r, k, 1] = norm * ny
+            b[r, k] = scheme_rhs(scheme, du, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s)
+
+
 def rows_least_violation(ax, ay, bb, m):
     """Exact ``min_u max_{k < m} (a_k . u - b_k)`` of unit rows from the dual LP's vertices
     (:func:`opposite_support`, :func:`triple_support`), as

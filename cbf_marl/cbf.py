@@ -27,7 +27,6 @@ from cbf_marl.backends.numpy import centralized_condition as centralized_conditi
 from cbf_marl.backends.numpy import norm as norm
 from cbf_marl.backends.numpy import pairwise_distance as pairwise_distance
 from cbf_marl.backends.numpy import relative_states as relative_states
-from cbf_marl.backends.numpy import scheme_rows
 from cbf_marl.errors import InvalidArgumentError, UnsafeStateError
 from cbf_marl.params import CBFParams
 
@@ -177,6 +176,7 @@ def rows(
     params: CBFParams,
     on_coincident: str = "raise",
     self_index: np.ndarray | None = None,
+    compute: str | Backend = "auto",
 ) -> Constraints:
     """Each robot's rows from what it senses: the core of every scheme.
 
@@ -194,6 +194,8 @@ def rows(
             ``(-1, 0)`` toward a lower one, keeping the pair's rows opposite.
         self_index: ``(N,)`` index of each row's robot among the ``M`` candidates, for
             ``"fixed"`` (default: the dense layout, robot i is candidate i).
+        compute: ``"auto"``, ``"numpy"``, ``"numba"`` or a back end: where the rows are computed
+            (the scheme's one definition either way; the two agree to round-off).
 
     Returns:
         :class:`Constraints` with ``a = 2 (T_c/m) n`` and
@@ -225,7 +227,7 @@ def rows(
             f"positions: robots coincide (distance {d[where]:.3g} m < {COINCIDENT} m) at pair "
             f"index {where}; the CBF direction n is undefined"
         )
-    a, b = scheme_rows(p_rel, v_rel, v_self, mask, spec, params)
+    a, b = backends.resolve(compute).sensed_rows(p_rel, v_rel, v_self, mask, spec, params)
     return Constraints(
         a=a, b=b, mask=mask, brake=brake_input(v_self, params), row_norm=2.0 * params.t_gain / params.mass
     )

@@ -279,7 +279,7 @@ class CBFShield:
             mask = mask & (cbf.norm(p_rel) <= self.radius)
         rows = cbf.rows(
             p_rel, v_rel, v_self, mask, scheme=self.row_scheme, params=self.params, on_coincident="fixed",
-            self_index=self_index,
+            self_index=self_index, compute=self.backend,
         )  # fmt: skip
         if self._has_own:
             own = sources_module.own_rows(self.sources, sensed.positions, sensed.velocities, self.params)

@@ -18,6 +18,7 @@ from cbf_marl.wrappers import SafetyFilter
 
 METHODS = (
     "dense_rows",
+    "sensed_rows",
     "project",
     "least_violation",
     "shield_step",

@@ -183,6 +183,30 @@ def test_public_math_api_compiled_equals_numpy():
         cbf.constraints(np.zeros((3, 2)), np.zeros((3, 2)), scheme="asymmetric", params=params, compute="numba")
 
 
+@pytest.mark.parametrize("scheme", ["symmetric", "asymmetric", "need_share"])
+def test_rows_from_what_robots_sense_compiled_equal_numpy(scheme):
+    """``cbf.rows`` (the composed path's rows, from noisy sensed relative states, a subset layout
+    and coincident pairs fixed) on the chosen back end: numba's ``sensed_rows`` kernel gives the
+    numpy rows to round-off, for both the continuous-time and the sampled-data frame."""
+    rng = np.random.default_rng(5)
+    for params in (make_scenario("paper_2d", gamma=5.0).cbf, make_scenario("paper_2d").cbf.replace(dt=0.025)):
+        p_rel = rng.normal(0, 0.3, (7, 9, 11, 2))
+        p_rel[0, 2, 4] = 0.0  # a coincident pair
+        v_rel = rng.normal(0, 1.0, (7, 9, 11, 2))
+        v_self = rng.normal(0, 1.0, (7, 9, 2))
+        mask = rng.random((7, 9, 11)) < 0.8
+        mask[0, 2, 4] = True
+        rows = {
+            c: cbf.rows(p_rel, v_rel, v_self, mask, scheme=scheme, params=params, on_coincident="fixed",
+                        self_index=np.arange(9), compute=c)
+            for c in ("numpy", "numba")
+        }  # fmt: skip
+        np.testing.assert_array_equal(rows["numba"].mask, rows["numpy"].mask)
+        np.testing.assert_allclose(rows["numba"].a, rows["numpy"].a, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(rows["numba"].b, rows["numpy"].b, rtol=1e-11, atol=1e-11)
+        assert np.all(rows["numba"].b[~mask] == 0.0) and np.all(rows["numba"].a[~mask] == 0.0)
+
+
 @pytest.mark.parametrize("n_agents", [30, 200])
 def test_grid_statistics_equal_the_dense_reference(n_agents):
     """The nearest distance (exact through a grid, with a full scan for isolated robots) and the

@@ -202,6 +202,16 @@ class Backend(Protocol):
         ``coincident (B, N, N)`` bool, masked pairs closer than :data:`~cbf_marl._formulas.COINCIDENT`."""
         ...
 
+    def sensed_rows(
+        self, p_rel: np.ndarray, v_rel: np.ndarray, v_self: np.ndarray, mask: np.ndarray, scheme: Scheme,
+        params: CBFParams,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Rows of ``scheme`` from what each robot senses: relative states ``(..., N, M, 2)`` of
+        its candidates, its own velocity ``(..., N, 2)``, ``mask (..., N, M)`` (no coincident pair
+        where it holds): ``a (..., N, M, 2)``, ``b (..., N, M)``, zero where masked
+        (:func:`cbf_marl.backends.numpy.scheme_rows`)."""
+        ...
+
     def project(
         self, u0: np.ndarray, a: np.ndarray, b: np.ndarray, mask: np.ndarray, scale: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:

@@ -53,6 +53,20 @@ class NumbaBackend:
         )  # fmt: skip
         return a, b, coincident
 
+    def sensed_rows(self, p_rel, v_rel, v_self, mask, scheme: Scheme, params: CBFParams):
+        n_cols = mask.shape[-1]
+        shape = mask.shape
+        a = np.empty((*shape, 2))
+        b = np.empty(shape)
+        flat_mask = np.ascontiguousarray(mask).reshape(-1, n_cols)
+        self._kernel("sensed_rows", flat_mask.size)(
+            np.ascontiguousarray(p_rel, dtype=np.float64).reshape(-1, n_cols, 2),
+            np.ascontiguousarray(v_rel, dtype=np.float64).reshape(-1, n_cols, 2),
+            np.ascontiguousarray(np.broadcast_to(v_self, (*shape[:-1], 2)), dtype=np.float64).reshape(-1, 2),
+            flat_mask, scheme.code, *params.terms(), a.reshape(-1, n_cols, 2), b.reshape(-1, n_cols),
+        )  # fmt: skip
+        return a, b
+
     def project(self, u0, a, b, mask, scale):
         u = np.empty_like(u0)
         found = np.empty(u0.shape[0], dtype=bool)

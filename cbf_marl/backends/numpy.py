@@ -544,6 +544,9 @@ class NumpyBackend:
         a, b = scheme_rows(p_rel, v_rel, velocities, mask & ~coincident, scheme, params)
         return a, b, coincident
 
+    def sensed_rows(self, p_rel, v_rel, v_self, mask, scheme, params):
+        return scheme_rows(p_rel, v_rel, v_self, mask, scheme, params)
+
     def project(self, u0, a, b, mask, scale):
         a_hat, b_hat = (a, b) if scale == 1.0 else (a / scale, b / scale)
         u = u0.copy()
