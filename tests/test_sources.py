@@ -154,3 +154,26 @@ def test_what_is_not_a_source_is_refused():
     with pytest.raises(InvalidArgumentError, match="sides must be an integer >= 3"):
         InputLimit(1.0, sides=2)
     assert issubclass(InputLimit, SharedSource)
+
+
+def test_a_source_travels_with_every_copy_of_the_filter():
+    """The sources are part of the shield's configuration: a deep copy and a pickled copy of the
+    filtered env keep the wall's row and keep their robots behind it."""
+    import copy
+    import pickle
+
+    from cbf_marl import rendezvous_v0
+    from cbf_marl.policies import PDPolicy
+    from cbf_marl.wrappers import SafetyFilter
+
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", gamma=5.0), sources=[HalfPlane((1.0, 0.0), 1.2)])
+    goals = {"goals": np.tile([1.5, 0.0], (20, 1))}  # behind the wall
+    for twin in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
+        pd = PDPolicy.from_env(twin)
+        obs, _ = twin.reset(seed=0, options=goals)
+        rightmost = -np.inf
+        while twin.agents:
+            obs, _, _, _, infos = twin.step({a: pd(obs[a]) for a in twin.agents})
+            rightmost = max(rightmost, twin.unwrapped.engine.positions[0, :, 0].max())
+        assert infos["robot_0"]["cbf"]["n_rows"] == 20
+        assert 1.19 < rightmost <= 1.2  # pressed against the wall, never through it
