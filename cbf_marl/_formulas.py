@@ -141,6 +141,85 @@ def pair_condition(d, nx, ny, vx, vy, ux, uy, bend, t_c, t_gain, gamma, r_s, mas
     return drift + (gx * ux + gy * uy) + gamma * barrier
 
 
+# ----------------------------------------------------------------------------- static obstacles
+
+# A robot and a static convex obstacle O are a pair whose second member does not move and takes
+# no share: the robot takes the whole row (10) with u_j = 0 and v_j = 0. Seen from the robot at p,
+# with v its velocity, the obstacle sweeps over the horizon T_c the convex set
+# P = {s - p - lam T_c v : s in O, lam in [0, sampled]}; its point nearest the origin is the
+# witness q, e = q / |q| the row's direction, and the support of O along e, min_s e . (s - p),
+# its distance (docs/guarantees.md, "Obstacles"). For a point obstacle P is the pair's segment
+# and this is :func:`frame`.
+
+
+def segment_nearest(ax, ay, bx, by):
+    """The point of the segment ``[a, b]`` nearest the origin (``a`` for a degenerate one)."""
+    wx = bx - ax
+    wy = by - ay
+    ww = squared_distance(wx, wy)
+    t = -(ax * wx + ay * wy) / (ww + (ww == 0.0))
+    t = np.minimum(np.maximum(t, 0.0), 1.0)
+    return ax + t * wx, ay + t * wy
+
+
+def nearer(qx, qy, rx, ry):
+    """Of the points ``q`` and ``r``, the one nearer the origin (``q`` on a tie)."""
+    take = squared_distance(rx, ry) < squared_distance(qx, qy)
+    return qx + take * (rx - qx), qy + take * (ry - qy)
+
+
+def swept_segment_nearest(ax, ay, bx, by, wx, wy):
+    """The point nearest the origin of the parallelogram ``{a + t (b - a) + lam w}``, ``t``,
+    ``lam`` in [0, 1], from its four edges (the origin inside it is outside every safe set: the
+    nearest edge point is returned, which no row then certifies). ``w = 0``: the segment's own."""
+    qx, qy = segment_nearest(ax, ay, bx, by)
+    rx, ry = segment_nearest(ax + wx, ay + wy, bx + wx, by + wy)
+    qx, qy = nearer(qx, qy, rx, ry)
+    rx, ry = segment_nearest(ax, ay, ax + wx, ay + wy)
+    qx, qy = nearer(qx, qy, rx, ry)
+    rx, ry = segment_nearest(bx, by, bx + wx, by + wy)
+    return nearer(qx, qy, rx, ry)
+
+
+def obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o, mass):
+    """Robot i's whole row ``a . u_i <= b`` for a static obstacle, from its frame: direction
+    ``e`` toward the obstacle, distance ``d`` along it (the obstacle's support), the curvature
+    term ``bend`` (0 for a wall or in sampled data) and the clearance ``r_o``: (10) with the
+    obstacle as a neighbour at rest, ``a = (t_gain / m) e``, ``b = Lf_h + gamma h`` with
+    ``v_ij = -v_i``. Returns ``(ax, ay, b)``. Theorem 2's brake input satisfies it whenever
+    ``d >= r_o``: ``a . u = -(1 + gamma T_c) e . v_i``, and ``b`` exceeds that by
+    ``bend + gamma (d - r_o)``."""
+    drift, barrier = drift_and_barrier(d, ex, ey, -vix, -viy, bend, t_c, r_o)
+    gx, gy = input_gain(ex, ey, t_gain, mass)
+    return gx, gy, drift + gamma * barrier
+
+
+def circle_frame(cx, cy, vix, viy, t_c, sampled):
+    """``(ex, ey, d, bend)`` of a disc obstacle whose centre is at ``c`` from the robot (the
+    disc's radius is added to the clearance): :func:`frame` of the pair (robot, centre at rest)."""
+    d = distance(cx, cy)
+    dd = d + (d < COINCIDENT)  # a robot at the centre is far outside the set; no 0 division
+    nx, ny = unit(cx, cy, dd)
+    d_used, ex, ey, bend = frame(cx, cy, -vix, -viy, dd, nx, ny, t_c, sampled)
+    return ex, ey, d_used, bend
+
+
+def segment_frame(ax, ay, bx, by, vix, viy, t_c, sampled):
+    """``(ex, ey, d, bend)`` of a segment obstacle ``[a, b]`` (from the robot): the witness of
+    its sweep over ``T_c`` (:func:`swept_segment_nearest`; in continuous time its nearest point),
+    the support ``min(e . a, e . b)`` along it, and no curvature term (conservative: the distance
+    to a convex set is a convex function, so its curvature term is >= 0)."""
+    wx = -sampled * t_c * vix
+    wy = -sampled * t_c * viy
+    qx, qy = swept_segment_nearest(ax, ay, bx, by, wx, wy)
+    dq = distance(qx, qy)
+    dq = dq + (dq < COINCIDENT)
+    ex = qx / dq
+    ey = qy / dq
+    d = np.minimum(ex * ax + ey * ay, ex * bx + ey * by)
+    return ex, ey, d, 0.0 * d
+
+
 # ----------------------------------------------------------------------------- the robots and the task
 
 

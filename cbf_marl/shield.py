@@ -405,6 +405,11 @@ class ShieldedEngine:
 
     def reset(self, seeds=None, env_ids=None, **state) -> None:
         self.engine.reset(seeds, env_ids, **state)
+        if self.shield is not None:  # a start outside a source's safe set is an error naming it
+            envs = slice(None) if env_ids is None else np.asarray(env_ids, dtype=np.intp)
+            for source in self.shield.sources:
+                if isinstance(source, sources_module.StateSource):
+                    source.check_start(self.engine.positions[envs], self.shield.params)
         self.stats.reset(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
         if self.warm is not None:
             self.warm.forget(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))

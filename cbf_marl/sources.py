@@ -26,13 +26,14 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from cbf_marl._formulas import circle_frame, distance, obstacle_row, segment_frame, segment_nearest
 from cbf_marl._validation import check_positive
 from cbf_marl.backends.base import OwnRows
-from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.errors import InvalidArgumentError, UnsafeStateError
 from cbf_marl.params import CBFParams
 from cbf_marl.schemes import Scheme
 
-__all__ = ["InputLimit", "PairRows", "SharedSource", "Source", "StateSource", "own_rows", "shared_rows"]
+__all__ = ["InputLimit", "Obstacles", "PairRows", "SharedSource", "Source", "StateSource", "own_rows", "shared_rows"]
 
 
 class Source:
@@ -72,6 +73,10 @@ class StateSource(Source):
         state); the normals need not be unit."""
         raise NotImplementedError(f"{type(self).__name__}.rows")
 
+    def check_start(self, positions: np.ndarray, params: CBFParams) -> None:
+        """Raise :class:`~cbf_marl.errors.UnsafeStateError` if a start ``(B, N, 2)`` is outside
+        this source's safe set (default: every start is allowed)."""
+
 
 class SharedSource(Source):
     """Rows that are the same for every robot at every step (input limits)."""
@@ -101,6 +106,141 @@ class InputLimit(SharedSource):
         angle = 2.0 * np.pi * np.arange(self.sides) / self.sides
         a = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
         return a, np.full(self.sides, self.u_max * np.cos(np.pi / self.sides))
+
+
+def _array(name: str, value, columns: int, what: str) -> np.ndarray:
+    """``value`` as a finite ``(K, columns)`` float array (``()`` or None: none)."""
+    if value is None:
+        return np.zeros((0, columns))
+    array = np.asarray(value, dtype=np.float64)
+    if array.size == 0:
+        return np.zeros((0, columns))
+    if array.ndim == 1 and array.shape[0] == columns:
+        array = array[None]
+    if array.ndim != 2 or array.shape[1] != columns:
+        raise InvalidArgumentError(f"{name} must be (K, {columns}) rows of {what}, got shape {array.shape}")
+    bad = ~np.isfinite(array).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise InvalidArgumentError(f"{name}[{k}] must be finite, got {array[k].tolist()}")
+    return array
+
+
+class Obstacles(StateSource):
+    """Static obstacles every robot keeps a clearance ``r_o`` from: discs, line segments (walls;
+    a convex polygon is its edges) and an axis-aligned arena box the robots stay inside.
+
+    Each obstacle gives every robot one row: (10) with the obstacle as a neighbour at rest that
+    takes no share (:func:`cbf_marl._formulas.obstacle_row`), on the frame of
+    :func:`~cbf_marl._formulas.circle_frame` or :func:`~cbf_marl._formulas.segment_frame` (the
+    box's walls: their inward normals), in continuous time or, with the filter's ``dt``, for the
+    hold. Theorem 2's brake input satisfies every one of them (with the pair rows of the
+    asymmetric scheme and need_share) whenever the state is in the safe set, so those schemes
+    keep a solution with any number of obstacles (docs/guarantees.md, "Obstacles").
+
+    Args:
+        circles: ``(K, 3)`` rows ``(x, y, radius)``, radius > 0, m.
+        segments: ``(L, 4)`` rows ``(x0, y0, x1, y1)`` of nonzero length, m.
+        box: ``(x_min, y_min, x_max, y_max)``: the robots stay inside it; or None.
+        r_o: the clearance, m (None: half the filter's ``r_s``, so robots of one size keep the
+            same distance from a wall as from each other's edge).
+
+    Rows per robot: ``K + L`` (+ 4 with a box), in that order.
+    """
+
+    name = "obstacles"
+
+    def __init__(self, circles=None, segments=None, box=None, r_o: float | None = None):
+        self.circles = _array("circles", circles, 3, "(x, y, radius)")
+        bad = ~(self.circles[:, 2] > 0)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InvalidArgumentError(f"circles[{k}]: the radius must be > 0, got {float(self.circles[k, 2])!r}")
+        self.segments = _array("segments", segments, 4, "(x0, y0, x1, y1)")
+        length = distance(self.segments[:, 2] - self.segments[:, 0], self.segments[:, 3] - self.segments[:, 1])
+        bad = ~(length > 0)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InvalidArgumentError(f"segments[{k}] must have a nonzero length, got {self.segments[k].tolist()}")
+        self.box = None if box is None else _array("box", box, 4, "(x_min, y_min, x_max, y_max)")[0]
+        if self.box is not None and not (self.box[0] < self.box[2] and self.box[1] < self.box[3]):
+            raise InvalidArgumentError(
+                f"box must be (x_min, y_min, x_max, y_max) with min < max, got {self.box.tolist()}"
+            )
+        self.r_o = None if r_o is None else check_positive("r_o", r_o)
+        self.n_rows = len(self.circles) + len(self.segments) + (0 if self.box is None else 4)
+        if self.n_rows == 0:
+            raise InvalidArgumentError("Obstacles needs at least one circle, segment or a box")
+
+    def clearance(self, params: CBFParams) -> float:
+        """``r_o``, or half of ``params.r_s`` by default."""
+        return 0.5 * params.r_s if self.r_o is None else self.r_o
+
+    def names(self) -> list[str]:
+        """Each row's obstacle, as errors and reports call it."""
+        out = [f"circle {k} (centre ({x:g}, {y:g}), radius {r:g})" for k, (x, y, r) in enumerate(self.circles)]
+        out += [
+            f"segment {k} (({x0:g}, {y0:g}) to ({x1:g}, {y1:g}))" for k, (x0, y0, x1, y1) in enumerate(self.segments)
+        ]  # noqa: E501
+        if self.box is not None:
+            out += [f"the box's {side} wall" for side in ("left", "bottom", "right", "top")]
+        return out
+
+    def distances(self, positions: np.ndarray) -> np.ndarray:
+        """``(..., N, rows)`` each robot's distance to each obstacle (negative inside a disc or
+        outside the box), m."""
+        px, py = positions[..., 0, None], positions[..., 1, None]
+        parts = []
+        if len(self.circles):
+            c = self.circles
+            parts.append(distance(c[:, 0] - px, c[:, 1] - py) - c[:, 2])
+        if len(self.segments):
+            s = self.segments
+            parts.append(distance(*segment_nearest(s[:, 0] - px, s[:, 1] - py, s[:, 2] - px, s[:, 3] - py)))
+        if self.box is not None:
+            x0, y0, x1, y1 = self.box
+            parts.append(np.concatenate([px - x0, py - y0, x1 - px, y1 - py], axis=-1))
+        return np.concatenate(parts, axis=-1)
+
+    def rows(self, positions, velocities, params):
+        t_c, t_gain, sampled, gamma, r_s, mass = params.terms()
+        r_o = self.clearance(params)
+        px, py = positions[..., 0, None], positions[..., 1, None]
+        vix, viy = velocities[..., 0, None], velocities[..., 1, None]
+        parts = []
+        if len(self.circles):
+            c = self.circles
+            ex, ey, d, bend = circle_frame(c[:, 0] - px, c[:, 1] - py, vix, viy, t_c, sampled)
+            parts.append(obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o + c[:, 2], mass))
+        if len(self.segments):
+            s = self.segments
+            ax, ay, bx, by = s[:, 0] - px, s[:, 1] - py, s[:, 2] - px, s[:, 3] - py
+            ex, ey, d, bend = segment_frame(ax, ay, bx, by, vix, viy, t_c, sampled)
+            parts.append(obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o, mass))
+        if self.box is not None:  # the walls' outward normals (toward the obstacle) and the distance to each
+            x0, y0, x1, y1 = self.box
+            ex = np.array([-1.0, 0.0, 1.0, 0.0])
+            ey = np.array([0.0, -1.0, 0.0, 1.0])
+            d = np.concatenate([px - x0, py - y0, x1 - px, y1 - py], axis=-1)
+            parts.append(obstacle_row(ex, ey, d, vix, viy, 0.0, t_c, t_gain, gamma, r_o, mass))
+        shape = (*positions.shape[:-1], self.n_rows)
+        a = np.stack(
+            [np.concatenate([np.broadcast_to(part[k], shape[:-1] + part[2].shape[-1:]) for part in parts], axis=-1)
+             for k in (0, 1)], axis=-1,
+        )  # fmt: skip
+        b = np.concatenate([part[2] for part in parts], axis=-1)
+        return a, b, None
+
+    def check_start(self, positions: np.ndarray, params: CBFParams) -> None:
+        r_o = self.clearance(params)
+        gap = self.distances(positions) - r_o
+        bad = gap < 0.0
+        if bad.any():
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise UnsafeStateError(
+                f"positions: robot {where[-2]} (env {where[0]}) starts {gap[where] + r_o:.4g} m from "
+                f"{self.names()[where[-1]]}, closer than its clearance r_o = {r_o:g} m"
+            )
 
 
 def check_sources(sources: Iterable[object] | None) -> tuple[StateSource | SharedSource, ...]:
