@@ -29,7 +29,7 @@ from functools import cache
 import numpy as np
 
 from cbf_marl._formulas import ACTIVE, COINCIDENT, distance, frame, input_gain, pair_condition, unit
-from cbf_marl.backends.base import Backend, WarmStart
+from cbf_marl.backends.base import Backend, OwnRows, WarmStart
 from cbf_marl.cbf import brake_input
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams
@@ -149,8 +149,9 @@ class CentralizedResult:
     n_backup: int = 0
 
 
-def _matrix(rows: PairRows, n_agents: int, limit_rows: tuple[np.ndarray, np.ndarray] | None):
-    """``G x <= h`` in ``x = u.reshape(2N)``, rows scaled to unit norm, as a sparse matrix."""
+def _matrix(rows: PairRows, n_agents: int, limit_rows: tuple[np.ndarray, np.ndarray] | None, own=None):
+    """``G x <= h`` in ``x = u.reshape(2N)``, rows scaled to unit norm, as a sparse matrix;
+    ``own``: one env's state-source rows ``(a (N, K, 2), b (N, K), mask (N, K))`` (unit), or None."""
     import scipy.sparse as sp
 
     n_pairs = rows.bound.size
@@ -169,6 +170,14 @@ def _matrix(rows: PairRows, n_agents: int, limit_rows: tuple[np.ndarray, np.ndar
         cols = np.concatenate([cols.ravel(), np.stack([2 * robot, 2 * robot + 1], axis=-1).ravel()])
         vals = np.concatenate([vals.ravel(), a[side].ravel()])
         h = np.concatenate([h, b[side]])
+    if own is not None:  # robot i's own rows (obstacles) on x[2i], x[2i + 1]
+        a, b, mask = own
+        robot, side = np.nonzero(mask)
+        own_index = h.size + np.arange(robot.size)
+        index = np.concatenate([np.ravel(index), np.repeat(own_index, 2)])
+        cols = np.concatenate([np.ravel(cols), np.stack([2 * robot, 2 * robot + 1], axis=-1).ravel()])
+        vals = np.concatenate([np.ravel(vals), a[robot, side].ravel()])
+        h = np.concatenate([h, b[robot, side]])
     shape = (h.size, 2 * n_agents)
     return sp.csc_matrix((np.ravel(vals), (index, np.ravel(cols))), shape=shape), h
 
@@ -337,7 +346,7 @@ class _Report:
 
 
 def _solve_each(envs, u_nominal, positions, velocities, params, radius, limit_rows, solver, options, tol,
-                on_infeasible, out: _Report) -> list[int]:  # fmt: skip
+                on_infeasible, out: _Report, own_rows=None) -> list[int]:  # fmt: skip
     """The envs ``envs`` one sparse QP each through qpsolvers (inside one, every robot at once),
     into ``out``; returns the envs without a solution."""
     import scipy.sparse as sp
@@ -349,7 +358,8 @@ def _solve_each(envs, u_nominal, positions, velocities, params, radius, limit_ro
         rows = pair_rows(positions[env], velocities[env], params, radius)
         out.n_rows[env] = np.bincount(rows.first, minlength=n_agents) + np.bincount(rows.second, minlength=n_agents)
         u0 = u_nominal[env].reshape(-1)
-        G, h = _matrix(rows, n_agents, limit_rows)
+        own = None if own_rows is None else (own_rows.a[env], own_rows.b[env], own_rows.mask[env])
+        G, h = _matrix(rows, n_agents, limit_rows, own)
         if h.size == 0:
             out.words[env] = "no rows"
             continue
@@ -377,6 +387,7 @@ def solve(
     solver_options: dict | None = None,
     compute: str | Backend = "auto",
     warm: WarmStart | None = None,
+    own_rows: OwnRows | None = None,
 ) -> CentralizedResult:
     """Solve the centralized QP of every env. Arguments are ``(B, N, 2)`` (true state).
 
@@ -403,6 +414,9 @@ def solve(
             qpsolvers path, the reference).
         warm: each env's start for ``"exact"`` (the back end's ``warm_start(B, N)``, updated in
             place), or None.
+        own_rows: each robot's state-source rows (:class:`~cbf_marl.backends.base.OwnRows`,
+            ``(B, N, K)``: obstacles), or None. With them every env goes to the qpsolvers path
+            (the compiled method does not take them yet).
     """
     from cbf_marl import backends
 
@@ -421,11 +435,12 @@ def solve(
     out = _Report.empty(u_nominal)
     todo: np.ndarray | range = range(n_envs)
     step = None
-    if solver == EXACT:
+    if solver == EXACT and own_rows is None:
         step = backends.resolve(compute).centralized_qp(
             u_nominal, np.asarray(positions, dtype=np.float64), np.asarray(velocities, dtype=np.float64),
             params, radius, limit_rows, warm,
         )  # fmt: skip
+    if solver == EXACT:
         solver = BACKUP_SOLVER
     if step is not None:
         out.u[step.certified] = step.u[step.certified]
@@ -435,7 +450,7 @@ def solve(
         todo = np.flatnonzero(~step.certified)
     options = dict(SOLVER_OPTIONS.get(solver, {}) if solver_options is None else solver_options)
     failed = _solve_each(todo, u_nominal, positions, velocities, params, radius, limit_rows, solver, options, tol,
-                         on_infeasible, out)  # fmt: skip
+                         on_infeasible, out, own_rows)  # fmt: skip
     u, status, words = out.u, out.status, out.words
     worst, margin, n_rows, n_active = out.worst, out.margin, out.n_rows, out.n_active
     if failed and on_infeasible == "raise":

@@ -326,14 +326,14 @@ def _add_evaluate(sub, formatter, schemes: list[str]) -> None:
 def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
     """``cbf-marl benchmark``."""
     from cbf_marl.liveness import names as liveness_names
-    from cbf_marl.scenarios import GOAL_SCENARIOS
+    from cbf_marl.scenarios import BENCHMARK_SCENARIOS
 
     be = sub.add_parser(
         "benchmark",
         help="every scheme and the centralized QP on a multi-robot benchmark scenario",
         formatter_class=formatter,
     )
-    be.add_argument("--scenario", choices=GOAL_SCENARIOS, default="antipodal_swap", help="benchmark scenario")
+    be.add_argument("--scenario", choices=BENCHMARK_SCENARIOS, default="antipodal_swap", help="benchmark scenario")
     be.add_argument("--quick", action="store_true", help="N in {8, 20}, 3 schemes + centralized, 10 trials")
     be.add_argument("--n-agents", nargs="+", type=_count(2), default=None, help="robot counts (default 8 20 100)")
     be.add_argument("--schemes", nargs="+", choices=schemes, default=None, help="default: all and centralized")

@@ -75,6 +75,8 @@ class StepResult(NamedTuple):
     success: np.ndarray  #: (B,) every robot within the success radius of the goal and slow
     truncated: np.ndarray  #: (B,) the episode reached max_cycles
     applied: np.ndarray  #: (B, N, 2) the inputs the robots received (after delay, lag, saturation)
+    obstacle_distance: np.ndarray | None = None  #: (B, N) closest approach to any obstacle over the step (None: none)
+    obstacle_collision: np.ndarray | None = None  #: (B, N) ... closer than the obstacles' clearance
 
 
 class RendezvousEngine:
@@ -135,6 +137,13 @@ class RendezvousEngine:
     def obs_dim(self) -> int:
         """Length of one robot's observation."""
         return self.scenario.observation_dim(self.k_neighbors)
+
+    @property
+    def obstacle_limit(self) -> float:
+        """A robot collides with an obstacle when its closest approach over a step is below this:
+        the obstacles' clearance ``r_o (1 - COLLISION_TOL)`` (``inf`` without obstacles)."""
+        obstacles = self.scenario.obstacles
+        return np.inf if obstacles is None else collision_limit(obstacles.clearance(self.scenario.cbf))
 
     @property
     def collision_limit(self) -> float:
@@ -209,6 +218,9 @@ class RendezvousEngine:
             else:
                 self.positions[env], self.velocities[env] = explicit[slot]
             self.goals[env] = self.scenario.draw_goals(self._rngs[env]) if goals is None else goals[slot]
+        if self.scenario.obstacles is not None:  # no start, and no goal, within an obstacle's clearance
+            self.scenario.obstacles.check_start(self.positions[ids], self.scenario.cbf)
+            self.scenario.obstacles.check_start(self.goals[ids], self.scenario.cbf, what="goals")
         self.steps[ids] = 0
         self._commands[ids] = 0.0
         self._actuator[ids] = 0.0
@@ -320,6 +332,11 @@ class RendezvousEngine:
                 before[0], before[1], inputs, after.positions, mass=sc.cbf.mass, dt=sc.dt
             )
         collision = nearest < self.collision_limit
+        obstacle_distance = obstacle_collision = None
+        if sc.obstacles is not None:  # the exact closest approach to each obstacle between the samples
+            obstacle_distance = sc.obstacles.held_distances(before[0], before[1], inputs, sc.cbf.mass, sc.dt).min(-1)
+            obstacle_collision = obstacle_distance < self.obstacle_limit
+            collision = collision | obstacle_collision
         transition = Transition(
             before[0], before[1], after.positions, after.velocities, inputs, self.goals,
             before[2], after.goal_distance, collision, sc.dt,
@@ -334,6 +351,8 @@ class RendezvousEngine:
             success=success,
             truncated=self.steps >= self.max_cycles,
             applied=inputs,
+            obstacle_distance=obstacle_distance,
+            obstacle_collision=obstacle_collision,
         )
 
     @property

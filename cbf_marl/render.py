@@ -17,6 +17,7 @@ COLOURS = {
     "goal": (30, 160, 60),
     "trail": (170, 190, 230),
     "arrow": (60, 60, 60),
+    "obstacle": (120, 120, 120),
 }
 
 
@@ -33,6 +34,7 @@ def draw_frame(
     arrow_scale: float = 0.2,
     goals: np.ndarray | None = None,
     label: str = "",
+    obstacles=None,
 ) -> np.ndarray:
     """One frame as a ``(size, size, 3)`` uint8 array.
 
@@ -50,6 +52,7 @@ def draw_frame(
         size: image side in pixels.
         goals: ``(N, 2)`` per-robot goals, drawn as small green crosses (None: none).
         label: text in the top-left corner (scheme, time).
+        obstacles: :class:`~cbf_marl.sources.Obstacles` drawn in grey (discs, walls, the box), or None.
     """
     from PIL import Image, ImageDraw
 
@@ -65,6 +68,17 @@ def draw_frame(
         history = np.stack(list(trails))
         for robot in range(positions.shape[0]):
             draw.line([pixel(p) for p in history[:, robot]], fill=COLOURS["trail"], width=1)
+    if obstacles is not None:
+        for x, y, r in obstacles.circles:
+            left, top = pixel(np.array([x - r, y + r]))
+            right, bottom = pixel(np.array([x + r, y - r]))
+            draw.ellipse([left, top, right, bottom], fill=COLOURS["obstacle"])
+        for x0, y0, x1, y1 in obstacles.segments:
+            draw.line([pixel(np.array([x0, y0])), pixel(np.array([x1, y1]))], fill=COLOURS["obstacle"], width=3)
+        if obstacles.box is not None:
+            x0, y0, x1, y1 = obstacles.box
+            corners = [np.array(c) for c in ((x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0))]
+            draw.line([pixel(c) for c in corners], fill=COLOURS["obstacle"], width=3)
     gx, gy = pixel(centre)
     draw.line([(gx - 6, gy - 6), (gx + 6, gy + 6)], fill=COLOURS["goal"], width=2)
     draw.line([(gx - 6, gy + 6), (gx + 6, gy - 6)], fill=COLOURS["goal"], width=2)
@@ -215,7 +229,7 @@ def scheme_frames(
             panels.append(draw_frame(
                 path_p[t], path_v[t], goal=sc.goal, r_s=sc.cbf.r_s, extent=sc.extent, flagged=path_flags[t],
                 trails=list(path_p[max(0, t - 40) : t + 1 : 4]), size=size, label=label,
-                goals=None if shared_goal else goals,
+                goals=None if shared_goal else goals, obstacles=sc.obstacles,
             ))  # fmt: skip
         rule = np.full((size, 2, 3), 160, dtype=np.uint8)  # a grey line between panels
         frames.append(np.concatenate([part for panel in panels for part in (rule, panel)][1:], axis=1))

@@ -21,6 +21,7 @@ from cbf_marl.backends import Backend
 from cbf_marl.cbf import nearest_distance, norm
 from cbf_marl.errors import InvalidArgumentError, UnknownNameError, UnsafeStateError
 from cbf_marl.params import CBFParams
+from cbf_marl.sources import Obstacles
 
 _RESAMPLE_TRIES = 1000
 PERTURBATIONS = ("gaussian", "box", "position_box")
@@ -142,6 +143,11 @@ class Scenario:
             moves toward the commanded one by ``1 - exp(-dt / lag)`` each step, then is held.
         input_limit: saturation of the applied input, ``|u| <= input_limit`` (None: none); the
             filter does not know it (unlike ``u_max``, which adds rows to the QP).
+        obstacles: static obstacles (:class:`~cbf_marl.sources.Obstacles`: discs, walls, an arena
+            box) or None. Every filter on this scenario keeps them (their rows join every
+            robot's QP), the engine counts the robots that come closer than their clearance
+            (``obstacle_collision``, exact between samples), and no robot may start, nor have
+            its goal, that close to one.
     """
 
     name = "custom"
@@ -166,6 +172,7 @@ class Scenario:
     control_delay: int = 0
     actuator_lag: float = 0.0
     input_limit: float | None = None
+    obstacles: Obstacles | None = None
 
     def __post_init__(self) -> None:
         check_count("n_agents", self.n_agents, 2)
@@ -178,6 +185,10 @@ class Scenario:
         check_count("control_delay", self.control_delay, 0, "steps")
         if self.input_limit is not None:
             check_positive("input_limit", self.input_limit)
+        if self.obstacles is not None and not isinstance(self.obstacles, Obstacles):
+            raise InvalidArgumentError(
+                f"obstacles must be a cbf_marl.sources.Obstacles or None, got {type(self.obstacles).__name__}"
+            )
         if self.success_radius is not None:
             check_positive("success_radius", self.success_radius)
         for name in (
@@ -249,6 +260,9 @@ class Scenario:
         """Half-width of the square the robots live in, for rendering, m."""
         positions, _ = self.nominal_state()
         points = np.concatenate([positions, self.nominal_goals()])
+        if self.obstacles is not None and self.obstacles.box is not None:  # the arena's walls in view
+            x0, y0, x1, y1 = self.obstacles.box
+            points = np.concatenate([points, [[x0, y0], [x1, y1]]])
         span = np.abs(points - np.asarray(self.goal)).max()
         return float(max(span, self.cbf.r_s) * 1.25 + 3 * self.position_perturbation)
 
@@ -677,6 +691,181 @@ class CrossingFlows(GoalScenario):
         return self._layout()[1]
 
 
+def _free_points(
+    n_agents: int, side: float, separation: float, obstacles: Obstacles, room: float, rng: np.random.Generator
+) -> np.ndarray:
+    """``(N, 2)`` points of a :func:`jittered_grid` in ``[-side/2, side/2]^2`` (every two at least
+    ``separation`` apart), each at least ``room`` from every obstacle: the first N of a grid of
+    up to 4N candidates that are (a subset keeps the separation). Raises when fewer are free."""
+    for factor in (2, 3, 4):
+        count = factor * n_agents
+        if side / math.ceil(math.sqrt(count)) < separation:
+            break
+        points = jittered_grid(count, side, separation, rng)
+        free = points[(obstacles.distances(points) >= room).all(axis=-1)]
+        if len(free) >= n_agents:
+            return free[:n_agents]
+    raise InvalidArgumentError(
+        f"obstacles: fewer than {n_agents} free places {separation:g} m apart and {room:g} m from every obstacle "
+        f"in a square of side {side:g} m; use fewer or smaller obstacles, or a larger side"
+    )
+
+
+@dataclass(frozen=True)
+class Doorway(GoalScenario):
+    """Two groups of N/2 robots swap sides through a doorway: a wall across the arena at x = 0
+    with a gap of ``gap`` (default 3 r_s: room for one robot at a time with its clearance from
+    both edges), inside a box. The classic deadlock of decentralized collision avoidance.
+
+    Each group is a block ``spacing`` apart (default 3 r_s), centred ``distance`` from the wall;
+    its goals are the other block's places mirrored, so every robot crosses. The wall and the
+    box are :attr:`obstacles` (made from these fields).
+
+    Attributes:
+        gap: the doorway's width, m; None means 3 r_s.
+        spacing: m; None means 3 r_s.
+        distance: a block's centre from the wall, m; default 1.0.
+        max_cycles: default 1200 (30 s): one robot at a time goes through.
+    """
+
+    name = "doorway"
+
+    n_agents: int = 8
+    gap: float | None = None
+    spacing: float | None = None
+    distance: float = 1.0
+    max_cycles: int = 1200
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("gap", "spacing"):
+            if getattr(self, name) is not None:
+                check_positive(name, getattr(self, name))
+        check_positive("distance", self.distance)
+        object.__setattr__(self, "obstacles", self._walls())
+
+    def _blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        spacing = 3.0 * self.cbf.r_s if self.spacing is None else float(self.spacing)
+        left = self.n_agents // 2
+        sizes = (left, self.n_agents - left)
+        starts = []
+        for side, size in zip((-1.0, 1.0), sizes, strict=True):
+            rows = math.ceil(math.sqrt(size))
+            index = np.arange(size)
+            x = side * (self.distance + (index // rows - (math.ceil(size / rows) - 1) / 2) * spacing)
+            y = (index % rows - (rows - 1) / 2) * spacing
+            starts.append(np.stack([x, y], axis=-1))
+        start = np.concatenate(starts) + np.asarray(self.goal)
+        goal = np.concatenate([starts[0] * [-1.0, 1.0], starts[1] * [-1.0, 1.0]]) + np.asarray(self.goal)
+        return start, goal
+
+    def _walls(self) -> Obstacles:
+        gap = 3.0 * self.cbf.r_s if self.gap is None else float(self.gap)
+        start, _ = self._blocks()
+        gx, gy = self.goal
+        half_width = float(np.abs(start[:, 0] - gx).max()) + 0.5  # the box: half a metre beyond the blocks
+        half_height = max(float(np.abs(start[:, 1] - gy).max()) + 0.5, 1.0)
+        segments = [(gx, gy + gap / 2, gx, gy + half_height), (gx, gy - half_height, gx, gy - gap / 2)]
+        return Obstacles(segments=segments, box=(gx - half_width, gy - half_height, gx + half_width, gy + half_height))
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._blocks()[0], np.zeros((self.n_agents, 2))
+
+    def nominal_goals(self) -> np.ndarray:
+        return self._blocks()[1]
+
+
+@dataclass(frozen=True)
+class ObstacleField(GoalScenario):
+    """N robots with random starts and goals among ``n_circles`` discs placed at random in a
+    square (the discs seeded by ``layout_seed``, the same in every episode; starts and goals new
+    in every episode, none within ``r_s`` of a disc).
+
+    Attributes:
+        side: the square's side, m; None means ``0.6 sqrt(N) + 1``.
+        n_circles: discs; default 8.
+        radius: the discs' largest radius, m (each uniform in [radius / 2, radius]); default 0.2.
+        layout_seed: the discs' seed; default 0.
+        sensing_radius: the neighbourhood the benchmark gives the filter, m; default 1.0.
+    """
+
+    name = "obstacle_field"
+
+    n_agents: int = 20
+    side: float | None = None
+    n_circles: int = 8
+    radius: float = 0.2
+    layout_seed: int = 0
+    sensing_radius: float | None = 1.0
+    position_perturbation: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_count("n_circles", self.n_circles, 1)
+        check_positive("radius", self.radius)
+        if self.side is not None:
+            check_positive("side", self.side)
+        if self.radius >= self.square_side / 2:
+            raise InvalidArgumentError(f"radius must be < side / 2 = {self.square_side / 2:g} m, got {self.radius:g}")
+        rng = np.random.default_rng(self.layout_seed)
+        half = self.square_side / 2 - self.radius
+        centres = rng.uniform(-half, half, (self.n_circles, 2)) + np.asarray(self.goal)
+        radii = rng.uniform(self.radius / 2, self.radius, self.n_circles)
+        object.__setattr__(self, "obstacles", Obstacles(circles=np.column_stack([centres, radii])))
+        self._draw(np.random.default_rng(0))  # a layout without room fails here, not in an episode
+
+    @property
+    def square_side(self) -> float:
+        return float(self.side) if self.side is not None else 0.6 * math.sqrt(self.n_agents) + 1.0
+
+    def _draw(self, rng: np.random.Generator) -> np.ndarray:
+        assert self.obstacles is not None
+        points = _free_points(
+            self.n_agents, self.square_side, 2.0 * self.cbf.r_s, self.obstacles.shifted(-np.asarray(self.goal)),
+            self.cbf.r_s, rng,
+        )  # fmt: skip
+        return points + np.asarray(self.goal)
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._draw(np.random.default_rng(0)), np.zeros((self.n_agents, 2))
+
+    def nominal_goals(self) -> np.ndarray:
+        rng = np.random.default_rng(0)
+        self._draw(rng)
+        return self._draw(rng)
+
+    def initial_state(self, rng: np.random.Generator, compute: str | Backend = "auto") -> tuple[np.ndarray, np.ndarray]:
+        return self.check_state(self._draw(rng), np.zeros((self.n_agents, 2)), compute)
+
+    def draw_goals(self, rng: np.random.Generator) -> np.ndarray:
+        return self._draw(rng)
+
+
+@dataclass(frozen=True)
+class Arena(ObstacleField):
+    """Random goals inside a walled box of the Robotarium's proportions (3.2 x 2), with a few
+    pillars: :class:`ObstacleField` in a box (the square's side is the box's height).
+
+    Attributes:
+        n_circles: pillars; default 3. radius: their largest radius, m; default 0.15.
+    """
+
+    name = "arena"
+
+    n_circles: int = 3
+    radius: float = 0.15
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        assert self.obstacles is not None
+        height = self.square_side
+        width = 1.6 * height
+        gx, gy = self.goal
+        box = (gx - width / 2, gy - height / 2, gx + width / 2, gy + height / 2)
+        object.__setattr__(self, "obstacles", Obstacles(circles=self.obstacles.circles, box=box))
+        self._draw(np.random.default_rng(0))
+
+
 SCENARIOS: dict[str, type[Scenario]] = {
     "paper_1d": Paper1D,
     "paper_2d": Paper2D,
@@ -684,9 +873,16 @@ SCENARIOS: dict[str, type[Scenario]] = {
     "antipodal_swap": AntipodalSwap,
     "random_goals": RandomGoals,
     "crossing_flows": CrossingFlows,
+    "doorway": Doorway,
+    "obstacle_field": ObstacleField,
+    "arena": Arena,
 }
 GOAL_SCENARIOS: tuple[str, ...] = ("antipodal_swap", "random_goals", "crossing_flows")
-"""The scenarios with per-robot goals (``cbf-marl benchmark``)."""
+"""The scenarios with per-robot goals in an open plane (``cbf-marl benchmark``)."""
+OBSTACLE_SCENARIOS: tuple[str, ...] = ("doorway", "obstacle_field", "arena")
+"""The scenarios with per-robot goals among static obstacles (``cbf-marl benchmark``)."""
+BENCHMARK_SCENARIOS: tuple[str, ...] = GOAL_SCENARIOS + OBSTACLE_SCENARIOS
+"""What ``cbf-marl benchmark --scenario`` offers."""
 
 
 def make_scenario(scenario: str | Scenario = "paper_2d", **changes) -> Scenario:

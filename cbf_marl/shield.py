@@ -10,6 +10,7 @@ the SB3 VecEnv and the experiments all step through it.
 
 from __future__ import annotations
 
+import copy
 import functools
 from collections.abc import Sequence
 
@@ -220,6 +221,17 @@ class CBFShield:
         """The sensing radius, or None (every robot, or a mask)."""
         return None if self.neighbors is None or isinstance(self.neighbors, np.ndarray) else float(self.neighbors)
 
+    def with_sources(self, extra: Sequence[Source]) -> CBFShield:
+        """A copy of this shield that keeps the rows of ``extra`` too (after its own sources,
+        before ``u_max``'s input limit)."""
+        twin = copy.copy(self)
+        limit = tuple(s for s in self.sources if isinstance(s, sources_module.InputLimit))
+        own = tuple(s for s in self.sources if not isinstance(s, sources_module.InputLimit))
+        twin.sources = own + sources_module.check_sources(extra) + limit
+        twin._shared = sources_module.shared_rows(twin.sources)
+        twin._has_own = any(isinstance(x, sources_module.StateSource) for x in twin.sources)
+        return twin
+
     def reference(
         self,
         positions: np.ndarray,
@@ -232,17 +244,13 @@ class CBFShield:
         ``warm`` (the back end's ``warm_start``; speed only) when given."""
         if isinstance(self.neighbors, np.ndarray):
             raise InvalidArgumentError("neighbors: the centralized QP takes a sensing radius or None, not a mask")
-        if self._has_own:
-            names = [x.name for x in self.sources if isinstance(x, sources_module.StateSource)]
-            raise InvalidArgumentError(
-                "sources: the centralized QP (scheme 'centralized' or cost_every) takes shared sources only, "
-                f"got state sources {names}"
-            )
         solver = self.solver if self.scheme == CENTRALIZED else centralized.DEFAULT_SOLVER
+        own = sources_module.own_rows(self.sources, positions, velocities, self.params) if self._has_own else None
         return centralized.solve(
             u_nominal, positions, velocities, self.params, radius=self.radius,
             limit_rows=self._shared, solver=solver, tol=self.tol, on_infeasible=self.on_infeasible,
             compute=self.backend, warm=warm,
+            own_rows=own,
         )  # fmt: skip
 
     def constraints(self, sensed: Sensed) -> Constraints:
@@ -395,6 +403,11 @@ class ShieldedEngine:
             raise InvalidArgumentError(f"shield must be a CBFShield or None, got {type(shield).__name__}")
         self.engine = engine
         self.shield = shield
+        self._active = shield
+        """The shield that steps: ``shield`` with the scenario's obstacles among its sources."""
+        obstacles = engine.scenario.obstacles
+        if shield is not None and obstacles is not None and not any(s is obstacles for s in shield.sources):
+            self._active = shield.with_sources([obstacles])
         self.stats = ShieldStats(engine.n_envs, engine.n_agents)
         self.last: ShieldOutput | None = None
         self.last_centralized: np.ndarray | None = None
@@ -407,9 +420,9 @@ class ShieldedEngine:
         self.engine.reset(seeds, env_ids, **state)
         if self.shield is not None:  # a start outside a source's safe set is an error naming it
             envs = slice(None) if env_ids is None else np.asarray(env_ids, dtype=np.intp)
-            for source in self.shield.sources:
+            for source in self._active.sources:
                 if isinstance(source, sources_module.StateSource):
-                    source.check_start(self.engine.positions[envs], self.shield.params)
+                    source.check_start(self.engine.positions[envs], self._active.params)
         self.stats.reset(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
         if self.warm is not None:
             self.warm.forget(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
@@ -419,7 +432,7 @@ class ShieldedEngine:
         u_nominal = self.engine.check_inputs(u_nominal)
         if self.shield is None:
             return self.engine.step(u_nominal), None
-        engine, shield = self.engine, self.shield
+        engine, shield = self.engine, self._active
         sensed = engine.sense()
         out = shield(sensed, u_nominal, self.warm if shield.scheme == CENTRALIZED else None)
         if shield.cost_every:
@@ -475,7 +488,7 @@ class ShieldedEngine:
         else:
             assert self.warm is not None
             warm = self.warm.take(due)
-            reference = self.shield.reference(
+            reference = self._active.reference(
                 sensed.positions[due], sensed.velocities[due], u_nominal[due], warm
             ).correction
             self.warm.put(due, warm)

@@ -26,7 +26,14 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from cbf_marl._formulas import circle_frame, distance, obstacle_row, segment_frame, segment_nearest
+from cbf_marl._formulas import (
+    circle_frame,
+    distance,
+    held_squared_minimum,
+    obstacle_row,
+    segment_frame,
+    segment_nearest,
+)
 from cbf_marl._validation import check_positive
 from cbf_marl.backends.base import OwnRows
 from cbf_marl.errors import InvalidArgumentError, UnsafeStateError
@@ -172,6 +179,14 @@ class Obstacles(StateSource):
         if self.n_rows == 0:
             raise InvalidArgumentError("Obstacles needs at least one circle, segment or a box")
 
+    def shifted(self, offset) -> Obstacles:
+        """These obstacles moved by ``offset`` (2,), m."""
+        dx, dy = np.asarray(offset, dtype=np.float64)
+        circles = self.circles + [dx, dy, 0.0]
+        segments = self.segments + [dx, dy, dx, dy]
+        box = None if self.box is None else self.box + [dx, dy, dx, dy]
+        return Obstacles(circles=circles, segments=segments, box=box, r_o=self.r_o)
+
     def clearance(self, params: CBFParams) -> float:
         """``r_o``, or half of ``params.r_s`` by default."""
         return 0.5 * params.r_s if self.r_o is None else self.r_o
@@ -200,6 +215,35 @@ class Obstacles(StateSource):
         if self.box is not None:
             x0, y0, x1, y1 = self.box
             parts.append(np.concatenate([px - x0, py - y0, x1 - px, y1 - py], axis=-1))
+        return np.concatenate(parts, axis=-1)
+
+    def held_distances(
+        self, positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, mass: float, dt: float
+    ) -> np.ndarray:
+        """``(..., N, rows)`` each robot's closest approach to each obstacle over a step ``dt``
+        from ``(positions, velocities)`` with ``inputs`` held: the exact minimum between the
+        samples (a disc: the quartic of :func:`~cbf_marl._formulas.held_squared_minimum` to its
+        centre; a wall: a quadratic; a segment: its ends' quartics and its line's quadratic
+        where the robot's foot is on the segment), m (negative inside a disc)."""
+        acc = inputs / mass
+        parts = []
+        if len(self.circles):
+            c = self.circles
+            rel = c[:, :2] - positions[..., None, :]
+            squared = held_squared_minimum(
+                rel[..., 0], rel[..., 1], -velocities[..., None, 0], -velocities[..., None, 1],
+                -acc[..., None, 0], -acc[..., None, 1], dt,
+            )  # fmt: skip
+            parts.append(np.sqrt(squared) - c[:, 2])
+        if len(self.segments):
+            parts.append(_held_segment_distance(self.segments, positions, velocities, acc, dt))
+        if self.box is not None:
+            x0, y0, x1, y1 = self.box
+            p, v, a = positions, velocities, acc
+            sign = np.array([1.0, 1.0, -1.0, -1.0])  # left, bottom: p - min; right, top: max - p
+            axis = np.array([0, 1, 0, 1])
+            offset = np.array([-x0, -y0, x1, y1])
+            parts.append(_quadratic_min(offset + sign * p[..., axis], sign * v[..., axis], sign * a[..., axis], dt))
         return np.concatenate(parts, axis=-1)
 
     def rows(self, positions, velocities, params):
@@ -231,16 +275,70 @@ class Obstacles(StateSource):
         b = np.concatenate([part[2] for part in parts], axis=-1)
         return a, b, None
 
-    def check_start(self, positions: np.ndarray, params: CBFParams) -> None:
+    def check_start(self, positions: np.ndarray, params: CBFParams, what: str = "positions") -> None:
+        """Raise :class:`~cbf_marl.errors.UnsafeStateError` naming the robot and the obstacle
+        where a robot of ``positions (B, N, 2)`` is closer than the clearance to an obstacle
+        (``what``: the argument's name, e.g. ``"goals"``)."""
         r_o = self.clearance(params)
         gap = self.distances(positions) - r_o
         bad = gap < 0.0
         if bad.any():
             where = tuple(int(i) for i in np.argwhere(bad)[0])
+            verb = "starts" if what == "positions" else "has its goal"
             raise UnsafeStateError(
-                f"positions: robot {where[-2]} (env {where[0]}) starts {gap[where] + r_o:.4g} m from "
+                f"{what}: robot {where[-2]} (env {where[0]}) {verb} {gap[where] + r_o:.4g} m from "
                 f"{self.names()[where[-1]]}, closer than its clearance r_o = {r_o:g} m"
             )
+
+
+def _quadratic_min(c0, c1, c2, dt):
+    """``min`` over ``t`` in ``[0, dt]`` of ``c0 + c1 t + c2 t^2 / 2`` (elementwise)."""
+    ends = np.minimum(c0, c0 + c1 * dt + 0.5 * c2 * dt * dt)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(c2 > 0.0, -c1 / c2, -1.0)
+    inside = (t > 0.0) & (t < dt)
+    return np.where(inside, np.minimum(ends, c0 + c1 * t + 0.5 * c2 * t * t), ends)
+
+
+def _quadratic_roots(c0, c1, c2):
+    """Both roots of ``c0 + c1 t + c2 t^2 / 2 = 0`` (NaN where there is none; the linear root
+    twice where ``c2`` is 0)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disc = c1 * c1 - 2.0 * c2 * c0
+        root = np.sqrt(disc)
+        quad = c2 != 0.0
+        first = np.where(quad, (-c1 - root) / c2, -c0 / c1)
+        second = np.where(quad, (-c1 + root) / c2, -c0 / c1)
+    return first, second
+
+
+def _held_segment_distance(segments, positions, velocities, acc, dt):
+    """``(..., N, L)`` the exact closest approach of each robot to each segment over a held step."""
+    a, b = segments[:, :2], segments[:, 2:]
+    p, v, u = positions[..., None, :], velocities[..., None, :], acc[..., None, :]
+    ends = []
+    for end in (a, b):
+        rel = end - p
+        ends.append(held_squared_minimum(rel[..., 0], rel[..., 1], -v[..., 0], -v[..., 1], -u[..., 0], -u[..., 1], dt))
+    best = np.sqrt(np.minimum(*ends))
+    w = b - a
+    length2 = np.sum(w * w, axis=-1)
+    normal = np.stack([-w[:, 1], w[:, 0]], axis=-1) / np.sqrt(length2)[:, None]
+    rel = p - a
+    s0, s1, s2 = (np.sum(x * normal, axis=-1) for x in (rel, v, u))  # the signed distance to the line
+    t0, t1, t2 = (np.sum(x * w, axis=-1) / length2 for x in (rel, v, u))  # the foot's place along [a, b]
+    times = [np.zeros_like(s0), np.full_like(s0, dt)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        times.append(np.where(s2 != 0.0, -s1 / s2, np.nan))
+    times += [*_quadratic_roots(s0, s1, s2), *_quadratic_roots(t0, t1, t2), *_quadratic_roots(t0 - 1.0, t1, t2)]
+    for t in times:
+        valid = (t >= 0.0) & (t <= dt)
+        t = np.where(valid, t, 0.0)
+        foot = t0 + t1 * t + 0.5 * t2 * t * t
+        along = np.abs(s0 + s1 * t + 0.5 * s2 * t * t)
+        ok = valid & (foot >= -1e-12) & (foot <= 1.0 + 1e-12)
+        best = np.where(ok, np.minimum(best, along), best)
+    return best
 
 
 def check_sources(sources: Iterable[object] | None) -> tuple[StateSource | SharedSource, ...]:

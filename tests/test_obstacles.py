@@ -227,3 +227,71 @@ def test_a_start_inside_an_obstacle_is_refused_naming_both():
         UnsafeStateError, match=r"robot 0 \(env 0\) starts .* from circle 0 \(centre \(1, 0\), radius 0.05\)"
     ):
         env.reset(seed=0)
+
+
+def test_the_closest_approach_to_every_obstacle_is_exact_between_samples():
+    """``Obstacles.held_distances`` against a dense sampling of each held step (20,001 points):
+    never above it, and within its resolution (a path that crosses a wall: 0, the samples about
+    1e-5)."""
+    obstacles = Obstacles(circles=[(0.3, 0.1, 0.1)], segments=[(-0.5, 0.2, 0.4, 0.6), (0.1, -0.4, 0.1, -0.1)],
+                          box=(-1, -1, 1, 1))  # fmt: skip
+    rng = np.random.default_rng(0)
+    dt = 0.05
+    ts = np.linspace(0, dt, 20001)
+    for _ in range(150):
+        p, v, u = rng.uniform(-0.9, 0.9, (1, 1, 2)), rng.normal(0, 3, (1, 1, 2)), rng.normal(0, 60, (1, 1, 2))
+        exact = obstacles.held_distances(p, v, u, 1.0, dt)[0, 0]
+        path = p[0, 0] + ts[:, None] * v[0, 0] + 0.5 * ts[:, None] ** 2 * u[0, 0]
+        sampled = obstacles.distances(path[:, None, :]).min(axis=0)[0]
+        assert np.all(exact <= sampled + 1e-12)
+        assert np.all(sampled - exact < 2e-5)
+
+
+@pytest.mark.parametrize("name", ["doorway", "obstacle_field", "arena"])
+def test_the_obstacle_scenarios_pass_pettingzoo_and_keep_their_robots_safe(name):
+    """Each scenario with obstacles: PettingZoo's API test behind the filter (which picks up the
+    scenario's obstacles), the obstacle keys in infos, and seeded asymmetric episodes with no
+    no-solution step, no pair below ``r_s`` and no robot within ``r_o`` of an obstacle (exact)."""
+    from pettingzoo.test import parallel_api_test
+
+    from cbf_marl.experiments import run_episodes
+
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario=name, n_agents=8))
+    parallel_api_test(env, num_cycles=30)
+    _, infos = env.reset(seed=1)
+    assert {"obstacle_distance", "obstacle_collision"} <= set(infos["robot_0"])
+    sc = make_scenario(name, n_agents=8, gamma=5.0)
+    assert infos["robot_0"]["cbf"]["n_rows"] == 0  # (the report before the first step)
+    batch = run_episodes(sc, "asymmetric", seeds=[0, 1, 2], steps=300)
+    assert batch.no_solution_episodes == 0
+    assert batch.collisions.sum() == 0 and batch.obstacle_collisions.sum() == 0
+    assert batch.min_obstacle_distance.min() >= sc.obstacles.clearance(sc.cbf) * (1 - 1e-10)
+    assert batch.min_distance >= sc.cbf.r_s * (1 - 1e-10)
+
+
+def test_a_scenario_refuses_starts_and_goals_too_close_to_an_obstacle():
+    pillar = Obstacles(circles=[(0.0, 0.0, 0.15)])
+    sc = make_scenario("paper_2d", obstacles=pillar)  # its rendezvous point is inside the pillar
+    with pytest.raises(UnsafeStateError, match=r"goals: robot 0 \(env 0\) has its goal .* circle 0"):
+        RendezvousEngine(sc, 1).reset([0])
+    with pytest.raises(InvalidArgumentError, match="obstacles must be a cbf_marl.sources.Obstacles or None"):
+        make_scenario("paper_2d", obstacles=[(0.0, 0.0, 0.1)])
+    with pytest.raises(InvalidArgumentError, match="fewer than 20 free places"):
+        make_scenario("obstacle_field", n_circles=40, radius=0.8)
+    with pytest.raises(InvalidArgumentError, match="radius must be < side / 2"):
+        make_scenario("obstacle_field", radius=2.0)
+
+
+def test_the_benchmark_of_an_obstacle_scenario_has_obstacle_columns(tmp_path):
+    import csv
+
+    from cbf_marl.experiments.benchmark import OBSTACLE_COLUMNS, BenchmarkConfig, benchmark
+
+    config = BenchmarkConfig(scenario="doorway", n_agents=(4,), schemes=("asymmetric",), trials=2, max_cycles=150,
+                             out=str(tmp_path))  # fmt: skip
+    benchmark(config, progress=False)
+    with (tmp_path / "benchmark_doorway.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert set(OBSTACLE_COLUMNS) <= set(rows[0]) and int(rows[0]["obstacle_collisions"]) == 0
+    assert float(rows[0]["min_obstacle_distance"]) >= 0.04 * (1 - 1e-10)
+    assert "obstacle_collisions" in (tmp_path / "benchmark_doorway.md").read_text()

@@ -146,11 +146,6 @@ def test_what_is_not_a_source_is_refused():
         CBFShield("asymmetric", params, sources=[InputLimit(1.0), "half_plane"])
     with pytest.raises(InvalidArgumentError, match="n_rows must be an integer >= 1"):
         CBFShield("asymmetric", params, sources=[type("NoRows", (StateSource,), {"name": "no_rows"})()])
-    with pytest.raises(InvalidArgumentError, match="takes shared sources only, got state sources"):
-        engine = RendezvousEngine(make_scenario("paper_2d"), 1)
-        shielded = ShieldedEngine(engine, CBFShield("centralized", params, sources=[HalfPlane((1.0, 0.0), 1.0)]))
-        shielded.reset([0])
-        shielded.step(np.zeros((1, 20, 2)))
     with pytest.raises(InvalidArgumentError, match="sides must be an integer >= 3"):
         InputLimit(1.0, sides=2)
     assert issubclass(InputLimit, SharedSource)
@@ -177,3 +172,13 @@ def test_a_source_travels_with_every_copy_of_the_filter():
             rightmost = max(rightmost, twin.unwrapped.engine.positions[0, :, 0].max())
         assert infos["robot_0"]["cbf"]["n_rows"] == 20
         assert 1.19 < rightmost <= 1.2  # pressed against the wall, never through it
+
+
+def test_the_centralized_qp_keeps_a_state_source_too():
+    """``scheme="centralized"`` takes the state sources' rows into its one QP per env (through
+    qpsolvers): the wall holds there as under the decentralized schemes."""
+    wall = HalfPlane((1.0, 0.0), -0.05)
+    _, engine, record = _episode("auto", [wall], steps=80, scheme="centralized", shift=-1.2)
+    assert all(out.result.feasible.all() for _, out in record)
+    assert engine.positions[..., 0].max() <= -0.05 + 1e-9
+    assert engine.positions[..., 0].max() > -0.07

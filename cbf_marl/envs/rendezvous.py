@@ -370,26 +370,39 @@ class RendezvousEnv(ParallelEnv, EzPickle):
 
     def _infos(self, result: StepResult | None) -> dict:
         engine = self.engine
+        obstacles = engine.scenario.obstacles
         if result is None:
             goal = norm(engine.goals[0] - engine.positions[0])
             nearest = nearest_distance(engine.positions, compute=engine.backend)[0]
             success = bool(engine.success()[0])
+            clear = None if obstacles is None else obstacles.distances(engine.positions[0]).min(axis=-1)
         else:
             goal, nearest, success = result.goal_distance[0], result.nearest_distance[0], bool(result.success[0])
+            clear = None if obstacles is None else result.obstacle_distance[0]
         limit = engine.collision_limit
         step = int(engine.steps[0])
         goal, near = np.asarray(goal).tolist(), np.asarray(nearest).tolist()
-        return {
+        hit = [d < limit for d in near]
+        if clear is not None:  # the obstacles' distance, and a collision with one counts as a collision
+            clear = np.asarray(clear).tolist()
+            hit_obstacle = [d < engine.obstacle_limit for d in clear]
+            hit = [a or b for a, b in zip(hit, hit_obstacle, strict=True)]
+        infos = {
             a: {
                 "goal_distance": goal[i],
                 "nearest_distance": near[i],
-                "collision": near[i] < limit,
-                "cost": float(near[i] < limit),
+                "collision": hit[i],
+                "cost": float(hit[i]),
                 "success": success,
                 "step": step,
             }
             for a, i in self._index.items()
         }
+        if clear is not None:
+            for a, i in self._index.items():
+                infos[a]["obstacle_distance"] = clear[i]
+                infos[a]["obstacle_collision"] = hit_obstacle[i]
+        return infos
 
     def state(self) -> np.ndarray:
         return self.engine.state()[0]
@@ -412,6 +425,7 @@ class RendezvousEnv(ParallelEnv, EzPickle):
             extent=self.scenario.extent,
             flagged=self.flagged,
             trails=self._trail,
+            obstacles=self.scenario.obstacles,
         )
         if self.render_mode == "rgb_array":
             return frame

@@ -28,6 +28,9 @@ BENCHMARK_COLUMNS = ["scenario", "n_agents", "scheme", "liveness", "trials", "st
                      "collisions", "collision_episodes", "min_distance", "success_rate", "success_low",
                      "success_high", "time_to_goal", "time_to_goal_median", "deadlocked", "pair_violation_fraction",
                      "cost_ratio_median", "cost_ratio_p90", "needless_fraction", "mean_correction"]  # fmt: skip
+OBSTACLE_COLUMNS = ["obstacle_collisions", "obstacle_collision_episodes", "min_obstacle_distance"]
+"""The columns a benchmark of a scenario with obstacles adds (robot-obstacle pairs closer than the
+clearance at any time, the episodes with one, the closest approach to any obstacle)."""
 BENCHMARK_MD_COLUMNS = ["n_agents", "scheme", "liveness", "trials", "no_solution_episodes", "collisions",
                         "min_distance", "success_rate", "time_to_goal_median", "deadlocked", "cost_ratio_median",
                         "cost_ratio_p90"]  # fmt: skip
@@ -170,7 +173,19 @@ def _row(config: BenchmarkConfig, n_agents: int, scheme: str, method: str, batch
         "pair_violation_fraction": batch.pair_violation_fraction,
         "cost_ratio_median": batch.cost_quantile(0.5), "cost_ratio_p90": batch.cost_quantile(0.9),
         "needless_fraction": batch.needless_fraction, "mean_correction": float(batch.mean_correction.mean()),
+        **_obstacle_cells(batch),
     }  # fmt: skip
+
+
+def _obstacle_cells(batch) -> dict:
+    """The :data:`OBSTACLE_COLUMNS` of a cell (zeros and ``inf`` from a checkpoint made before them)."""
+    hits = np.zeros(1, dtype=np.int64) if batch.obstacle_collisions is None else batch.obstacle_collisions
+    closest = np.full(1, np.inf) if batch.min_obstacle_distance is None else batch.min_obstacle_distance
+    return {
+        "obstacle_collisions": int(hits.sum()),
+        "obstacle_collision_episodes": int((hits > 0).sum()),
+        "min_obstacle_distance": float(closest.min()),
+    }
 
 
 def _label(row: dict) -> str:
@@ -248,8 +263,9 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
             batch = concatenate([results[c.key] for c in chunks if c.key.startswith(prefix)])  # type: ignore[misc]
             rows.append(_row(config, n, scheme, method, batch))
     stem = out / f"benchmark_{config.scenario}"
-    write_csv(stem.with_suffix(".csv"), rows, BENCHMARK_COLUMNS)
-    stem.with_suffix(".md").write_text(markdown_table(rows, BENCHMARK_MD_COLUMNS) + "\n")
+    extra = OBSTACLE_COLUMNS if make_scenario(config.scenario).obstacles is not None else []
+    write_csv(stem.with_suffix(".csv"), rows, BENCHMARK_COLUMNS + extra)
+    stem.with_suffix(".md").write_text(markdown_table(rows, BENCHMARK_MD_COLUMNS + extra[:1]) + "\n")
     _plot(rows, stem.with_suffix(".png"), f"{config.scenario}: {config.trials} trials per point, seed {config.seed}")
     meta = {"config": config_record(config), "run_time_s": time.perf_counter() - started, "rows": rows}
     stem.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=float) + "\n")

@@ -46,6 +46,10 @@ class EpisodeBatch:
             the success radius from their goal, with an active row.
         dt: step length, s.
         r_s: safe distance, m.
+        obstacle_collisions: ``(B,)`` robot-obstacle pairs that came closer than the obstacles'
+            clearance at any time (0 without obstacles).
+        min_obstacle_distance: ``(B,)`` each episode's closest approach of any robot to any
+            obstacle, between the samples too (``inf`` without obstacles), m.
     """
 
     scheme: str
@@ -70,6 +74,8 @@ class EpisodeBatch:
     deadlocked: np.ndarray
     dt: float
     r_s: float
+    obstacle_collisions: np.ndarray | None = None
+    min_obstacle_distance: np.ndarray | None = None
 
     @property
     def episodes(self) -> int:
@@ -180,6 +186,8 @@ class _Record:
         self.returns = np.zeros((n_envs, n_agents))
         self.correction = np.zeros(n_envs)
         self.reached = np.full(n_envs, -1, dtype=np.int64)
+        self.hit_obstacles: set[tuple[int, int, int]] = set()  # (env, robot, obstacle) closer than the clearance
+        self.obstacle_closest = np.full(n_envs, np.inf)
 
     def step(self, t: int, result, out, shielded: ShieldedEngine, before: tuple[np.ndarray, np.ndarray]) -> None:
         engine = shielded.engine
@@ -192,6 +200,12 @@ class _Record:
             self.collided |= _colliding_pairs(
                 before, result.applied, result.collision, engine.collision_limit, sc.cbf.mass, sc.dt, engine.backend
             )  # fmt: skip
+        if result.obstacle_distance is not None:
+            self.obstacle_closest = np.minimum(self.obstacle_closest, result.obstacle_distance.min(axis=-1))
+            if result.obstacle_collision.any():
+                sc = engine.scenario
+                each = sc.obstacles.held_distances(before[0], before[1], result.applied, sc.cbf.mass, sc.dt)
+                self.hit_obstacles |= set(map(tuple, np.argwhere(each < engine.obstacle_limit).tolist()))
         self.returns += result.rewards
         self.correction += out.correction.mean(axis=-1)
         self.reached[(self.reached < 0) & result.success] = t + 1
@@ -223,6 +237,10 @@ class _Record:
             deadlocked=_deadlocked(shielded, scenario),
             dt=scenario.dt,
             r_s=scenario.cbf.r_s,
+            obstacle_collisions=np.bincount(
+                np.array([e for e, _, _ in self.hit_obstacles], dtype=np.intp), minlength=n_envs
+            ),
+            min_obstacle_distance=self.obstacle_closest,
         )
 
 
