@@ -1,6 +1,6 @@
 """Filtered stepping speed: batched engine, PettingZoo SafetyFilter, scaling in N, Table 3 protocol.
 
-    python benchmarks/bench_step.py [--sections batch threads shield filter sampled scaling table3 parts]
+    python benchmarks/bench_step.py [--sections batch threads shield obstacles filter sampled scaling table3 parts]
 
 Prints tables; asserts nothing about time. "numba" rows use the compiled kernels (the default
 when numba is installed), "numpy" rows the reference implementation (``compute="numpy"``).
@@ -112,6 +112,45 @@ def section_shield() -> None:
             best = min(best, time.perf_counter() - start)
         print(f"| {count} | {1e3 * best:.3f} | {1024 * 20 / best:,.0f} |")
     numba.set_num_threads(threads)
+
+
+def section_obstacles() -> None:
+    """The cost of static obstacles: the shield alone (1 and 2 threads) and the whole step, N = 20,
+    B = 1024, asymmetric, with and without 10 discs and an arena box (14 rows per robot more)."""
+    if not _compiled.HAVE_NUMBA:
+        return
+    import numba
+
+    from cbf_marl.sources import Obstacles
+
+    print("\n## Obstacles: 10 discs and a box, asymmetric, N = 20, B = 1024 (paper_2d after 60 steps), best of 20\n")
+    print("| obstacles | shield, 1 thread ms | shield, 2 threads ms | whole step ms (2 threads) |")
+    print("|---|---|---|---|")
+    rng = np.random.default_rng(0)
+    circles = np.column_stack([rng.uniform(-3, 3, (10, 2)) + [0.0, 5.0], rng.uniform(0.05, 0.1, 10)])
+    field = Obstacles(circles=circles, box=(-3.0, -3.0, 3.0, 3.0))
+    scenario = make_scenario("paper_2d")
+    threads = numba.get_num_threads()
+    times = {}
+    for label, sources in (("none", None), ("10 discs + box", [field])):
+        engine, shielded = warm_engine(scenario, 1024, "numba", sources=sources)
+        sensed, u_nominal = engine.sense(), scenario.nominal_input(engine.positions, engine.velocities)
+        row = []
+        for count in (1, threads):
+            numba.set_num_threads(count)
+            for _ in range(3):
+                shielded.shield(sensed, u_nominal)
+            best = np.inf
+            for _ in range(20):
+                start = time.perf_counter()
+                shielded.shield(sensed, u_nominal)
+                best = min(best, time.perf_counter() - start)
+            row.append(best)
+        row.append(min(time_steps(engine, shielded, scenario, 10) for _ in range(3)))
+        times[label] = row
+        print(f"| {label} | {1e3 * row[0]:.3f} | {1e3 * row[1]:.3f} | {1e3 * row[2]:.3f} |")
+    ratio = [a / b for a, b in zip(times["none"], times["10 discs + box"], strict=True)]
+    print(f"\nspeed with obstacles over without: {ratio[0]:.2f} / {ratio[1]:.2f} / {ratio[2]:.2f}")
 
 
 def section_filter() -> None:
@@ -259,7 +298,7 @@ def main() -> None:
     parser.add_argument(
         "--sections",
         nargs="+",
-        default=["batch", "threads", "shield", "filter", "sampled", "scaling", "table3", "parts"],
+        default=["batch", "threads", "shield", "obstacles", "filter", "sampled", "scaling", "table3", "parts"],
     )
     parser.add_argument("--computes", nargs="+", default=list(COMPUTES), choices=["numba", "numpy"])  # noqa: F823
     args = parser.parse_args()

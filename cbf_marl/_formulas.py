@@ -220,6 +220,86 @@ def segment_frame(ax, ay, bx, by, vix, viy, t_c, sampled):
     return ex, ey, d, 0.0 * d
 
 
+def quadratic_value(c0, c1, c2, t):
+    """``c0 + c1 t + c2 t^2 / 2``: a coordinate of the held step at time ``t``."""
+    return c0 + c1 * t + 0.5 * c2 * t * t
+
+
+def quadratic_min(c0, c1, c2, dt):
+    """``min`` over ``t`` in ``[0, dt]`` of ``c0 + c1 t + c2 t^2 / 2``: the ends, or the vertex
+    where the parabola opens upward inside the step."""
+    ends = np.minimum(c0, quadratic_value(c0, c1, c2, dt))
+    curved = c2 > 0.0
+    t = -c1 / (c2 + (1.0 - curved))
+    t = t * (curved * (t > 0.0) * (t < dt))  # 0 (an end) where the vertex does not count
+    return np.minimum(ends, quadratic_value(c0, c1, c2, t))
+
+
+def quadratic_roots(c0, c1, c2):
+    """``(t1, t2, real)``: the roots of ``c0 + c1 t + c2 t^2 / 2 = 0`` (the linear one twice where
+    ``c2`` is 0) and whether they exist."""
+    disc = c1 * c1 - 2.0 * c2 * c0
+    root = np.sqrt(np.maximum(disc, 0.0))
+    quad = c2 != 0.0
+    line = (1.0 - quad) * (c1 != 0.0)
+    linear = -c0 / (c1 + (c1 == 0.0))
+    t1 = quad * (-c1 - root) / (c2 + (1.0 - quad)) + (1.0 - quad) * linear
+    t2 = quad * (-c1 + root) / (c2 + (1.0 - quad)) + (1.0 - quad) * linear
+    return t1, t2, quad * (disc >= 0.0) + line
+
+
+SEGMENT_FOOT = 1e-12
+"""A robot's foot this far past an end of a segment still counts as on it (round-off)."""
+
+
+def held_line_candidate(s0, s1, s2, f0, f1, f2, t, real, dt, best):
+    """``best`` lowered to ``|s(t)|`` where the time ``t`` is real, in the step, and the foot
+    ``f(t)`` on the segment (``s``: the signed distance to its line, ``f``: the foot's place
+    along it, both quadratics of the held step)."""
+    ok = real * (t >= 0.0) * (t <= dt)
+    t = t * ok
+    foot = quadratic_value(f0, f1, f2, t)
+    ok = ok * (foot >= -SEGMENT_FOOT) * (foot <= 1.0 + SEGMENT_FOOT)
+    return np.minimum(best, abs(quadratic_value(s0, s1, s2, t)) + (1.0 - ok) * 1e300)
+
+
+def held_line_minimum(s0, s1, s2, f0, f1, f2, dt, best):
+    """``min(best, min |s(t)|)`` over the times of the step whose foot is on the segment: on each
+    stretch between the candidate times (the ends, the vertex of ``s``, its roots and the times the
+    foot reaches an end) ``|s|`` is monotone, so the least candidate is the minimum (exact)."""
+    best = held_line_candidate(s0, s1, s2, f0, f1, f2, 0.0 * s0, 1.0 + 0.0 * s0, dt, best)
+    best = held_line_candidate(s0, s1, s2, f0, f1, f2, 0.0 * s0 + dt, 1.0 + 0.0 * s0, dt, best)
+    curved = s2 != 0.0
+    best = held_line_candidate(s0, s1, s2, f0, f1, f2, -s1 / (s2 + (1.0 - curved)), curved, dt, best)
+    for c0, c1, c2 in ((s0, s1, s2), (f0, f1, f2), (f0 - 1.0, f1, f2)):
+        t1, t2, real = quadratic_roots(c0, c1, c2)
+        best = held_line_candidate(s0, s1, s2, f0, f1, f2, t1, real, dt, best)
+        best = held_line_candidate(s0, s1, s2, f0, f1, f2, t2, real, dt, best)
+    return best
+
+
+def held_segment_minimum(ax, ay, bx, by, vx, vy, ux, uy, dt):
+    """The exact closest approach over a held step of a robot to the segment ``[a, b]`` (``a``,
+    ``b`` relative to the robot at the step's start, ``v``, ``u`` its velocity and acceleration):
+    the ends' :func:`held_squared_minimum`, and its line where the foot is on the segment."""
+    end_a = held_squared_minimum(ax, ay, -vx, -vy, -ux, -uy, dt)
+    end_b = held_squared_minimum(bx, by, -vx, -vy, -ux, -uy, dt)
+    best = np.sqrt(np.minimum(end_a, end_b))
+    wx = bx - ax
+    wy = by - ay
+    length2 = squared_distance(wx, wy)
+    length = np.sqrt(length2)
+    nx = -wy / length
+    ny = wx / length
+    s0 = -(ax * nx + ay * ny)  # the robot's signed distance to the line, and its foot along [a, b]
+    f0 = -(ax * wx + ay * wy) / length2
+    s1 = vx * nx + vy * ny
+    f1 = (vx * wx + vy * wy) / length2
+    s2 = ux * nx + uy * ny
+    f2 = (ux * wx + uy * wy) / length2
+    return held_line_minimum(s0, s1, s2, f0, f1, f2, dt, best)
+
+
 # ----------------------------------------------------------------------------- the robots and the task
 
 

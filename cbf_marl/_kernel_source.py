@@ -502,6 +502,151 @@ def sensed_rows(p_rel, v_rel, v_self, mask, scheme, t_c, t_gain, sampled, gamma,
             b[r, k] = scheme_rhs(scheme, du, nx, ny, vx, vy, vix, viy, bend, t_c, gamma, r_s)
 
 
+@kernel
+def obstacle_rows(positions, velocities, circles, segments, box, t_c, t_gain, sampled, gamma, r_o, mass, a, b):
+    """Every robot's unit row for every static obstacle, as
+    :func:`cbf_marl.backends.numpy.obstacle_rows`: discs (:func:`circle_frame`), segments
+    (:func:`segment_frame`), then the box's four walls (``box`` of length 4, or 0 for none), each
+    :func:`obstacle_row` over its gain ``t_gain / m``. ``a (B, N, K, 2)``, ``b (B, N, K)``."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    n_circles = circles.shape[0]
+    n_segments = segments.shape[0]
+    gain = t_gain / mass
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        px = positions[e, i, 0]
+        py = positions[e, i, 1]
+        vix = velocities[e, i, 0]
+        viy = velocities[e, i, 1]
+        for k in range(n_circles):
+            ex, ey, d, bend = circle_frame(circles[k, 0] - px, circles[k, 1] - py, vix, viy, t_c, sampled)
+            gx, gy, bk = obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o + circles[k, 2], mass)
+            a[e, i, k, 0] = ex
+            a[e, i, k, 1] = ey
+            b[e, i, k] = bk / gain
+        for k in range(n_segments):
+            ex, ey, d, bend = segment_frame(
+                segments[k, 0] - px, segments[k, 1] - py, segments[k, 2] - px, segments[k, 3] - py, vix, viy, t_c,
+                sampled,
+            )  # fmt: skip
+            gx, gy, bk = obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o, mass)
+            a[e, i, n_circles + k, 0] = ex
+            a[e, i, n_circles + k, 1] = ey
+            b[e, i, n_circles + k] = bk / gain
+        if box.shape[0] > 0:
+            base = n_circles + n_segments
+            for q in range(4):  # left, bottom, right, top: the outward normal and the distance to the wall
+                ex = -1.0 if q == 0 else (1.0 if q == 2 else 0.0)
+                ey = -1.0 if q == 1 else (1.0 if q == 3 else 0.0)
+                d = (
+                    (px - box[0])
+                    if q == 0
+                    else ((py - box[1]) if q == 1 else ((box[2] - px) if q == 2 else (box[3] - py)))
+                )
+                gx, gy, bk = obstacle_row(ex, ey, d, vix, viy, 0.0, t_c, t_gain, gamma, r_o, mass)
+                a[e, i, base + q, 0] = ex
+                a[e, i, base + q, 1] = ey
+                b[e, i, base + q] = bk / gain
+
+
+@kernel
+def obstacle_held(positions, velocities, inputs, mass, dt, circles, segments, box, out):
+    """Each robot's exact closest approach to each obstacle over a held step, as
+    :func:`cbf_marl.backends.numpy.obstacle_held`: ``out (B, N, K)`` (discs: to the surface)."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    n_circles = circles.shape[0]
+    n_segments = segments.shape[0]
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        px = positions[e, i, 0]
+        py = positions[e, i, 1]
+        vx = velocities[e, i, 0]
+        vy = velocities[e, i, 1]
+        ux = inputs[e, i, 0] / mass
+        uy = inputs[e, i, 1] / mass
+        for k in range(n_circles):
+            squared = held_squared_minimum(circles[k, 0] - px, circles[k, 1] - py, -vx, -vy, -ux, -uy, dt)
+            out[e, i, k] = np.sqrt(squared) - circles[k, 2]
+        for k in range(n_segments):
+            out[e, i, n_circles + k] = held_segment_minimum(
+                segments[k, 0] - px, segments[k, 1] - py, segments[k, 2] - px, segments[k, 3] - py, vx, vy, ux, uy, dt
+            )
+        if box.shape[0] > 0:
+            base = n_circles + n_segments
+            out[e, i, base] = quadratic_min(px - box[0], vx, ux, dt)
+            out[e, i, base + 1] = quadratic_min(py - box[1], vy, uy, dt)
+            out[e, i, base + 2] = quadratic_min(box[2] - px, -vx, -ux, dt)
+            out[e, i, base + 3] = quadratic_min(box[3] - py, -vy, -uy, dt)
+
+
+def obstacle_end_distance(circles, segments, box, k, qx, qy):
+    """Distance from ``q`` to obstacle ``k`` (discs, then segments, then the box's four walls)."""
+    n_circles = circles.shape[0]
+    n_segments = segments.shape[0]
+    if k < n_circles:
+        return distance(circles[k, 0] - qx, circles[k, 1] - qy) - circles[k, 2]
+    if k < n_circles + n_segments:
+        j = k - n_circles
+        nx, ny = segment_nearest(segments[j, 0] - qx, segments[j, 1] - qy, segments[j, 2] - qx, segments[j, 3] - qy)
+        return distance(nx, ny)
+    q = k - n_circles - n_segments
+    return (qx - box[0]) if q == 0 else ((qy - box[1]) if q == 1 else ((box[2] - qx) if q == 2 else (box[3] - qy)))
+
+
+def obstacle_held_one(circles, segments, box, k, px, py, vx, vy, ux, uy, dt):
+    """The exact closest approach over a held step to obstacle ``k`` (see :func:`obstacle_held`)."""
+    n_circles = circles.shape[0]
+    n_segments = segments.shape[0]
+    if k < n_circles:
+        squared = held_squared_minimum(circles[k, 0] - px, circles[k, 1] - py, -vx, -vy, -ux, -uy, dt)
+        return np.sqrt(squared) - circles[k, 2]
+    if k < n_circles + n_segments:
+        j = k - n_circles
+        return held_segment_minimum(
+            segments[j, 0] - px, segments[j, 1] - py, segments[j, 2] - px, segments[j, 3] - py, vx, vy, ux, uy, dt
+        )
+    q = k - n_circles - n_segments
+    if q == 0:
+        return quadratic_min(px - box[0], vx, ux, dt)
+    if q == 1:
+        return quadratic_min(py - box[1], vy, uy, dt)
+    if q == 2:
+        return quadratic_min(box[2] - px, -vx, -ux, dt)
+    return quadratic_min(box[3] - py, -vy, -uy, dt)
+
+
+@kernel
+def obstacle_held_nearest(positions, velocities, inputs, mass, dt, new_p, circles, segments, box, out):
+    """``out (B, N)``: each robot's exact closest approach to any obstacle over a held step, the
+    minimum of :func:`obstacle_held` over the obstacles: an obstacle farther at the step's end than
+    the nearest one's end distance plus how far the robot moves within the step (its lower bound)
+    cannot hold the minimum and is not solved exactly (the same result, without the work)."""
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    n_rows = circles.shape[0] + segments.shape[0] + (4 if box.shape[0] > 0 else 0)
+    for r in prange(n_envs * n_agents):
+        e = r // n_agents
+        i = r - e * n_agents
+        vx = velocities[e, i, 0]
+        vy = velocities[e, i, 1]
+        ux = inputs[e, i, 0] / mass
+        uy = inputs[e, i, 1] / mass
+        qx = new_p[e, i, 0]
+        qy = new_p[e, i, 1]
+        reach = distance(vx + ux * dt, vy + uy * dt) * dt + 0.5 * distance(ux, uy) * dt * dt
+        nearest = np.inf
+        for k in range(n_rows):
+            nearest = min(nearest, obstacle_end_distance(circles, segments, box, k, qx, qy))
+        best = np.inf  # the obstacle nearest at the end is always solved: its bound is below `nearest`
+        for k in range(n_rows):
+            if obstacle_end_distance(circles, segments, box, k, qx, qy) - reach * (1.0 + 1e-9) - 1e-12 < nearest:
+                px = positions[e, i, 0]
+                py = positions[e, i, 1]
+                best = min(best, obstacle_held_one(circles, segments, box, k, px, py, vx, vy, ux, uy, dt))
+        out[e, i] = best
+
+
 def rows_least_violation(ax, ay, bb, m):
     """Exact ``min_u max_{k < m} (a_k . u - b_k)`` of unit rows from the dual LP's vertices
     (:func:`opposite_support`, :func:`triple_support`), as

@@ -334,7 +334,9 @@ class RendezvousEngine:
         collision = nearest < self.collision_limit
         obstacle_distance = obstacle_collision = None
         if sc.obstacles is not None:  # the exact closest approach to each obstacle between the samples
-            obstacle_distance = sc.obstacles.held_distances(before[0], before[1], inputs, sc.cbf.mass, sc.dt).min(-1)
+            obstacle_distance = sc.obstacles.held_nearest(
+                before[0], before[1], inputs, after.positions, sc.cbf.mass, sc.dt, self.backend
+            )
             obstacle_collision = obstacle_distance < self.obstacle_limit
             collision = collision | obstacle_collision
         transition = Transition(

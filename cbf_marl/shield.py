@@ -245,7 +245,11 @@ class CBFShield:
         if isinstance(self.neighbors, np.ndarray):
             raise InvalidArgumentError("neighbors: the centralized QP takes a sensing radius or None, not a mask")
         solver = self.solver if self.scheme == CENTRALIZED else centralized.DEFAULT_SOLVER
-        own = sources_module.own_rows(self.sources, positions, velocities, self.params) if self._has_own else None
+        own = (
+            sources_module.own_rows(self.sources, positions, velocities, self.params, self.backend)
+            if self._has_own
+            else None
+        )
         return centralized.solve(
             u_nominal, positions, velocities, self.params, radius=self.radius,
             limit_rows=self._shared, solver=solver, tol=self.tol, on_infeasible=self.on_infeasible,
@@ -290,7 +294,7 @@ class CBFShield:
             self_index=self_index, compute=self.backend,
         )  # fmt: skip
         if self._has_own:
-            own = sources_module.own_rows(self.sources, sensed.positions, sensed.velocities, self.params)
+            own = sources_module.own_rows(self.sources, sensed.positions, sensed.velocities, self.params, self.backend)
             assert own is not None
             if env_idx is not None:
                 own = type(own)(own.a[env_idx, robot_idx], own.b[env_idx, robot_idx], own.mask[env_idx, robot_idx])
@@ -348,7 +352,7 @@ class CBFShield:
         :func:`qp.solve` on their rows from :meth:`_rows`."""
         own = None
         if self._has_own:
-            own = sources_module.own_rows(self.sources, sensed.positions, sensed.velocities, self.params)
+            own = sources_module.own_rows(self.sources, sensed.positions, sensed.velocities, self.params, self.backend)
         step = self.backend.shield_step(
             sensed.positions, sensed.velocities, sensed.p_noise, sensed.v_noise, u_nominal,
             scheme=schemes.get(self.scheme), params=self.params, radius=self.radius,

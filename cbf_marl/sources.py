@@ -26,12 +26,9 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from cbf_marl import backends
 from cbf_marl._formulas import (
-    circle_frame,
     distance,
-    held_squared_minimum,
-    obstacle_row,
-    segment_frame,
     segment_nearest,
 )
 from cbf_marl._validation import check_positive
@@ -71,6 +68,12 @@ class StateSource(Source):
     """
 
     n_rows: int = 0
+    trusted: bool = False
+    """Rows unit and finite by construction (the library's own sources): not checked every step."""
+
+    def rows_on(self, backend, positions: np.ndarray, velocities: np.ndarray, params: CBFParams):
+        """:meth:`rows` computed on the compute back end ``backend`` (default: :meth:`rows`, numpy)."""
+        return self.rows(positions, velocities, params)
 
     def rows(
         self, positions: np.ndarray, velocities: np.ndarray, params: CBFParams
@@ -156,6 +159,7 @@ class Obstacles(StateSource):
     """
 
     name = "obstacles"
+    trusted = True
 
     def __init__(self, circles=None, segments=None, box=None, r_o: float | None = None):
         self.circles = _array("circles", circles, 3, "(x, y, radius)")
@@ -217,63 +221,34 @@ class Obstacles(StateSource):
             parts.append(np.concatenate([px - x0, py - y0, x1 - px, y1 - py], axis=-1))
         return np.concatenate(parts, axis=-1)
 
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.circles, self.segments, np.zeros(0) if self.box is None else self.box
+
     def held_distances(
-        self, positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, mass: float, dt: float
+        self, positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, mass: float, dt: float, backend=None
     ) -> np.ndarray:
-        """``(..., N, rows)`` each robot's closest approach to each obstacle over a step ``dt``
+        """``(B, N, rows)`` each robot's closest approach to each obstacle over a step ``dt``
         from ``(positions, velocities)`` with ``inputs`` held: the exact minimum between the
         samples (a disc: the quartic of :func:`~cbf_marl._formulas.held_squared_minimum` to its
-        centre; a wall: a quadratic; a segment: its ends' quartics and its line's quadratic
-        where the robot's foot is on the segment), m (negative inside a disc)."""
-        acc = inputs / mass
-        parts = []
-        if len(self.circles):
-            c = self.circles
-            rel = c[:, :2] - positions[..., None, :]
-            squared = held_squared_minimum(
-                rel[..., 0], rel[..., 1], -velocities[..., None, 0], -velocities[..., None, 1],
-                -acc[..., None, 0], -acc[..., None, 1], dt,
-            )  # fmt: skip
-            parts.append(np.sqrt(squared) - c[:, 2])
-        if len(self.segments):
-            parts.append(_held_segment_distance(self.segments, positions, velocities, acc, dt))
-        if self.box is not None:
-            x0, y0, x1, y1 = self.box
-            p, v, a = positions, velocities, acc
-            sign = np.array([1.0, 1.0, -1.0, -1.0])  # left, bottom: p - min; right, top: max - p
-            axis = np.array([0, 1, 0, 1])
-            offset = np.array([-x0, -y0, x1, y1])
-            parts.append(_quadratic_min(offset + sign * p[..., axis], sign * v[..., axis], sign * a[..., axis], dt))
-        return np.concatenate(parts, axis=-1)
+        centre; a wall: a quadratic; a segment: :func:`~cbf_marl._formulas.held_segment_minimum`),
+        m (negative inside a disc), on the compute back end ``backend`` (None: numpy)."""
+        backend = backends.resolve("numpy" if backend is None else backend)
+        return backend.obstacle_held(positions, velocities, inputs, mass, dt, *self._arrays())
+
+    def held_nearest(
+        self, positions, velocities, inputs, new_positions, mass: float, dt: float, backend=None
+    ) -> np.ndarray:
+        """``(B, N)`` each robot's closest approach to the nearest obstacle over the step (the
+        minimum of :meth:`held_distances` over the obstacles, exact), ending at ``new_positions``."""
+        backend = backends.resolve("numpy" if backend is None else backend)
+        return backend.obstacle_held_nearest(positions, velocities, inputs, new_positions, mass, dt, *self._arrays())
+
+    def rows_on(self, backend, positions, velocities, params):
+        a, b = backend.obstacle_rows(positions, velocities, *self._arrays(), params, self.clearance(params))
+        return a, b, None
 
     def rows(self, positions, velocities, params):
-        t_c, t_gain, sampled, gamma, r_s, mass = params.terms()
-        r_o = self.clearance(params)
-        px, py = positions[..., 0, None], positions[..., 1, None]
-        vix, viy = velocities[..., 0, None], velocities[..., 1, None]
-        parts = []
-        if len(self.circles):
-            c = self.circles
-            ex, ey, d, bend = circle_frame(c[:, 0] - px, c[:, 1] - py, vix, viy, t_c, sampled)
-            parts.append(obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o + c[:, 2], mass))
-        if len(self.segments):
-            s = self.segments
-            ax, ay, bx, by = s[:, 0] - px, s[:, 1] - py, s[:, 2] - px, s[:, 3] - py
-            ex, ey, d, bend = segment_frame(ax, ay, bx, by, vix, viy, t_c, sampled)
-            parts.append(obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o, mass))
-        if self.box is not None:  # the walls' outward normals (toward the obstacle) and the distance to each
-            x0, y0, x1, y1 = self.box
-            ex = np.array([-1.0, 0.0, 1.0, 0.0])
-            ey = np.array([0.0, -1.0, 0.0, 1.0])
-            d = np.concatenate([px - x0, py - y0, x1 - px, y1 - py], axis=-1)
-            parts.append(obstacle_row(ex, ey, d, vix, viy, 0.0, t_c, t_gain, gamma, r_o, mass))
-        shape = (*positions.shape[:-1], self.n_rows)
-        a = np.stack(
-            [np.concatenate([np.broadcast_to(part[k], shape[:-1] + part[2].shape[-1:]) for part in parts], axis=-1)
-             for k in (0, 1)], axis=-1,
-        )  # fmt: skip
-        b = np.concatenate([part[2] for part in parts], axis=-1)
-        return a, b, None
+        return self.rows_on(backends.resolve("numpy"), positions, velocities, params)
 
     def check_start(self, positions: np.ndarray, params: CBFParams, what: str = "positions") -> None:
         """Raise :class:`~cbf_marl.errors.UnsafeStateError` naming the robot and the obstacle
@@ -289,56 +264,6 @@ class Obstacles(StateSource):
                 f"{what}: robot {where[-2]} (env {where[0]}) {verb} {gap[where] + r_o:.4g} m from "
                 f"{self.names()[where[-1]]}, closer than its clearance r_o = {r_o:g} m"
             )
-
-
-def _quadratic_min(c0, c1, c2, dt):
-    """``min`` over ``t`` in ``[0, dt]`` of ``c0 + c1 t + c2 t^2 / 2`` (elementwise)."""
-    ends = np.minimum(c0, c0 + c1 * dt + 0.5 * c2 * dt * dt)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(c2 > 0.0, -c1 / c2, -1.0)
-    inside = (t > 0.0) & (t < dt)
-    return np.where(inside, np.minimum(ends, c0 + c1 * t + 0.5 * c2 * t * t), ends)
-
-
-def _quadratic_roots(c0, c1, c2):
-    """Both roots of ``c0 + c1 t + c2 t^2 / 2 = 0`` (NaN where there is none; the linear root
-    twice where ``c2`` is 0)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        disc = c1 * c1 - 2.0 * c2 * c0
-        root = np.sqrt(disc)
-        quad = c2 != 0.0
-        first = np.where(quad, (-c1 - root) / c2, -c0 / c1)
-        second = np.where(quad, (-c1 + root) / c2, -c0 / c1)
-    return first, second
-
-
-def _held_segment_distance(segments, positions, velocities, acc, dt):
-    """``(..., N, L)`` the exact closest approach of each robot to each segment over a held step."""
-    a, b = segments[:, :2], segments[:, 2:]
-    p, v, u = positions[..., None, :], velocities[..., None, :], acc[..., None, :]
-    ends = []
-    for end in (a, b):
-        rel = end - p
-        ends.append(held_squared_minimum(rel[..., 0], rel[..., 1], -v[..., 0], -v[..., 1], -u[..., 0], -u[..., 1], dt))
-    best = np.sqrt(np.minimum(*ends))
-    w = b - a
-    length2 = np.sum(w * w, axis=-1)
-    normal = np.stack([-w[:, 1], w[:, 0]], axis=-1) / np.sqrt(length2)[:, None]
-    rel = p - a
-    s0, s1, s2 = (np.sum(x * normal, axis=-1) for x in (rel, v, u))  # the signed distance to the line
-    t0, t1, t2 = (np.sum(x * w, axis=-1) / length2 for x in (rel, v, u))  # the foot's place along [a, b]
-    times = [np.zeros_like(s0), np.full_like(s0, dt)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        times.append(np.where(s2 != 0.0, -s1 / s2, np.nan))
-    times += [*_quadratic_roots(s0, s1, s2), *_quadratic_roots(t0, t1, t2), *_quadratic_roots(t0 - 1.0, t1, t2)]
-    for t in times:
-        valid = (t >= 0.0) & (t <= dt)
-        t = np.where(valid, t, 0.0)
-        foot = t0 + t1 * t + 0.5 * t2 * t * t
-        along = np.abs(s0 + s1 * t + 0.5 * s2 * t * t)
-        ok = valid & (foot >= -1e-12) & (foot <= 1.0 + 1e-12)
-        best = np.where(ok, np.minimum(best, along), best)
-    return best
 
 
 def check_sources(sources: Iterable[object] | None) -> tuple[StateSource | SharedSource, ...]:
@@ -383,16 +308,29 @@ def _unit(name: str, a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> tuple[np
 
 
 def own_rows(
-    sources: tuple[StateSource | SharedSource, ...], positions: np.ndarray, velocities: np.ndarray, params: CBFParams
+    sources: tuple[StateSource | SharedSource, ...],
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    params: CBFParams,
+    backend=None,
 ) -> OwnRows | None:
     """Every state source's rows of every robot from the true state ``(B, N, 2)``, checked and
-    scaled to unit normals, concatenated in the sources' order; None without state sources."""
+    scaled to unit normals (a :attr:`~StateSource.trusted` source's as they come), concatenated
+    in the sources' order, computed on ``backend`` where a source can (None: numpy); None
+    without state sources."""
     parts = []
     shape = positions.shape[:-1]
     for source in sources:
         if not isinstance(source, StateSource):
             continue
-        a, b, mask = source.rows(positions, velocities, params)
+        a, b, mask = (
+            source.rows(positions, velocities, params)
+            if backend is None
+            else source.rows_on(backend, positions, velocities, params)
+        )
+        if source.trusted:
+            parts.append((a, b, np.ones(b.shape, dtype=bool) if mask is None else mask))
+            continue
         k = source.n_rows
         a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
         mask = np.ones((*shape, k), dtype=bool) if mask is None else np.asarray(mask)

@@ -30,6 +30,9 @@ METHODS = (
     "relax",
     "k_nearest",
     "warm_start",
+    "obstacle_rows",
+    "obstacle_held",
+    "obstacle_held_nearest",
     "advance",
 )
 

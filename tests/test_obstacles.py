@@ -295,3 +295,24 @@ def test_the_benchmark_of_an_obstacle_scenario_has_obstacle_columns(tmp_path):
     assert set(OBSTACLE_COLUMNS) <= set(rows[0]) and int(rows[0]["obstacle_collisions"]) == 0
     assert float(rows[0]["min_obstacle_distance"]) >= 0.04 * (1 - 1e-10)
     assert "obstacle_collisions" in (tmp_path / "benchmark_doorway.md").read_text()
+
+
+@pytest.mark.skipif("numba" not in backends.available(), reason="needs numba")
+def test_the_compiled_obstacle_kernels_equal_numpy():
+    """Rows and closest approaches on both back ends: the rows and every per-obstacle distance
+    bit for bit; the screened nearest-obstacle kernel (which skips obstacles that cannot hold the
+    minimum) gives exactly the minimum of them."""
+    obstacles, rng = random_world(5)
+    params = CBFParams(gamma=5.0, t_c=0.025, r_s=0.08, dt=0.025)
+    p = rng.uniform(-1.4, 1.4, (6, 50, 2))
+    v = rng.normal(0, 1.5, (6, 50, 2))
+    u = rng.normal(0, 20, (6, 50, 2))
+    end = p + v * 0.025 + 0.5 * u * 0.025**2
+    arrays = obstacles._arrays()
+    fast, ref = backends.resolve("numba"), backends.resolve("numpy")
+    rows = [backend.obstacle_rows(p, v, *arrays, params, 0.04) for backend in (fast, ref)]
+    for one, other in zip(*rows, strict=True):
+        np.testing.assert_array_equal(one, other)
+    each = ref.obstacle_held(p, v, u, 1.0, 0.025, *arrays)
+    np.testing.assert_array_equal(fast.obstacle_held(p, v, u, 1.0, 0.025, *arrays), each)
+    np.testing.assert_array_equal(fast.obstacle_held_nearest(p, v, u, end, 1.0, 0.025, *arrays), each.min(axis=-1))

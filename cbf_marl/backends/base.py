@@ -314,6 +314,31 @@ class Backend(Protocol):
         ``put(envs, sub)`` and ``check(n_envs, n_agents)``, as :class:`WarmStart`."""
         ...
 
+    def obstacle_rows(
+        self, positions: np.ndarray, velocities: np.ndarray, circles: np.ndarray, segments: np.ndarray,
+        box: np.ndarray, params: CBFParams, r_o: float,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Every robot's unit row for every static obstacle (discs ``(K, 3)``, segments ``(L, 4)``,
+        the walls of ``box`` ``(4,)`` or ``(0,)``) from the state ``(B, N, 2)``: ``a (B, N, R, 2)``,
+        ``b (B, N, R)`` (:func:`cbf_marl.backends.numpy.obstacle_rows`)."""
+        ...
+
+    def obstacle_held(
+        self, positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, mass: float, dt: float,
+        circles: np.ndarray, segments: np.ndarray, box: np.ndarray,
+    ) -> np.ndarray:  # fmt: skip
+        """``(B, N, R)`` each robot's exact closest approach to each obstacle over a step ``dt``
+        with ``inputs`` held (:func:`cbf_marl.backends.numpy.obstacle_held`)."""
+        ...
+
+    def obstacle_held_nearest(
+        self, positions: np.ndarray, velocities: np.ndarray, inputs: np.ndarray, new_positions: np.ndarray,
+        mass: float, dt: float, circles: np.ndarray, segments: np.ndarray, box: np.ndarray,
+    ) -> np.ndarray:  # fmt: skip
+        """``(B, N)`` the minimum over the obstacles of :meth:`obstacle_held` (the step ends at
+        ``new_positions``; a back end may skip obstacles that cannot hold it)."""
+        ...
+
     def k_nearest(self, positions: np.ndarray, k: int) -> np.ndarray | None:
         """``(B, N, k)`` indices of each robot's ``k`` nearest others on the true state, nearest
         first, ties by index; None if this back end leaves it to a sort of the sensed distances."""

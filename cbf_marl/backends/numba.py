@@ -219,6 +219,36 @@ class NumbaBackend:
     def warm_start(self, n_envs, n_agents):
         return WarmStart(n_envs, n_agents)
 
+    def obstacle_rows(self, positions, velocities, circles, segments, box, params, r_o):
+        n_rows = len(circles) + len(segments) + (4 if len(box) else 0)
+        shape = (*positions.shape[:-1], n_rows)
+        a, b = np.empty((*shape, 2)), np.empty(shape)
+        p, v = _flat(positions, velocities)
+        t_c, t_gain, sampled, gamma, _, mass = params.terms()
+        self._kernel("obstacle_rows", p.shape[0] * p.shape[1] * n_rows * 4)(
+            p, v, circles, segments, box, t_c, t_gain, sampled, gamma, float(r_o), mass,
+            a.reshape(p.shape[0], p.shape[1], n_rows, 2), b.reshape(p.shape[0], p.shape[1], n_rows),
+        )  # fmt: skip
+        return a, b
+
+    def obstacle_held_nearest(self, positions, velocities, inputs, new_positions, mass, dt, circles, segments, box):
+        p, v, u, q = _flat(positions, velocities, inputs, new_positions)
+        out = np.empty(p.shape[:2])
+        n_rows = len(circles) + len(segments) + (4 if len(box) else 0)
+        self._kernel("obstacle_held_nearest", p.shape[0] * p.shape[1] * n_rows * 4)(
+            p, v, u, float(mass), float(dt), q, circles, segments, box, out
+        )
+        return out.reshape(positions.shape[:-1])
+
+    def obstacle_held(self, positions, velocities, inputs, mass, dt, circles, segments, box):
+        n_rows = len(circles) + len(segments) + (4 if len(box) else 0)
+        p, v, u = _flat(positions, velocities, inputs)
+        out = np.empty((*p.shape[:2], n_rows))
+        self._kernel("obstacle_held", p.shape[0] * p.shape[1] * n_rows * 20)(
+            p, v, u, float(mass), float(dt), circles, segments, box, out
+        )
+        return out.reshape((*positions.shape[:-1], n_rows))
+
     def k_nearest(self, positions, k):
         n_envs, n_agents = positions.shape[:2]
         if n_agents < GRID_MIN_AGENTS:

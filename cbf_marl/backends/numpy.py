@@ -24,6 +24,7 @@ from cbf_marl._formulas import (
     PARALLEL,
     RELAX_HALVINGS,
     RELAX_ITERATIONS,
+    circle_frame,
     clip_to_interval,
     distance,
     double_integrator,
@@ -31,16 +32,20 @@ from cbf_marl._formulas import (
     frame,
     held_lower_bound,
     held_offset,
+    held_segment_minimum,
     held_squared_minimum,
     line_cut,
     newton_2x2,
+    obstacle_row,
     opposite_support,
     pair_condition,
+    quadratic_min,
     relax_excess,
     relax_penalty,
     relax_row,
     relax_start,
     round_off,
+    segment_frame,
     triple_support,
     unit,
     violation,
@@ -522,6 +527,54 @@ def relax_damped_newton(u0, a_hat, b_hat, mask, weight: float):
     return u
 
 
+def obstacle_rows(positions, velocities, circles, segments, box, params, r_o):
+    """Every robot's unit row ``(a (B, N, K, 2), b (B, N, K))`` for every static obstacle: discs
+    (:func:`~cbf_marl._formulas.circle_frame`, the clearance plus the radius), segments
+    (:func:`~cbf_marl._formulas.segment_frame`), then the four walls of ``box`` (length 4, or 0),
+    each :func:`~cbf_marl._formulas.obstacle_row` over its gain ``t_gain / m``."""
+    t_c, t_gain, sampled, gamma, r_s, mass = params.terms()
+    gain = t_gain / mass
+    px, py = positions[..., 0, None], positions[..., 1, None]
+    vix, viy = velocities[..., 0, None], velocities[..., 1, None]
+    parts = []
+    if len(circles):
+        ex, ey, d, bend = circle_frame(circles[:, 0] - px, circles[:, 1] - py, vix, viy, t_c, sampled)
+        parts.append(
+            (ex, ey, obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o + circles[:, 2], mass)[2])
+        )
+    if len(segments):
+        ax, ay, bx, by = segments[:, 0] - px, segments[:, 1] - py, segments[:, 2] - px, segments[:, 3] - py
+        ex, ey, d, bend = segment_frame(ax, ay, bx, by, vix, viy, t_c, sampled)
+        parts.append((ex, ey, obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o, mass)[2]))
+    if len(box):  # left, bottom, right, top: the outward normal and the distance to each wall
+        ex = np.broadcast_to(np.array([-1.0, 0.0, 1.0, 0.0]), (*positions.shape[:-1], 4))
+        ey = np.broadcast_to(np.array([0.0, -1.0, 0.0, 1.0]), (*positions.shape[:-1], 4))
+        d = np.concatenate([px - box[0], py - box[1], box[2] - px, box[3] - py], axis=-1)
+        parts.append((ex, ey, obstacle_row(ex, ey, d, vix, viy, 0.0, t_c, t_gain, gamma, r_o, mass)[2]))
+    a = np.stack([np.concatenate([part[k] for part in parts], axis=-1) for k in (0, 1)], axis=-1)
+    return a, np.concatenate([part[2] for part in parts], axis=-1) / gain
+
+
+def obstacle_held(positions, velocities, inputs, mass, dt, circles, segments, box):
+    """``(B, N, K)`` each robot's exact closest approach to each obstacle over a held step (discs:
+    :func:`~cbf_marl._formulas.held_squared_minimum` to the centre, minus the radius; segments:
+    :func:`~cbf_marl._formulas.held_segment_minimum`; walls: :func:`~cbf_marl._formulas.quadratic_min`)."""
+    px, py = positions[..., 0, None], positions[..., 1, None]
+    vx, vy = velocities[..., 0, None], velocities[..., 1, None]
+    ux, uy = inputs[..., 0, None] / mass, inputs[..., 1, None] / mass
+    parts = []
+    if len(circles):
+        squared = held_squared_minimum(circles[:, 0] - px, circles[:, 1] - py, -vx, -vy, -ux, -uy, dt)
+        parts.append(np.sqrt(squared) - circles[:, 2])
+    if len(segments):
+        ax, ay, bx, by = segments[:, 0] - px, segments[:, 1] - py, segments[:, 2] - px, segments[:, 3] - py
+        parts.append(held_segment_minimum(ax, ay, bx, by, vx, vy, ux, uy, dt))
+    if len(box):
+        parts += [quadratic_min(px - box[0], vx, ux, dt), quadratic_min(py - box[1], vy, uy, dt),
+                  quadratic_min(box[2] - px, -vx, -ux, dt), quadratic_min(box[3] - py, -vy, -uy, dt)]  # fmt: skip
+    return np.concatenate([np.broadcast_to(part, (*positions.shape[:-1], part.shape[-1])) for part in parts], axis=-1)
+
+
 class NumpyBackend:
     """The reference back end: numpy on whole arrays (see :class:`~cbf_marl.backends.base.Backend`).
 
@@ -600,6 +653,15 @@ class NumpyBackend:
 
     def warm_start(self, n_envs, n_agents):
         return WarmStart(n_envs, n_agents)
+
+    def obstacle_rows(self, positions, velocities, circles, segments, box, params, r_o):
+        return obstacle_rows(positions, velocities, circles, segments, box, params, r_o)
+
+    def obstacle_held_nearest(self, positions, velocities, inputs, new_positions, mass, dt, circles, segments, box):
+        return obstacle_held(positions, velocities, inputs, mass, dt, circles, segments, box).min(axis=-1)
+
+    def obstacle_held(self, positions, velocities, inputs, mass, dt, circles, segments, box):
+        return obstacle_held(positions, velocities, inputs, mass, dt, circles, segments, box)
 
     def k_nearest(self, positions, k):
         return None  # the engine sorts the sensed distances

@@ -204,7 +204,9 @@ class _Record:
             self.obstacle_closest = np.minimum(self.obstacle_closest, result.obstacle_distance.min(axis=-1))
             if result.obstacle_collision.any():
                 sc = engine.scenario
-                each = sc.obstacles.held_distances(before[0], before[1], result.applied, sc.cbf.mass, sc.dt)
+                each = sc.obstacles.held_distances(
+                    before[0], before[1], result.applied, sc.cbf.mass, sc.dt, engine.backend
+                )
                 self.hit_obstacles |= set(map(tuple, np.argwhere(each < engine.obstacle_limit).tolist()))
         self.returns += result.rewards
         self.correction += out.correction.mean(axis=-1)
