@@ -133,10 +133,19 @@ class RendezvousEngine:
 
     # ------------------------------------------------------------------ sizes
 
+    OBSTACLE_POINTS = 3
+    """Obstacles in each robot's observation (where the scenario has them): the nearest ones' points."""
+
+    @property
+    def obstacle_points(self) -> int:
+        """How many obstacles each observation shows (0 without obstacles)."""
+        obstacles = self.scenario.obstacles
+        return 0 if obstacles is None else min(self.OBSTACLE_POINTS, obstacles.n_rows)
+
     @property
     def obs_dim(self) -> int:
-        """Length of one robot's observation."""
-        return self.scenario.observation_dim(self.k_neighbors)
+        """Length of one robot's observation: the scenario's, then 3 per obstacle shown."""
+        return self.scenario.observation_dim(self.k_neighbors) + 3 * self.obstacle_points
 
     @property
     def obstacle_limit(self) -> float:
@@ -155,7 +164,9 @@ class RendezvousEngine:
     def state_dim(self) -> int:
         """Length of :meth:`state`: positions (N x 2), velocities (N x 2), the goals (N x 2, only
         where the scenario has per-robot goals), then the step count."""
-        return (6 if self.scenario.per_robot_goals else 4) * self.n_agents + 1
+        obstacles = self.scenario.obstacles
+        extra = 0 if obstacles is None else obstacles.state().size
+        return (6 if self.scenario.per_robot_goals else 4) * self.n_agents + 1 + extra
 
     # ------------------------------------------------------------------ reset
 
@@ -273,18 +284,33 @@ class RendezvousEngine:
             near_v = sensed.v_rel[rows, robots, order]
         else:
             near_p = near_v = np.zeros((self.n_envs, self.n_agents, 0, 2))
-        return self.scenario.observation(sensed.goal_offset, sensed.v_self, near_p, near_v, k)
+        observed = self.scenario.observation(sensed.goal_offset, sensed.v_self, near_p, near_v, k)
+        if not self.obstacle_points:
+            return observed
+        # the nearest obstacles' points relative to the robot, nearest first, each with a 1
+        points = self.scenario.obstacles.nearest_points(self.positions)
+        order = np.argsort(np.sum(points * points, axis=-1), axis=-1, kind="stable")[..., : self.obstacle_points]
+        rows, robots = np.arange(self.n_envs)[:, None, None], np.arange(self.n_agents)[None, :, None]
+        nearest = points[rows, robots, order]
+        block = np.concatenate([nearest, np.ones((*nearest.shape[:-1], 1))], axis=-1)
+        return np.concatenate([observed, block.reshape(self.n_envs, self.n_agents, -1).astype(np.float32)], axis=-1)
 
     def state(self) -> np.ndarray:
         """``(B, state_dim)`` float64 global state (for centralized critics): positions (N x 2,
         row-major: ``x_0, y_0, x_1, ...``), velocities (N x 2), every robot's goal (N x 2) where
         the scenario has per-robot goals (:attr:`~cbf_marl.scenarios.Scenario.per_robot_goals`;
         the rendezvous point is the same in every episode, so the rendezvous scenarios leave it
-        out), then the step count."""
+        out), then the step count, then, in a scenario with obstacles, the obstacles
+        (:meth:`~cbf_marl.sources.Obstacles.state`: every disc ``x, y, r``, every segment
+        ``x0, y0, x1, y1``, the box ``x_min, y_min, x_max, y_max``)."""
         parts = [self.positions.reshape(self.n_envs, -1), self.velocities.reshape(self.n_envs, -1)]
         if self.scenario.per_robot_goals:
             parts.append(self.goals.reshape(self.n_envs, -1))
         parts.append(self.steps[:, None].astype(np.float64))
+        if self.scenario.obstacles is not None:  # the obstacles, the same in every env (Obstacles.state)
+            parts.append(
+                np.broadcast_to(self.scenario.obstacles.state(), (self.n_envs, self.scenario.obstacles.state().size))
+            )
         return np.concatenate(parts, axis=-1)
 
     # ------------------------------------------------------------------ stepping

@@ -205,6 +205,36 @@ class Obstacles(StateSource):
             out += [f"the box's {side} wall" for side in ("left", "bottom", "right", "top")]
         return out
 
+    def nearest_points(self, positions: np.ndarray) -> np.ndarray:
+        """``(..., N, rows, 2)`` each robot's offset to the nearest point of each obstacle (a disc's
+        surface, a segment's nearest point, a wall's foot), m."""
+        px, py = positions[..., 0, None], positions[..., 1, None]
+        parts = []
+        if len(self.circles):
+            c = self.circles
+            cx, cy = c[:, 0] - px, c[:, 1] - py
+            d = distance(cx, cy)
+            scale = (d - c[:, 2]) / np.maximum(d, 1e-300)
+            parts.append(np.stack([cx * scale, cy * scale], axis=-1))
+        if len(self.segments):
+            sg = self.segments
+            parts.append(np.stack(segment_nearest(sg[:, 0] - px, sg[:, 1] - py, sg[:, 2] - px, sg[:, 3] - py), axis=-1))
+        if self.box is not None:
+            x0, y0, x1, y1 = self.box
+            zero = 0.0 * px
+            walls = [(x0 - px, zero), (zero, y0 - py), (x1 - px, zero), (zero, y1 - py)]
+            parts.append(
+                np.stack([np.concatenate([w[0] for w in walls], -1), np.concatenate([w[1] for w in walls], -1)], -1)
+            )
+        shape = (*positions.shape[:-1], self.n_rows, 2)
+        return np.concatenate([np.broadcast_to(part, (*shape[:-2], part.shape[-2], 2)) for part in parts], axis=-2)
+
+    def state(self) -> np.ndarray:
+        """The obstacles as one flat float64 vector: every disc ``(x, y, r)``, every segment
+        ``(x0, y0, x1, y1)``, then the box ``(x_min, y_min, x_max, y_max)`` if any."""
+        box = np.zeros(0) if self.box is None else self.box
+        return np.concatenate([self.circles.ravel(), self.segments.ravel(), box])
+
     def distances(self, positions: np.ndarray) -> np.ndarray:
         """``(..., N, rows)`` each robot's distance to each obstacle (negative inside a disc or
         outside the box), m."""

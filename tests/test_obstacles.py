@@ -316,3 +316,23 @@ def test_the_compiled_obstacle_kernels_equal_numpy():
     each = ref.obstacle_held(p, v, u, 1.0, 0.025, *arrays)
     np.testing.assert_array_equal(fast.obstacle_held(p, v, u, 1.0, 0.025, *arrays), each)
     np.testing.assert_array_equal(fast.obstacle_held_nearest(p, v, u, end, 1.0, 0.025, *arrays), each.min(axis=-1))
+
+
+def test_observations_and_the_state_show_the_obstacles():
+    """In a scenario with obstacles each observation ends with the nearest three obstacles' nearest
+    points relative to the robot (nearest first, each with a 1), computed here independently, and
+    ``state()`` ends with the obstacles; the spaces say so."""
+    env = rendezvous_v0.parallel_env(scenario="arena", n_agents=8)
+    obs, _ = env.reset(seed=3)
+    engine, obstacles = env.unwrapped.engine, env.unwrapped.scenario.obstacles
+    assert env.observation_space("robot_0").shape == (4 + 5 * engine.k_neighbors + 9,)
+    for i, agent in enumerate(env.agents):
+        p = engine.positions[0, i]
+        distance = obstacles.distances(p[None])[0]
+        nearest = np.argsort(distance, kind="stable")[:3]
+        block = obs[agent][-9:].reshape(3, 3)
+        np.testing.assert_allclose(np.linalg.norm(block[:, :2], axis=-1), distance[nearest], rtol=1e-6)
+        np.testing.assert_array_equal(block[:, 2], 1.0)
+    state = env.state()
+    assert state.shape == env.state_space.shape
+    np.testing.assert_array_equal(state[-obstacles.state().size :], obstacles.state())

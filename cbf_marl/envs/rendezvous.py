@@ -61,11 +61,14 @@ class RendezvousEnv(ParallelEnv, EzPickle):
     | 4 + 5k + (0-1) | p_j - p_i of the k-th nearest neighbour (sensed) | m |
     | 4 + 5k + (2-3) | v_j - v_i of the k-th nearest neighbour (sensed) | m/s |
     | 4 + 5k + 4 | 1 if that neighbour exists, else 0 (then the row is zeros) | - |
+    | 4 + 5K + 3o + (0-1) | with obstacles: offset to the o-th nearest obstacle's nearest point (o < 3) | m |
+    | 4 + 5K + 3o + 2 | 1 (that obstacle exists) | - |
 
     ``state()`` is ``(state_space.shape[0],)`` float64, for centralized critics: every position
     (N x 2, row-major), every velocity (N x 2), every robot's goal (N x 2) in the scenarios with
     per-robot goals (``antipodal_swap``, ``random_goals``, ``crossing_flows``; ``6N + 1`` in all),
-    then the step count (``4N + 1`` in the rendezvous scenarios).
+    then the step count (``4N + 1`` in the rendezvous scenarios), then the obstacles where the
+    scenario has them (``Obstacles.state()``: discs ``x, y, r``, segments ``x0, y0, x1, y1``, the box).
 
     ## Rewards
 
