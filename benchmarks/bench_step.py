@@ -87,6 +87,18 @@ def section_threads() -> None:
         )
 
 
+def best_shield_call(shielded, sensed, u_nominal, repeats: int) -> float:
+    """The fastest of ``repeats`` calls of the shield on one state, s (after 3 warm-up calls)."""
+    for _ in range(3):
+        shielded.shield(sensed, u_nominal)
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        shielded.shield(sensed, u_nominal)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
 def section_shield() -> None:
     """The shield alone (``CBFShield.__call__``: rows, QP, fallbacks), N = 20, B = 1024, on one
     congested state (paper_2d after 60 steps), best of 30 calls, one thread and two."""
@@ -103,13 +115,7 @@ def section_shield() -> None:
     threads = numba.get_num_threads()
     for count in sorted({1, threads}):
         numba.set_num_threads(count)
-        for _ in range(3):
-            shielded.shield(sensed, u_nominal)
-        best = np.inf
-        for _ in range(30):
-            start = time.perf_counter()
-            shielded.shield(sensed, u_nominal)
-            best = min(best, time.perf_counter() - start)
+        best = best_shield_call(shielded, sensed, u_nominal, 30)
         print(f"| {count} | {1e3 * best:.3f} | {1024 * 20 / best:,.0f} |")
     numba.set_num_threads(threads)
 
@@ -138,14 +144,7 @@ def section_obstacles() -> None:
         row = []
         for count in (1, threads):
             numba.set_num_threads(count)
-            for _ in range(3):
-                shielded.shield(sensed, u_nominal)
-            best = np.inf
-            for _ in range(20):
-                start = time.perf_counter()
-                shielded.shield(sensed, u_nominal)
-                best = min(best, time.perf_counter() - start)
-            row.append(best)
+            row.append(best_shield_call(shielded, sensed, u_nominal, 20))
         row.append(min(time_steps(engine, shielded, scenario, 10) for _ in range(3)))
         times[label] = row
         print(f"| {label} | {1e3 * row[0]:.3f} | {1e3 * row[1]:.3f} | {1e3 * row[2]:.3f} |")

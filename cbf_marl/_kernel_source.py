@@ -553,10 +553,10 @@ def obstacle_rows(positions, velocities, circles, segments, box, t_c, t_gain, sa
 @kernel
 def obstacle_held(positions, velocities, inputs, mass, dt, circles, segments, box, out):
     """Each robot's exact closest approach to each obstacle over a held step, as
-    :func:`cbf_marl.backends.numpy.obstacle_held`: ``out (B, N, K)`` (discs: to the surface)."""
+    :func:`cbf_marl.backends.numpy.obstacle_held`: ``out (B, N, K)`` (discs: to the surface),
+    each :func:`obstacle_held_one`."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
-    n_circles = circles.shape[0]
-    n_segments = segments.shape[0]
+    n_rows = circles.shape[0] + segments.shape[0] + (4 if box.shape[0] > 0 else 0)
     for r in prange(n_envs * n_agents):
         e = r // n_agents
         i = r - e * n_agents
@@ -566,19 +566,8 @@ def obstacle_held(positions, velocities, inputs, mass, dt, circles, segments, bo
         vy = velocities[e, i, 1]
         ux = inputs[e, i, 0] / mass
         uy = inputs[e, i, 1] / mass
-        for k in range(n_circles):
-            squared = held_squared_minimum(circles[k, 0] - px, circles[k, 1] - py, -vx, -vy, -ux, -uy, dt)
-            out[e, i, k] = np.sqrt(squared) - circles[k, 2]
-        for k in range(n_segments):
-            out[e, i, n_circles + k] = held_segment_minimum(
-                segments[k, 0] - px, segments[k, 1] - py, segments[k, 2] - px, segments[k, 3] - py, vx, vy, ux, uy, dt
-            )
-        if box.shape[0] > 0:
-            base = n_circles + n_segments
-            out[e, i, base] = quadratic_min(px - box[0], vx, ux, dt)
-            out[e, i, base + 1] = quadratic_min(py - box[1], vy, uy, dt)
-            out[e, i, base + 2] = quadratic_min(box[2] - px, -vx, -ux, dt)
-            out[e, i, base + 3] = quadratic_min(box[3] - py, -vy, -uy, dt)
+        for k in range(n_rows):
+            out[e, i, k] = obstacle_held_one(circles, segments, box, k, px, py, vx, vy, ux, uy, dt)
 
 
 def obstacle_end_distance(circles, segments, box, k, qx, qy):

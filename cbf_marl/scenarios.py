@@ -564,7 +564,31 @@ class AntipodalSwap(GoalScenario):
 
 
 @dataclass(frozen=True)
-class RandomGoals(GoalScenario):
+class DrawnGoalScenario(GoalScenario):
+    """Base of the scenarios whose starts and goals are drawn anew in every episode by
+    ``_draw(rng)`` (starts first, then goals, from the episode's generator)."""
+
+    def _draw(self, rng: np.random.Generator) -> np.ndarray:
+        raise NotImplementedError
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The layout of seed 0 (what ``extent`` and the default action bound are computed from)."""
+        return self._draw(np.random.default_rng(0)), np.zeros((self.n_agents, 2))
+
+    def nominal_goals(self) -> np.ndarray:
+        rng = np.random.default_rng(0)
+        self._draw(rng)
+        return self._draw(rng)
+
+    def initial_state(self, rng: np.random.Generator, compute: str | Backend = "auto") -> tuple[np.ndarray, np.ndarray]:
+        return self.check_state(self._draw(rng), np.zeros((self.n_agents, 2)), compute)
+
+    def draw_goals(self, rng: np.random.Generator) -> np.ndarray:
+        return self._draw(rng)
+
+
+@dataclass(frozen=True)
+class RandomGoals(DrawnGoalScenario):
     """N robots with random starts and random goals in a square, for N from 20 to 1,000.
 
     Starts and goals are two independent :func:`jittered_grid` draws (every two starts, and
@@ -609,21 +633,6 @@ class RandomGoals(GoalScenario):
 
     def _draw(self, rng: np.random.Generator) -> np.ndarray:
         return jittered_grid(self.n_agents, self.square_side, self.min_separation, rng) + np.asarray(self.goal)
-
-    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """The layout of seed 0 (what ``extent`` and the default action bound are computed from)."""
-        return self._draw(np.random.default_rng(0)), np.zeros((self.n_agents, 2))
-
-    def nominal_goals(self) -> np.ndarray:
-        rng = np.random.default_rng(0)
-        self._draw(rng)
-        return self._draw(rng)
-
-    def initial_state(self, rng: np.random.Generator, compute: str | Backend = "auto") -> tuple[np.ndarray, np.ndarray]:
-        return self.check_state(self._draw(rng), np.zeros((self.n_agents, 2)), compute)
-
-    def draw_goals(self, rng: np.random.Generator) -> np.ndarray:
-        return self._draw(rng)
 
 
 @dataclass(frozen=True)
@@ -776,7 +785,7 @@ class Doorway(GoalScenario):
 
 
 @dataclass(frozen=True)
-class ObstacleField(GoalScenario):
+class ObstacleField(DrawnGoalScenario):
     """N robots with random starts and goals among ``n_circles`` discs placed at random in a
     square (the discs seeded by ``layout_seed``, the same in every episode; starts and goals new
     in every episode, none within ``r_s`` of a disc).
@@ -825,20 +834,6 @@ class ObstacleField(GoalScenario):
             self.cbf.r_s, rng,
         )  # fmt: skip
         return points + np.asarray(self.goal)
-
-    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._draw(np.random.default_rng(0)), np.zeros((self.n_agents, 2))
-
-    def nominal_goals(self) -> np.ndarray:
-        rng = np.random.default_rng(0)
-        self._draw(rng)
-        return self._draw(rng)
-
-    def initial_state(self, rng: np.random.Generator, compute: str | Backend = "auto") -> tuple[np.ndarray, np.ndarray]:
-        return self.check_state(self._draw(rng), np.zeros((self.n_agents, 2)), compute)
-
-    def draw_goals(self, rng: np.random.Generator) -> np.ndarray:
-        return self._draw(rng)
 
 
 @dataclass(frozen=True)
