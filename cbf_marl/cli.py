@@ -87,8 +87,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _benchmark(args: argparse.Namespace) -> int:
-    from cbf_marl.experiments.benchmark import BENCHMARK_MD_COLUMNS, BenchmarkConfig, benchmark
-    from cbf_marl.experiments.tables import markdown_table
+    from cbf_marl.experiments.benchmark import BenchmarkConfig, benchmark
 
     changes = {"scenario": args.scenario, "out": Path(args.out), "seed": args.seed, "run": _run_options(args)}
     for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles", "liveness", "discrete_time", "gamma"):
@@ -98,8 +97,8 @@ def _benchmark(args: argparse.Namespace) -> int:
         changes["neighbors"] = None if args.neighbors == "all" else args.neighbors
     config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
     started = time.perf_counter()
-    rows = benchmark(config, progress=not args.no_progress)
-    print(markdown_table(rows, BENCHMARK_MD_COLUMNS))
+    benchmark(config, progress=not args.no_progress)
+    print((Path(config.out) / f"benchmark_{config.scenario}.md").read_text().rstrip())  # the table it wrote
     print(f"wrote {config.out}/benchmark_{config.scenario}.csv, .md, .png in {time.perf_counter() - started:.1f} s")
     return 0
 
