@@ -539,11 +539,7 @@ def obstacle_rows(positions, velocities, circles, segments, box, t_c, t_gain, sa
             for q in range(4):  # left, bottom, right, top: the outward normal and the distance to the wall
                 ex = -1.0 if q == 0 else (1.0 if q == 2 else 0.0)
                 ey = -1.0 if q == 1 else (1.0 if q == 3 else 0.0)
-                d = (
-                    (px - box[0])
-                    if q == 0
-                    else ((py - box[1]) if q == 1 else ((box[2] - px) if q == 2 else (box[3] - py)))
-                )
+                d = obstacle_end_distance(circles, segments, box, base + q, px, py)
                 gx, gy, bk = obstacle_row(ex, ey, d, vix, viy, 0.0, t_c, t_gain, gamma, r_o, mass)
                 a[e, i, base + q, 0] = ex
                 a[e, i, base + q, 1] = ey

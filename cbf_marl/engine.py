@@ -308,9 +308,8 @@ class RendezvousEngine:
             parts.append(self.goals.reshape(self.n_envs, -1))
         parts.append(self.steps[:, None].astype(np.float64))
         if self.scenario.obstacles is not None:  # the obstacles, the same in every env (Obstacles.state)
-            parts.append(
-                np.broadcast_to(self.scenario.obstacles.state(), (self.n_envs, self.scenario.obstacles.state().size))
-            )
+            layout = self.scenario.obstacles.state()
+            parts.append(np.broadcast_to(layout, (self.n_envs, layout.size)))
         return np.concatenate(parts, axis=-1)
 
     # ------------------------------------------------------------------ stepping

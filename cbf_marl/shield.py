@@ -189,11 +189,8 @@ class CBFShield:
             check_positive("neighbors (sensing radius)", neighbors)
         self.neighbors = neighbors
         self.u_max = None if u_max is None else check_positive("u_max", u_max)
-        extra = sources_module.check_sources(sources)
-        self.sources = extra + (() if self.u_max is None else (sources_module.InputLimit(self.u_max),))
-        """The sources of every robot's rows after its pair rows (``u_max``'s input limit last)."""
-        self._shared = sources_module.shared_rows(self.sources)
-        self._has_own = any(isinstance(x, sources_module.StateSource) for x in self.sources)
+        limit = () if self.u_max is None else (sources_module.InputLimit(self.u_max),)
+        self._set_sources(sources_module.check_sources(sources) + limit)
         self.policy = FallbackPolicy(self.on_infeasible, self.tol, qp.RELAX_WEIGHT, self.params.brake_gain)
         """What a robot without a solution gets (:class:`~cbf_marl.backends.base.FallbackPolicy`)."""
         self.backend = backends.resolve(compute)
@@ -221,15 +218,19 @@ class CBFShield:
         """The sensing radius, or None (every robot, or a mask)."""
         return None if self.neighbors is None or isinstance(self.neighbors, np.ndarray) else float(self.neighbors)
 
+    def _set_sources(self, sources: tuple[Source, ...]) -> None:
+        self.sources = sources
+        """The sources of every robot's rows after its pair rows (``u_max``'s input limit last)."""
+        self._shared = sources_module.shared_rows(sources)
+        self._has_own = any(isinstance(x, sources_module.StateSource) for x in sources)
+
     def with_sources(self, extra: Sequence[Source]) -> CBFShield:
         """A copy of this shield that keeps the rows of ``extra`` too (after its own sources,
         before ``u_max``'s input limit)."""
         twin = copy.copy(self)
         limit = tuple(s for s in self.sources if isinstance(s, sources_module.InputLimit))
         own = tuple(s for s in self.sources if not isinstance(s, sources_module.InputLimit))
-        twin.sources = own + sources_module.check_sources(extra) + limit
-        twin._shared = sources_module.shared_rows(twin.sources)
-        twin._has_own = any(isinstance(x, sources_module.StateSource) for x in twin.sources)
+        twin._set_sources(own + sources_module.check_sources(extra) + limit)
         return twin
 
     def reference(
@@ -261,11 +262,12 @@ class CBFShield:
         """Every robot's rows from what it senses: its pair rows, then every source's."""
         return self._rows(sensed)
 
-    def _rows(self, sensed: Sensed, env_idx: np.ndarray | None = None, robot_idx: np.ndarray | None = None):
+    def _rows(self, sensed: Sensed, env_idx: np.ndarray | None = None, robot_idx: np.ndarray | None = None, own=None):
         """The rows of every robot (dense layout, ``(B, N, M)``), or of the robots
         ``(env_idx[r], robot_idx[r])`` only (``(R, M)``): the one builder of the composed path.
         Pair rows of :attr:`row_scheme` from what each robot senses, then the state sources' rows
-        (:func:`cbf_marl.sources.own_rows`), then the shared sources' rows."""
+        (``own``, every robot's, when the caller has them; else :func:`cbf_marl.sources.own_rows`),
+        then the shared sources' rows."""
         n_agents = sensed.v_self.shape[-2]
         if env_idx is None:
             p_rel, v_rel, v_self, self_index = sensed.p_rel, sensed.v_rel, sensed.v_self, None
@@ -294,7 +296,10 @@ class CBFShield:
             self_index=self_index, compute=self.backend,
         )  # fmt: skip
         if self._has_own:
-            own = sources_module.own_rows(self.sources, sensed.positions, sensed.velocities, self.params, self.backend)
+            if own is None:
+                own = sources_module.own_rows(
+                    self.sources, sensed.positions, sensed.velocities, self.params, self.backend
+                )
             assert own is not None
             if env_idx is not None:
                 own = type(own)(own.a[env_idx, robot_idx], own.b[env_idx, robot_idx], own.mask[env_idx, robot_idx])
@@ -363,7 +368,7 @@ class CBFShield:
         u, empty, feasible, max_violation, n_rows, n_active, margin, env_margin = step
         if empty.any():  # polygons the back end left: exact least violation and fallback
             env_idx, robot_idx = np.nonzero(empty)
-            rows = self._rows(sensed, env_idx, robot_idx)
+            rows = self._rows(sensed, env_idx, robot_idx, own)
             sub = self._solve(u_nominal[env_idx, robot_idx], rows)
             u[env_idx, robot_idx] = sub.u
             feasible[env_idx, robot_idx] = sub.feasible
@@ -424,9 +429,9 @@ class ShieldedEngine:
         self.engine.reset(seeds, env_ids, **state)
         if self.shield is not None:  # a start outside a source's safe set is an error naming it
             envs = slice(None) if env_ids is None else np.asarray(env_ids, dtype=np.intp)
-            for source in self._active.sources:
+            for source in self.shield.sources:  # (the scenario's obstacles: the engine checked them)
                 if isinstance(source, sources_module.StateSource):
-                    source.check_start(self.engine.positions[envs], self._active.params)
+                    source.check_start(self.engine.positions[envs], self.shield.params)
         self.stats.reset(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
         if self.warm is not None:
             self.warm.forget(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))

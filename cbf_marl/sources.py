@@ -3,7 +3,7 @@
 Every robot's QP (5)/(18) is ``minimize 1/2 |u - u_ref|^2`` subject to the rows of a list of
 sources, in this order:
 
-1. :class:`PairRows`: the split of the pair condition (10) by a scheme, one row per neighbour
+1. The pair rows: the split of the pair condition (10) by the filter's ``scheme``, one row per neighbour
    within the sensing radius. The back end gathers the neighbours and builds them (fused into
    the compiled shield kernel; :func:`cbf_marl.cbf.rows` on the numpy path).
 2. :class:`StateSource` subclasses: rows from each robot's own state (position, velocity) and
@@ -35,9 +35,8 @@ from cbf_marl._validation import check_positive
 from cbf_marl.backends.base import OwnRows
 from cbf_marl.errors import InvalidArgumentError, UnsafeStateError
 from cbf_marl.params import CBFParams
-from cbf_marl.schemes import Scheme
 
-__all__ = ["InputLimit", "Obstacles", "PairRows", "SharedSource", "Source", "StateSource", "own_rows", "shared_rows"]
+__all__ = ["InputLimit", "Obstacles", "SharedSource", "Source", "StateSource", "own_rows", "shared_rows"]
 
 
 class Source:
@@ -48,15 +47,6 @@ class Source:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r})"
-
-
-class PairRows(Source):
-    """The pair rows of a decentralization scheme (:mod:`cbf_marl.schemes`): the back end builds
-    them from what each robot senses of its neighbours. Always the first source of a filter."""
-
-    def __init__(self, scheme: Scheme):
-        self.scheme = scheme
-        self.name = f"pairs:{scheme.name}"
 
 
 class StateSource(Source):
@@ -305,8 +295,6 @@ def check_sources(sources: Iterable[object] | None) -> tuple[StateSource | Share
         sources = (sources,)
     out = []
     for k, source in enumerate(sources):
-        if isinstance(source, PairRows):
-            raise InvalidArgumentError(f"sources[{k}]: pair rows come from scheme=, not sources= (got {source!r})")
         if not isinstance(source, (StateSource, SharedSource)):
             raise InvalidArgumentError(
                 f"sources[{k}] must be a cbf_marl.sources.StateSource or SharedSource, got {source!r}"
