@@ -335,7 +335,10 @@ def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
     be.add_argument("--scenario", choices=BENCHMARK_SCENARIOS, default="antipodal_swap", help="benchmark scenario")
     be.add_argument("--quick", action="store_true", help="N in {8, 20}, 3 schemes + centralized, 10 trials")
     be.add_argument("--n-agents", nargs="+", type=_count(2), default=None, help="robot counts (default 8 20 100)")
-    be.add_argument("--schemes", nargs="+", choices=schemes, default=None, help="default: all and centralized")
+    be.add_argument(
+        "--schemes", nargs="+", choices=[*schemes, "orca"], default=None,
+        help="default: all and centralized; 'orca': ORCA (RVO2) side by side (the orca extra)",
+    )  # fmt: skip
     be.add_argument("--trials", type=_count(1), default=None, help="episodes per (N, scheme) (default 100)")
     be.add_argument(
         "--max-cycles", type=_steps_or_travel, default=None,

@@ -31,15 +31,18 @@ class Sensed:
         p_rel: ``(B, N, N, 2)`` ``p_j - p_i`` as robot i measures it (exact 0 on the diagonal),
             computed on first use.
         v_rel: ``(B, N, N, 2)`` ``v_j - v_i`` as robot i measures it, computed on first use.
+        obstacles: the scenario's static obstacles (:class:`~cbf_marl.sources.Obstacles`, the
+            map every robot has), or None.
     """
 
-    def __init__(self, positions, velocities, p_noise, v_noise, goals):
+    def __init__(self, positions, velocities, p_noise, v_noise, goals, obstacles=None):
         self.positions = positions
         self.velocities = velocities
         self.p_noise = p_noise
         self.v_noise = v_noise
         self.v_self = velocities
         self.goals = goals
+        self.obstacles = obstacles
         self._goal_offset = None
         self._p_rel = None
         self._v_rel = None
@@ -248,7 +251,7 @@ class RendezvousEngine:
             p_noise = v_noise = None
             if sc.position_noise or sc.velocity_noise:
                 p_noise, v_noise = self._noise(sc.position_noise), self._noise(sc.velocity_noise)
-            self._sensed = Sensed(self.positions, self.velocities, p_noise, v_noise, self.goals)
+            self._sensed = Sensed(self.positions, self.velocities, p_noise, v_noise, self.goals, sc.obstacles)
         return self._sensed
 
     def _noise(self, std: float) -> np.ndarray:

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cbf_marl._formulas import distance, segment_nearest
 from cbf_marl._validation import check_choice, check_number, check_positive
 from cbf_marl.cbf import norm
 from cbf_marl.engine import Sensed
@@ -226,6 +227,187 @@ class Roundabout(RightHandRule):
         return np.minimum(1.0, standing + coming)
 
 
+def point_segment_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(...)`` the distance from the points ``q (..., 2)`` to the segments ``[a, b]``."""
+    a, b = a - q, b - q
+    return distance(*segment_nearest(a[..., 0], a[..., 1], b[..., 0], b[..., 1]))
+
+
+def segments_distance(p: np.ndarray, g: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(...)`` the distance between the segments ``[p, g]`` and ``[a, b]`` (0 where they cross):
+    the least of the four end-to-segment distances unless they cross."""
+    ends = np.minimum(
+        np.minimum(point_segment_distance(p, a, b), point_segment_distance(g, a, b)),
+        np.minimum(point_segment_distance(a, p, g), point_segment_distance(b, p, g)),
+    )
+    return np.where(_crosses(p, g, a, b), 0.0, ends)
+
+
+def _cross(u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    return u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0]
+
+
+def _crosses(p, g, a, b) -> np.ndarray:
+    """Whether the segments ``[p, g]`` and ``[a, b]`` cross (strictly)."""
+    s1, s2 = _cross(g - p, a - p), _cross(g - p, b - p)
+    s3, s4 = _cross(b - a, p - a), _cross(b - a, g - a)
+    return (s1 * s2 < 0.0) & (s3 * s4 < 0.0)
+
+
+def tangent_direction(offset: np.ndarray, radius: np.ndarray, side: np.ndarray) -> np.ndarray:
+    """``(..., 2)`` the unit direction from a robot that passes a disc of ``radius`` whose centre
+    is at ``offset`` from it: along the tangent to the disc, on the left of the centre for
+    ``side = +1`` (the disc on the robot's right) and on the right for ``-1``; inside the disc,
+    across the direction to the centre (sliding round it)."""
+    d = np.maximum(norm(offset), 1e-12)
+    angle = np.arcsin(np.minimum(1.0, radius / d)) * side
+    c, s = np.cos(angle), np.sin(angle)
+    ux, uy = offset[..., 0] / d, offset[..., 1] / d
+    return np.stack([c * ux - s * uy, s * ux + c * uy], axis=-1)
+
+
+def detour_directions(positions, goals, obstacles, clearance: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where each robot heads to get round the obstacle that blocks its straight path.
+
+    The straight segment to the goal is *blocked* by an obstacle when it comes closer to it than
+    ``clearance + margin / 2``. Of the blocking obstacles the nearest to the robot counts: a disc
+    is passed with the discs it forms a cluster with (:func:`disc_clusters`), along the outermost
+    tangent to them grown by ``clearance + margin``, the shorter way round (left on a tie); a
+    segment (a wall) round the *open* end (:func:`closed_ends`) that makes the shorter path to the
+    goal, along the tangent to a disc of ``clearance + margin`` round that end, on the
+    side away from the wall. A robot follows the tangent until its goal is in sight, so it never
+    stops at a waypoint. The arena's box never blocks (the goals are inside it).
+
+    Returns ``(direction (B, N, 2), blocked (B, N))``; the direction is the goal's where not blocked.
+    """
+    offset = goals - positions
+    direction = offset / np.maximum(norm(offset), 1e-12)[..., None]
+    best = np.full(positions.shape[:-1], np.inf)
+    chosen = direction.copy()
+    block, grown = clearance + 0.5 * margin, clearance + margin
+    if len(obstacles.circles):
+        chosen, best = _round_discs(positions, goals, offset, direction, obstacles.circles, block, grown)
+    closed = closed_ends(obstacles, clearance)
+    for (x0, y0, x1, y1), (shut_a, shut_b) in zip(obstacles.segments, closed, strict=True):
+        if shut_a and shut_b:
+            continue  # no way round this wall (its other side is reached through another gap, or not)
+        a, b = np.array([x0, y0]), np.array([x1, y1])
+        hit = segments_distance(positions, goals, a, b) < block
+        gap = point_segment_distance(positions, a, b)
+        take = hit & (gap < best)
+        via_a = norm(a - positions) + norm(goals - a) + (np.inf if shut_a else 0.0)
+        via_b = norm(b - positions) + norm(goals - b) + (np.inf if shut_b else 0.0)
+        end = np.where((via_a <= via_b)[..., None], a, b)
+        rest = np.where((via_a <= via_b)[..., None], b, a)  # the wall goes on from the end toward it
+        to_end = end - positions
+        side = np.where(_cross(to_end, rest - end) <= 0.0, 1.0, -1.0)  # the wall on the robot's right: left
+        chosen = np.where(take[..., None], tangent_direction(to_end, np.full(gap.shape, grown), side), chosen)
+        best = np.where(take, gap, best)
+    return chosen, np.isfinite(best)
+
+
+def closed_ends(obstacles, clearance: float) -> np.ndarray:
+    """``(L, 2)`` whether each end of each segment is closed: no robot fits between it and another
+    obstacle (closer than ``2 clearance`` to the box's walls, another segment or a disc), like a
+    wall built against the arena's side."""
+    out = np.zeros((len(obstacles.segments), 2), dtype=bool)
+    for k, segment in enumerate(obstacles.segments):
+        ends = segment.reshape(2, 2)
+        near = np.full(2, np.inf)
+        if obstacles.box is not None:
+            x0, y0, x1, y1 = obstacles.box
+            walls = [ends[:, 0] - x0, ends[:, 1] - y0, x1 - ends[:, 0], y1 - ends[:, 1]]
+            near = np.minimum(near, np.min(walls, axis=0))
+        for j, other in enumerate(obstacles.segments):
+            if j != k:
+                near = np.minimum(near, point_segment_distance(ends, other[:2], other[2:]))
+        if len(obstacles.circles):
+            c = obstacles.circles
+            near = np.minimum(near, (norm(ends[:, None] - c[:, :2]) - c[:, 2]).min(axis=1))
+        out[k] = near < 2.0 * clearance
+    return out
+
+
+def disc_clusters(circles: np.ndarray, grown: float) -> np.ndarray:
+    """``(K,)`` a label per disc: discs whose grown copies (radius ``+ grown``) overlap, directly
+    or through others, share one (no robot passes between them, so a detour goes round all)."""
+    centres, radii = circles[:, :2], circles[:, 2] + grown
+    touch = norm(centres[:, None] - centres[None]) < radii[:, None] + radii[None]
+    reach = touch | np.eye(len(circles), dtype=bool)
+    for _ in range(max(1, int(np.ceil(np.log2(max(len(circles), 2)))))):  # transitive closure
+        reach = (reach.astype(np.int64) @ reach.astype(np.int64)) > 0
+    return np.argmax(reach, axis=1)  # the lowest-numbered disc of each cluster
+
+
+def _round_discs(positions, goals, offset, direction, circles, block, grown):
+    """The discs' part of :func:`detour_directions`: ``(direction, gap to the nearest blocking
+    disc)``. The robot goes round the cluster (:func:`disc_clusters`) of the nearest blocking
+    disc the shorter way: along the outermost tangent to its discs on the side that turns the
+    least from the goal's direction (left on a tie)."""
+    centres = circles[:, :2]
+    rel = centres - positions[..., None, :]  # (B, N, K, 2)
+    gap = norm(rel) - circles[:, 2]
+    hit = point_segment_distance(centres, positions[..., None, :], goals[..., None, :]) < circles[:, 2] + block
+    gap_hit = np.where(hit, gap, np.inf)
+    nearest = np.argmin(gap_hit, axis=-1)
+    best = np.take_along_axis(gap_hit, nearest[..., None], axis=-1)[..., 0]
+    labels = disc_clusters(circles, grown)
+    member = labels == labels[nearest][..., None]  # (B, N, K): the discs of the nearest one's cluster
+    radius = np.broadcast_to(circles[:, 2] + grown, gap.shape)
+    ways, turns = [], []
+    for side in (1.0, -1.0):  # the outermost tangent of the cluster on each side, and its turn
+        tangents = tangent_direction(rel, radius, side)
+        angle = side * np.arctan2(_cross(direction[..., None, :], tangents),
+                                  np.einsum("...k,...jk->...j", direction, tangents))  # fmt: skip
+        outer = np.argmax(np.where(member, angle, -np.inf), axis=-1)
+        ways.append(np.take_along_axis(tangents, outer[..., None, None], axis=-2)[..., 0, :])
+        turns.append(np.take_along_axis(angle, outer[..., None], axis=-1)[..., 0])
+    way = np.where((turns[0] <= turns[1])[..., None], ways[0], ways[1])  # the shorter way round
+    return np.where(np.isfinite(best)[..., None], way, direction), best
+
+
+def turned_toward(u: np.ndarray, frm: np.ndarray, to: np.ndarray) -> np.ndarray:
+    """``u`` rotated by the angle that takes the unit vector ``frm`` to the unit vector ``to``."""
+    c = np.einsum("...k,...k->...", frm, to)
+    s = _cross(frm, to)
+    return np.stack([c * u[..., 0] - s * u[..., 1], s * u[..., 0] + c * u[..., 1]], axis=-1)
+
+
+@dataclass(frozen=True)
+class Detour(Roundabout):
+    """The roundabout, with each robot's nominal input first turned round the obstacle that
+    blocks its straight path to the goal.
+
+    A robot whose segment to its goal passes an obstacle (a disc or a wall of the scenario's
+    map, :attr:`Sensed.obstacles`) closer than its clearance plus ``margin r_s / 2`` asks its QP
+    for its nominal input rotated from the goal's direction to :func:`detour_directions`: along
+    the tangent past the nearest blocking obstacle, round a wall's nearer end (a doorway's
+    edge), until the goal is in sight. Then the roundabout turns it right of the neighbours
+    that block it. Only the reference changes: the rows, and with them Theorem 2-O's
+    guarantee, are the scheme's. Without obstacles it is :class:`Roundabout`.
+
+    Attributes:
+        gain, reach, slow_speed, move_speed: as :class:`Roundabout`.
+        margin: how far outside the clearance a detour passes, in ``r_s``.
+    """
+
+    margin: float = 0.5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_positive("Detour.margin", self.margin)
+
+    def __call__(self, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None) -> np.ndarray:
+        obstacles = sensed.obstacles
+        if obstacles is not None and (len(obstacles.circles) or len(obstacles.segments)):
+            goal = sensed.goal_offset / np.maximum(norm(sensed.goal_offset), 1e-12)[..., None]
+            way, blocked = detour_directions(
+                sensed.positions, sensed.goals, obstacles, obstacles.clearance(params), self.margin * params.r_s
+            )
+            u_nominal = np.where(blocked[..., None], turned_toward(u_nominal, goal, way), u_nominal)
+        return super().__call__(sensed, u_nominal, params, radius)
+
+
 register(
     "right_hand",
     RightHandRule(),
@@ -238,12 +420,19 @@ register(
     summary="robots that make no progress turn right of the neighbours that block them (a lasting roundabout)",
     source="Chang, Shadden, Marsden, Olfati-Saber 2003 (gyroscopic steering); Wang, Ames, Egerstedt 2017",
 )
+register(
+    "detour",
+    Detour(),
+    summary="the roundabout, with the reference first turned round the obstacle (or wall end) in the way",
+    source="tangent-bug navigation (Kamon, Rivlin, Rimon 1998) on the reference of a CBF-QP; the roundabout",
+)
 
 
 def cells(schemes, methods) -> list[tuple[str, str]]:
     """``(scheme, method)`` of every filter scheme with every liveness method; the unfiltered
-    baseline ``"none"`` and the centralized QP (the reference) only as they are."""
-    return [(scheme, m) for scheme in schemes for m in methods if m == "none" or scheme not in ("none", "centralized")]
+    baseline ``"none"``, the centralized QP (the reference) and ORCA (not a filter) only as they are."""
+    alone = ("none", "centralized", "orca")
+    return [(scheme, m) for scheme in schemes for m in methods if m == "none" or scheme not in alone]
 
 
 def reference(name: str, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None) -> np.ndarray:
@@ -251,4 +440,7 @@ def reference(name: str, sensed: Sensed, u_nominal: np.ndarray, params: CBFParam
     return get(name).reference(sensed, u_nominal, params, radius)
 
 
-__all__ = ["Liveness", "RightHandRule", "Roundabout", "cells", "get", "names", "reference", "register", "right_of"]
+__all__ = [
+    "Detour", "Liveness", "RightHandRule", "Roundabout", "cells", "detour_directions", "get", "names", "reference",
+    "register", "right_of",
+]  # fmt: skip

@@ -11,15 +11,16 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from cbf_marl import liveness
 from cbf_marl._validation import check_choice
-from cbf_marl.cbf import norm
 from cbf_marl.experiments.executors import Chunk, RunOptions, concatenate, episode_chunks
+from cbf_marl.experiments.orca import ORCA, OrcaOptions, require
+from cbf_marl.experiments.runner import lone_robot
 from cbf_marl.experiments.tables import config_record, markdown_table, wilson_interval, write_csv
 from cbf_marl.scenarios import GOAL_SCENARIOS, make_scenario
 from cbf_marl.shield import CENTRALIZED, filter_schemes
@@ -36,7 +37,7 @@ BENCHMARK_MD_COLUMNS = ["n_agents", "scheme", "liveness", "trials", "no_solution
                         "cost_ratio_p90"]  # fmt: skip
 TRAVEL = "travel"
 """``max_cycles="travel"``: episodes last :data:`TRAVEL_FACTOR` times what the slowest lone robot
-of the scenario needs (:func:`lone_robot_steps`), so that no success means stuck, not slow."""
+of the scenario needs (:func:`~cbf_marl.experiments.runner.lone_robot`), so that no success means stuck, not slow."""
 TRAVEL_FACTOR = 3
 QUICK_SCHEMES = ("asymmetric", "speed_ratio", "symmetric", CENTRALIZED)
 
@@ -66,6 +67,8 @@ class BenchmarkConfig:
             grows with it (docs/liveness.md).
         run: how the episodes run (:class:`~cbf_marl.experiments.executors.RunOptions`);
             checkpoints go to ``out/chunks_<scenario>``.
+        orca: ORCA's parameters, for the row ``"orca"`` in ``schemes``
+            (:mod:`cbf_marl.experiments.orca`: the RVO2 library, the ``orca`` extra).
     """
 
     scenario: str = "antipodal_swap"
@@ -81,6 +84,7 @@ class BenchmarkConfig:
     discrete_time: bool = True
     gamma: float | None = None
     run: RunOptions = field(default_factory=RunOptions)
+    orca: OrcaOptions = field(default_factory=OrcaOptions)
 
     @classmethod
     def quick(cls, **changes) -> BenchmarkConfig:
@@ -89,28 +93,16 @@ class BenchmarkConfig:
         return cls(**{"n_agents": (8, 20), "schemes": QUICK_SCHEMES, "trials": 10, **changes})
 
 
+def benchmark_schemes() -> tuple[str, ...]:
+    """The rows a benchmark can have: every filter scheme, the centralized QP and ORCA
+    (:data:`~cbf_marl.experiments.orca.ORCA`, which needs the ``orca`` extra)."""
+    return (*filter_schemes(), ORCA)
+
+
 def _radius(config: BenchmarkConfig, n_agents: int) -> float | None:
     if config.neighbors != "scenario":
         return None if config.neighbors is None else float(config.neighbors)
     return getattr(make_scenario(config.scenario, n_agents=n_agents), "sensing_radius", None)
-
-
-def lone_robot_steps(scenario) -> int:
-    """Steps the slowest robot of ``scenario``'s unperturbed start needs to reach its goal alone:
-    every robot under its nominal input, without the others and without a filter, until it is
-    within the success radius and slower than the success speed (at most 100,000 steps)."""
-    from cbf_marl.dynamics import step
-
-    positions, velocities = scenario.nominal_state()
-    goals = scenario.nominal_goals()
-    done = np.zeros(scenario.n_agents, dtype=bool)
-    for t in range(100_000):
-        done |= (norm(goals - positions) <= scenario.goal_radius) & (norm(velocities) <= scenario.success_speed)
-        if done.all():
-            return max(t, 1)
-        u = scenario.nominal_input(positions, velocities, goals)
-        positions, velocities = step(positions, velocities, u, mass=scenario.cbf.mass, dt=scenario.dt)
-    return 100_000
 
 
 def episode_steps(config: BenchmarkConfig, n_agents: int) -> int:
@@ -119,7 +111,7 @@ def episode_steps(config: BenchmarkConfig, n_agents: int) -> int:
     if config.max_cycles is None:
         return scenario.max_cycles
     if config.max_cycles == TRAVEL:
-        return TRAVEL_FACTOR * lone_robot_steps(scenario)
+        return TRAVEL_FACTOR * lone_robot(scenario).steps
     return int(config.max_cycles)
 
 
@@ -150,6 +142,8 @@ def benchmark_chunks(config: BenchmarkConfig) -> list[Chunk]:
             changes["max_cycles"] = episode_steps(config, n)
         for scheme, method in _cells(config):
             run_kwargs = base if method == "none" else {**base, "liveness": method}
+            if scheme == ORCA:
+                run_kwargs = {"compute": config.run.compute, "orca": asdict(config.orca)}
             chunks += [Chunk(key=f"{_cell_key(config, n, scheme, method)}{c:03d}", scenario=config.scenario,
                              scheme=scheme, seeds=tuple(seeds[c]), changes=changes, run_kwargs=run_kwargs)
                        for c in range(len(seeds))]  # fmt: skip
@@ -229,7 +223,9 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
 
     started = time.perf_counter()
     for scheme in config.schemes:
-        check_choice("schemes", scheme, filter_schemes())
+        check_choice("schemes", scheme, benchmark_schemes())
+    if ORCA in config.schemes:
+        require()  # before any work
     for method in config.liveness:
         check_choice("liveness", method, liveness.names())
     gamma = {} if config.gamma is None else {"gamma": config.gamma}
@@ -272,4 +268,6 @@ def benchmark(config: BenchmarkConfig, progress: bool = True) -> list[dict]:
     return rows
 
 
-__all__ = ["BENCHMARK_COLUMNS", "GOAL_SCENARIOS", "BenchmarkConfig", "benchmark", "benchmark_chunks"]
+__all__ = [
+    "BENCHMARK_COLUMNS", "GOAL_SCENARIOS", "BenchmarkConfig", "benchmark", "benchmark_chunks", "benchmark_schemes",
+]  # fmt: skip

@@ -77,6 +77,12 @@ class Chunk:
 def run_chunk(chunk: Chunk) -> EpisodeBatch:
     """Run one chunk (in whichever process the executor chose)."""
     scenario = make_scenario(chunk.scenario, **chunk.changes)
+    if chunk.scheme == "orca":  # the velocity method of the benchmark's comparison, not a filter
+        from cbf_marl.experiments.orca import OrcaOptions, run_orca
+
+        kwargs = dict(chunk.run_kwargs)
+        options = OrcaOptions(**kwargs.pop("orca", {}))
+        return run_orca(scenario, seeds=list(chunk.seeds), options=options, **kwargs)
     policy: Callable[[np.ndarray], np.ndarray] | None = None
     if chunk.policy == "random":
         from cbf_marl.policies import RandomPolicy

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from cbf_marl.backends import Backend
 from cbf_marl.cbf import norm
+from cbf_marl.dynamics import step as double_integrator_step
 from cbf_marl.engine import RendezvousEngine
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine, sampled_params
@@ -114,6 +116,33 @@ class EpisodeBatch:
         return float(self.needless_steps.sum() / measured) if measured else float("nan")
 
 
+class LoneRun(NamedTuple):
+    """What the robots of a scenario's unperturbed start do alone (:func:`lone_robot`)."""
+
+    steps: int
+    """Steps the slowest robot needs to reach its goal (within the success radius and slower than
+    the success speed), at most 100,000."""
+    top_speed: float
+    """The fastest any robot goes on the way, m/s."""
+
+
+def lone_robot(scenario: Scenario) -> LoneRun:
+    """Every robot of ``scenario``'s unperturbed start under its nominal input, without the
+    others and without a filter, until all are at their goals (at most 100,000 steps)."""
+    positions, velocities = scenario.nominal_state()
+    goals = scenario.nominal_goals()
+    done = np.zeros(scenario.n_agents, dtype=bool)
+    top = 0.0
+    for t in range(100_000):
+        top = max(top, float(norm(velocities).max(initial=0.0)))
+        done |= (norm(goals - positions) <= scenario.goal_radius) & (norm(velocities) <= scenario.success_speed)
+        if done.all():
+            return LoneRun(max(t, 1), top)
+        u = scenario.nominal_input(positions, velocities, goals)
+        positions, velocities = double_integrator_step(positions, velocities, u, mass=scenario.cbf.mass, dt=scenario.dt)
+    return LoneRun(100_000, top)
+
+
 def run_episodes(
     scenario: Scenario,
     scheme: str,
@@ -190,59 +219,69 @@ class _Record:
         self.obstacle_closest = np.full(n_envs, np.inf)
 
     def step(self, t: int, result, out, shielded: ShieldedEngine, before: tuple[np.ndarray, np.ndarray]) -> None:
-        engine = shielded.engine
         self.infeasible[:, t] = (~out.result.feasible).sum(axis=-1)
         self.centralized[:, t] = shielded.last_centralized
         self.decentralized[:, t] = out.margin.min(axis=-1)
+        self.correction += out.correction.mean(axis=-1)
+        self.moved(t, result, shielded.engine, before, result.applied)
+
+    def moved(self, t: int, result, engine: RendezvousEngine, before: tuple[np.ndarray, np.ndarray], inputs) -> None:
+        """What every step records of the motion: the closest approaches (exact between the
+        samples, from the state ``before`` with ``inputs`` held), collisions, rewards, success."""
+        sc = engine.scenario
         self.closest[:, t] = result.nearest_distance.min(axis=-1)
         if result.collision.any():
-            sc = engine.scenario
             self.collided |= _colliding_pairs(
-                before, result.applied, result.collision, engine.collision_limit, sc.cbf.mass, sc.dt, engine.backend
+                before, inputs, result.collision, engine.collision_limit, sc.cbf.mass, sc.dt, engine.backend
             )  # fmt: skip
         if result.obstacle_distance is not None:
             self.obstacle_closest = np.minimum(self.obstacle_closest, result.obstacle_distance.min(axis=-1))
             if result.obstacle_collision.any():
-                sc = engine.scenario
-                each = sc.obstacles.held_distances(
-                    before[0], before[1], result.applied, sc.cbf.mass, sc.dt, engine.backend
-                )
+                each = sc.obstacles.held_distances(before[0], before[1], inputs, sc.cbf.mass, sc.dt, engine.backend)
                 self.hit_obstacles |= set(map(tuple, np.argwhere(each < engine.obstacle_limit).tolist()))
         self.returns += result.rewards
-        self.correction += out.correction.mean(axis=-1)
         self.reached[(self.reached < 0) & result.success] = t + 1
 
     def batch(self, scheme: str, scenario: Scenario, seeds: np.ndarray, shielded: ShieldedEngine) -> EpisodeBatch:
-        n_envs, steps = self.infeasible.shape
-        collisions = np.bincount(np.array([e for e, _, _ in self.collided], dtype=np.intp), minlength=n_envs)
         stats, every = shielded.stats, shielded.shield.cost_every  # type: ignore[union-attr]
-        return EpisodeBatch(
-            scheme=scheme,
-            gamma=scenario.cbf.gamma,
-            seeds=seeds,
+        steps = self.infeasible.shape[1]
+        return self.episodes(
+            scheme, scenario, seeds, shielded.engine.success(), _deadlocked(shielded, scenario),
             no_solution_steps=stats.no_solution_steps.copy(),
             first_no_solution_step=stats.first_no_solution_step.copy(),
-            infeasible_per_step=self.infeasible,
-            centralized_margin=self.centralized,
-            decentralized_margin=self.decentralized,
-            min_distance_per_step=self.closest,
-            collisions=collisions,
-            success=shielded.engine.success(),
-            time_to_rendezvous=np.where(self.reached >= 0, self.reached * scenario.dt, np.nan),
-            returns=self.returns,
-            mean_correction=self.correction / steps,
             fallback_count=stats.fallback_count.copy(),
             pair_violation_steps=stats.pair_violation_steps.copy(),
             cost_ratio=_columns(stats.cost_ratio, -(-steps // every) if every else 0),
             cost_steps=stats.cost_steps.copy(),
             needless_steps=stats.needless_steps.copy(),
-            deadlocked=_deadlocked(shielded, scenario),
+        )  # fmt: skip
+
+    def episodes(self, scheme, scenario, seeds, success, deadlocked, **solver_fields) -> EpisodeBatch:
+        """The :class:`EpisodeBatch` of what was recorded and the fields only the method that chose
+        the inputs knows (``solver_fields``: no-solution counts, fallbacks, costs)."""
+        n_envs, steps = self.infeasible.shape
+        collisions = np.bincount(np.array([e for e, _, _ in self.collided], dtype=np.intp), minlength=n_envs)
+        return EpisodeBatch(
+            scheme=scheme,
+            gamma=scenario.cbf.gamma,
+            seeds=seeds,
+            infeasible_per_step=self.infeasible,
+            centralized_margin=self.centralized,
+            decentralized_margin=self.decentralized,
+            min_distance_per_step=self.closest,
+            collisions=collisions,
+            success=success,
+            time_to_rendezvous=np.where(self.reached >= 0, self.reached * scenario.dt, np.nan),
+            returns=self.returns,
+            mean_correction=self.correction / steps,
+            deadlocked=deadlocked,
             dt=scenario.dt,
             r_s=scenario.cbf.r_s,
             obstacle_collisions=np.bincount(
                 np.array([e for e, _, _ in self.hit_obstacles], dtype=np.intp), minlength=n_envs
             ),
             min_obstacle_distance=self.obstacle_closest,
+            **solver_fields,
         )
 
 
