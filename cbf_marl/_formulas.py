@@ -412,6 +412,22 @@ def step_reward(before, after, ux, uy, collided, progress, effort, collision, dt
 # ----------------------------------------------------------------------------- QP geometry
 
 
+def speed_row_bound(nx, ny, c, vx, vy, brake_gain, gain):
+    """The bound ``b`` of a speed row ``n . u <= b`` (Theorem 2-U): the input-limit row
+    ``n . u <= c`` scaled to speeds, ``n . v <= c / K`` with ``K`` Theorem 2's brake gain, as a
+    CBF row ``n . u <= gain (c / K - n . v)`` (``gain = K`` in continuous time, ``m / dt`` for
+    the hold: then it says ``n . v+ <= c / K`` at the next sample). The brake input ``-K v``
+    satisfies it whenever ``n . v <= c / K`` for every row of a centrally symmetric limit."""
+    return gain * (c / brake_gain - (nx * vx + ny * vy))
+
+
+def scale_into(ux, uy, worst):
+    """``u`` scaled toward 0 onto a limit polygon it leaves: ``worst`` is ``max_k n_k . u / c_k``
+    over the polygon's rows (``<= 1``: inside, unchanged)."""
+    scale = 1.0 / np.maximum(worst, 1.0)
+    return ux * scale, uy * scale
+
+
 def violation(ax, ay, b, ux, uy):
     """``a . u - b``: how far ``u`` is past the row's line (positive: violated)."""
     return ax * ux + ay * uy - b

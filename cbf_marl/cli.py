@@ -95,6 +95,10 @@ def _benchmark(args: argparse.Namespace) -> int:
             changes[name] = getattr(args, name)
     if args.neighbors is not None:
         changes["neighbors"] = None if args.neighbors == "all" else args.neighbors
+    if args.orca_neighbor_distance is not None:
+        from cbf_marl.experiments.orca import OrcaOptions
+
+        changes["orca"] = OrcaOptions(neighbor_distance=args.orca_neighbor_distance)
     config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
     started = time.perf_counter()
     benchmark(config, progress=not args.no_progress)
@@ -350,6 +354,9 @@ def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
     be.add_argument("--cost-every", type=_count(0), default=None, help="cost of decentralization every k steps (10)")
     be.add_argument(
         "--neighbors", type=_radius_or_all, default=None, help="sensing radius in m, or 'all' (default: the scenario's)"
+    )
+    be.add_argument(
+        "--orca-neighbor-distance", type=float, default=None, help="ORCA's neighbour distance in r_s (default 5)"
     )
     _add_discrete_time(be)
     be.add_argument("--out", default="results", help="output folder")

@@ -80,6 +80,9 @@ class ShieldOutput:
     u_reference: np.ndarray | None = None
     """``(B, N, 2)`` what the QP was asked for when a liveness method changed it (else None:
     the policy's actions, :attr:`u_nominal`)."""
+    clipped: np.ndarray | None = None
+    """``(B, N)`` robots whose fallback input left ``u_max``'s limit and was scaled onto it
+    (None: none this step)."""
     centralized_margin: np.ndarray | None = None
     """``(B,)`` each env's lowest (10) over its pairs (within the sensing radius) with ``u`` on
     the true state, when the compiled shield computed it with the inputs (at most 64 robots);
@@ -122,8 +125,16 @@ class CBFShield:
         neighbors: None (every robot, as the paper), a sensing radius (m, on sensed distances)
             or a bool mask ``(B, N, N)``.
         u_max: input limit ``|u_i| <= u_max`` as extra rows (a 16-gon inscribed in the disc,
-            :class:`~cbf_marl.sources.InputLimit`, the last source); with it no scheme is
-            guaranteed feasible.
+            :class:`~cbf_marl.sources.InputLimit`, the last source). Every input the filter
+            outputs stays inside it: a fallback's input that leaves it is scaled onto it
+            (counted in :attr:`ShieldOutput.clipped`); ``on_infeasible="raise"`` raises instead.
+        speed_limit: with ``u_max``, also keep each robot's speed where Theorem 2's brake input
+            is inside the limit (:class:`~cbf_marl.sources.SpeedLimit`, before the limit):
+            then a brake-certified split (asymmetric, need_share) has a solution within the
+            limit at every state of the safe set (Theorem 2-U, docs/guarantees.md), at the
+            price of a top speed ``u_max cos(pi/16) / brake_gain``; a start faster than that is
+            an :class:`~cbf_marl.errors.UnsafeStateError`. False: the limit alone (no scheme
+            guaranteed feasible). Default True.
         sources: more constraint sources (:mod:`cbf_marl.sources`: :class:`~cbf_marl.sources.StateSource`
             and :class:`~cbf_marl.sources.SharedSource` objects) whose rows every robot's QP
             keeps beside its pair rows; their rows come after the pair rows, in this order.
@@ -165,6 +176,7 @@ class CBFShield:
         intervention_penalty: float = 0.0,
         compute: str = "auto",
         sources: Sequence[Source] | None = None,
+        speed_limit: bool = True,
     ):
         self.scheme = check_choice("scheme", scheme, filter_schemes())
         self.measure_scheme = schemes.get(measure_scheme).name
@@ -189,7 +201,13 @@ class CBFShield:
             check_positive("neighbors (sensing radius)", neighbors)
         self.neighbors = neighbors
         self.u_max = None if u_max is None else check_positive("u_max", u_max)
-        limit = () if self.u_max is None else (sources_module.InputLimit(self.u_max),)
+        if not isinstance(speed_limit, (bool, np.bool_)):
+            raise InvalidArgumentError(f"speed_limit must be True or False, got {speed_limit!r}")
+        self.speed_limit = bool(speed_limit) and self.u_max is not None
+        limit: tuple[Source, ...] = ()
+        if self.u_max is not None:
+            bound = sources_module.InputLimit(self.u_max)
+            limit = (sources_module.SpeedLimit(bound), bound) if self.speed_limit else (bound,)
         self._set_sources(sources_module.check_sources(sources) + limit)
         self.policy = FallbackPolicy(self.on_infeasible, self.tol, qp.RELAX_WEIGHT, self.params.brake_gain)
         """What a robot without a solution gets (:class:`~cbf_marl.backends.base.FallbackPolicy`)."""
@@ -228,8 +246,9 @@ class CBFShield:
         """A copy of this shield that keeps the rows of ``extra`` too (after its own sources,
         before ``u_max``'s input limit)."""
         twin = copy.copy(self)
-        limit = tuple(s for s in self.sources if isinstance(s, sources_module.InputLimit))
-        own = tuple(s for s in self.sources if not isinstance(s, sources_module.InputLimit))
+        kinds = (sources_module.InputLimit, sources_module.SpeedLimit)
+        limit = tuple(s for s in self.sources if isinstance(s, kinds))
+        own = tuple(s for s in self.sources if not isinstance(s, kinds))
         twin._set_sources(own + sources_module.check_sources(extra) + limit)
         return twin
 
@@ -320,9 +339,20 @@ class CBFShield:
         starts (``scheme="centralized"``; speed only)."""
         u_ref = liveness_module.reference(self.liveness, sensed, u_nominal, self.params, self.radius)
         out = self._filter(sensed, u_ref, warm)
+        if self.u_max is not None and self.scheme not in ("none", CENTRALIZED) and out.fallback_used.any():
+            self._bound(out)
         if u_ref is not u_nominal:
             out.u_nominal, out.u_reference = u_nominal, u_ref
         return out
+
+    def _bound(self, out: ShieldOutput) -> None:
+        """Scale the fallbacks' inputs that leave ``u_max``'s limit onto it (never a silent excess)."""
+        bound = next(s for s in self.sources if isinstance(s, sources_module.InputLimit))
+        u, clipped = bound.clip(out.u, out.fallback_used)
+        if clipped.any():
+            out.u, out.clipped = u, clipped
+            out.margin = _margin(out.constraints, u)
+            out.__dict__.pop("correction", None)
 
     def _filter(self, sensed: Sensed, u_nominal: np.ndarray, warm: WarmStart | None) -> ShieldOutput:
         if self.scheme == CENTRALIZED:
@@ -431,7 +461,7 @@ class ShieldedEngine:
             envs = slice(None) if env_ids is None else np.asarray(env_ids, dtype=np.intp)
             for source in self.shield.sources:  # (the scenario's obstacles: the engine checked them)
                 if isinstance(source, sources_module.StateSource):
-                    source.check_start(self.engine.positions[envs], self.shield.params)
+                    source.check_start(self.engine.positions[envs], self.shield.params, self.engine.velocities[envs])
         self.stats.reset(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
         if self.warm is not None:
             self.warm.forget(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
@@ -454,7 +484,8 @@ class ShieldedEngine:
         result = engine.apply(out.u)
         if shield.intervention_penalty:
             result = result._replace(rewards=result.rewards - shield.intervention_penalty * out.correction**2)
-        self.stats.update(out.result.feasible, out.fallback_used, margin, result.nearest_distance, shield.tol)
+        stats = self.stats
+        stats.update(out.result.feasible, out.fallback_used, margin, result.nearest_distance, shield.tol, out.clipped)
         self.last, self.last_centralized = out, margin
         return result, out
 

@@ -29,14 +29,18 @@ import numpy as np
 from cbf_marl import backends
 from cbf_marl._formulas import (
     distance,
+    scale_into,
     segment_nearest,
+    speed_row_bound,
 )
 from cbf_marl._validation import check_positive
 from cbf_marl.backends.base import OwnRows
 from cbf_marl.errors import InvalidArgumentError, UnsafeStateError
 from cbf_marl.params import CBFParams
 
-__all__ = ["InputLimit", "Obstacles", "SharedSource", "Source", "StateSource", "own_rows", "shared_rows"]
+__all__ = [
+    "InputLimit", "Obstacles", "SharedSource", "Source", "SpeedLimit", "StateSource", "own_rows", "shared_rows",
+]  # fmt: skip
 
 
 class Source:
@@ -73,9 +77,10 @@ class StateSource(Source):
         state); the normals need not be unit."""
         raise NotImplementedError(f"{type(self).__name__}.rows")
 
-    def check_start(self, positions: np.ndarray, params: CBFParams) -> None:
-        """Raise :class:`~cbf_marl.errors.UnsafeStateError` if a start ``(B, N, 2)`` is outside
-        this source's safe set (default: every start is allowed)."""
+    def check_start(self, positions: np.ndarray, params: CBFParams, velocities: np.ndarray | None = None) -> None:
+        """Raise :class:`~cbf_marl.errors.UnsafeStateError` if a start ``(B, N, 2)`` (positions,
+        and velocities where the set bounds them) is outside this source's safe set (default:
+        every start is allowed)."""
 
 
 class SharedSource(Source):
@@ -106,6 +111,72 @@ class InputLimit(SharedSource):
         angle = 2.0 * np.pi * np.arange(self.sides) / self.sides
         a = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
         return a, np.full(self.sides, self.u_max * np.cos(np.pi / self.sides))
+
+    def worst(self, u: np.ndarray) -> np.ndarray:
+        """``(...)`` ``max_k n_k . u / c_k``: at most 1 inside the polygon."""
+        a, c = self.rows()
+        return (u @ a.T / c).max(axis=-1)
+
+    def clip(self, u: np.ndarray, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``u (B, N, 2)`` with the robots ``which (B, N)`` that leave the polygon scaled onto it
+        (toward 0), and which were: ``(u, clipped)``."""
+        worst = self.worst(u)
+        clipped = which & (worst > 1.0 + 1e-12)
+        if not clipped.any():
+            return u, clipped
+        ux, uy = scale_into(u[..., 0], u[..., 1], np.where(clipped, worst, 1.0))
+        return np.stack([ux, uy], axis=-1), clipped
+
+
+class SpeedLimit(StateSource):
+    """The speeds from which Theorem 2's brake input stays inside an input limit (Theorem 2-U).
+
+    With the input limit's rows ``n_k . u <= c_k`` (a centrally symmetric polygon, such as
+    :class:`InputLimit`'s 16-gon), the brake input ``-K v`` (``K`` = :attr:`CBFParams.brake_gain`)
+    is inside it exactly when ``n_k . v <= c_k / K`` for every k. These rows keep that speed set
+    invariant, ``n_k . u <= g (c_k / K - n_k . v)`` (:func:`~cbf_marl._formulas.speed_row_bound`;
+    ``g = K`` in continuous time, ``m / dt`` under a hold of ``dt``, where they are exact at the
+    next sample), and the brake input satisfies them in the set. So in the set of Theorem 2 with
+    this speed set, the brake input satisfies every pair row (of a brake-certified split),
+    every obstacle row, these rows and the limit: every QP has a solution inside the limit
+    (docs/guarantees.md, "Bounded acceleration"). The price is the top speed ``c / K``.
+    """
+
+    name = "speed_limit"
+    trusted = True
+
+    def __init__(self, limit: InputLimit):
+        if not isinstance(limit, InputLimit):
+            raise InvalidArgumentError(f"limit must be an InputLimit, got {type(limit).__name__}")
+        self.limit = limit
+        self.n_rows = limit.sides
+
+    def top_speed(self, params: CBFParams) -> float:
+        """The speed every direction allows, ``min_k c_k / K``, m/s."""
+        return float(self.limit.rows()[1].min() / params.brake_gain)
+
+    def rows(self, positions, velocities, params):
+        a, c = self.limit.rows()
+        gain = params.brake_gain if params.dt is None else params.mass / params.dt
+        b = speed_row_bound(a[:, 0], a[:, 1], c, velocities[..., 0, None], velocities[..., 1, None],
+                            params.brake_gain, gain)  # fmt: skip
+        return np.broadcast_to(a, (*b.shape, 2)), b, None
+
+    def check_start(self, positions, params, velocities=None) -> None:
+        if velocities is None:
+            return
+        a, c = self.limit.rows()
+        excess = (velocities @ a.T - c / params.brake_gain).max(axis=-1)
+        bad = excess > 1e-12 * (1.0 + c.max())
+        if bad.any():
+            env, robot = (int(i) for i in np.argwhere(bad)[0])
+            speed = float(np.hypot(*velocities[env, robot]))
+            raise UnsafeStateError(
+                f"velocities: robot {robot} (env {env}) starts at {speed:.4g} m/s, outside the speeds "
+                f"from which its brake input stays within u_max = {self.limit.u_max:g} (at most "
+                f"{self.top_speed(params):.4g} m/s: u_max cos(pi/{self.limit.sides}) / brake gain "
+                f"{params.brake_gain:.4g}); start slower, or pass speed_limit=False (then no feasibility guarantee)"
+            )
 
 
 def _array(name: str, value, columns: int, what: str) -> np.ndarray:
@@ -270,7 +341,9 @@ class Obstacles(StateSource):
     def rows(self, positions, velocities, params):
         return self.rows_on(backends.resolve("numpy"), positions, velocities, params)
 
-    def check_start(self, positions: np.ndarray, params: CBFParams, what: str = "positions") -> None:
+    def check_start(
+        self, positions: np.ndarray, params: CBFParams, velocities: np.ndarray | None = None, what: str = "positions"
+    ) -> None:
         """Raise :class:`~cbf_marl.errors.UnsafeStateError` naming the robot and the obstacle
         where a robot of ``positions (B, N, 2)`` is closer than the clearance to an obstacle
         (``what``: the argument's name, e.g. ``"goals"``)."""

@@ -16,6 +16,8 @@ class ShieldStats:
         no_solution_steps: ``(B, N)`` steps each robot's QP had no solution.
         first_no_solution_step: ``(B, N)`` first such step (0-based), -1 if none yet.
         fallback_count: ``(B,)`` robot-steps whose input came from ``on_infeasible``.
+        clipped_count: ``(B,)`` of those, the robot-steps whose fallback input left ``u_max``'s
+            limit and was scaled onto it.
         min_centralized_margin: ``(B,)`` lowest (10) over pairs and steps, applied inputs (every
             pair; with a sensing radius, the pairs within it).
         min_distance: ``(B,)`` closest approach of any two robots, m.
@@ -37,6 +39,7 @@ class ShieldStats:
         self.no_solution_steps = np.zeros((n_envs, n_agents), dtype=np.int64)
         self.first_no_solution_step = np.full((n_envs, n_agents), -1, dtype=np.int64)
         self.fallback_count = np.zeros(n_envs, dtype=np.int64)
+        self.clipped_count = np.zeros(n_envs, dtype=np.int64)
         self.min_centralized_margin = np.full(n_envs, np.inf)
         self.min_distance = np.full(n_envs, np.inf)
         self.steps = np.zeros(n_envs, dtype=np.int64)
@@ -50,6 +53,7 @@ class ShieldStats:
         self.no_solution_steps[ids] = 0
         self.first_no_solution_step[ids] = -1
         self.fallback_count[ids] = 0
+        self.clipped_count[ids] = 0
         self.min_centralized_margin[ids] = np.inf
         self.min_distance[ids] = np.inf
         self.steps[ids] = 0
@@ -80,9 +84,13 @@ class ShieldStats:
         centralized: np.ndarray,
         nearest: np.ndarray,
         tol: float = 1e-6,
+        clipped: np.ndarray | None = None,
     ) -> None:
         """Add one step: ``feasible``/``fallback_used`` ``(B, N)``, ``centralized`` ``(B,)`` the
-        lowest (10), ``nearest`` ``(B, N)`` distances after the step, ``tol`` of the pair test."""
+        lowest (10), ``nearest`` ``(B, N)`` distances after the step, ``tol`` of the pair test,
+        ``clipped`` ``(B, N)`` the fallbacks scaled onto ``u_max``'s limit (None: none)."""
+        if clipped is not None:
+            self.clipped_count += clipped.sum(axis=-1)
         if not feasible.all():  # most steps of a shield that works: nothing to count
             infeasible = ~feasible
             first = infeasible & (self.first_no_solution_step < 0)

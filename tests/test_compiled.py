@@ -17,7 +17,7 @@ pytestmark = pytest.mark.skipif(not _compiled.HAVE_NUMBA, reason="numba is not i
 @pytest.mark.parametrize("scheme", ["symmetric", "speed_ratio", "asymmetric"])
 @pytest.mark.parametrize(
     "scenario, extra",
-    [("paper_2d", {}), ("paper_2d", {"u_max": 1.0}), ("paper_2d", {"neighbors": 0.3}),
+    [("paper_2d", {}), ("paper_2d", {"u_max": 1.0, "speed_limit": False}), ("paper_2d", {"neighbors": 0.3}),
      ("robot_experiment", {}), ("paper_1d", {"on_infeasible": "brake"})],
 )  # fmt: skip
 def test_compiled_shield_equals_numpy(scheme, scenario, extra):

@@ -43,7 +43,51 @@ def liveness_table(path: Path) -> list[str]:
     return lines
 
 
-RENDERERS = {"liveness": liveness_table}
+def _ratio(value: float) -> str:
+    return f"{value:.1e}" if value < 1e-3 else f"{value:.3f}"
+
+
+def orca_table(folder: Path) -> list[str]:
+    """docs/beyond.md's ORCA table: ORCA's rows (``folder``) beside the best filter's (need_share
+    + roundabout at gamma 5 from docs/liveness/gamma5, need_share + detour from docs/obstacles),
+    times over each method's lone robot (ORCA's at its top speed, the PD robot's simulated)."""
+    from cbf_marl.experiments.runner import lone_robot
+    from cbf_marl.scenarios import GOAL_SCENARIOS, OBSTACLE_SCENARIOS, make_scenario
+
+    lines = [
+        "| scenario | N | ORCA: collision episodes | ORCA: obstacle collision episodes | ORCA: closest pair / `r_s` "
+        "| ORCA: no-solution episodes | ORCA: success | ORCA: time / lone | filter: collision episodes "
+        "| filter: obstacle collision episodes | filter: closest pair / `r_s` | filter: success "
+        "| filter: time / lone |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in GOAL_SCENARIOS + OBSTACLE_SCENARIOS:
+        goal = name in GOAL_SCENARIOS
+        theirs = {r["n_agents"]: r for r in _rows(folder / f"benchmark_{name}.csv")}
+        path = ROOT / ("docs/liveness/gamma5" if goal else "docs/obstacles") / f"benchmark_{name}.csv"
+        method = "roundabout" if goal else "detour"
+        ours = {r["n_agents"]: r for r in _rows(path) if r["scheme"] == "need_share" and r["liveness"] == method}
+        for n, orca in theirs.items():
+            if n not in ours:
+                continue
+            scenario = make_scenario(name, n_agents=int(n))
+            lone = lone_robot(scenario)
+            start, goals = scenario.nominal_state()[0], scenario.nominal_goals()
+            far = max(float(((goals - start) ** 2).sum(-1).max()) ** 0.5, 1e-12)
+            orca_lone = (-(-far // (lone.top_speed * scenario.dt)) + 1) * scenario.dt
+            r_s = scenario.cbf.r_s
+            cells = []
+            for row, alone in ((orca, orca_lone), (ours[n], lone.steps * scenario.dt)):
+                cells += [row["collision_episodes"], row.get("obstacle_collision_episodes") or "-",
+                          _ratio(float(row["min_distance"]) / r_s)]  # fmt: skip
+                if row is orca:
+                    cells.append(row["no_solution_episodes"])
+                cells += [f"{float(row['success_rate']):.2f}", f"{float(row['time_to_goal_median']) / alone:.2f}"]
+            lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
+    return lines
+
+
+RENDERERS = {"liveness": liveness_table, "orca": orca_table}
 
 
 def _marked_tables() -> list[tuple[str, str, str | None, list[str]]]:

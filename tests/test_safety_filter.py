@@ -151,7 +151,7 @@ def test_input_limit_rows():
     big = {a: np.array([5.0, -3.0]) for a in env.agents}
     _, _, _, _, infos = env.step(big)
     assert np.all(np.linalg.norm(env.unwrapped.last_output.u, axis=-1) <= 0.8 + 1e-12)
-    assert infos["robot_0"]["cbf"]["n_rows"] == 19 + 16
+    assert infos["robot_0"]["cbf"]["n_rows"] == 19 + 16 + 16  # pairs, the speed rows, the limit
 
 
 def test_sensing_radius():

@@ -10,7 +10,7 @@ from cbf_marl.engine import RendezvousEngine
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
-from cbf_marl.sources import InputLimit, SharedSource, StateSource, own_rows
+from cbf_marl.sources import InputLimit, SharedSource, SpeedLimit, StateSource, own_rows
 
 COMPUTES = [c for c in ("numpy", "numba") if c in backends.available()]
 
@@ -93,12 +93,17 @@ def test_a_new_source_runs_the_same_on_numpy_and_numba(fallback):
 
 @pytest.mark.parametrize("compute", COMPUTES)
 def test_u_max_is_the_input_limit_source(compute):
-    """``u_max=`` and ``sources=[InputLimit(u_max)]`` are one thing: the same inputs, bit for bit."""
-    by_option = _episode(compute, None, steps=30, u_max=0.7)[2]
+    """``u_max=`` is ``sources=[SpeedLimit(limit), limit]`` with ``limit = InputLimit(u_max)``
+    (``speed_limit=False``: the limit alone): the same inputs, bit for bit."""
+    alone = _episode(compute, None, steps=30, u_max=0.7, speed_limit=False)[2]
     by_source = _episode(compute, [InputLimit(0.7)], steps=30)[2]
-    for (_, one), (_, other) in zip(by_option, by_source, strict=True):
-        np.testing.assert_array_equal(one.u, other.u)
-        assert np.all(np.linalg.norm(one.u, axis=-1) <= 0.7 + 1e-12)
+    limit = InputLimit(2.0)
+    with_speed = _episode(compute, None, steps=30, u_max=2.0)[2]
+    by_sources = _episode(compute, [SpeedLimit(limit), limit], steps=30)[2]
+    for pairs, bound in (((alone, by_source)), 0.7), ((with_speed, by_sources), 2.0):
+        for (_, one), (_, other) in zip(*pairs, strict=True):
+            np.testing.assert_array_equal(one.u, other.u)
+            assert np.all(np.linalg.norm(one.u, axis=-1) <= bound + 1e-12)
 
 
 class Broken(StateSource):

@@ -1,0 +1,151 @@
+"""Bounded acceleration (Theorem 2-U): with ``u_max`` the speed rows keep every robot where the
+brake input is inside the limit, so a brake-certified split always has a solution within it; and
+no input the filter outputs, fallbacks included, ever leaves the limit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from cbf_marl.engine import RendezvousEngine, Sensed
+from cbf_marl.errors import InfeasibleQPError, UnsafeStateError
+from cbf_marl.experiments.runner import run_episodes
+from cbf_marl.params import CBFParams
+from cbf_marl.scenarios import make_scenario
+from cbf_marl.shield import CBFShield, ShieldedEngine
+from cbf_marl.sources import InputLimit, Obstacles, SpeedLimit
+
+
+def _state(rng, n, r_s, top):
+    """Robots at least ``r_s`` apart, velocities in the speed set (a third on its edge)."""
+    spread = 0.12 * np.sqrt(n) + 0.2
+    for _ in range(500):
+        p = rng.uniform(-spread, spread, (n, 2))
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1) + 1e9 * np.eye(n)
+        if d.min() >= r_s:
+            break
+    else:
+        assume(False)
+    angle = rng.uniform(0, 2 * np.pi, n)
+    speed = top * np.where(rng.random(n) < 0.3, 1.0, rng.random(n))  # a third at the bound
+    return p, speed[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(2, 25),
+    gamma=st.floats(0.3, 20.0),
+    u_max=st.floats(0.2, 20.0),
+    sampled=st.booleans(),
+    scheme=st.sampled_from(["asymmetric", "need_share"]),
+)
+def test_theorem_2_u_the_brake_input_satisfies_every_row_within_the_limit(seed, n, gamma, u_max, sampled, scheme):
+    """In the set (pairs >= r_s, speeds in the speed set, off the obstacles), ``-K v`` satisfies
+    every pair row, obstacle row, speed row and the limit, and every QP has a solution inside it."""
+    rng = np.random.default_rng(seed)
+    dt = 0.025 if sampled and gamma * 0.025 <= 1 else None
+    params = CBFParams(gamma=gamma, t_c=0.025, r_s=0.08, dt=dt)
+    limit = InputLimit(u_max)
+    top = SpeedLimit(limit).top_speed(params)
+    p, v = _state(rng, n, params.r_s, top)
+    circles = np.column_stack([rng.uniform(-1, 1, (3, 2)), rng.uniform(0.02, 0.2, 3)])
+    far = (np.linalg.norm(p[:, None] - circles[None, :, :2], axis=-1) - circles[:, 2] >= 0.05).all(axis=0)
+    obstacles = Obstacles(circles=circles[far]) if far.any() else None
+    shield = CBFShield(scheme, params, u_max=u_max, sources=[obstacles] if obstacles else None, compute="numpy")
+    sensed = Sensed(p[None], v[None], None, None, p[None])
+    rows = shield.constraints(sensed)
+    brake = -params.brake_gain * v[None]
+    slack = rows.b - np.einsum("bnmk,bnk->bnm", rows.a, brake)
+    scale = 1.0 + np.abs(rows.b)
+    assert np.all(np.where(rows.mask, slack, np.inf) >= -1e-9 * scale)
+    u_nom = rng.normal(0, 3 * u_max, (1, n, 2))
+    out = shield(sensed, u_nom)
+    assert out.result.feasible.all() and not out.fallback_used.any()
+    assert limit.worst(out.u).max() <= 1 + 1e-9
+
+
+@pytest.mark.parametrize("on_infeasible", ["relax", "brake", "nominal"])
+def test_no_fallback_leaves_the_limit(on_infeasible):
+    """The symmetric split squeezed, with a tight limit and no speed rows: robots without a
+    solution get their fallback scaled onto the limit, counted; ``"raise"`` raises instead."""
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    batch_inputs = []
+    engine = RendezvousEngine(scenario, 4)
+    shield = CBFShield("symmetric", scenario.cbf.replace(dt=scenario.dt), u_max=1.0, speed_limit=False,
+                       on_infeasible=on_infeasible)  # fmt: skip
+    shielded = ShieldedEngine(engine, shield)
+    shielded.reset([0, 1, 2, 3])
+    for _ in range(150):
+        result, out = shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
+        batch_inputs.append(result.applied)
+    applied = np.stack(batch_inputs)
+    assert shielded.stats.fallback_count.sum() > 0
+    assert np.linalg.norm(applied, axis=-1).max() <= 1.0 + 1e-9
+    if on_infeasible != "nominal":  # relax and brake inputs here leave the limit: scaled, counted
+        assert shielded.stats.clipped_count.sum() > 0
+    assert shielded.stats.clipped_count.sum() <= shielded.stats.fallback_count.sum()
+
+
+def test_raise_instead_of_a_fallback_outside_the_limit():
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    with pytest.raises(InfeasibleQPError):
+        run_episodes(scenario, "symmetric", seeds=[0], u_max=1.0, speed_limit=False, on_infeasible="raise",
+                     cost_every=0, steps=300)  # fmt: skip
+
+
+def test_the_speed_set_is_invariant_under_the_hold():
+    """From a state in the speed set, the filtered input held over ``dt`` ends every robot in it
+    again (the sampled speed rows are exact at the next sample)."""
+    rng = np.random.default_rng(4)
+    params = CBFParams(gamma=5.0, t_c=0.025, r_s=0.08, dt=0.025)
+    limit = InputLimit(1.5)
+    a, c = limit.rows()
+    top = SpeedLimit(limit).top_speed(params)
+    p, v = _state(rng, 12, params.r_s, top)
+    out = CBFShield("asymmetric", params, u_max=1.5, compute="numpy")(
+        Sensed(p[None], v[None], None, None, p[None]), rng.normal(0, 5, (1, 12, 2))
+    )
+    v_next = v + out.u[0] * params.dt / params.mass
+    assert (v_next @ a.T).max() <= (c / params.brake_gain).max() * (1 + 1e-9)
+
+
+def test_episodes_with_the_bound_never_lose_their_solution():
+    """paper_2d at gamma 5 with ``u_max`` 2 and 1 (today 20 of 20 episodes collide at 1 without
+    the speed rows): no no-solution step, no pair below r_s, every input within the limit."""
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    for u_max in (2.0, 1.0):
+        batch = run_episodes(scenario, "asymmetric", seeds=list(range(4)), u_max=u_max, cost_every=0, steps=200)
+        assert batch.no_solution_episodes == 0
+        assert batch.min_distance >= scenario.cbf.r_s - 1e-9
+        assert batch.fallback_count.sum() == 0
+
+
+def test_a_start_too_fast_for_the_bound_is_refused_naming_the_robot():
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    with pytest.raises(UnsafeStateError, match=r"velocities: robot \d+ \(env 0\) starts at .* u_max = 0.5"):
+        run_episodes(scenario, "asymmetric", seeds=[0], u_max=0.5, cost_every=0, steps=2)
+
+
+def test_speed_limit_must_be_a_bool():
+    with pytest.raises(Exception, match="speed_limit must be True or False"):
+        CBFShield("asymmetric", CBFParams(gamma=1.0, t_c=0.025, r_s=0.08), u_max=1.0, speed_limit="yes")
+
+
+@pytest.mark.skipif("numba" not in __import__("cbf_marl").backends.available(), reason="needs numba")
+def test_the_speed_rows_are_the_same_on_both_back_ends():
+    scenario = make_scenario("paper_2d", gamma=1.0)
+    inputs = {}
+    for compute in ("numpy", "numba"):
+        engine = RendezvousEngine(scenario, 3, compute=compute)
+        shielded = ShieldedEngine(engine, CBFShield("asymmetric", scenario.cbf.replace(dt=scenario.dt), u_max=2.0,
+                                                    compute=compute))  # fmt: skip
+        shielded.reset([0, 1, 2])
+        seen = []
+        for _ in range(60):
+            result, _ = shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
+            seen.append(result.applied)
+        inputs[compute] = np.stack(seen)
+    np.testing.assert_allclose(inputs["numba"], inputs["numpy"], atol=1e-9)
