@@ -50,9 +50,11 @@ class SafetyFilter(BaseParallelWrapper):
             are: ``solver`` (``"exact"`` or a qpsolvers back end), ``on_infeasible`` (``"relax"``,
             ``"brake"``, ``"nominal"``, ``"raise"``), ``neighbors`` (None: every robot; a sensing
             radius in m; a bool mask), ``u_max`` (input limit as 16-gon rows, with the speed
-            rows of Theorem 2-U unless ``speed_limit=False``), ``tol`` (the no-solution threshold), ``cost_every`` (every this many steps, solve the centralized QP
-            on the same state on the side and report the cost of decentralization, ``cost_ratio``
-            below), ``liveness`` (a :mod:`cbf_marl.liveness` method: ``"none"``, ``"right_hand"``, ``"roundabout"``),
+            rows of Theorem 2-U unless ``speed_limit=False``), ``tol`` (the no-solution
+            threshold), ``cost_every`` (every this many steps, solve the centralized QP on the same
+            state on the side and report the cost of decentralization, ``cost_ratio`` below),
+            ``liveness`` (a :mod:`cbf_marl.liveness` method: ``"none"``, ``"right_hand"``,
+            ``"roundabout"``, ``"detour"``),
             ``intervention_penalty`` (``lam``: each robot's reward loses ``lam |u - u_nom|^2``, the
             shield's squared correction of its action, a shield-aware reward), ``compute``.
 
