@@ -143,8 +143,9 @@ class CBFShield:
             QP on the same state on the side (not applied) and record the cost of
             decentralization (:class:`~cbf_marl.stats.ShieldStats`); 0 (default) never.
         liveness: a liveness method (:mod:`cbf_marl.liveness`): ``"none"`` (default, the paper's
-            filter), ``"right_hand"`` or ``"roundabout"``: it changes only the reference input each QP is asked
-            for, never a row, so every guarantee of the scheme holds as without it.
+            filter), ``"right_hand"``, ``"roundabout"`` or ``"detour"``: it changes only the
+            reference input each QP is asked for, never a row, so every guarantee of the scheme
+            holds as without it.
         dt: the sampling period of the inputs' zero-order hold, s, for the sampled-data rows
             (10-D) that keep every pair at least ``r_s`` apart between samples too
             (docs/guarantees.md; needs ``dt <= T_c`` and ``gamma dt <= 1``); None (default)

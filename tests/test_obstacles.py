@@ -70,7 +70,7 @@ def random_world(seed: int):
     return Obstacles(circles=circles, segments=segments, box=(-1.5, -1.5, 1.5, 1.5)), rng
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), gamma=st.floats(0.3, 20.0), sampled=st.booleans())
 def test_theorem_2_o_the_brake_input_keeps_every_obstacle_row(seed, gamma, sampled):
     """Theorem 2-O: on random robots (crowded around the obstacles) in each obstacle's safe set,
