@@ -125,7 +125,8 @@ class CBFShield:
         neighbors: None (every robot, as the paper), a sensing radius (m, on sensed distances)
             or a bool mask ``(B, N, N)``.
         u_max: input limit ``|u_i| <= u_max`` as extra rows (a 16-gon inscribed in the disc,
-            :class:`~cbf_marl.sources.InputLimit`, the last source). Every input the filter
+            :class:`~cbf_marl.sources.InputLimit`, the last source), or an ``InputLimit``
+            (``InputLimit(box=(ax, ay))``: ``|u_x| <= ax``, ``|u_y| <= ay``). Every input the filter
             outputs stays inside it: a fallback's input that leaves it is scaled onto it
             (counted in :attr:`ShieldOutput.clipped`); ``on_infeasible="raise"`` raises instead.
         speed_limit: with ``u_max``, also keep each robot's speed where Theorem 2's brake input
@@ -201,13 +202,15 @@ class CBFShield:
         elif neighbors is not None:
             check_positive("neighbors (sensing radius)", neighbors)
         self.neighbors = neighbors
-        self.u_max = None if u_max is None else check_positive("u_max", u_max)
+        if u_max is not None and not isinstance(u_max, sources_module.InputLimit):
+            u_max = check_positive("u_max", u_max)
+        self.u_max = u_max
         if not isinstance(speed_limit, (bool, np.bool_)):
             raise InvalidArgumentError(f"speed_limit must be True or False, got {speed_limit!r}")
         self.speed_limit = bool(speed_limit) and self.u_max is not None
         limit: tuple[Source, ...] = ()
         if self.u_max is not None:
-            bound = sources_module.InputLimit(self.u_max)
+            bound = u_max if isinstance(u_max, sources_module.InputLimit) else sources_module.InputLimit(u_max)
             limit = (sources_module.SpeedLimit(bound), bound) if self.speed_limit else (bound,)
         self._set_sources(sources_module.check_sources(sources) + limit)
         self.policy = FallbackPolicy(self.on_infeasible, self.tol, qp.RELAX_WEIGHT, self.params.brake_gain)

@@ -92,22 +92,51 @@ class SharedSource(Source):
 
 
 class InputLimit(SharedSource):
-    """``|u_i| <= u_max`` as the rows of the regular ``sides``-gon inscribed in the disc.
+    """An input limit as rows every robot keeps: ``|u_i| <= u_max`` as the regular ``sides``-gon
+    inscribed in the disc, or, with ``box=(ax, ay)``, the box ``|u_x| <= ax``, ``|u_y| <= ay``.
 
-    Its vertices lie on the circle, so every input it admits has ``|u| <= u_max``, and it admits
-    every input with ``|u| <= u_max cos(pi / sides)``. With it no scheme is guaranteed feasible
-    (Theorem 2's brake input grows with speed).
+    The 16-gon's vertices lie on the circle, so every input it admits has ``|u| <= u_max``, and it
+    admits every input with ``|u| <= u_max cos(pi / sides)``. Both are centrally symmetric, which
+    is what Theorem 2-U needs (:class:`SpeedLimit`); without the speed rows no scheme is
+    guaranteed feasible (Theorem 2's brake input grows with speed).
     """
 
     name = "input_limit"
 
-    def __init__(self, u_max: float, sides: int = 16):
-        self.u_max = check_positive("u_max", u_max)
+    def __init__(self, u_max: float | None = None, sides: int = 16, *, box=None):
+        if (u_max is None) == (box is None):
+            raise InvalidArgumentError("InputLimit takes u_max (a disc) or box=(ax, ay), exactly one of them")
         if isinstance(sides, bool) or not isinstance(sides, (int, np.integer)) or sides < 3:
             raise InvalidArgumentError(f"sides must be an integer >= 3, got {sides!r}")
         self.sides = int(sides)
+        self.box = None
+        self.u_max = None
+        if box is None:
+            self.u_max = check_positive("u_max", u_max)
+            self.label = f"u_max = {self.u_max:g}"
+        else:
+            values = np.asarray(box, dtype=float)
+            if values.shape != (2,):
+                raise InvalidArgumentError(f"box must be (ax, ay), two bounds, got {box!r}")
+            self.box = (check_positive("box[0] (ax)", values[0]), check_positive("box[1] (ay)", values[1]))
+            self.sides = 4
+            self.label = f"the box |u_x| <= {self.box[0]:g}, |u_y| <= {self.box[1]:g}"
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, InputLimit):
+            return NotImplemented
+        return (self.u_max, self.box, self.sides) == (other.u_max, other.box, other.sides)
+
+    def __hash__(self) -> int:
+        return hash((self.u_max, self.box, self.sides))
+
+    def __repr__(self) -> str:
+        return f"InputLimit({self.label})"
 
     def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.box is not None:
+            ax, ay = self.box
+            return np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]), np.array([ax, ay, ax, ay])
         angle = 2.0 * np.pi * np.arange(self.sides) / self.sides
         a = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
         return a, np.full(self.sides, self.u_max * np.cos(np.pi / self.sides))
@@ -173,8 +202,8 @@ class SpeedLimit(StateSource):
             speed = float(np.hypot(*velocities[env, robot]))
             raise UnsafeStateError(
                 f"velocities: robot {robot} (env {env}) starts at {speed:.4g} m/s, outside the speeds "
-                f"from which its brake input stays within u_max = {self.limit.u_max:g} (at most "
-                f"{self.top_speed(params):.4g} m/s: u_max cos(pi/{self.limit.sides}) / brake gain "
+                f"from which its brake input stays within {self.limit.label} (in every direction up to "
+                f"{self.top_speed(params):.4g} m/s: the limit's rows over the brake gain "
                 f"{params.brake_gain:.4g}); start slower, or pass speed_limit=False (then no feasibility guarantee)"
             )
 

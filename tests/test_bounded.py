@@ -41,20 +41,24 @@ def _state(rng, n, r_s, top):
     u_max=st.floats(0.2, 20.0),
     sampled=st.booleans(),
     scheme=st.sampled_from(["asymmetric", "need_share"]),
+    aspect=st.one_of(st.none(), st.floats(0.1, 10.0)),
 )
-def test_theorem_2_u_the_brake_input_satisfies_every_row_within_the_limit(seed, n, gamma, u_max, sampled, scheme):
+def test_theorem_2_u_the_brake_input_satisfies_every_row_within_the_limit(
+    seed, n, gamma, u_max, sampled, scheme, aspect
+):
     """In the set (pairs >= r_s, speeds in the speed set, off the obstacles), ``-K v`` satisfies
-    every pair row, obstacle row, speed row and the limit, and every QP has a solution inside it."""
+    every pair row, obstacle row, speed row and the limit (the 16-gon, or a box of ``aspect``),
+    and every QP has a solution inside it."""
     rng = np.random.default_rng(seed)
     dt = 0.025 if sampled and gamma * 0.025 <= 1 else None
     params = CBFParams(gamma=gamma, t_c=0.025, r_s=0.08, dt=dt)
-    limit = InputLimit(u_max)
+    limit = InputLimit(u_max) if aspect is None else InputLimit(box=(u_max, u_max * aspect))
     top = SpeedLimit(limit).top_speed(params)
     p, v = _state(rng, n, params.r_s, top)
     circles = np.column_stack([rng.uniform(-1, 1, (3, 2)), rng.uniform(0.02, 0.2, 3)])
     far = (np.linalg.norm(p[:, None] - circles[None, :, :2], axis=-1) - circles[:, 2] >= 0.05).all(axis=0)
     obstacles = Obstacles(circles=circles[far]) if far.any() else None
-    shield = CBFShield(scheme, params, u_max=u_max, sources=[obstacles] if obstacles else None, compute="numpy")
+    shield = CBFShield(scheme, params, u_max=limit, sources=[obstacles] if obstacles else None, compute="numpy")
     sensed = Sensed(p[None], v[None], None, None, p[None])
     rows = shield.constraints(sensed)
     brake = -params.brake_gain * v[None]
@@ -65,6 +69,8 @@ def test_theorem_2_u_the_brake_input_satisfies_every_row_within_the_limit(seed, 
     out = shield(sensed, u_nom)
     assert out.result.feasible.all() and not out.fallback_used.any()
     assert limit.worst(out.u).max() <= 1 + 1e-9
+    if aspect is not None:
+        assert np.all(np.abs(out.u) <= np.array(limit.box) * (1 + 1e-9))
 
 
 @pytest.mark.parametrize("on_infeasible", ["relax", "brake", "nominal"])
@@ -127,6 +133,23 @@ def test_a_start_too_fast_for_the_bound_is_refused_naming_the_robot():
     scenario = make_scenario("paper_2d", gamma=5.0)
     with pytest.raises(UnsafeStateError, match=r"velocities: robot \d+ \(env 0\) starts at .* u_max = 0.5"):
         run_episodes(scenario, "asymmetric", seeds=[0], u_max=0.5, cost_every=0, steps=2)
+
+
+def test_a_box_limit_is_kept_by_every_output_fallbacks_included():
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    limit = InputLimit(box=(1.5, 0.5))
+    engine = RendezvousEngine(scenario, 3)
+    shielded = ShieldedEngine(engine, CBFShield("symmetric", scenario.cbf.replace(dt=scenario.dt), u_max=limit,
+                                                speed_limit=False, on_infeasible="brake"))  # fmt: skip
+    shielded.reset([0, 1, 2])
+    for _ in range(100):
+        result, _ = shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
+        assert np.all(np.abs(result.applied) <= np.array([1.5, 0.5]) * (1 + 1e-9))
+    assert shielded.stats.clipped_count.sum() > 0
+    with pytest.raises(Exception, match="exactly one"):
+        InputLimit(1.0, box=(1.0, 1.0))
+    with pytest.raises(Exception, match=r"box\[1\] \(ay\)"):
+        InputLimit(box=(1.0, -1.0))
 
 
 def test_speed_limit_must_be_a_bool():
