@@ -35,6 +35,10 @@ class InfeasibleQPError(CBFError):
         self.robots = robots
 
 
+class GuaranteeWarning(UserWarning):
+    """A configuration outside the condition of a guarantee (the message says which and what it needs)."""
+
+
 class MissingDependencyError(CBFError, ImportError):
     """An optional package is needed; the message names the extra that installs it."""
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -24,7 +25,7 @@ from cbf_marl._validation import check_choice, check_count, check_number, check_
 from cbf_marl.backends.base import FallbackPolicy, WarmStart
 from cbf_marl.cbf import Constraints, norm
 from cbf_marl.engine import RendezvousEngine, Sensed, StepResult
-from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.errors import GuaranteeWarning, InvalidArgumentError
 from cbf_marl.params import CBFParams
 from cbf_marl.report import ShieldReport, fallback_codes
 from cbf_marl.sources import Source
@@ -213,6 +214,7 @@ class CBFShield:
             bound = u_max if isinstance(u_max, sources_module.InputLimit) else sources_module.InputLimit(u_max)
             limit = (sources_module.SpeedLimit(bound), bound) if self.speed_limit else (bound,)
         self._set_sources(sources_module.check_sources(sources) + limit)
+        self._check_radius()
         self.policy = FallbackPolicy(self.on_infeasible, self.tol, qp.RELAX_WEIGHT, self.params.brake_gain)
         """What a robot without a solution gets (:class:`~cbf_marl.backends.base.FallbackPolicy`)."""
         self.backend = backends.resolve(compute)
@@ -239,6 +241,22 @@ class CBFShield:
     def radius(self) -> float | None:
         """The sensing radius, or None (every robot, or a mask)."""
         return None if self.neighbors is None or isinstance(self.neighbors, np.ndarray) else float(self.neighbors)
+
+    def _check_radius(self) -> None:
+        """Warn (:class:`~cbf_marl.errors.GuaranteeWarning`) when a sensing radius is below what
+        Theorem 2-R needs with the speed rows (:meth:`~cbf_marl.sources.SpeedLimit.sensing_radius`)."""
+        speed = next((s for s in self.sources if isinstance(s, sources_module.SpeedLimit)), None)
+        if speed is None or self.radius is None:
+            return
+        needed = speed.sensing_radius(self.params)
+        if self.radius < needed:
+            warnings.warn(
+                f"neighbors: a sensing radius of {self.radius:g} m is below the {needed:.4g} m that Theorem 2-R "
+                f"needs with {speed.limit.label} (r_s + 2 v_max (T_c + dt) + u_max dt^2 / m): a robot first "
+                "sensed inside it may already be outside the safe set",
+                GuaranteeWarning,
+                stacklevel=3,
+            )
 
     def _set_sources(self, sources: tuple[Source, ...]) -> None:
         self.sources = sources

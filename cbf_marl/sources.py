@@ -122,6 +122,11 @@ class InputLimit(SharedSource):
             self.sides = 4
             self.label = f"the box |u_x| <= {self.box[0]:g}, |u_y| <= {self.box[1]:g}"
 
+    @property
+    def largest(self) -> float:
+        """The largest ``|u|`` the limit admits (a vertex of the polygon), m/s^2."""
+        return float(self.u_max) if self.box is None else float(np.hypot(*self.box))
+
     def __eq__(self, other) -> bool:
         if not isinstance(other, InputLimit):
             return NotImplemented
@@ -183,6 +188,16 @@ class SpeedLimit(StateSource):
     def top_speed(self, params: CBFParams) -> float:
         """The speed every direction allows, ``min_k c_k / K``, m/s."""
         return float(self.limit.rows()[1].min() / params.brake_gain)
+
+    def sensing_radius(self, params: CBFParams) -> float:
+        """The least sensing radius of Theorem 2-R, m: ``r_s + 2 v_max (T_c + dt) + u_max dt^2 / m``
+        with ``v_max`` the fastest speed of the speed set and ``u_max`` the largest input of the
+        limit (``dt`` 0 in continuous time). A pair farther apart than it at one sample is in the
+        pair's safe set at the first sample it is sensed, and cannot come within ``r_s`` before."""
+        largest = self.limit.largest
+        v_max = largest / params.brake_gain
+        dt = 0.0 if params.dt is None else params.dt
+        return params.r_s + 2.0 * v_max * (params.t_c + dt) + largest * dt * dt / params.mass
 
     def rows(self, positions, velocities, params):
         a, c = self.limit.rows()

@@ -4,13 +4,15 @@ no input the filter outputs, fallbacks included, ever leaves the limit."""
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from cbf_marl.engine import RendezvousEngine, Sensed
-from cbf_marl.errors import InfeasibleQPError, UnsafeStateError
+from cbf_marl.errors import GuaranteeWarning, InfeasibleQPError, UnsafeStateError
 from cbf_marl.experiments.runner import run_episodes
 from cbf_marl.params import CBFParams
 from cbf_marl.scenarios import make_scenario
@@ -172,3 +174,69 @@ def test_the_speed_rows_are_the_same_on_both_back_ends():
             seen.append(result.applied)
         inputs[compute] = np.stack(seen)
     np.testing.assert_allclose(inputs["numba"], inputs["numpy"], atol=1e-9)
+
+
+def test_the_sensing_radius_of_theorem_2_r_against_its_formula_and_the_warning():
+    params = CBFParams(gamma=5.0, t_c=0.025, r_s=0.08, dt=0.025)
+    speed = SpeedLimit(InputLimit(5.0))
+    v_max = 5.0 / params.brake_gain  # the 16-gon's vertices are on the circle of radius u_max
+    assert speed.sensing_radius(params) == pytest.approx(0.08 + 2 * v_max * 0.05 + 5.0 * 0.025**2, rel=1e-12)
+    box = SpeedLimit(InputLimit(box=(3.0, 4.0)))
+    assert box.sensing_radius(params) == pytest.approx(0.08 + 2 * 5.0 / params.brake_gain * 0.05 + 5.0 * 0.025**2)
+    needed = speed.sensing_radius(params)
+    with pytest.warns(GuaranteeWarning, match=rf"0.09 m is below the {needed:.4g} m"):
+        CBFShield("asymmetric", params, u_max=5.0, neighbors=0.09)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        CBFShield("asymmetric", params, u_max=5.0, neighbors=needed)
+        CBFShield("asymmetric", params, neighbors=0.09)  # no speed rows: no condition to check
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 30), gamma=st.floats(0.3, 20.0), u_max=st.floats(0.5, 20.0))
+def test_theorem_2_r_one_held_step_at_the_radius(seed, n, gamma, u_max):
+    """From random states with every speed in the speed set and every pair in its safe set, the
+    filter with the theorem's sensing radius has a solution for every robot, no pair comes within
+    r_s over the held step (exact closest approach), and every pair within the radius after it
+    is in its set."""
+    from cbf_marl import backends
+
+    rng = np.random.default_rng(seed)
+    params = CBFParams(gamma=min(gamma, 40.0), t_c=0.025, r_s=0.08, dt=0.025)
+    assume(params.gamma * 0.025 <= 1)
+    limit = InputLimit(u_max)
+    speed = SpeedLimit(limit)
+    radius = speed.sensing_radius(params)
+    v_max = u_max / params.brake_gain
+    p, v = _state(rng, n, params.r_s + 2 * v_max * params.t_c, speed.top_speed(params))
+    shield = CBFShield("asymmetric", params, u_max=u_max, neighbors=radius, compute="numpy")
+    out = shield(Sensed(p[None], v[None], None, None, p[None]), rng.normal(0, 3 * u_max, (1, n, 2)))
+    assert out.result.feasible.all()
+    backend = backends.resolve("numpy")
+    env, robot = np.zeros(n, dtype=np.intp), np.arange(n)
+    closest = backend.held_closest(p[None], v[None], out.u, env, robot, limit=np.inf, mass=1.0, dt=params.dt)
+    closest[robot, robot] = np.inf
+    assert closest.min() >= params.r_s - 1e-9
+    p2 = p + v * params.dt + 0.5 * out.u[0] * params.dt**2
+    v2 = v + out.u[0] * params.dt
+    d = np.linalg.norm(p2[:, None] - p2[None], axis=-1) + np.eye(n) * 1e9
+    n_ij = (p2[None] - p2[:, None]) / d[..., None]
+    d_dot = np.einsum("ijk,ijk->ij", v2[None] - v2[:, None], n_ij)
+    inside = d <= radius
+    assert np.all(((d - params.r_s) >= -1e-9)[inside])
+    assert np.all(((d - params.r_s + params.t_c * d_dot) >= -1e-9)[inside])
+
+
+def test_episodes_with_the_theorem_s_radius_never_collide():
+    """paper_2d, u_max 5, the radius the theorem asks for (0.0998 m at gamma 5, 0.1014 at 1): no
+    no-solution step and no pair below r_s; without u_max a 0.12 m radius collides."""
+    for gamma in (1.0, 5.0):
+        scenario = make_scenario("paper_2d", gamma=gamma)
+        params = scenario.cbf.replace(dt=scenario.dt)
+        radius = SpeedLimit(InputLimit(5.0)).sensing_radius(params)
+        batch = run_episodes(scenario, "asymmetric", seeds=list(range(1000, 1006)), u_max=5.0, neighbors=radius,
+                             cost_every=0)  # fmt: skip
+        assert batch.no_solution_episodes == 0
+        assert batch.min_distance >= scenario.cbf.r_s - 1e-9
+    blind = run_episodes(scenario, "asymmetric", seeds=list(range(1000, 1006)), neighbors=0.12, cost_every=0)
+    assert blind.collisions.sum() > 0
