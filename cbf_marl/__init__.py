@@ -13,6 +13,7 @@ from cbf_marl._registration import register_with_pettingzoo
 from cbf_marl.backends import COMPUTES
 from cbf_marl.errors import (
     CBFError,
+    GuaranteeWarning,
     InfeasibleQPError,
     InvalidArgumentError,
     MissingDependencyError,
@@ -29,6 +30,7 @@ __all__ = [
     "COMPUTES",
     "CBFError",
     "CBFParams",
+    "GuaranteeWarning",
     "InfeasibleQPError",
     "InvalidArgumentError",
     "MissingDependencyError",
