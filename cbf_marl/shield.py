@@ -127,7 +127,8 @@ class CBFShield:
             or a bool mask ``(B, N, N)``.
         u_max: input limit ``|u_i| <= u_max`` as extra rows (a 16-gon inscribed in the disc,
             :class:`~cbf_marl.sources.InputLimit`, the last source), or an ``InputLimit``
-            (``InputLimit(box=(ax, ay))``: ``|u_x| <= ax``, ``|u_y| <= ay``). Every input the filter
+            (``InputLimit(box=(ax, ay))``: ``|u_x| <= ax``, ``|u_y| <= ay``), or one value per
+            robot (a team of different robots, :class:`~cbf_marl.sources.RobotInputLimits`). Every input the filter
             outputs stays inside it: a fallback's input that leaves it is scaled onto it
             (counted in :attr:`ShieldOutput.clipped`); ``on_infeasible="raise"`` raises instead.
         speed_limit: with ``u_max``, also keep each robot's speed where Theorem 2's brake input
@@ -203,15 +204,16 @@ class CBFShield:
         elif neighbors is not None:
             check_positive("neighbors (sensing radius)", neighbors)
         self.neighbors = neighbors
-        if u_max is not None and not isinstance(u_max, sources_module.InputLimit):
-            u_max = check_positive("u_max", u_max)
+        limits = (sources_module.InputLimit, sources_module.RobotInputLimits)
+        if u_max is not None and not isinstance(u_max, limits):
+            u_max = sources_module.RobotInputLimits(u_max) if np.ndim(u_max) else check_positive("u_max", u_max)
         self.u_max = u_max
         if not isinstance(speed_limit, (bool, np.bool_)):
             raise InvalidArgumentError(f"speed_limit must be True or False, got {speed_limit!r}")
         self.speed_limit = bool(speed_limit) and self.u_max is not None
         limit: tuple[Source, ...] = ()
         if self.u_max is not None:
-            bound = u_max if isinstance(u_max, sources_module.InputLimit) else sources_module.InputLimit(u_max)
+            bound = u_max if isinstance(u_max, limits) else sources_module.InputLimit(u_max)
             limit = (sources_module.SpeedLimit(bound), bound) if self.speed_limit else (bound,)
         self._set_sources(sources_module.check_sources(sources) + limit)
         self._check_radius()
@@ -268,7 +270,7 @@ class CBFShield:
         """A copy of this shield that keeps the rows of ``extra`` too (after its own sources,
         before ``u_max``'s input limit)."""
         twin = copy.copy(self)
-        kinds = (sources_module.InputLimit, sources_module.SpeedLimit)
+        kinds = (sources_module.InputLimit, sources_module.RobotInputLimits, sources_module.SpeedLimit)
         limit = tuple(s for s in self.sources if isinstance(s, kinds))
         own = tuple(s for s in self.sources if not isinstance(s, kinds))
         twin._set_sources(own + sources_module.check_sources(extra) + limit)
@@ -369,7 +371,8 @@ class CBFShield:
 
     def _bound(self, out: ShieldOutput) -> None:
         """Scale the fallbacks' inputs that leave ``u_max``'s limit onto it (never a silent excess)."""
-        bound = next(s for s in self.sources if isinstance(s, sources_module.InputLimit))
+        limits = (sources_module.InputLimit, sources_module.RobotInputLimits)
+        bound = next(s for s in self.sources if isinstance(s, limits))
         u, clipped = bound.clip(out.u, out.fallback_used)
         if clipped.any():
             out.u, out.clipped = u, clipped

@@ -39,7 +39,8 @@ from cbf_marl.errors import InvalidArgumentError, UnsafeStateError
 from cbf_marl.params import CBFParams
 
 __all__ = [
-    "InputLimit", "Obstacles", "SharedSource", "Source", "SpeedLimit", "StateSource", "own_rows", "shared_rows",
+    "InputLimit", "Obstacles", "RobotInputLimits", "SharedSource", "Source", "SpeedLimit", "StateSource", "own_rows",
+    "shared_rows",
 ]  # fmt: skip
 
 
@@ -146,9 +147,13 @@ class InputLimit(SharedSource):
         a = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
         return a, np.full(self.sides, self.u_max * np.cos(np.pi / self.sides))
 
+    def offsets(self, n_agents: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(a (K, 2), c (K,))``: the rows, the same for every robot (``n_agents`` unused)."""
+        return self.rows()
+
     def worst(self, u: np.ndarray) -> np.ndarray:
         """``(...)`` ``max_k n_k . u / c_k``: at most 1 inside the polygon."""
-        a, c = self.rows()
+        a, c = self.offsets(u.shape[-2] if u.ndim >= 2 else None)
         return (u @ a.T / c).max(axis=-1)
 
     def clip(self, u: np.ndarray, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -160,6 +165,61 @@ class InputLimit(SharedSource):
             return u, clipped
         ux, uy = scale_into(u[..., 0], u[..., 1], np.where(clipped, worst, 1.0))
         return np.stack([ux, uy], axis=-1), clipped
+
+
+class RobotInputLimits(StateSource):
+    """Each robot's own input limit, ``|u_i| <= u_max[i]`` (a team of different robots):
+    :class:`InputLimit`'s 16-gon scaled for each robot, as rows of that robot only.
+
+    ``CBFShield(u_max=[...])`` (one value per robot) makes one; :class:`SpeedLimit` takes it as
+    it takes an ``InputLimit`` (Theorem 2-U holds robot by robot), and so do the fallbacks' scaling.
+    """
+
+    name = "robot_input_limits"
+    trusted = True
+
+    def __init__(self, u_max, sides: int = 16):
+        values = np.asarray(u_max, dtype=np.float64)
+        if values.ndim != 1 or values.size < 1:
+            raise InvalidArgumentError(f"u_max must be a number or one value per robot (N,), got shape {values.shape}")
+        bad = ~(np.isfinite(values) & (values > 0))
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InvalidArgumentError(f"u_max[{k}] must be a finite number > 0, got {float(values[k])!r}")
+        self.u_max = values
+        self.unit = InputLimit(1.0, sides)
+        self.sides = self.n_rows = self.unit.sides
+        self.label = f"u_max = {values.min():g}-{values.max():g} (one per robot)"
+
+    @property
+    def largest(self) -> float:
+        """The largest ``|u|`` any robot's limit admits, m/s^2."""
+        return float(self.u_max.max())
+
+    def offsets(self, n_agents: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(a (K, 2), c (N, K))``: the rows' normals and each robot's offsets."""
+        if n_agents is not None and n_agents != self.u_max.size:
+            raise InvalidArgumentError(
+                f"u_max: one value per robot must have {n_agents} entries for {n_agents} robots, got {self.u_max.size}"
+            )
+        a, c = self.unit.rows()
+        return a, self.u_max[:, None] * c
+
+    def rows(self, positions, velocities, params):
+        a, c = self.offsets(positions.shape[-2])
+        b = np.broadcast_to(c, (*positions.shape[:-1], self.sides))
+        return np.broadcast_to(a, (*b.shape, 2)), b, None
+
+    worst = InputLimit.worst
+    clip = InputLimit.clip
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, RobotInputLimits):
+            return NotImplemented
+        return self.sides == other.sides and np.array_equal(self.u_max, other.u_max)
+
+    def __hash__(self) -> int:
+        return hash((self.sides, self.u_max.tobytes()))
 
 
 class SpeedLimit(StateSource):
@@ -179,15 +239,15 @@ class SpeedLimit(StateSource):
     name = "speed_limit"
     trusted = True
 
-    def __init__(self, limit: InputLimit):
-        if not isinstance(limit, InputLimit):
-            raise InvalidArgumentError(f"limit must be an InputLimit, got {type(limit).__name__}")
+    def __init__(self, limit: InputLimit | RobotInputLimits):
+        if not isinstance(limit, (InputLimit, RobotInputLimits)):
+            raise InvalidArgumentError(f"limit must be an InputLimit or RobotInputLimits, got {type(limit).__name__}")
         self.limit = limit
         self.n_rows = limit.sides
 
     def top_speed(self, params: CBFParams) -> float:
-        """The speed every direction allows, ``min_k c_k / K``, m/s."""
-        return float(self.limit.rows()[1].min() / params.brake_gain)
+        """The speed every direction allows every robot, ``min_k c_k / K``, m/s."""
+        return float(np.min(self.limit.offsets()[1]) / params.brake_gain)
 
     def sensing_radius(self, params: CBFParams) -> float:
         """The least sensing radius of Theorem 2-R, m: ``r_s + 2 v_max (T_c + dt) + u_max dt^2 / m``
@@ -200,7 +260,7 @@ class SpeedLimit(StateSource):
         return params.r_s + 2.0 * v_max * (params.t_c + dt) + largest * dt * dt / params.mass
 
     def rows(self, positions, velocities, params):
-        a, c = self.limit.rows()
+        a, c = self.limit.offsets(positions.shape[-2])  # c: (K,) or each robot's (N, K)
         gain = params.brake_gain if params.dt is None else params.mass / params.dt
         b = speed_row_bound(a[:, 0], a[:, 1], c, velocities[..., 0, None], velocities[..., 1, None],
                             params.brake_gain, gain)  # fmt: skip
@@ -209,7 +269,7 @@ class SpeedLimit(StateSource):
     def check_start(self, positions, params, velocities=None) -> None:
         if velocities is None:
             return
-        a, c = self.limit.rows()
+        a, c = self.limit.offsets(velocities.shape[-2])
         excess = (velocities @ a.T - c / params.brake_gain).max(axis=-1)
         bad = excess > 1e-12 * (1.0 + c.max())
         if bad.any():

@@ -17,7 +17,7 @@ from cbf_marl.experiments.runner import run_episodes
 from cbf_marl.params import CBFParams
 from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
-from cbf_marl.sources import InputLimit, Obstacles, SpeedLimit
+from cbf_marl.sources import InputLimit, Obstacles, RobotInputLimits, SpeedLimit
 
 
 def _state(rng, n, r_s, top):
@@ -240,3 +240,35 @@ def test_episodes_with_the_theorem_s_radius_never_collide():
         assert batch.min_distance >= scenario.cbf.r_s - 1e-9
     blind = run_episodes(scenario, "asymmetric", seeds=list(range(1000, 1006)), neighbors=0.12, cost_every=0)
     assert blind.collisions.sum() > 0
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 20), gamma=st.floats(0.3, 20.0), sampled=st.booleans())
+def test_theorem_2_u_robot_by_robot_with_one_limit_per_robot(seed, n, gamma, sampled):
+    """A team of different robots (``u_max`` one per robot): each robot's brake input satisfies its
+    own rows in the set, and each robot's filtered input stays inside its own limit."""
+    rng = np.random.default_rng(seed)
+    params = CBFParams(gamma=gamma, t_c=0.025, r_s=0.08, dt=0.025 if sampled and gamma * 0.025 <= 1 else None)
+    u_max = rng.uniform(0.3, 10.0, n)
+    limits = RobotInputLimits(u_max)
+    speed = SpeedLimit(limits)
+    _, c = limits.offsets(n)
+    p, v = _state(rng, n, params.r_s, 1.0)
+    v = v * (c.min(axis=1) / params.brake_gain)[:, None]  # each robot within its own speed set
+    shield = CBFShield("asymmetric", params, u_max=u_max, compute="numpy")
+    sensed = Sensed(p[None], v[None], None, None, p[None])
+    rows = shield.constraints(sensed)
+    slack = rows.b - np.einsum("bnmk,bnk->bnm", rows.a, -params.brake_gain * v[None])
+    assert np.all(np.where(rows.mask, slack, np.inf) >= -1e-9 * (1.0 + np.abs(rows.b)))
+    out = shield(sensed, rng.normal(0, 20, (1, n, 2)))
+    assert out.result.feasible.all()
+    assert np.all(np.linalg.norm(out.u[0], axis=-1) <= u_max * (1 + 1e-9))
+    assert speed.top_speed(params) == pytest.approx(c.min() / params.brake_gain)
+
+
+def test_one_limit_per_robot_is_checked_against_the_robots():
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    with pytest.raises(Exception, match=r"u_max: one value per robot must have 20 entries for 20 robots, got 3"):
+        run_episodes(scenario, "asymmetric", seeds=[0], u_max=[2.0, 3.0, 4.0], cost_every=0, steps=2)
+    with pytest.raises(Exception, match=r"u_max\[1\] must be a finite number > 0"):
+        CBFShield("asymmetric", scenario.cbf, u_max=[2.0, -1.0])
