@@ -449,9 +449,21 @@ def _resume_hint(args: argparse.Namespace) -> str:
     return ""
 
 
+def _exit_on_sigterm() -> None:
+    """``kill`` (SIGTERM) ends the command as Ctrl-C does: its ``finally`` blocks run, so a
+    local executor's worker processes are stopped with it instead of running on."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if argv is None:  # this process is the command (not a caller's main([...]))
+        _exit_on_sigterm()
     try:
         if getattr(args, "out", None) is not None:
             out = Path(args.out)

@@ -242,3 +242,47 @@ def test_local_workers_start_with_one_thread_each(monkeypatch):
     seen = [result for _, result in LocalExecutor(workers=2).map(_thread_settings, chunks)]
     assert seen == [{"NUMBA_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "3"}] * 2
     assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"
+
+
+@pytest.mark.slow
+def test_killing_the_command_stops_its_worker_processes(tmp_path):
+    """``kill`` (SIGTERM) of ``cbf-marl benchmark --workers 2`` takes its worker processes with it
+    (they used to run their chunks on for minutes)."""
+    import os
+    import signal
+    import time
+    from pathlib import Path
+
+    command = [sys.executable, "-m", "cbf_marl.cli", "benchmark", "--scenario", "doorway", "--n-agents", "20",
+               "--schemes", "asymmetric", "need_share", "--trials", "8", "--workers", "2", "--no-progress",
+               "--out", str(tmp_path)]  # fmt: skip
+    parent = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children() -> list[int]:
+        found = []
+        for task in Path(f"/proc/{parent.pid}/task").glob("*/children"):
+            found += [int(x) for x in task.read_text().split()]
+        return found
+
+    workers: list[int] = []
+    deadline = time.time() + 60
+    while time.time() < deadline and len(workers) < 2:  # the pool's two workers (and its tracker)
+        time.sleep(0.5)
+        workers = children()
+    assert len(workers) >= 2, "the workers never started"
+    parent.send_signal(signal.SIGTERM)
+    assert parent.wait(timeout=30) == 128 + signal.SIGTERM
+    time.sleep(1.0)
+    alive = [pid for pid in workers if Path(f"/proc/{pid}").exists() and "Z" not in _state(pid)]
+    for pid in alive:  # leave nothing behind if the test fails
+        os.kill(pid, signal.SIGKILL)
+    assert not alive, f"worker processes {alive} outlived the command"
+
+
+def _state(pid: int) -> str:
+    from pathlib import Path
+
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return "Z"

@@ -125,6 +125,7 @@ class LocalExecutor:
 
         context = multiprocessing.get_context("spawn")  # no fork of a process with threads
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+        finished = False
         try:
             with _compiled.one_thread_environment():  # the workers start here: one thread each
                 pending = {pool.submit(_one_thread_call, fn, chunk): chunk for chunk in chunks}
@@ -132,8 +133,12 @@ class LocalExecutor:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
                     yield pending.pop(future), future.result()
+            finished = True
         finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+            if not finished:  # interrupted, failed or closed early: stop the workers' chunks now
+                for process in list(getattr(pool, "_processes", {}).values()):
+                    process.terminate()
+            pool.shutdown(wait=finished, cancel_futures=True)
 
 
 class RayExecutor:
