@@ -40,6 +40,8 @@ FIELDS: tuple[str, ...] = (
     "cost_ratio",
     "min_h",
     "in_safe_set",
+    "u_limit",
+    "clipped",
 )
 """The names of the report, in every view (``cbf_`` before each in the flat one)."""
 
@@ -73,6 +75,9 @@ class ShieldReport:
         cost_ratio: the env's cost of decentralization this step (``nan``: not measured).
         min_h: the robot's smallest ECBF (8) over its pairs at the episode's start.
         in_safe_set: ``min_h >= 0`` (where Theorem 2's invariance starts).
+        u_limit: the largest ``|u|`` the robot's input limit in force admits (``u_max``; ``inf``
+            without one).
+        clipped: the robot's fallback input left the limit and was scaled onto it this step.
     """
 
     feasible: np.ndarray
@@ -90,10 +95,13 @@ class ShieldReport:
     cost_ratio: np.ndarray
     min_h: np.ndarray
     in_safe_set: np.ndarray
+    u_limit: np.ndarray
+    clipped: np.ndarray
 
     @classmethod
-    def at_reset(cls, min_h: np.ndarray) -> ShieldReport:
-        """The report before the first step: a robot with nothing to do, and its ``min_h (B, N)``."""
+    def at_reset(cls, min_h: np.ndarray, u_limit: np.ndarray | float = math.inf) -> ShieldReport:
+        """The report before the first step: a robot with nothing to do, its ``min_h (B, N)`` and
+        the limit in force (``u_limit``, broadcast to ``(B, N)``)."""
         shape = min_h.shape
         full = np.full
         return cls(
@@ -103,6 +111,7 @@ class ShieldReport:
             centralized_margin=full(shape, math.inf), pair_condition_broken=full(shape, False),
             no_solution_steps=full(shape, 0), first_no_solution_time=full(shape, math.nan),
             cost_ratio=full(shape, math.nan), min_h=min_h, in_safe_set=min_h >= 0.0,
+            u_limit=np.broadcast_to(np.asarray(u_limit, dtype=float), shape).copy(), clipped=full(shape, False),
         )  # fmt: skip
 
     def columns(self, env: int | None = None) -> list[list]:

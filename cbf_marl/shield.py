@@ -244,6 +244,17 @@ class CBFShield:
         """The sensing radius, or None (every robot, or a mask)."""
         return None if self.neighbors is None or isinstance(self.neighbors, np.ndarray) else float(self.neighbors)
 
+    def input_bound(self, n_agents: int) -> np.ndarray:
+        """``(N,)`` the largest ``|u|`` each robot's input limit admits (``inf`` without ``u_max``)."""
+        bound = next((s for s in self.sources if isinstance(s, (sources_module.InputLimit,
+                                                                 sources_module.RobotInputLimits))), None)  # fmt: skip
+        if bound is None:
+            return np.full(n_agents, np.inf)
+        if isinstance(bound, sources_module.RobotInputLimits):
+            bound.offsets(n_agents)  # one value per robot, or an error naming u_max
+            return bound.u_max.copy()
+        return np.full(n_agents, bound.largest)
+
     def _check_radius(self) -> None:
         """Warn (:class:`~cbf_marl.errors.GuaranteeWarning`) when a sensing radius is below what
         Theorem 2-R needs with the speed rows (:meth:`~cbf_marl.sources.SpeedLimit.sensing_radius`)."""
@@ -536,6 +547,8 @@ class ShieldedEngine:
             no_solution_steps=stats.no_solution_steps,
             first_no_solution_time=times,
             cost_ratio=np.repeat(ratio[:, None], shape[1], axis=1), min_h=start_h, in_safe_set=start_h >= 0.0,
+            u_limit=np.broadcast_to(shield.input_bound(shape[1]), shape).copy(),
+            clipped=np.zeros(shape, dtype=bool) if out.clipped is None else out.clipped,
         )  # fmt: skip
 
     def _measure_cost(self, sensed: Sensed, u_nominal: np.ndarray, out: ShieldOutput) -> None:

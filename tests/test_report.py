@@ -85,3 +85,26 @@ def test_reset_report_is_a_robot_with_nothing_to_do():
     assert first["feasible"] and first["n_rows"] == 0 and first["status"] == "optimal" and first["fallback"] is None
     assert first["in_safe_set"] and not second["in_safe_set"] and second["min_h"] == -0.1
     assert report.flat(0)[0]["cbf_cost_ratio"] != report.flat(0)[0]["cbf_cost_ratio"]  # NaN
+
+
+def test_the_report_says_the_limit_in_force_and_each_scaled_fallback():
+    """``u_limit`` is the limit every robot keeps (inf without one, one value per robot with a
+    team's limits) at reset and every step; ``clipped`` marks exactly the robots whose fallback
+    input was scaled onto it (the stats count the same)."""
+    plain = SafetyFilter(rendezvous_v0.parallel_env(**SCENARIO))
+    assert all(info["cbf"]["u_limit"] == math.inf for info in plain.reset(seed=0)[1].values())
+    limits = np.linspace(0.8, 1.2, 20)
+    env = SafetyFilter(rendezvous_v0.parallel_env(**SCENARIO), "symmetric", u_max=limits, speed_limit=False,
+                       on_infeasible="brake")  # fmt: skip
+    _, infos = env.reset(seed=1)
+    assert [infos[a]["cbf"]["u_limit"] for a in env.possible_agents] == limits.tolist()
+    flagged = 0
+    policy = PDPolicy.from_env(env)
+    obs = env.reset(seed=1)[0]
+    while env.agents:
+        obs, _, _, _, infos = env.step({a: policy(obs[a]) for a in env.agents})
+        clipped = [infos[a]["cbf"]["clipped"] for a in env.possible_agents]
+        used = env.unwrapped.last_output.clipped
+        assert clipped == ([False] * 20 if used is None else used[0].tolist())
+        flagged += sum(clipped)
+    assert flagged == env.stats.clipped_count[0] > 0

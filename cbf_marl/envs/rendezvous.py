@@ -354,7 +354,8 @@ class RendezvousEnv(ParallelEnv, EzPickle):
         engine = self.engine
         params = self.scenario.cbf if self.shield is None else self.shield.params
         self._start_h = cbf.lowest_h(engine.positions[0], engine.velocities[0], params)[None]
-        self._add_cbf_infos(infos, ShieldReport.at_reset(self._start_h))
+        bound = np.inf if self.shield is None else self.shield.input_bound(engine.n_agents)
+        self._add_cbf_infos(infos, ShieldReport.at_reset(self._start_h, bound))
 
     def _add_step_cbf_infos(self, infos: dict, out: ShieldOutput) -> None:
         self._add_cbf_infos(infos, self._shielded.report(self._start_h))

@@ -76,6 +76,8 @@ class SafetyFilter(BaseParallelWrapper):
     | cost_ratio | with ``cost_every=k``, every k-th step: total correction over the centralized QP's (else None) |
     | min_h | robot i's smallest ECBF value (8) over its pairs at the episode's start |
     | in_safe_set | ``min_h >= 0``: Theorem 2's invariance starts from states where every pair has ``h >= 0`` |
+    | u_limit | the largest ``|u|`` the robot's input limit admits (``u_max``; inf without one) |
+    | clipped | its fallback input left the limit and was scaled onto it this step |
 
     After ``reset`` the same keys hold the values of a robot with nothing to do yet (feasible,
     no rows, no correction) and the start's ``min_h``; from states outside the safe set robots
