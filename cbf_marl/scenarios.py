@@ -700,7 +700,7 @@ class CrossingFlows(GoalScenario):
         return self._layout()[1]
 
 
-def _free_points(
+def free_points(
     n_agents: int, side: float, separation: float, obstacles: Obstacles, room: float, rng: np.random.Generator
 ) -> np.ndarray:
     """``(N, 2)`` points of a :func:`jittered_grid` in ``[-side/2, side/2]^2`` (every two at least
@@ -829,7 +829,7 @@ class ObstacleField(DrawnGoalScenario):
 
     def _draw(self, rng: np.random.Generator) -> np.ndarray:
         assert self.obstacles is not None
-        points = _free_points(
+        points = free_points(
             self.n_agents, self.square_side, 2.0 * self.cbf.r_s, self.obstacles.shifted(-np.asarray(self.goal)),
             self.cbf.r_s, rng,
         )  # fmt: skip

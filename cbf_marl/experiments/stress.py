@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbf_marl.engine import RendezvousEngine
-from cbf_marl.scenarios import _free_points, make_scenario
+from cbf_marl.scenarios import free_points, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine, sampled_params
 from cbf_marl.sources import Obstacles
 
@@ -54,7 +54,7 @@ def random_world(seed: int, n_envs: int = 4) -> World:
         box = (-half - 0.3, -half - 0.3, half + 0.3, half + 0.3)
         obstacles = Obstacles(circles=circles, segments=walls, box=box)
         try:
-            points = [_free_points(n, side, 2.0 * r_s, obstacles, r_s, rng) for _ in range(2 * n_envs)]
+            points = [free_points(n, side, 2.0 * r_s, obstacles, r_s, rng) for _ in range(2 * n_envs)]
         except ValueError:  # no room: fewer obstacles
             n_circles, n_walls = max(0, n_circles - 2), max(0, n_walls - 1)
             continue
