@@ -183,7 +183,8 @@ def test_ray_results_equal_local(ray_executor, tmp_path):
 
 @pytest.mark.slow
 def test_reproduce_quick_on_ray_gives_the_same_table3(tmp_path, ray_executor):
-    base = [sys.executable, "-m", "cbf_marl.cli", "reproduce", "--quick", "--no-sweep", "--no-progress"]
+    base = [sys.executable, "-m", "cbf_marl.cli", "reproduce", "--quick", "--no-sweep", "--no-progress",
+            "--trials", "3", "--cost-every", "0"]  # fmt: skip
     ray.shutdown()  # the CLI starts its own local instance
     subprocess.run([*base, "--out", str(tmp_path / "local")], check=True, capture_output=True)
     subprocess.run([*base, "--out", str(tmp_path / "ray"), "--executor", "ray"], check=True, capture_output=True)

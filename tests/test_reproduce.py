@@ -116,20 +116,6 @@ def test_cli_help_runs_in_a_subprocess():
     assert "--quick" in result.stdout and "--trials" in result.stdout
 
 
-def test_progress_says_what_runs_from_the_first_second(tmp_path, capsys):
-    """A line per phase on stderr, the first at once; the bar counts episodes, not chunks."""
-    config = ReproduceConfig(out=tmp_path, trials=2, sweep=False, run=RunOptions(chunk_size=1, workers=1))
-    reproduce(config)
-    err = capsys.readouterr().err
-    phases = [line for line in err.splitlines() if line.startswith("cbf-marl reproduce [")]
-    assert float(phases[0].split("[")[1].split(" s]")[0]) < 1.0
-    cells = len(config.gammas) * (len(config.schemes) + len(config.sampled_schemes))  # both conditions
-    table = f"Table 3: {2 * cells} chunks, {2 * cells} episodes of 400 steps, on the local executor, 1 worker"
-    for phase in ["Figs. 2-3", table, "writing"]:
-        assert any(phase in line for line in phases), phase
-    assert f"{2 * cells}/{2 * cells}" in err  # every configuration x 2 episodes
-
-
 def test_perturbation_and_robot_effect_tables(tiny_run):
     out, summary = tiny_run
     with (out / "perturbation.csv").open() as handle:
@@ -152,18 +138,27 @@ def test_perturbation_and_robot_effect_tables(tiny_run):
 
 
 @pytest.mark.slow
-def test_a_resumed_run_writes_every_table_and_figure(tmp_path):
+def test_a_resumed_run_writes_every_table_and_figure(tmp_path, capsys):
     """Every chunk resumed: the figures and tables drawn while the workers would run are made
-    after the (empty) run, the same table as the first run's."""
+    after the (empty) run, the same table as the first run's. The first run's progress: a line
+    per phase on stderr, the first at once; the bar counts episodes, not chunks."""
     from dataclasses import replace
 
     run = RunOptions(chunk_size=1, workers=1)
-    config = ReproduceConfig(out=tmp_path, trials=2, sweep=False, progress=False, run=run)
+    config = ReproduceConfig(out=tmp_path, trials=2, sweep=False, run=run)
     reproduce(config)
+    err = capsys.readouterr().err
+    phases = [line for line in err.splitlines() if line.startswith("cbf-marl reproduce [")]
+    assert float(phases[0].split("[")[1].split(" s]")[0]) < 1.0
+    cells = len(config.gammas) * (len(config.schemes) + len(config.sampled_schemes))  # both conditions
+    table = f"Table 3: {2 * cells} chunks, {2 * cells} episodes of 400 steps, on the local executor, 1 worker"
+    for phase in ["Figs. 2-3", table, "writing"]:
+        assert any(phase in line for line in phases), phase
+    assert f"{2 * cells}/{2 * cells}" in err  # every configuration x 2 episodes
     first = (tmp_path / "table3.csv").read_bytes()
     for name in ("table3.csv", "fig5_7_centralized_margin.png", "fig2_3_bounds_1d.png", "report.md"):
         (tmp_path / name).unlink()
-    reproduce(replace(config, run=RunOptions(chunk_size=1, workers=1, resume=True)))
+    reproduce(replace(config, progress=False, run=RunOptions(chunk_size=1, workers=1, resume=True)))
     assert (tmp_path / "table3.csv").read_bytes() == first
     assert (tmp_path / "fig5_7_centralized_margin.png").stat().st_size > 0
     assert (tmp_path / "fig2_3_bounds_1d.png").stat().st_size > 0 and (tmp_path / "report.md").exists()
