@@ -29,6 +29,7 @@ goal); no global coordinator.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -285,15 +286,17 @@ def detour_directions(positions, goals, obstacles, clearance: float, margin: flo
     best = np.full(positions.shape[:-1], np.inf)
     chosen = direction.copy()
     block, grown = clearance + 0.5 * margin, clearance + margin
+    closed, labels = _static_map(obstacles, clearance, grown)
     if len(obstacles.circles):
-        chosen, best = _round_discs(positions, goals, offset, direction, obstacles.circles, block, grown)
-    closed = closed_ends(obstacles, clearance)
-    for (x0, y0, x1, y1), (shut_a, shut_b) in zip(obstacles.segments, closed, strict=True):
+        chosen, best = _round_discs(positions, goals, offset, direction, obstacles.circles, labels, block, grown)
+    n_circles = len(obstacles.circles)
+    gaps = obstacles.distances(positions) if len(obstacles.segments) else None
+    for k, ((x0, y0, x1, y1), (shut_a, shut_b)) in enumerate(zip(obstacles.segments, closed, strict=True)):
         if shut_a and shut_b:
             continue  # no way round this wall (its other side is reached through another gap, or not)
         a, b = np.array([x0, y0]), np.array([x1, y1])
         hit = segments_distance(positions, goals, a, b) < block
-        gap = point_segment_distance(positions, a, b)
+        gap = gaps[..., n_circles + k]
         take = hit & (gap < best)
         via_a = norm(a - positions) + norm(goals - a) + (np.inf if shut_a else 0.0)
         via_b = norm(b - positions) + norm(goals - b) + (np.inf if shut_b else 0.0)
@@ -310,22 +313,20 @@ def closed_ends(obstacles, clearance: float) -> np.ndarray:
     """``(L, 2)`` whether each end of each segment is closed: no robot fits between it and another
     obstacle (closer than ``2 clearance`` to the box's walls, another segment or a disc), like a
     wall built against the arena's side."""
-    out = np.zeros((len(obstacles.segments), 2), dtype=bool)
-    for k, segment in enumerate(obstacles.segments):
-        ends = segment.reshape(2, 2)
-        near = np.full(2, np.inf)
-        if obstacles.box is not None:
-            x0, y0, x1, y1 = obstacles.box
-            walls = [ends[:, 0] - x0, ends[:, 1] - y0, x1 - ends[:, 0], y1 - ends[:, 1]]
-            near = np.minimum(near, np.min(walls, axis=0))
-        for j, other in enumerate(obstacles.segments):
-            if j != k:
-                near = np.minimum(near, point_segment_distance(ends, other[:2], other[2:]))
-        if len(obstacles.circles):
-            c = obstacles.circles
-            near = np.minimum(near, (norm(ends[:, None] - c[:, :2]) - c[:, 2]).min(axis=1))
-        out[k] = near < 2.0 * clearance
-    return out
+    n_segments = len(obstacles.segments)
+    if not n_segments:
+        return np.zeros((0, 2), dtype=bool)
+    near = obstacles.distances(obstacles.segments.reshape(-1, 2))  # (2 L, rows): each end to each obstacle
+    near[np.arange(2 * n_segments), len(obstacles.circles) + np.arange(n_segments).repeat(2)] = np.inf  # not its own
+    return (near.min(axis=-1) < 2.0 * clearance).reshape(n_segments, 2)
+
+
+@functools.lru_cache(maxsize=32)
+def _static_map(obstacles, clearance: float, grown: float) -> tuple[np.ndarray, np.ndarray]:
+    """What a detour needs of the (static) obstacles, made once per map, not every step:
+    :func:`closed_ends` and the discs' :func:`disc_clusters`."""
+    labels = disc_clusters(obstacles.circles, grown) if len(obstacles.circles) else np.zeros(0, dtype=np.intp)
+    return closed_ends(obstacles, clearance), labels
 
 
 def disc_clusters(circles: np.ndarray, grown: float) -> np.ndarray:
@@ -339,7 +340,7 @@ def disc_clusters(circles: np.ndarray, grown: float) -> np.ndarray:
     return np.argmax(reach, axis=1)  # the lowest-numbered disc of each cluster
 
 
-def _round_discs(positions, goals, offset, direction, circles, block, grown):
+def _round_discs(positions, goals, offset, direction, circles, labels, block, grown):
     """The discs' part of :func:`detour_directions`: ``(direction, gap to the nearest blocking
     disc)``. The robot goes round the cluster (:func:`disc_clusters`) of the nearest blocking
     disc the shorter way: along the outermost tangent to its discs on the side that turns the
@@ -351,7 +352,6 @@ def _round_discs(positions, goals, offset, direction, circles, block, grown):
     gap_hit = np.where(hit, gap, np.inf)
     nearest = np.argmin(gap_hit, axis=-1)
     best = np.take_along_axis(gap_hit, nearest[..., None], axis=-1)[..., 0]
-    labels = disc_clusters(circles, grown)
     member = labels == labels[nearest][..., None]  # (B, N, K): the discs of the nearest one's cluster
     radius = np.broadcast_to(circles[:, 2] + grown, gap.shape)
     ways, turns = [], []

@@ -245,9 +245,8 @@ class CBFShield:
         return None if self.neighbors is None or isinstance(self.neighbors, np.ndarray) else float(self.neighbors)
 
     def input_bound(self, n_agents: int) -> np.ndarray:
-        """``(N,)`` the largest ``|u|`` each robot's input limit admits (``inf`` without ``u_max``)."""
-        bound = next((s for s in self.sources if isinstance(s, (sources_module.InputLimit,
-                                                                 sources_module.RobotInputLimits))), None)  # fmt: skip
+        """``(N,)`` the largest ``|u|`` each robot's input limit admits (``inf`` without one)."""
+        bound = self._limit
         if bound is None:
             return np.full(n_agents, np.inf)
         if isinstance(bound, sources_module.RobotInputLimits):
@@ -274,6 +273,9 @@ class CBFShield:
     def _set_sources(self, sources: tuple[Source, ...]) -> None:
         self.sources = sources
         """The sources of every robot's rows after its pair rows (``u_max``'s input limit last)."""
+        limits = [s for s in sources if isinstance(s, (sources_module.InputLimit, sources_module.RobotInputLimits))]
+        self._limit = limits[-1] if limits else None
+        """The input limit every output keeps (``u_max``'s, or one given in ``sources``), or None."""
         self._shared = sources_module.shared_rows(sources)
         self._has_own = any(isinstance(x, sources_module.StateSource) for x in sources)
 
@@ -374,17 +376,15 @@ class CBFShield:
         starts (``scheme="centralized"``; speed only)."""
         u_ref = liveness_module.reference(self.liveness, sensed, u_nominal, self.params, self.radius)
         out = self._filter(sensed, u_ref, warm)
-        if self.u_max is not None and self.scheme not in ("none", CENTRALIZED) and out.fallback_used.any():
+        if self._limit is not None and self.scheme not in ("none", CENTRALIZED) and out.fallback_used.any():
             self._bound(out)
         if u_ref is not u_nominal:
             out.u_nominal, out.u_reference = u_nominal, u_ref
         return out
 
     def _bound(self, out: ShieldOutput) -> None:
-        """Scale the fallbacks' inputs that leave ``u_max``'s limit onto it (never a silent excess)."""
-        limits = (sources_module.InputLimit, sources_module.RobotInputLimits)
-        bound = next(s for s in self.sources if isinstance(s, limits))
-        u, clipped = bound.clip(out.u, out.fallback_used)
+        """Scale the fallbacks' inputs that leave the input limit onto it (never a silent excess)."""
+        u, clipped = self._limit.clip(out.u, out.fallback_used)
         if clipped.any():
             out.u, out.clipped = u, clipped
             out.margin = _margin(out.constraints, u)

@@ -92,7 +92,27 @@ class SharedSource(Source):
         raise NotImplementedError(f"{type(self).__name__}.rows")
 
 
-class InputLimit(SharedSource):
+class _LimitPolygon:
+    """What every input limit does with its rows ``offsets(N) = (a (K, 2), c)``: tell how far an
+    input is outside (:meth:`worst`) and scale one that is onto it (:meth:`clip`)."""
+
+    def worst(self, u: np.ndarray) -> np.ndarray:
+        """``(...)`` ``max_k n_k . u / c_k``: at most 1 inside the polygon."""
+        a, c = self.offsets(u.shape[-2] if u.ndim >= 2 else None)
+        return (u @ a.T / c).max(axis=-1)
+
+    def clip(self, u: np.ndarray, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``u (B, N, 2)`` with the robots ``which (B, N)`` that leave the polygon scaled onto it
+        (toward 0), and which were: ``(u, clipped)``."""
+        worst = self.worst(u)
+        clipped = which & (worst > 1.0 + 1e-12)
+        if not clipped.any():
+            return u, clipped
+        ux, uy = scale_into(u[..., 0], u[..., 1], np.where(clipped, worst, 1.0))
+        return np.stack([ux, uy], axis=-1), clipped
+
+
+class InputLimit(_LimitPolygon, SharedSource):
     """An input limit as rows every robot keeps: ``|u_i| <= u_max`` as the regular ``sides``-gon
     inscribed in the disc, or, with ``box=(ax, ay)``, the box ``|u_x| <= ax``, ``|u_y| <= ay``.
 
@@ -151,23 +171,8 @@ class InputLimit(SharedSource):
         """``(a (K, 2), c (K,))``: the rows, the same for every robot (``n_agents`` unused)."""
         return self.rows()
 
-    def worst(self, u: np.ndarray) -> np.ndarray:
-        """``(...)`` ``max_k n_k . u / c_k``: at most 1 inside the polygon."""
-        a, c = self.offsets(u.shape[-2] if u.ndim >= 2 else None)
-        return (u @ a.T / c).max(axis=-1)
 
-    def clip(self, u: np.ndarray, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``u (B, N, 2)`` with the robots ``which (B, N)`` that leave the polygon scaled onto it
-        (toward 0), and which were: ``(u, clipped)``."""
-        worst = self.worst(u)
-        clipped = which & (worst > 1.0 + 1e-12)
-        if not clipped.any():
-            return u, clipped
-        ux, uy = scale_into(u[..., 0], u[..., 1], np.where(clipped, worst, 1.0))
-        return np.stack([ux, uy], axis=-1), clipped
-
-
-class RobotInputLimits(StateSource):
+class RobotInputLimits(_LimitPolygon, StateSource):
     """Each robot's own input limit, ``|u_i| <= u_max[i]`` (a team of different robots):
     :class:`InputLimit`'s 16-gon scaled for each robot, as rows of that robot only.
 
@@ -209,9 +214,6 @@ class RobotInputLimits(StateSource):
         a, c = self.offsets(positions.shape[-2])
         b = np.broadcast_to(c, (*positions.shape[:-1], self.sides))
         return np.broadcast_to(a, (*b.shape, 2)), b, None
-
-    worst = InputLimit.worst
-    clip = InputLimit.clip
 
     def __eq__(self, other) -> bool:
         if not isinstance(other, RobotInputLimits):

@@ -272,3 +272,21 @@ def test_one_limit_per_robot_is_checked_against_the_robots():
         run_episodes(scenario, "asymmetric", seeds=[0], u_max=[2.0, 3.0, 4.0], cost_every=0, steps=2)
     with pytest.raises(Exception, match=r"u_max\[1\] must be a finite number > 0"):
         CBFShield("asymmetric", scenario.cbf, u_max=[2.0, -1.0])
+
+
+def test_a_limit_given_as_a_source_is_kept_by_the_fallbacks_as_u_max_is():
+    """``sources=[InputLimit(1)]`` is ``u_max=1, speed_limit=False``: the same inputs, fallbacks
+    scaled onto the limit and counted."""
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    runs = []
+    for options in ({"sources": [InputLimit(1.0)]}, {"u_max": 1.0, "speed_limit": False}):
+        engine = RendezvousEngine(scenario, 2)
+        shielded = ShieldedEngine(engine, CBFShield("symmetric", scenario.cbf.replace(dt=scenario.dt),
+                                                    on_infeasible="brake", **options))  # fmt: skip
+        shielded.reset([0, 1])
+        applied = [shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))[0].applied
+                   for _ in range(120)]  # fmt: skip
+        runs.append((np.stack(applied), int(shielded.stats.clipped_count.sum())))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1] > 0
+    assert np.linalg.norm(runs[0][0], axis=-1).max() <= 1.0 + 1e-9
