@@ -377,18 +377,34 @@ class CBFShield:
         u_ref = liveness_module.reference(self.liveness, sensed, u_nominal, self.params, self.radius)
         out = self._filter(sensed, u_ref, warm)
         if self._limit is not None and self.scheme not in ("none", CENTRALIZED) and out.fallback_used.any():
-            self._bound(out)
+            self._bound(out, sensed)
         if u_ref is not u_nominal:
             out.u_nominal, out.u_reference = u_nominal, u_ref
         return out
 
-    def _bound(self, out: ShieldOutput) -> None:
-        """Scale the fallbacks' inputs that leave the input limit onto it (never a silent excess)."""
+    def _bound(self, out: ShieldOutput, sensed: Sensed) -> None:
+        """Scale the fallbacks' inputs that leave the input limit onto it (never a silent excess),
+        and redo what depends on them: the margins of those robots (their rows only) and, where
+        the back end computed it, their envs' (10)."""
         u, clipped = self._limit.clip(out.u, out.fallback_used)
-        if clipped.any():
-            out.u, out.clipped = u, clipped
-            out.margin = _margin(out.constraints, u)
-            out.__dict__.pop("correction", None)
+        if not clipped.any():
+            return
+        env_idx, robot_idx = np.nonzero(clipped)
+        margin = out.margin.copy()
+        margin[env_idx, robot_idx] = _margin(self._rows(sensed, env_idx, robot_idx), u[env_idx, robot_idx])
+        out.u, out.clipped, out.margin = u, clipped, margin
+        out.__dict__.pop("correction", None)
+        if out.centralized_margin is not None:
+            out.centralized_margin = self._env_margin(out.centralized_margin.copy(), sensed, u, env_idx)
+
+    def _env_margin(self, env_margin: np.ndarray, sensed: Sensed, u: np.ndarray, env_idx: np.ndarray) -> np.ndarray:
+        """``env_margin (B,)`` with the lowest (10) of the envs in ``env_idx`` redone for the inputs ``u``."""
+        envs = np.unique(env_idx)
+        env_margin[envs] = cbf.centralized_margin(
+            sensed.positions[envs], sensed.velocities[envs], u[envs], self.params,
+            compute=self.backend, radius=self.radius,
+        )  # fmt: skip
+        return env_margin
 
     def _filter(self, sensed: Sensed, u_nominal: np.ndarray, warm: WarmStart | None) -> ShieldOutput:
         if self.scheme == CENTRALIZED:
@@ -442,11 +458,7 @@ class CBFShield:
             n_active[env_idx, robot_idx] = sub.n_active
             margin[env_idx, robot_idx] = _margin(rows, sub.u)
             if env_margin is not None:  # these envs' inputs changed: their (10) again
-                envs = np.unique(env_idx)
-                env_margin[envs] = cbf.centralized_margin(
-                    sensed.positions[envs], sensed.velocities[envs], u[envs], self.params,
-                    compute=self.backend, radius=self.radius,
-                )  # fmt: skip
+                env_margin = self._env_margin(env_margin, sensed, u, env_idx)
         if self.on_infeasible == "raise" and not feasible.all():
             env_idx, robot_idx = np.nonzero(~feasible)
             robots = [(int(e), int(i)) for e, i in zip(env_idx, robot_idx, strict=True)]

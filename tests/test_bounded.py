@@ -290,3 +290,30 @@ def test_a_limit_given_as_a_source_is_kept_by_the_fallbacks_as_u_max_is():
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     assert runs[0][1] == runs[1][1] > 0
     assert np.linalg.norm(runs[0][0], axis=-1).max() <= 1.0 + 1e-9
+
+
+def test_after_scaling_the_margins_are_those_of_the_applied_inputs():
+    """A scaled fallback changes the input: the robot's decentralized margin and its env's (10)
+    reported with it are recomputed for the applied input (against the full rows and
+    :func:`cbf_marl.cbf.centralized_margin`)."""
+    from cbf_marl import cbf
+
+    scenario = make_scenario("paper_2d", gamma=5.0)
+    params = scenario.cbf.replace(dt=scenario.dt)
+    engine = RendezvousEngine(scenario, 3)
+    engine.reset([0, 1, 2])
+    shield = CBFShield("symmetric", params, u_max=1.0, speed_limit=False, on_infeasible="brake")
+    checked = 0
+    for _ in range(150):
+        sensed = engine.sense()
+        out = shield(sensed, scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
+        if out.clipped is not None:
+            rows = shield.constraints(sensed)
+            slack = rows.b - np.einsum("bnmk,bnk->bnm", rows.a, out.u)
+            np.testing.assert_allclose(out.margin, np.where(rows.mask, slack, np.inf).min(axis=-1), atol=1e-9)
+            if out.centralized_margin is not None:
+                want = cbf.centralized_margin(sensed.positions, sensed.velocities, out.u, params)
+                np.testing.assert_allclose(out.centralized_margin, want, atol=1e-9)
+            checked += 1
+        engine.step(out.u)
+    assert checked > 0
