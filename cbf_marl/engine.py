@@ -11,6 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cbf_marl import backends
+from cbf_marl._formulas import double_integrator
 from cbf_marl._validation import as_float_array, check_count
 from cbf_marl.cbf import norm
 from cbf_marl.errors import InvalidArgumentError
@@ -66,6 +67,21 @@ class Sensed:
             v_rel = self.velocities[:, None, :, :] - self.velocities[:, :, None, :]
             self._v_rel = v_rel if self.v_noise is None else v_rel + self.v_noise
         return self._v_rel
+
+
+def gaussian_noise(rng: np.random.Generator, std: float, shape: tuple[int, ...]) -> np.ndarray:
+    """Independent Gaussian noise of ``std`` on every coordinate."""
+    return rng.normal(0.0, std, size=shape)
+
+
+def bounded_noise(rng: np.random.Generator, bound: float, shape: tuple[int, ...]) -> np.ndarray:
+    """Noise uniform in the ball of radius ``bound`` (the last axis: 1 or 2 coordinates): never
+    longer than ``bound``."""
+    if shape[-1] == 1:
+        return rng.uniform(-bound, bound, size=shape)
+    angle = rng.uniform(0.0, 2.0 * np.pi, size=shape[:-1])
+    radius = bound * np.sqrt(rng.uniform(0.0, 1.0, size=shape[:-1]))
+    return radius[..., None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
 
 
 class StepResult(NamedTuple):
@@ -254,13 +270,38 @@ class RendezvousEngine:
             self._sensed = Sensed(self.positions, self.velocities, p_noise, v_noise, self.goals, sc.obstacles)
         return self._sensed
 
-    def _noise(self, std: float) -> np.ndarray:
+    def ahead(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(positions, velocities)``, each ``(B, N, 2)``: the state the next command will meet,
+        the present state advanced by the ``control_delay`` commands already in flight (through
+        the same saturation and rail as when they are applied); the present state without a
+        delay. Exact where the actuator has no lag (``actuator_lag`` 0): what
+        ``CBFShield(predict_delay=True)`` puts its rows on (Theorem 2-K, docs/guarantees.md)."""
+        sc = self.scenario
+        positions, velocities = self.positions, self.velocities
+        for step in range(sc.control_delay):  # k steps, each one array operation over envs and robots
+            inputs = self._physical(self._commands[:, step])
+            positions, velocities = double_integrator(positions, velocities, inputs, sc.cbf.mass, sc.dt)
+        return positions, velocities
+
+    def sense_ahead(self) -> Sensed:
+        """:meth:`sense` on the state of :meth:`ahead` (this step's noise draw, on the predicted
+        relative states), or :meth:`sense` itself without a delay."""
+        sensed = self.sense()
+        if not self.scenario.control_delay:
+            return sensed
+        positions, velocities = self.ahead()
+        return Sensed(positions, velocities, sensed.p_noise, sensed.v_noise, self.goals, self.scenario.obstacles)
+
+    def _noise(self, size: float) -> np.ndarray:
+        """``(B, N, N, 2)`` one draw of the scenario's noise of ``size`` (its std, or its bound)
+        on every robot's measurement of every other robot."""
         n = self.n_agents
-        shape = (n, n, 1 if self.scenario.rail else 2)
+        dims = 1 if self.scenario.rail else 2
         noise = np.zeros((self.n_envs, n, n, 2))
-        if std:
+        if size:
             # one generator per env keeps a batched run equal to B separate envs
-            noise[..., : shape[-1]] = np.stack([rng.normal(0.0, std, size=shape) for rng in self._rngs])
+            draw = bounded_noise if self.scenario.noise == "bounded" else gaussian_noise
+            noise[..., :dims] = np.stack([draw(rng, size, (n, n, dims)) for rng in self._rngs])
             noise[:, np.arange(n), np.arange(n)] = 0.0
         return noise
 
@@ -337,9 +378,6 @@ class RendezvousEngine:
         """
         sc = self.scenario
         inputs = self._actuate(inputs)
-        if sc.rail:
-            inputs = inputs.copy()
-            inputs[..., 1] = 0.0
         after = self.backend.advance(
             self.positions, self.velocities, inputs, self.goals,
             mass=sc.cbf.mass, dt=sc.dt, goal_radius=sc.goal_radius, success_speed=sc.success_speed,
@@ -402,9 +440,18 @@ class RendezvousEngine:
         if sc.actuator_lag:
             self._actuator += (1.0 - np.exp(-sc.dt / sc.actuator_lag)) * (inputs - self._actuator)
             inputs = self._actuator.copy()
+        return self._physical(inputs)
+
+    def _physical(self, inputs: np.ndarray) -> np.ndarray:
+        """What the hardware makes of the actuator's output: saturated at ``input_limit``, and
+        along the rail only (``rail``: no y input)."""
+        sc = self.scenario
         if sc.input_limit is not None:
             size = norm(inputs)
             inputs = inputs * np.minimum(1.0, sc.input_limit / np.maximum(size, 1e-300))[..., None]
+        if sc.rail:
+            inputs = inputs.copy()
+            inputs[..., 1] = 0.0
         return inputs
 
     def success(self, goal_distance: np.ndarray | None = None) -> np.ndarray:

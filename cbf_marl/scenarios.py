@@ -25,6 +25,8 @@ from cbf_marl.sources import Obstacles
 
 _RESAMPLE_TRIES = 1000
 PERTURBATIONS = ("gaussian", "box", "position_box")
+NOISES = ("gaussian", "bounded")
+"""Sensing noise distributions (:attr:`Scenario.noise`)."""
 """Distributions of the initial perturbation (:attr:`Scenario.perturbation`)."""
 
 
@@ -131,8 +133,13 @@ class Scenario:
             ``"gaussian"`` (default), ``"box"`` (uniform in a box of the same std, half-width
             ``sqrt(3) std``, on positions and velocities) or ``"position_box"`` (the same box on
             positions only; velocities unperturbed).
-        position_noise: std of Gaussian sensing noise on relative positions, m.
-        velocity_noise: std of Gaussian sensing noise on relative velocities, m/s.
+        position_noise: sensing noise on relative positions, m: the std of the Gaussian noise,
+            or with ``noise="bounded"`` its bound.
+        velocity_noise: ... on relative velocities, m/s.
+        noise: its distribution: ``"gaussian"`` (default; independent per coordinate) or
+            ``"bounded"`` (uniform in the disc of radius ``position_noise`` / ``velocity_noise``,
+            an interval on the rail): the bounded noise a filter can be told of
+            (``CBFShield(noise_bound=...)``).
         rail: robots move only along x (noise and inputs have no y component).
         success_radius: rendezvous success needs every robot this close to the goal, m;
             None means ``r_s (1 + sqrt(N))``, room for N discs of diameter r_s.
@@ -169,6 +176,7 @@ class Scenario:
     success_radius: float | None = None
     success_speed: float = 0.05
     perturbation: str = "gaussian"
+    noise: str = "gaussian"
     control_delay: int = 0
     actuator_lag: float = 0.0
     input_limit: float | None = None
@@ -182,6 +190,7 @@ class Scenario:
         check_positive("dt", self.dt)
         check_positive("success_speed", self.success_speed)
         check_choice("perturbation", self.perturbation, PERTURBATIONS)
+        check_choice("noise", self.noise, NOISES)
         check_count("control_delay", self.control_delay, 0, "steps")
         if self.input_limit is not None:
             check_positive("input_limit", self.input_limit)

@@ -59,6 +59,26 @@ def sampled_params(params: CBFParams, dt: float, discrete_time: bool) -> CBFPara
         raise InvalidArgumentError(f"{error}; pass discrete_time=False for the paper's continuous-time rows") from None
 
 
+def noise_margin(params: CBFParams, eps_p: float, eps_v: float) -> float:
+    """How much a pair's condition (10-D) measured with position noise ``eps_p`` and velocity
+    noise ``eps_v`` (each a bound on the length) can exceed the true one along a fixed frame,
+    as a distance: ``eps_p + (T_c + 1/gamma) eps_v`` (the condition's value changes by at most
+    ``gamma eps_p + (1 + gamma T_c) eps_v``)."""
+    return eps_p + (params.t_c + 1.0 / params.gamma) * eps_v
+
+
+def _check_noise_bound(noise_bound) -> tuple[float, float]:
+    try:
+        values = np.asarray(noise_bound, dtype=float) if np.ndim(noise_bound) == 1 else None
+    except (TypeError, ValueError):
+        values = None
+    if values is None or values.shape != (2,) or not np.isfinite(values).all() or (values < 0).any():
+        raise InvalidArgumentError(
+            f"noise_bound must be (eps_p, eps_v): two finite numbers >= 0 (m, m/s), got {noise_bound!r}"
+        )
+    return float(values[0]), float(values[1])
+
+
 class ShieldOutput:
     """One filtered step for every robot of every env.
 
@@ -156,12 +176,29 @@ class CBFShield:
         intervention_penalty: ``lam >= 0``: every robot's reward loses ``lam |u - u_nom|^2``, the
             squared correction the shield made to its action, so a policy can learn to need the
             shield less (a shield-aware reward); 0 (default) leaves the task's reward as it is.
+        predict_delay: with an env whose commands reach the robots ``control_delay`` steps
+            late, build every robot's rows on the state its command will meet (the present
+            state advanced by the commands in flight, :meth:`~cbf_marl.engine.RendezvousEngine.ahead`)
+            instead of the present one: then Theorem 2-D (and 2-O, 2-U) holds as without the
+            delay (Theorem 2-K, docs/guarantees.md). It assumes each robot knows the commands in
+            flight of the robots it has rows for (its own, and its neighbours' by one message a
+            step or a common estimator). Default False: the paper's filter, rows on the present
+            state. The shielded step reads it; a :class:`CBFShield` called directly filters the
+            :class:`~cbf_marl.engine.Sensed` it is given.
+        noise_bound: ``(eps_p, eps_v)``, a bound on the sensing noise of each relative position
+            (m) and velocity (m/s) a robot measures (the scenario's ``noise="bounded"``): every
+            pair row is built for ``r_s + eps_p + (T_c + 1/gamma) eps_v``, by which one robot's
+            measured pair condition can exceed the true one along its frame (docs/guarantees.md,
+            "Noise"). A measured envelope, not a theorem: the two robots of a pair measure
+            different frames. None (default): rows on the measurement as it is.
         compute: ``"auto"`` (compiled kernels when numba is installed), ``"numpy"`` (the
             reference: no compiled code at all) or ``"numba"``. With ``"numba"``, solver
             ``"exact"``, a scheme other than ``"none"`` and ``neighbors`` None or a radius, rows
             and QP run fused in one kernel; otherwise rows come from numpy and the QP from
             :func:`cbf_marl.qp.solve` with the same ``compute``.
     """
+
+    predict_delay = False  # a shield pickled before the option existed predicts nothing
 
     def __init__(
         self,
@@ -181,12 +218,18 @@ class CBFShield:
         compute: str = "auto",
         sources: Sequence[Source] | None = None,
         speed_limit: bool = True,
+        predict_delay: bool = False,
+        noise_bound: tuple[float, float] | None = None,
     ):
         self.scheme = check_choice("scheme", scheme, filter_schemes())
         self.measure_scheme = schemes.get(measure_scheme).name
         if not isinstance(params, CBFParams):
             raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
         self.params = params if dt is None else params.replace(dt=dt)
+        self.noise_bound = None
+        if noise_bound is not None:
+            self.noise_bound = _check_noise_bound(noise_bound)
+            self.params = self.params.replace(r_s=self.params.r_s + noise_margin(self.params, *self.noise_bound))
         self.intervention_penalty = check_number("intervention_penalty", intervention_penalty, minimum=0.0)
         if self.scheme == CENTRALIZED:
             self.solver = centralized.check_solver(solver)
@@ -211,6 +254,9 @@ class CBFShield:
         if not isinstance(speed_limit, (bool, np.bool_)):
             raise InvalidArgumentError(f"speed_limit must be True or False, got {speed_limit!r}")
         self.speed_limit = bool(speed_limit) and self.u_max is not None
+        if not isinstance(predict_delay, (bool, np.bool_)):
+            raise InvalidArgumentError(f"predict_delay must be True or False, got {predict_delay!r}")
+        self.predict_delay = bool(predict_delay)
         limit: tuple[Source, ...] = ()
         if self.u_max is not None:
             bound = u_max if isinstance(u_max, limits) else sources_module.InputLimit(u_max)
@@ -480,7 +526,8 @@ class ShieldedEngine:
     ``shield=None``, applies the inputs as given). The one place a shielded step happens.
 
     ``step(u_nominal)`` checks the inputs, senses, filters, records the centralized margin (10)
-    of the applied inputs on the true state (the paper's Figs. 5-7: over every pair, or with a
+    of the filtered inputs on the true state they will be applied at (the present one, or with
+    ``predict_delay`` the one after the commands in flight; the paper's Figs. 5-7: over every pair, or with a
     sensing radius over the pairs within it, the pairs that have rows), steps the engine and
     updates :attr:`stats`.
     """
@@ -495,6 +542,14 @@ class ShieldedEngine:
         obstacles = engine.scenario.obstacles
         if shield is not None and obstacles is not None and not any(s is obstacles for s in shield.sources):
             self._active = shield.with_sources([obstacles])
+        if shield is not None and shield.predict_delay and engine.scenario.actuator_lag:
+            warnings.warn(
+                f"predict_delay: the actuator's lag ({engine.scenario.actuator_lag:g} s) blends each command "
+                "with the last ones, so the state the rows are put on is not the one the robot meets "
+                "(Theorem 2-K assumes no lag)",
+                GuaranteeWarning,
+                stacklevel=2,
+            )
         self.stats = ShieldStats(engine.n_envs, engine.n_agents)
         self.last: ShieldOutput | None = None
         self.last_centralized: np.ndarray | None = None
@@ -520,14 +575,15 @@ class ShieldedEngine:
         if self.shield is None:
             return self.engine.step(u_nominal), None
         engine, shield = self.engine, self._active
-        sensed = engine.sense()
+        # the state the rows are for: the present one, or with predict_delay the one the command meets
+        sensed = engine.sense_ahead() if shield.predict_delay else engine.sense()
         out = shield(sensed, u_nominal, self.warm if shield.scheme == CENTRALIZED else None)
         if shield.cost_every:
             self._measure_cost(sensed, u_nominal, out)
         margin = out.centralized_margin
         if margin is None:
             margin = cbf.centralized_margin(
-                engine.positions, engine.velocities, out.u, shield.params, compute=shield.backend, radius=shield.radius
+                sensed.positions, sensed.velocities, out.u, shield.params, compute=shield.backend, radius=shield.radius
             )
         result = engine.apply(out.u)
         if shield.intervention_penalty:

@@ -35,3 +35,13 @@ def test_the_math_block_prints_the_squeeze(tmp_path):
     script.write_text(block)
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, check=True).stdout
     assert "[ True False  True]" in out
+
+
+def test_ci_runs_exactly_the_readme_test_command():
+    """CI's last line is the README's test command (the part after the install)."""
+    blocks = re.findall(r"```bash\n(.*?)```", README.read_text(), flags=re.S)
+    install_and_test = next(b for b in blocks if "pytest" in b).strip()
+    readme_command = install_and_test.split("&&")[-1].strip()
+    ci_lines = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines() if line.strip()]
+    assert ci_lines[-1] == readme_command
+    assert "-n" in readme_command.split()  # the suite runs on every core (pytest-xdist)

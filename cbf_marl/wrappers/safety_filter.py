@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -9,7 +10,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from cbf_marl.envs.rendezvous import RendezvousEnv
-from cbf_marl.errors import InvalidArgumentError
+from cbf_marl.errors import GuaranteeWarning, InvalidArgumentError
 from cbf_marl.params import CBFParams
 from cbf_marl.shield import CBFShield, sampled_params
 
@@ -109,6 +110,15 @@ class SafetyFilter(BaseParallelWrapper):
         if isinstance(neighbors, np.ndarray) and neighbors.shape[-2:] != (n_agents, n_agents):
             raise InvalidArgumentError(
                 f"neighbors: a mask must be ({n_agents}, {n_agents}), got shape {neighbors.shape}"
+            )
+        delay = base.scenario.control_delay
+        if delay and "predict_delay" not in shield_options:
+            warnings.warn(
+                f"the env delays every command by control_delay={delay} steps and the filter puts its rows on "
+                "the present state, where no guarantee holds; predict_delay=True puts them on the state the "
+                "command will meet (Theorem 2-K), predict_delay=False keeps the paper's filter without this warning",
+                GuaranteeWarning,
+                stacklevel=2,
             )
         shield = CBFShield(scheme, params, **shield_options)
         super().__init__(env)
