@@ -136,7 +136,7 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
 def shield(
     positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, t_gain, sampled, gamma, r_s, mass, radius,
     own_a, own_b, own_mask, lim_a, lim_b, order, sorted_keys, cells, n_y, tol, fallback, weight, brake_gain,
-    u_out, empty, feasible, least, n_rows, n_active, margin, env_margin,
+    u_out, empty, feasible, least, n_rows, n_active, margin, env_margin, brake_violation,
 ):  # fmt: skip
     """Rows and QP of every robot of every env, fused (no ``(B, N, N)`` temporaries).
 
@@ -160,7 +160,9 @@ def shield(
     least violation needs HiGHS; then it is left to the caller (``empty``).
     Outputs: ``u_out``, ``empty`` (left to the caller), ``feasible``, ``least`` (the least
     worst violation of the unit rows, 0 where the polygon is not empty), ``n_rows``,
-    ``n_active``, ``margin`` (``min_k (b_k - a_k . u)`` in unscaled units), and, when
+    ``n_active``, ``margin`` (``min_k (b_k - a_k . u)`` in unscaled units),
+    ``brake_violation`` (the worst violation of the unit rows by the brake input, the
+    certificate of Theorem 2: ``<= tol`` where it holds), and, when
     ``env_margin`` has length B (N <= BLOCK: a block holds whole envs), each env's lowest (10)
     on the true state with ``u_out`` (:func:`env_centralized_margin`), in the same parallel
     region (one thread wake-up per step fewer).
@@ -270,6 +272,10 @@ def shield(
                 ay[m] = lim_a[q, 1]
                 bb[m] = lim_b[q]
                 m += 1
+            worst = -np.inf  # the certificate: how far the brake input is past the robot's rows
+            for k in range(m):
+                worst = max(worst, violation(ax[k], ay[k], bb[k], -brake_gain * vix, -brake_gain * viy))
+            brake_violation[e, i] = worst
             ux, uy, found = project(ax, ay, bb, m, u_nom[e, i, 0], u_nom[e, i, 1], taken, excess)
             feasible[e, i] = found
             least[e, i] = 0.0

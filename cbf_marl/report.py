@@ -42,6 +42,7 @@ FIELDS: tuple[str, ...] = (
     "in_safe_set",
     "u_limit",
     "clipped",
+    "certified",
 )
 """The names of the report, in every view (``cbf_`` before each in the flat one)."""
 
@@ -78,6 +79,9 @@ class ShieldReport:
         u_limit: the largest ``|u|`` the robot's input limit in force admits (``u_max``; ``inf``
             without one).
         clipped: the robot's fallback input left the limit and was scaled onto it this step.
+        certified: Theorem 2's certificate held for the robot this step, on what it sensed (its
+            brake input satisfied every one of its rows within ``tol``): the state was where the
+            guarantee holds; False shows when a condition of it was left. At reset: ``in_safe_set``.
     """
 
     feasible: np.ndarray
@@ -97,6 +101,7 @@ class ShieldReport:
     in_safe_set: np.ndarray
     u_limit: np.ndarray
     clipped: np.ndarray
+    certified: np.ndarray
 
     @classmethod
     def at_reset(cls, min_h: np.ndarray, u_limit: np.ndarray | float = math.inf) -> ShieldReport:
@@ -112,6 +117,7 @@ class ShieldReport:
             no_solution_steps=full(shape, 0), first_no_solution_time=full(shape, math.nan),
             cost_ratio=full(shape, math.nan), min_h=min_h, in_safe_set=min_h >= 0.0,
             u_limit=np.broadcast_to(np.asarray(u_limit, dtype=float), shape).copy(), clipped=full(shape, False),
+            certified=min_h >= 0.0,
         )  # fmt: skip
 
     def columns(self, env: int | None = None) -> list[list]:

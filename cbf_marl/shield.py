@@ -104,6 +104,11 @@ class ShieldOutput:
     clipped: np.ndarray | None = None
     """``(B, N)`` robots whose fallback input left ``u_max``'s limit and was scaled onto it
     (None: none this step)."""
+    certified: np.ndarray | None = None
+    """``(B, N)`` bool: Theorem 2's certificate held for the robot this step, on what it sensed:
+    its brake input ``-brake_gain v_i`` satisfied every one of its rows (within ``tol``), so the
+    state was where the theorem guarantees a solution (False: a condition was left, e.g. a pair
+    outside its safe set, a speed outside the speed set, or a scheme the brake does not certify)."""
     centralized_margin: np.ndarray | None = None
     """``(B,)`` each env's lowest (10) over its pairs (within the sensing radius) with ``u`` on
     the true state, when the compiled shield computed it with the inputs (at most 64 robots);
@@ -463,7 +468,13 @@ class CBFShield:
         result = self._solve(u_nominal, rows)
         u = u_nominal if self.scheme == "none" else result.u
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
-        return ShieldOutput(u, u_nominal, result, _margin(rows, u), fallback_used, constraints=rows)
+        out = ShieldOutput(u, u_nominal, result, _margin(rows, u), fallback_used, constraints=rows)
+        out.certified = _brake_violation(rows, self._brake(sensed)) <= self.tol
+        return out
+
+    def _brake(self, sensed: Sensed) -> np.ndarray:
+        """``(B, N, 2)`` the certificate of Theorem 2 (2-D, 2-O, 2-U): every robot's brake input."""
+        return -self.policy.brake_gain * sensed.v_self
 
     def _call_centralized(self, sensed: Sensed, u_nominal: np.ndarray, warm: WarmStart | None) -> ShieldOutput:
         """One QP per env; every robot of an env shares its feasibility and status. The margin
@@ -477,6 +488,8 @@ class CBFShield:
         )  # fmt: skip
         out = ShieldOutput(ref.u, u_nominal, result, ref.margin, ~feasible, build=lambda: self.constraints(sensed))
         out.reference = ref
+        # every pair's (10-D) holds at the brake inputs where both robots' shares do (measure_scheme's rows)
+        out.certified = _brake_violation(out.constraints, self._brake(sensed)) <= self.tol
         return out
 
     def _call_fused(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput | None:
@@ -493,7 +506,7 @@ class CBFShield:
         )  # fmt: skip
         if step is None:
             return None
-        u, empty, feasible, max_violation, n_rows, n_active, margin, env_margin = step
+        u, empty, feasible, max_violation, n_rows, n_active, margin, env_margin, brake_violation = step
         if empty.any():  # polygons the back end left: exact least violation and fallback
             env_idx, robot_idx = np.nonzero(empty)
             rows = self._rows(sensed, env_idx, robot_idx, own)
@@ -512,7 +525,19 @@ class CBFShield:
         result = qp.QPResult.build(u, feasible, max_violation, n_rows, n_active, self.on_infeasible)
         out = ShieldOutput(u, u_nominal, result, margin, ~feasible, build=lambda: self.constraints(sensed))
         out.centralized_margin = env_margin
+        if brake_violation is None:  # a back end without the certificate: from the rows
+            brake_violation = _brake_violation(out.constraints, self._brake(sensed))
+        out.certified = brake_violation <= self.tol
         return out
+
+
+def _brake_violation(rows: Constraints, brake: np.ndarray) -> np.ndarray:
+    """``(..., N)`` the worst violation of each robot's rows, each scaled to a unit normal, by
+    its brake input ``brake (..., N, 2)`` (``-inf`` with no rows): the composed path's
+    counterpart of the compiled kernel's ``brake_violation``."""
+    size = norm(rows.a)
+    excess = violation(rows.a[..., 0], rows.a[..., 1], rows.b, brake[..., None, 0], brake[..., None, 1])
+    return np.where(rows.mask, excess / np.where(size > 0.0, size, 1.0), -np.inf).max(axis=-1, initial=-np.inf)
 
 
 def _margin(rows: Constraints, u: np.ndarray) -> np.ndarray:
@@ -617,6 +642,7 @@ class ShieldedEngine:
             cost_ratio=np.repeat(ratio[:, None], shape[1], axis=1), min_h=start_h, in_safe_set=start_h >= 0.0,
             u_limit=np.broadcast_to(shield.input_bound(shape[1]), shape).copy(),
             clipped=np.zeros(shape, dtype=bool) if out.clipped is None else out.clipped,
+            certified=out.certified,
         )  # fmt: skip
 
     def _measure_cost(self, sensed: Sensed, u_nominal: np.ndarray, out: ShieldOutput) -> None:

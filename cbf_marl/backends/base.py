@@ -90,6 +90,8 @@ class FusedStep(NamedTuple):
         margin: ``(B, N)`` ``min_k (b_k - a_k . u)`` in the rows' own units (``inf`` with none).
         env_margin: ``(B,)`` each env's lowest (10) with ``u`` on the true state (pairs within
             the radius), or None when the back end did not compute it with the step.
+        brake_violation: ``(B, N)`` the worst violation of each robot's unit rows by the brake
+            input ``-brake_gain v_i`` (Theorem 2's certificate; ``-inf`` with no rows), or None.
     """
 
     u: np.ndarray
@@ -100,6 +102,7 @@ class FusedStep(NamedTuple):
     n_active: np.ndarray
     margin: np.ndarray
     env_margin: np.ndarray | None
+    brake_violation: np.ndarray | None = None
 
 
 class Advanced(NamedTuple):

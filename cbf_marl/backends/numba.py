@@ -132,6 +132,7 @@ class NumbaBackend:
         n_active = np.empty((n_envs, n_agents), dtype=np.int64)
         margin = np.empty((n_envs, n_agents))
         env_margin = np.empty(n_envs if n_agents <= _compiled.BLOCK else 0)
+        brake_violation = np.empty((n_envs, n_agents))
         cells, candidates = _NO_GRID, n_agents
         if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
             cells, candidates = grid(positions, radius), min(n_agents, 32)  # about the neighbours in 3 x 3 cells
@@ -142,10 +143,10 @@ class NumbaBackend:
             float(radius), *(_NO_OWN if own_rows is None else map(np.ascontiguousarray, own_rows)),
             *(shared_rows or _NO_LIMITS), *cells,
             float(policy.tol), policy.code, float(policy.weight), float(policy.brake_gain),
-            u, empty, feasible, least, n_rows, n_active, margin, env_margin,
+            u, empty, feasible, least, n_rows, n_active, margin, env_margin, brake_violation,
         )  # fmt: skip
         env_margin_out = env_margin if env_margin.size else None
-        return FusedStep(u, empty, feasible, least, n_rows, n_active, margin, env_margin_out)
+        return FusedStep(u, empty, feasible, least, n_rows, n_active, margin, env_margin_out, brake_violation)
 
     def nearest_distance(self, positions):
         (flat,) = _flat(positions)

@@ -79,6 +79,7 @@ class SafetyFilter(BaseParallelWrapper):
     | in_safe_set | ``min_h >= 0``: Theorem 2's invariance starts from states where every pair has ``h >= 0`` |
     | u_limit | the largest ``|u|`` the robot's input limit admits (``u_max``; inf without one) |
     | clipped | its fallback input left the limit and was scaled onto it this step |
+    | certified | its brake input satisfied all its rows this step (Theorem 2's certificate held) |
 
     After ``reset`` the same keys hold the values of a robot with nothing to do yet (feasible,
     no rows, no correction) and the start's ``min_h``; from states outside the safe set robots
