@@ -69,6 +69,19 @@ def grid(quick: bool) -> list[tuple[str, str, dict, dict]]:
         both = {**base, "position_noise": 0.002, "noise": "bounded", "control_delay": 2}
         rows.append((where, "bounded noise 0.002 m + delay 2, both declared", both,
                      {"noise_bound": (0.002, 0.0), "predict_delay": True}))  # fmt: skip
+    robots = [("robot_2d", {}), ("robot_2d_crossing", {"liveness": "roundabout"})]
+    if quick:
+        robots = robots[:1]
+    for name, live in robots:  # Section 6's robots in 2D, the LiDAR's noise as a bound (0.01 m, 0.02 m/s)
+        bounded = {"noise": "bounded"}
+        told = {**live, "noise_bound": (0.01, 0.02)}
+        rows.append((name, "LiDAR noise, untold", bounded, dict(live)))
+        rows.append((name, "LiDAR noise, noise_bound", bounded, told))
+        rows.append((name, "LiDAR noise + delay 1, untold", {**bounded, "control_delay": 1}, dict(live)))
+        rows.append((name, "LiDAR noise + delay 1, both declared", {**bounded, "control_delay": 1},
+                     {**told, "predict_delay": True}))  # fmt: skip
+        rows.append((name, "LiDAR noise + delay 3, both declared", {**bounded, "control_delay": 3},
+                     {**told, "predict_delay": True}))  # fmt: skip
     return rows
 
 

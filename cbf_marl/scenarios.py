@@ -471,6 +471,65 @@ class RobotExperiment(Scenario):
         return line_state(self.n_agents, self.gap, self.speed, self.goal)
 
 
+ROBOT_PARAMS = dict(gamma=0.3, t_c=0.1, r_s=0.4)
+"""Section 6's CBF parameters (the real robots): gamma = 0.3, T_c = 0.1, r_s = 0.4 m."""
+
+
+def circle_toward(n_agents: int, radius: float, speed: float, centre, first: float = 0.0):
+    """``(positions, velocities)`` of robots evenly on a circle of ``radius`` about ``centre``,
+    from angle ``first``, each moving at ``speed`` toward the centre."""
+    angle = first + 2.0 * np.pi * np.arange(n_agents) / n_agents
+    out = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    return radius * out + np.asarray(centre), -speed * out
+
+
+@dataclass(frozen=True)
+class Robot2D(Scenario):
+    """Section 6's robots in 2D, without the guide rails (the paper's stated future work):
+    omni-wheel robots at 10 Hz, r_s = 0.4 m, T_c = 0.1, gamma = 0.3, the rail experiment's
+    speeds, push and LiDAR noise. Robot 0 stands at the centre; the others start evenly on a
+    circle of radius ``gap``, each at ``speed`` toward it with the constant push of 50 mm/s^2
+    toward it (``push_deadband`` keeps robot 0's push 0): Fig. 9's squeeze, from every side.
+    Success: the rendezvous (every robot within ``r_s (1 + sqrt(N))`` of the centre, slow).
+
+    The paper gives no acceleration limit; with its ``T_c`` the brake input of Theorem 2 is
+    ``6.9 v`` (``brake_gain`` 6.87 1/s at ``dt = T_c``), so a filter with ``u_max`` needs
+    ``u_max >= 2.1`` m/s^2 for the start's 0.3 m/s to lie in the speed set (a smaller ``u_max``
+    is refused at reset, naming the robot and the speed it allows).
+
+    Attributes:
+        gap: starting distance of the outer robots from the centre robot, m (default 1.5, as
+            ``robot_experiment``).
+        speed: their initial speed toward it, m/s (paper: 0.3).
+    """
+
+    name = "robot_2d"
+
+    n_agents: int = 4
+    dt: float = 0.1
+    max_cycles: int = 200
+    cbf: CBFParams = field(default_factory=lambda: CBFParams(**ROBOT_PARAMS))
+    k: float = 0.0
+    c: float = 0.0
+    push: float = 0.05
+    push_deadband: float = 0.2
+    position_perturbation: float = 0.01
+    position_noise: float = 0.01
+    velocity_noise: float = 0.02
+    gap: float = 1.5
+    speed: float = 0.3
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_positive("gap", self.gap)
+        check_number("speed", self.speed, minimum=0.0)
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        outer_p, outer_v = circle_toward(self.n_agents - 1, self.gap, self.speed, self.goal)
+        positions = np.concatenate([np.asarray(self.goal, dtype=float)[None], outer_p])
+        return positions, np.concatenate([np.zeros((1, 2)), outer_v])
+
+
 @dataclass(frozen=True)
 class CustomScenario(Scenario):
     """A user-defined scenario from explicit initial positions and velocities ``(N, 2)``."""
@@ -566,6 +625,48 @@ class AntipodalSwap(GoalScenario):
         angle = 2.0 * np.pi * np.arange(self.n_agents) / self.n_agents
         positions = self.circle_radius * np.stack([np.cos(angle), np.sin(angle)], axis=-1) + np.asarray(self.goal)
         return positions, np.zeros((self.n_agents, 2))
+
+    def nominal_goals(self) -> np.ndarray:
+        positions, _ = self.nominal_state()
+        return 2.0 * np.asarray(self.goal) - positions
+
+
+@dataclass(frozen=True)
+class Robot2DCrossing(GoalScenario):
+    """Section 6's robots in 2D crossing: N robots evenly on a circle of radius ``gap``, each
+    starting at ``speed`` toward the opposite point, its goal, with a gentle critically damped
+    PD input toward it (k = 0.1, c = 0.6; the paper's robots had a constant push, which never
+    stops them): every path crosses the centre. r_s = 0.4 m, T_c = 0.1, gamma = 0.3, 10 Hz, the
+    LiDAR's noise (as :class:`Robot2D`). Success: every robot within r_s of its goal, slow.
+
+    Attributes:
+        gap: circle radius, m (default 3: the liveness methods act on robots farther than
+            5 r_s = 2 m from their goals, so robots jammed at the centre of a smaller circle get
+            no help from them).
+        speed: initial speed toward the goal, m/s (default 0.3).
+    """
+
+    name = "robot_2d_crossing"
+
+    n_agents: int = 4
+    dt: float = 0.1
+    max_cycles: int = 600
+    cbf: CBFParams = field(default_factory=lambda: CBFParams(**ROBOT_PARAMS))
+    k: float = 0.1
+    c: float = 0.6
+    position_perturbation: float = 0.01
+    position_noise: float = 0.01
+    velocity_noise: float = 0.02
+    gap: float = 3.0
+    speed: float = 0.3
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_positive("gap", self.gap)
+        check_number("speed", self.speed, minimum=0.0)
+
+    def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return circle_toward(self.n_agents, self.gap, self.speed, self.goal)
 
     def nominal_goals(self) -> np.ndarray:
         positions, _ = self.nominal_state()
@@ -874,6 +975,8 @@ SCENARIOS: dict[str, type[Scenario]] = {
     "paper_1d": Paper1D,
     "paper_2d": Paper2D,
     "robot_experiment": RobotExperiment,
+    "robot_2d": Robot2D,
+    "robot_2d_crossing": Robot2DCrossing,
     "antipodal_swap": AntipodalSwap,
     "random_goals": RandomGoals,
     "crossing_flows": CrossingFlows,

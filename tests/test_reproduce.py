@@ -13,7 +13,7 @@ EXPECTED_FILES = [
     "fig10_11_bounds_robot_experiment.csv", "fig12_13_closest_approach.png", "robot_experiment_noise.csv",
     "table3.csv", "table3.md", "fig5_7_centralized_margin.png", "fig5_7_decentralized_margin.png",
     "sensitivity.csv", "sensitivity.md", "perturbation.csv", "perturbation_fit.csv",
-    "robot_experiment_effects.csv", "fig12_13_robot_effects.png", "report.md", "summary.json",
+    "robot_experiment_effects.csv", "fig12_13_robot_effects.png", "fig12_13_robot_2d.png", "report.md", "summary.json",
     "cost_of_decentralization.csv", "cost_of_decentralization.md", "cost_of_decentralization.png",
 ]  # fmt: skip
 
@@ -133,8 +133,11 @@ def test_perturbation_and_robot_effect_tables(tiny_run):
     report = (out / "report.md").read_text()
     headings = ["Which reading of the speed-ratio scheme", "Uncertainty", "The perturbation the paper did not state"]
     headings.append("The cost of decentralization (not in the paper)")
-    for heading in [*headings, "What real robots add", "fig5_7_decentralized_margin.png"]:
+    for heading in [*headings, "What real robots add", "fig5_7_decentralized_margin.png", "Figs. 12-13 in 2D"]:
         assert heading in report
+    in_2d = summary["robot_2d"]  # the paper's squeeze without the rails: only the symmetric split loses solutions
+    assert in_2d["asymmetric"]["no_solution_steps"] == 0 < in_2d["symmetric"]["no_solution_steps"]
+    assert f"{in_2d['symmetric']['closest_approach']:.4f} m" in report
 
 
 @pytest.mark.slow

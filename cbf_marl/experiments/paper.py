@@ -24,7 +24,7 @@ import numpy as np
 
 from cbf_marl import _compiled, backends
 from cbf_marl.experiments.executors import Chunk, chunk_seeds, concatenate, episode_chunks
-from cbf_marl.experiments.paper_line import figures_1d, figures_robot_experiment, robot_effects
+from cbf_marl.experiments.paper_line import figures_1d, figures_robot_2d, figures_robot_experiment, robot_effects
 from cbf_marl.experiments.paper_plots import plot_cost, plot_margins
 from cbf_marl.experiments.paper_report import report_markdown, sweep_markdown
 from cbf_marl.experiments.paper_setup import (
@@ -369,10 +369,11 @@ def reproduce(config: ReproduceConfig) -> dict:
     meanwhile = _Meanwhile()
 
     def figures(_results: dict) -> None:
-        progress.say("Figs. 2-3 (paper_1d) and 10-13 (robot_experiment: sensing noise, delay, lag, saturation)")
+        progress.say("Figs. 2-3 (paper_1d), 10-13 (robot_experiment: noise, delay, lag, saturation) and 12-13 in 2D")
         parts["paper_1d"] = figures_1d(out, seed=config.seed, compute=config.run.compute)
         parts["robot_experiment"] = figures_robot_experiment(out, seed=config.seed, compute=config.run.compute)
         parts["robot_effects"] = robot_effects(out, seed=config.seed, compute=config.run.compute)
+        parts["robot_2d"] = figures_robot_2d(out, seed=config.seed, compute=config.run.compute)
 
     def tables(results: dict) -> None:
         progress.say("Table 3 is in: writing it and Figs. 5-7")
@@ -412,7 +413,7 @@ def reproduce(config: ReproduceConfig) -> dict:
         results = config.run.run(chunks, out / "chunks", executor=executor, on_result=progress, meanwhile=meanwhile)
     meanwhile(results)  # what is left (all of it when every chunk was resumed)
     progress.say(f"writing report.md to {out}")
-    order = ("paper_1d", "robot_experiment", "robot_effects", "table3", "decentralized_below_zero",
+    order = ("paper_1d", "robot_experiment", "robot_effects", "robot_2d", "table3", "decentralized_below_zero",
              "cost_of_decentralization", "sensitivity", "perturbation_fit")  # fmt: skip
     summary: dict = {"config": config_record(config), **{key: parts[key] for key in order if key in parts}}
     summary["run_time_s"] = time.perf_counter() - started

@@ -21,7 +21,7 @@ from cbf_marl.params import collision_limit
 from cbf_marl.scenarios import Scenario, make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine
 
-__all__ = ["bounds_run", "figures_1d", "figures_robot_experiment", "robot_effects"]
+__all__ = ["bounds_run", "figures_1d", "figures_robot_2d", "figures_robot_experiment", "robot_effects"]
 
 
 # ----------------------------------------------------------------------------- 1D (Figs. 2-3)
@@ -154,6 +154,56 @@ def figures_robot_experiment(out: Path, seed: int = 0, compute: str = "auto") ->
             )
     write_csv(out / "robot_experiment_noise.csv", noise_rows, list(noise_rows[0]))
     summary["noise_sweep"] = noise_rows
+    return summary
+
+
+def figures_robot_2d(out: Path, seed: int = 0, compute: str = "auto") -> dict[str, Any]:
+    """Figs. 12-13 in 2D (the paper's future work): Section 6's robots without the rails
+    (``robot_2d``: the centre robot squeezed by three, with the LiDAR's noise), symmetric beside
+    asymmetric, as the paper's filter (its rows (10), no liveness method): each scheme's paths
+    with the robots drawn at the closest approach, and the centre robot's closest approach."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenario = make_scenario("robot_2d")
+    r_s = scenario.cbf.r_s
+    fig, axes = plt.subplots(2, 2, figsize=(10, 8.6), gridspec_kw={"height_ratios": [2.2, 1]})
+    summary: dict[str, Any] = {}
+    for col, scheme in enumerate(("symmetric", "asymmetric")):
+        engine = RendezvousEngine(scenario, 1, compute=compute)
+        shielded = ShieldedEngine(engine, CBFShield(scheme, scenario.cbf, compute=compute))
+        shielded.reset([seed])
+        paths, gaps, infeasible = [engine.positions[0].copy()], [], 0
+        for _ in range(scenario.max_cycles):
+            result, out_step = shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
+            assert out_step is not None  # the engine has a shield
+            paths.append(engine.positions[0].copy())
+            gaps.append(result.nearest_distance[0, 0])  # the centre robot, between the samples too
+            infeasible += int((~out_step.result.feasible[0]).sum())
+        path, gap = np.asarray(paths), np.asarray(gaps)
+        k = int(np.argmin(gap))
+        ax = axes[0, col]
+        for i in range(scenario.n_agents):
+            ax.plot(path[:, i, 0], path[:, i, 1], lw=1)
+            ax.add_patch(plt.Circle(tuple(path[k + 1, i]), r_s / 2, fill=False, color=f"C{i}"))
+        ax.set_aspect("equal")
+        ax.set_title(f"{scheme}: closest approach {gap[k]:.3f} m at t = {(k + 1) * scenario.dt:.1f} s")
+        ax.grid(alpha=0.3)
+        ax = axes[1, col]
+        ax.plot(np.arange(1, gap.size + 1) * scenario.dt, gap, color="black")
+        ax.axhline(r_s, color="tab:red", ls="--", label="r_s")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("centre robot to nearest (m)")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        summary[scheme] = {"closest_approach": float(gap.min()), "no_solution_steps": infeasible,
+                           "positions_at_closest": path[k + 1].tolist()}  # fmt: skip
+    fig.suptitle(f"robot_2d: Section 6's robots without the rails, {scenario.n_agents} robots (Figs. 12, 13 in 2D)")
+    fig.tight_layout()
+    fig.savefig(out / "fig12_13_robot_2d.png", dpi=110)
+    plt.close(fig)
     return summary
 
 

@@ -161,6 +161,31 @@ def _robot_experiment_section(summary: dict, config: ReproduceConfig) -> list[st
         "",
         *_robot_effect_findings(summary["robot_effects"], rex.cbf.r_s),
         "",
+        *_robot_2d_section(summary, config),
+    ]
+
+
+def _robot_2d_section(summary: dict, config: ReproduceConfig) -> list[str]:
+    """Figs. 12-13 in 2D: the paper's robots without the rails (its stated future work)."""
+    if "robot_2d" not in summary:  # a summary from before the 2D figure
+        return []
+    run = summary["robot_2d"]
+    robots: Any = make_scenario("robot_2d")
+    return [
+        "### Figs. 12-13 in 2D (the paper's future work)",
+        "",
+        f"`robot_2d`: the same robots and parameters without the rails, the centre robot squeezed by "
+        f"{robots.n_agents - 1} robots that start {robots.gap} m away at {robots.speed} m/s from every side, "
+        f"the same noise (seed {config.seed}; the paper's rows (10)).",
+        "",
+        *(
+            f"- {scheme}: closest approach of the centre robot {run[scheme]['closest_approach']:.4f} m, "
+            f"{run[scheme]['no_solution_steps']} no-solution robot-steps."
+            for scheme in ("symmetric", "asymmetric")
+        ),
+        "",
+        "![robot_2d](fig12_13_robot_2d.png)",
+        "",
     ]
 
 
