@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cbf_marl import backends
+from cbf_marl import backends, unicycle
 from cbf_marl._formulas import double_integrator
 from cbf_marl._validation import as_float_array, check_count
 from cbf_marl.cbf import norm
@@ -149,6 +149,8 @@ class RendezvousEngine:
         self._commands = np.zeros((self.n_envs, scenario.control_delay, self.n_agents, 2))
         self._actuator = np.zeros(shape)
         self._sensed: Sensed | None = None
+        self.headings = np.zeros(shape[:2])
+        """``(B, N)`` each robot's heading, rad (``look_ahead > 0``: differential-drive robots; else 0)."""
 
     # ------------------------------------------------------------------ sizes
 
@@ -182,10 +184,12 @@ class RendezvousEngine:
     @property
     def state_dim(self) -> int:
         """Length of :meth:`state`: positions (N x 2), velocities (N x 2), the goals (N x 2, only
-        where the scenario has per-robot goals), then the step count."""
+        where the scenario has per-robot goals), the headings (N, differential-drive robots only),
+        then the step count, then the obstacles."""
         obstacles = self.scenario.obstacles
         extra = 0 if obstacles is None else obstacles.state().size
-        return (6 if self.scenario.per_robot_goals else 4) * self.n_agents + 1 + extra
+        headings = self.n_agents if self.scenario.look_ahead else 0
+        return (6 if self.scenario.per_robot_goals else 4) * self.n_agents + headings + 1 + extra
 
     # ------------------------------------------------------------------ reset
 
@@ -251,6 +255,9 @@ class RendezvousEngine:
         if self.scenario.obstacles is not None:  # no start, and no goal, within an obstacle's clearance
             self.scenario.obstacles.check_start(self.positions[ids], self.scenario.cbf)
             self.scenario.obstacles.check_start(self.goals[ids], self.scenario.cbf, what="goals")
+        if self.scenario.look_ahead:  # differential drive: along the start's velocity, else toward the goal
+            self.headings = self.headings.copy()
+            self.headings[ids] = unicycle.initial_headings(self.velocities[ids], self.goals[ids] - self.positions[ids])
         self.steps[ids] = 0
         self._commands[ids] = 0.0
         self._actuator[ids] = 0.0
@@ -344,12 +351,15 @@ class RendezvousEngine:
         row-major: ``x_0, y_0, x_1, ...``), velocities (N x 2), every robot's goal (N x 2) where
         the scenario has per-robot goals (:attr:`~cbf_marl.scenarios.Scenario.per_robot_goals`;
         the rendezvous point is the same in every episode, so the rendezvous scenarios leave it
-        out), then the step count, then, in a scenario with obstacles, the obstacles
+        out), the headings (N) of differential-drive robots (``look_ahead > 0``), then the step
+        count, then, in a scenario with obstacles, the obstacles
         (:meth:`~cbf_marl.sources.Obstacles.state`: every disc ``x, y, r``, every segment
         ``x0, y0, x1, y1``, the box ``x_min, y_min, x_max, y_max``)."""
         parts = [self.positions.reshape(self.n_envs, -1), self.velocities.reshape(self.n_envs, -1)]
         if self.scenario.per_robot_goals:
             parts.append(self.goals.reshape(self.n_envs, -1))
+        if self.scenario.look_ahead:
+            parts.append(self.headings)
         parts.append(self.steps[:, None].astype(np.float64))
         if self.scenario.obstacles is not None:  # the obstacles, the same in every env (Obstacles.state)
             layout = self.scenario.obstacles.state()
@@ -389,6 +399,8 @@ class RendezvousEngine:
                 f"env(s) {envs[:10]} to infinity at step {int(self.steps.max()) + 1}; the step was not taken"
             )
         before = self.positions, self.velocities, self._goal_distance
+        if sc.look_ahead:  # the heading follows the point's velocity through the step
+            self.headings = unicycle.heading_after(self.headings, before[1], inputs / sc.cbf.mass, sc.look_ahead, sc.dt)
         self.positions, self.velocities = after.positions, after.velocities
         self.steps += 1
         self._sensed = None
@@ -441,6 +453,21 @@ class RendezvousEngine:
             self._actuator += (1.0 - np.exp(-sc.dt / sc.actuator_lag)) * (inputs - self._actuator)
             inputs = self._actuator.copy()
         return self._physical(inputs)
+
+    def axles(self) -> np.ndarray:
+        """``(B, N, 2)`` the robots' bodies: the axles ``look_ahead`` behind the points (the
+        positions themselves for point robots)."""
+        if not self.scenario.look_ahead:
+            return self.positions
+        return unicycle.axle_of(self.positions, self.headings, self.scenario.look_ahead)
+
+    def drive_inputs(self, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(a, alpha)``, each ``(B, N)``: the differential drive's ``(v', omega')`` that give the
+        points the inputs ``inputs (B, N, 2)`` now (:func:`cbf_marl.unicycle.unicycle_input`)."""
+        if not self.scenario.look_ahead:
+            raise InvalidArgumentError("drive_inputs: the scenario's robots are points (look_ahead 0)")
+        w = inputs / self.scenario.cbf.mass
+        return unicycle.unicycle_input(w, self.velocities, self.headings, self.scenario.look_ahead)
 
     def _physical(self, inputs: np.ndarray) -> np.ndarray:
         """What the hardware makes of the actuator's output: saturated at ``input_limit``, and

@@ -150,6 +150,13 @@ class Scenario:
             moves toward the commanded one by ``1 - exp(-dt / lag)`` each step, then is held.
         input_limit: saturation of the applied input, ``|u| <= input_limit`` (None: none); the
             filter does not know it (unlike ``u_max``, which adds rows to the QP).
+        look_ahead: ``l > 0`` makes the robots differential-drive (unicycles with inputs
+            ``(v', omega')``, :mod:`cbf_marl.unicycle`) guarded through the point ``l`` ahead of
+            each axle: every position, velocity and input of the env, the filter and ``r_s``
+            are the points', which the drive's inner loop makes double integrators, and the
+            engine keeps each robot's heading. The bodies' axles stay at least
+            :attr:`body_distance` ``= r_s - 2 l`` apart whenever the points stay ``r_s`` apart
+            (needs ``l < r_s / 2``; not on the rail). 0 (default): point robots.
         obstacles: static obstacles (:class:`~cbf_marl.sources.Obstacles`: discs, walls, an arena
             box) or None. Every filter on this scenario keeps them (their rows join every
             robot's QP), the engine counts the robots that come closer than their clearance
@@ -180,6 +187,7 @@ class Scenario:
     control_delay: int = 0
     actuator_lag: float = 0.0
     input_limit: float | None = None
+    look_ahead: float = 0.0
     obstacles: Obstacles | None = None
 
     def __post_init__(self) -> None:
@@ -212,6 +220,12 @@ class Scenario:
             "actuator_lag",
         ):
             check_number(name, getattr(self, name), minimum=0.0)
+        check_number("look_ahead", self.look_ahead, minimum=0.0)
+        if self.look_ahead and (self.rail or not self.look_ahead < self.cbf.r_s / 2):
+            raise InvalidArgumentError(
+                f"look_ahead must be below r_s / 2 = {self.cbf.r_s / 2:g} m (the bodies' distance r_s - 2 l > 0) "
+                f"and off the rail, got {self.look_ahead!r}{' on the rail' if self.rail else ''}"
+            )
         goal = tuple(float(x) for x in np.asarray(self.goal, dtype=float).reshape(-1))
         if len(goal) != 2 or not all(map(math.isfinite, goal)):
             raise InvalidArgumentError(f"goal must be 2 finite numbers, got {self.goal!r}")
@@ -220,6 +234,12 @@ class Scenario:
     def replace(self, **changes) -> Scenario:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+    @property
+    def body_distance(self) -> float:
+        """The least distance between two robots' axles the filter guarantees, m: ``r_s`` for
+        point robots, ``r_s - 2 look_ahead`` for differential-drive ones."""
+        return self.cbf.r_s - 2.0 * self.look_ahead
 
     @property
     def goal_radius(self) -> float:
@@ -674,6 +694,24 @@ class Robot2DCrossing(GoalScenario):
 
 
 @dataclass(frozen=True)
+class DiffDriveSwap(AntipodalSwap):
+    """The antipodal swap with differential-drive robots of the Robotarium's size: unicycles with
+    acceleration inputs, guarded through the point ``look_ahead`` = 0.05 m ahead of each axle
+    (:mod:`cbf_marl.unicycle`), the points kept ``r_s`` = 0.25 m apart so the axles stay
+    ``body_distance`` = 0.15 m apart (a GRITSbot is 0.11 m across), at 30 Hz (``dt = T_c`` =
+    1/30 s) on a circle of radius 1 m.
+    """
+
+    name = "diff_drive_swap"
+
+    dt: float = 1.0 / 30.0
+    max_cycles: int = 900
+    cbf: CBFParams = field(default_factory=lambda: CBFParams(gamma=1.0, t_c=1.0 / 30.0, r_s=0.25))
+    look_ahead: float = 0.05
+    radius: float | None = 1.0
+
+
+@dataclass(frozen=True)
 class DrawnGoalScenario(GoalScenario):
     """Base of the scenarios whose starts and goals are drawn anew in every episode by
     ``_draw(rng)`` (starts first, then goals, from the episode's generator)."""
@@ -978,6 +1016,7 @@ SCENARIOS: dict[str, type[Scenario]] = {
     "robot_2d": Robot2D,
     "robot_2d_crossing": Robot2DCrossing,
     "antipodal_swap": AntipodalSwap,
+    "diff_drive_swap": DiffDriveSwap,
     "random_goals": RandomGoals,
     "crossing_flows": CrossingFlows,
     "doorway": Doorway,
