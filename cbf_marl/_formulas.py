@@ -316,10 +316,23 @@ HOLD_SCREEN = 1e-9
 
 def held_screen(known, reach):
     """The squared end distance beyond which a pair cannot come within ``sqrt(known)`` during a
-    held step in which no robot strays more than ``reach / 2`` from its end position: the pair's
-    distance stays above its end distance less ``reach``. With the margin
-    :data:`HOLD_SCREEN`, a pair past it has its computed closest approach above ``known``."""
-    return (np.sqrt(known) * (1.0 + HOLD_SCREEN) + reach) ** 2
+    held step in which its two robots stray at most ``reach`` in all from their end positions
+    (:func:`held_stray`): the pair's distance stays above its end distance less ``reach``. With the
+    margin :data:`HOLD_SCREEN`, a pair past it has its computed closest approach above ``known``."""
+    return held_screen_root(np.sqrt(known), reach)
+
+
+def held_screen_root(root, reach):
+    """:func:`held_screen` of ``known = root^2``, for a caller that has the root."""
+    return (root * (1.0 + HOLD_SCREEN) + reach) ** 2
+
+
+def held_stray(vx, vy, ux, uy, mass, dt):
+    """The farthest a robot at velocity ``v`` with input ``u`` held is from its end position
+    during the step: going back from the end, ``|p(t) - p(dt)| <= |v_end| s + |u/m| s^2 / 2`` with
+    ``s = dt - t``, so at most ``|v + (u/m) dt| dt + |u/m| dt^2 / 2``."""
+    ax, ay = ux / mass, uy / mass
+    return distance(vx + ax * dt, vy + ay * dt) * dt + distance(ax, ay) * (0.5 * dt * dt)
 
 
 HOLD_BISECTIONS = 48

@@ -74,6 +74,11 @@ def pair_value(positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gam
     return d, pair_condition(du, nx, ny, vx, vy, ux, uy, bend, t_c, t_gain, gamma, r_s, mass)
 
 
+def gap_squared(positions, e, i, j):
+    """The squared distance between robots i and j of env e."""
+    return squared_distance(positions[e, j, 0] - positions[e, i, 0], positions[e, j, 1] - positions[e, i, 1])
+
+
 def gap(positions, e, i, j):
     """Distance between robots i and j of env e; ``inf`` for the robot itself."""
     if j == i:
@@ -174,6 +179,7 @@ def shield(
     norm = 2.0 * t_gain / mass
     noisy = p_noise.shape[0] > 0
     use_grid = order.shape[0] > 0
+    outside = radius * radius * (1.0 + 1e-9)  # surely beyond the radius (inf: every robot)
     n_robots = n_envs * n_agents
     with_margin = env_margin.shape[0] > 0
     # the rows' pair terms are the true state's without noise, every robot a candidate: (10) can reuse them
@@ -208,11 +214,13 @@ def shield(
             pix = positions[e, i, 0]
             piy = positions[e, i, 1]
             n_c = 0
-            if use_grid:
+            if use_grid:  # (no noise) the candidates within the radius: the others get no row
                 for q in range(3):
                     start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
                     for s in range(start, stop):
                         j = order[e, s]
+                        if gap_squared(positions, e, i, j) > outside:
+                            continue
                         cj[n_c] = j
                         cpx[n_c] = positions[e, j, 0] - pix
                         cpy[n_c] = positions[e, j, 1] - piy
@@ -695,8 +703,12 @@ def centralized_margin_near(
     per_robot,
 ):  # fmt: skip
     """(10) over the pairs closer than ``radius``, found in a grid of cell size >= radius
-    (:func:`cbf_marl._compiled.grid`): ``per_robot (B, N)`` gets robot i's lowest over its pairs."""
+    (:func:`cbf_marl._compiled.grid`): ``per_robot (B, N)`` gets robot i's lowest over its pairs
+    with the robots ``j > i``, so each pair once (the value of a pair does not depend on its
+    order: negating ``p``, ``v`` and ``u`` negates every term exactly), and the least over an
+    env's robots is the env's lowest (10)."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
+    outside = radius * radius * (1.0 + 1e-9)  # surely beyond the radius: no frame to compute
     for r in prange(n_envs * n_agents):
         e = r // n_agents
         i = r - e * n_agents
@@ -705,7 +717,7 @@ def centralized_margin_near(
             start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
             for s in range(start, stop):
                 j = order[e, s]
-                if j != i:
+                if j > i and gap_squared(positions, e, i, j) <= outside:
                     d, value = pair_value(
                         positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gamma, r_s, mass
                     )
@@ -815,6 +827,8 @@ def advance(
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     with_pairs = nearest.shape[0] > 0
     for e in prange(n_envs):
+        stray = np.empty(n_agents)  # env_nearest_held's scratch
+        root = np.empty(n_agents)
         done = True
         ok = True
         for i in range(n_agents):
@@ -831,7 +845,7 @@ def advance(
         success[e] = done
         finite[e] = ok
         if with_pairs:
-            env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, nearest)
+            env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, nearest, stray, root)
 
 
 def env_nearest(positions, e, out):
@@ -897,13 +911,18 @@ def held_closest(positions, velocities, inputs, mass, dt, limit, env_idx, robot_
                 out[k, j] = np.sqrt(held_squared_minimum(px, py, vx, vy, ax, ay, dt))
 
 
-def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out):
+def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out, stray, root):
     """``out[e, i]``: robot i's closest approach to any other robot of env e over the held step:
     the squared distances at the step's end (each pair once), then the exact minimum between the
-    samples for the pairs that may come closer (:func:`held_pair`), one square root per robot."""
+    samples for the pairs that may come closer (:func:`held_pair`), one square root per robot.
+    A pair goes to :func:`held_pair` only where its end distance is within each robot's nearest
+    end distance (``root``) plus how far the two stray during the step (``stray``,
+    :func:`held_stray`), :func:`held_screen_root`: past it, :func:`held_pair` would return what is
+    known, so the result is the same; ``stray``, ``root``: ``(N,)`` scratch."""
     n_agents = new_p.shape[1]
     for i in range(n_agents):
         out[e, i] = np.inf
+        stray[i] = held_stray(velocities[e, i, 0], velocities[e, i, 1], inputs[e, i, 0], inputs[e, i, 1], mass, dt)
     for i in range(n_agents):
         best = out[e, i]
         for j in range(i + 1, n_agents):
@@ -912,7 +931,12 @@ def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out):
             out[e, j] = min(out[e, j], d2)
         out[e, i] = best
     for i in range(n_agents):
+        root[i] = np.sqrt(out[e, i])
+    for i in range(n_agents):
         for j in range(i + 1, n_agents):
+            d2 = squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1])
+            if d2 > held_screen_root(max(root[i], root[j]), stray[i] + stray[j]):
+                continue  # no closer than either robot's nearest end distance during the step
             held = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, max(out[e, i], out[e, j]))
             out[e, i] = min(out[e, i], held)
             out[e, j] = min(out[e, j], held)
@@ -926,13 +950,21 @@ def nearest_held_near(positions, velocities, inputs, mass, dt, new_p, cell, reac
     exact, since a robot outside the 3 x 3 cells around robot i ends at least ``cell`` away and
     so comes no closer than ``cell - reach`` during the step (``reach``: at least twice the most
     any robot moves from its end position within the step); robots whose closest found is
-    farther than that (or none) scan every robot."""
+    farther than that (or none) scan every robot. The nearest end position in the cells comes
+    first (a pass of end distances), so only the robots that end within :func:`held_screen` of it
+    have their closest approach computed."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     for r in prange(n_envs * n_agents):
         e = r // n_agents
         i = r - e * n_agents
         best = np.inf
-        far = np.inf
+        for q in range(3):  # the nearest end position among the candidates: what is known before any minimum
+            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
+            for s in range(start, stop):
+                j = order[e, s]
+                if j != i:
+                    best = min(best, squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1]))
+        far = held_screen(best, reach) if best < np.inf else np.inf
         for q in range(3):
             start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
             for s in range(start, stop):

@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import numpy as np
 
-HEADING_SUBSTEPS = 8
-"""RK4 substeps per step for the heading (error ``O(dt (dt / 8)^4)``; against a fine simulation of
-the whole unicycle below 1e-7 rad per 0.05 s step from turn rates up to 3 rad/s with point
-accelerations up to 3 m/s^2 and ``l >= 0.03`` m, ``tests/test_unicycle.py``). The heading moves
-only the axle behind the point, by ``l`` times its error; the point, which the filter guards, is
-exact."""
+HEADING_STEP = 0.05
+"""The heading's RK4 substep: at most ``HEADING_STEP`` over the fastest rate ``|q'| / l`` of the
+step (``theta`` relaxes toward ``q'`` at that rate), at least 8 substeps a step; the local error
+is ``O(HEADING_STEP^5)``. Against a fine simulation of the whole unicycle: below 1e-7 rad per
+0.05 s step (``tests/test_unicycle.py``). The heading moves only the axle behind the point, by
+``l`` times its error; the point, which the filter guards, is exact."""
 
 
 def heading_vectors(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,11 +82,13 @@ def heading_rate(theta: np.ndarray, point_velocity: np.ndarray, look_ahead: floa
 
 
 def heading_after(
-    theta: np.ndarray, point_velocity: np.ndarray, w: np.ndarray, look_ahead: float, dt: float,
-    substeps: int = HEADING_SUBSTEPS,
-) -> np.ndarray:  # fmt: skip
+    theta: np.ndarray, point_velocity: np.ndarray, w: np.ndarray, look_ahead: float, dt: float
+) -> np.ndarray:
     """The headings ``(...)`` after a step ``dt`` in which every point's velocity goes
-    ``q'(t) = point_velocity + w t`` (``w`` held): RK4 on :func:`heading_rate`, whole arrays."""
+    ``q'(t) = point_velocity + w t`` (``w`` held): RK4 on :func:`heading_rate`, whole arrays,
+    in substeps of :data:`HEADING_STEP` over the fastest rate."""
+    fastest = float(np.max(np.hypot(*np.moveaxis(np.abs(point_velocity) + np.abs(w) * dt, -1, 0)), initial=0.0))
+    substeps = int(min(4096, max(8, np.ceil(fastest * dt / (look_ahead * HEADING_STEP)))))
     h = dt / substeps
     for k in range(substeps):
         t = k * h

@@ -240,3 +240,25 @@ def test_a_pass_between_samples_is_a_collision_in_the_env(compute):
     batch = run_episodes(make_scenario("paper_2d", n_agents=2), "none", seeds=[0], initial_states=(p[None], v[None]),
                          steps=1, compute=compute)  # fmt: skip
     assert batch.collisions.tolist() == [1] and batch.min_distance == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("n_agents, crowd, spread", [(12, 0, 0.1), (40, 30, 0.1), (60, 0, 0.02), (63, 40, 0.5)])
+def test_the_fused_advance_gives_the_exact_closest_approach_between_samples(n_agents, crowd, spread):
+    """The compiled advance screens pairs by each robot's nearest end distance plus how far the two
+    stray in the step (held_stray) before the exact minimum; the result is the dense exact
+    minimum over every pair (numpy's reference), on random states with fast robots, a crowd
+    packed 20x closer than the rest, and states where most pairs are near."""
+    if "numba" not in available():
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(n_agents + crowd)
+    p = rng.uniform(-1, 1, (4, n_agents, 2)) * np.sqrt(n_agents) * spread
+    p[:, :crowd] *= 0.05
+    v = rng.normal(0, 1.0, (4, n_agents, 2))
+    u = rng.normal(0, 30.0, (4, n_agents, 2))
+    goals = np.zeros_like(p)
+    dt, mass = 0.025, 1.3
+    after = resolve("numba").advance(p, v, u, goals, mass=mass, dt=dt, goal_radius=0.1, success_speed=0.05)
+    reference = resolve("numpy").nearest_held(p, v, u, after.positions, mass=mass, dt=dt)
+    np.testing.assert_allclose(after.nearest, reference, rtol=1e-12)
+    ends = np.sort(np.linalg.norm(after.positions[:, :, None] - after.positions[:, None], axis=-1), axis=-1)[..., 1]
+    assert (after.nearest < ends * (1 - 1e-9)).any()  # some pairs come closer between the samples than at them

@@ -40,7 +40,7 @@ def _unicycle_rate(state, w, look_ahead):
     return np.array([v * h[0], v * h[1], omega, a, alpha])
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=30, deadline=None)
 @given(
     wx=finite, wy=finite, v=st.floats(-1.0, 1.0), omega=st.floats(-3.0, 3.0), theta=st.floats(-3.0, 3.0),
     look_ahead=st.floats(0.03, 0.3),
@@ -65,7 +65,7 @@ def test_the_point_of_a_simulated_unicycle_is_a_double_integrator(wx, wy, v, ome
     q_end = point_of(state[:2], np.float64(state[2]), look_ahead)
     np.testing.assert_allclose(q_end, q0 + qdot0 * dt + 0.5 * w * dt * dt, atol=1e-9)
     theta_end = heading_after(np.float64(theta), qdot0, w, look_ahead, dt)
-    assert abs(np.angle(np.exp(1j * (theta_end - state[2])))) < 1e-7  # RK4, 8 substeps
+    assert abs(np.angle(np.exp(1j * (theta_end - state[2])))) < 1e-7
 
 
 def test_the_axles_keep_the_body_distance_through_an_episode():

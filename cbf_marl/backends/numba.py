@@ -13,7 +13,7 @@ import numpy as np
 
 from cbf_marl import _compiled
 from cbf_marl._compiled import GRID_MIN_AGENTS, grid
-from cbf_marl._formulas import ENUMERATE_MAX_ROWS
+from cbf_marl._formulas import ENUMERATE_MAX_ROWS, held_stray
 from cbf_marl.backends.base import Advanced, CentralizedStep, FallbackPolicy, FusedStep, OwnRows, WarmStart
 from cbf_marl.backends.numpy import least_violation_lp
 from cbf_marl.params import CBFParams
@@ -167,9 +167,7 @@ class NumbaBackend:
         extent = np.ptp(q, axis=1).max(axis=0)
         cell = 2.0 * max(float(np.sqrt(extent[0] * extent[1] / n_agents)), float(extent.max()) / n_agents, 1e-9)
         # twice the farthest any robot is from its end position within the step (backward from the end)
-        speed = np.sqrt(np.max(np.sum((v + u * (dt / mass)) ** 2, axis=-1)))
-        accel = np.sqrt(np.max(np.sum(u**2, axis=-1))) / mass
-        reach = 2.0 * (speed * dt + 0.5 * accel * dt * dt)
+        reach = 2.0 * float(np.max(held_stray(v[..., 0], v[..., 1], u[..., 0], u[..., 1], mass, dt)))
         self._kernel("nearest_held_near", n_envs * n_agents * 40)(
             p, v, u, mass, dt, q, cell, reach, *grid(q, cell), out
         )
