@@ -7,7 +7,8 @@ Cases (each one full filtered step: the shield, the engine's step and its exact 
 
 - ``batch``: N = 20, B = 1024, PD inputs, ``paper_2d`` at gamma 5, sampled-data rows, steps 60-100;
 - ``n1000``, ``n10000``: one env of N robots on a jittered lattice of spacing 0.1 m heading to the
-  centre at 0.2 m/s, asymmetric, sensing radius 0.3 m (about 28 neighbours), from the state.
+  centre at 0.2 m/s, asymmetric, sensing radius 0.3 m (about 28 neighbours), from the state;
+  ``n10000:roundabout`` (any liveness method after the colon) with that method.
 
 ``--against REV`` is checked out into a temporary worktree and imported there in a subprocess
 (with its own kernel cache); the two trees alternate, ``--rounds`` times, each round best of 3
@@ -45,7 +46,8 @@ if case == "batch":
     start = lambda: shielded.reset(list(range(1024)))
     warm, steps = 60, 40
 else:
-    n = int(case[1:])
+    size, _, method = case.partition(":")
+    n = int(size[1:])
     rng = np.random.default_rng(0)
     side = int(np.ceil(np.sqrt(n)))
     grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n] * 0.1
@@ -54,7 +56,7 @@ else:
     v = -0.2 * c / np.linalg.norm(c, axis=-1, keepdims=True)
     sc = make_scenario("paper_2d", n_agents=n, gamma=5.0)
     engine = RendezvousEngine(sc, 1)
-    shield = CBFShield("asymmetric", sampled_params(sc.cbf, sc.dt, True), neighbors=0.3)
+    shield = CBFShield("asymmetric", sampled_params(sc.cbf, sc.dt, True), neighbors=0.3, liveness=method or "none")
     shielded = ShieldedEngine(engine, shield)
     start = lambda: shielded.reset([0], positions=p, velocities=v)
     warm, steps = 2, 10

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_marl._formulas import distance, segment_nearest
+from cbf_marl._formulas import distance, segment_nearest, squared_distance
 from cbf_marl._validation import check_choice, check_number, check_positive
 from cbf_marl.cbf import norm
 from cbf_marl.engine import Sensed
@@ -43,6 +43,47 @@ from cbf_marl.errors import UnknownNameError
 from cbf_marl.params import CBFParams
 
 _PAIRS_PER_BLOCK = 1 << 20  # robot pairs per block of the right-hand rule (16 MiB of directions)
+DENSE_MAX = 256
+"""Up to this many robots the right-hand rule looks at every robot of the env; above it (without
+sensing noise) only at the robots of the 3 x 3 cells of a grid about each slow one
+(:func:`near_candidates`): the neighbours beyond ``reach r_s`` (and the sensing radius) weigh 0."""
+
+
+def near_candidates(positions: np.ndarray, env: np.ndarray, robot: np.ndarray, cutoff: float):
+    """``(cand (R, K), valid (R, K))``: for each robot ``(env[r], robot[r])`` the other robots of
+    its env within ``cutoff`` of it (``valid``; padded to the most any robot has), found through a
+    uniform grid of side ``cutoff`` over every env's positions ``(B, N, 2)``: the 3 x 3 cells about
+    its own. Whole arrays: one sort, searchsorted over the nine cells of every robot."""
+    n_envs, n_agents = positions.shape[:2]
+    low = positions.reshape(-1, 2).min(axis=0)
+    cell = np.floor((positions - low) / cutoff).astype(np.int64)  # (B, N, 2), >= 0
+    n_y = int(cell[..., 1].max()) + 3  # room for the neighbour cells on both sides
+    keys = (np.arange(n_envs)[:, None] * (int(cell[..., 0].max()) + 3) + cell[..., 0] + 1) * n_y + cell[..., 1] + 1
+    order = np.argsort(keys.reshape(-1), kind="stable")
+    sorted_keys = keys.reshape(-1)[order]
+    own = keys[env, robot]  # (R,)
+    offsets = (np.arange(-1, 2)[:, None] * n_y + np.arange(-1, 2)[None, :]).reshape(-1)
+    wanted = own[:, None] + offsets  # (R, 9) the nine cells' keys
+    start = np.searchsorted(sorted_keys, wanted, side="left").reshape(-1)
+    count = np.searchsorted(sorted_keys, wanted, side="right").reshape(-1) - start
+    # every robot of the nine cells once, row by row: the cells' ranges laid end to end
+    cell_first = np.cumsum(count) - count  # where each (robot, cell) range starts in the flat list
+    found = order[np.repeat(start, count) + np.arange(int(count.sum())) - np.repeat(cell_first, count)]
+    row = np.repeat(np.arange(env.size), count.reshape(-1, 9).sum(axis=1))
+    # keep those within the cutoff (and not the robot itself): what the rule can weigh
+    offset = positions.reshape(-1, 2)[found] - positions[env, robot][row]
+    keep = (squared_distance(offset[:, 0], offset[:, 1]) <= cutoff * cutoff * (1.0 + 1e-9)) & (
+        found != env[row] * n_agents + robot[row]
+    )
+    found, row = found[keep], row[keep]
+    per_row = np.bincount(row, minlength=env.size)
+    column = np.arange(found.size) - np.repeat(np.cumsum(per_row) - per_row, per_row)
+    cand = np.zeros((env.size, int(per_row.max(initial=0))), dtype=np.int64)
+    valid = np.zeros(cand.shape, dtype=bool)
+    cand[row, column] = found % n_agents
+    valid[row, column] = True
+    return cand, valid
+
 
 Reference = Callable[[Sensed, np.ndarray, CBFParams, "float | None"], np.ndarray]
 
@@ -147,7 +188,9 @@ class RightHandRule:
         active = np.flatnonzero((slow * size).reshape(-1) > 0.0)  # only slow robots away from their goal
         turn = np.zeros(u_nominal.shape)
         flat = turn.reshape(-1, 2)
-        block = max(1, _PAIRS_PER_BLOCK // u_nominal.shape[1])  # (robots, N) pairs at a time: bounded memory
+        dense = u_nominal.shape[1] <= DENSE_MAX or sensed.p_noise is not None
+        # (robots, N) pairs at a time, or (robots, about 100 candidates) on the grid: bounded memory
+        block = max(1, _PAIRS_PER_BLOCK // (u_nominal.shape[1] if dense else 128))
         for start in range(0, active.size, block):
             rows = active[start : start + block]
             flat[rows] = self._turn(sensed, heading, params.r_s, radius, rows)
@@ -157,27 +200,37 @@ class RightHandRule:
         """``(B, N)`` the speed that counts as moving: ``|v_i|``."""
         return norm(sensed.v_self)
 
-    def _blocks(self, sensed: Sensed, env: np.ndarray, robot: np.ndarray, n: np.ndarray) -> np.ndarray | float:
-        """``(R, N)`` how much each neighbour in the way of robot ``(env, robot)`` counts, ``n``
-        the sensed directions to them (1: every one)."""
+    def _blocks(self, sensed: Sensed, env: np.ndarray, robot: np.ndarray, cand, n: np.ndarray) -> np.ndarray | float:
+        """``(R, K)`` how much each neighbour ``cand`` (``(R, K)`` indices, or None: every robot) in
+        the way of robot ``(env, robot)`` counts, ``n`` the sensed directions to them (1: every one)."""
         return 1.0
 
     def _turn(self, sensed: Sensed, heading, r_s: float, radius: float | None, active: np.ndarray) -> np.ndarray:
         """``(R, 2)`` ``sum_j w(d_ij) max(0, n_ij . heading_i) blocks_ij R n_ij`` of the robots
-        ``active`` (flat indices ``e N + i``), from what each senses: O(R N) memory."""
+        ``active`` (flat indices ``e N + i``), from what each senses: O(R N) memory, or above
+        :data:`DENSE_MAX` robots without noise O(R K) over the grid's candidates."""
         n_agents = sensed.positions.shape[1]
         env, robot = np.divmod(active, n_agents)
-        p_rel = sensed.positions[env] - sensed.positions[env, robot][:, None, :]  # (R, N, 2)
-        if sensed.p_noise is not None:
-            p_rel = p_rel + sensed.p_noise[env, robot]
+        cand = valid = None
+        if n_agents > DENSE_MAX and sensed.p_noise is None:
+            cutoff = self.reach * r_s if radius is None else min(radius, self.reach * r_s)
+            cand, valid = near_candidates(sensed.positions, env, robot, cutoff)
+            p_rel = sensed.positions[env[:, None], cand] - sensed.positions[env, robot][:, None, :]  # (R, K, 2)
+        else:
+            p_rel = sensed.positions[env] - sensed.positions[env, robot][:, None, :]  # (R, N, 2)
+            if sensed.p_noise is not None:
+                p_rel = p_rel + sensed.p_noise[env, robot]
         d = norm(p_rel)
-        d[np.arange(active.size), robot] = np.inf  # not itself
+        if cand is None:
+            d[np.arange(active.size), robot] = np.inf  # not itself
+        else:
+            d = np.where(valid & (cand != robot[:, None]), d, np.inf)
         if radius is not None:
             d = np.where(d <= radius, d, np.inf)
         near = np.clip((self.reach * r_s - d) / ((self.reach - 1.0) * r_s), 0.0, 1.0)
         n = p_rel / np.where(np.isfinite(d) & (d > 0.0), d, 1.0)[..., None]
         ahead = np.maximum(0.0, np.einsum("rjk,rk->rj", n, heading.reshape(-1, 2)[active]))
-        return np.einsum("rj,rjk->rk", near * ahead * self._blocks(sensed, env, robot, n), right_of(n))
+        return np.einsum("rj,rjk->rk", near * ahead * self._blocks(sensed, env, robot, cand, n), right_of(n))
 
 
 @dataclass(frozen=True)
@@ -219,9 +272,10 @@ class Roundabout(RightHandRule):
     def _speed(self, sensed: Sensed, heading: np.ndarray) -> np.ndarray:
         return np.einsum("...k,...k->...", sensed.v_self, heading)
 
-    def _blocks(self, sensed: Sensed, env: np.ndarray, robot: np.ndarray, n: np.ndarray) -> np.ndarray:
-        v_nb = sensed.velocities[env]  # (R, N, 2) the neighbours' velocities as robot i senses them
-        if sensed.v_noise is not None:
+    def _blocks(self, sensed: Sensed, env: np.ndarray, robot: np.ndarray, cand, n: np.ndarray) -> np.ndarray:
+        # (R, N, 2) the neighbours' velocities as robot i senses them, or (R, K, 2) the grid's candidates'
+        v_nb = sensed.velocities[env] if cand is None else sensed.velocities[env[:, None], cand]
+        if sensed.v_noise is not None:  # (the grid only without noise)
             v_nb = v_nb + sensed.v_noise[env, robot]
         standing = np.clip(1.0 - norm(v_nb) / self.move_speed, 0.0, 1.0)
         coming = np.clip(-np.einsum("rjk,rjk->rj", v_nb, n) / self.move_speed, 0.0, 1.0)

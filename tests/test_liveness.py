@@ -159,3 +159,40 @@ def test_a_follower_cruises_at_most_the_splits_share_of_the_pair_slack(scheme, s
         assert (out.u[0, 0, 0] < -1e-9) == brakes
         np.testing.assert_array_equal(out.u[0, 1], [0.0, 0.0])  # the leader is free
         assert cbf.centralized_condition(sensed.positions[0], sensed.velocities[0], np.zeros((2, 2)), PARAMS).min() > 0
+
+
+def test_the_grid_finds_every_robot_within_the_cutoff():
+    from cbf_marl.liveness import near_candidates
+
+    rng = np.random.default_rng(3)
+    positions = rng.uniform(-2, 2, (3, 300, 2))
+    env, robot = np.repeat(np.arange(3), 50), np.tile(np.arange(0, 300, 6), 3)
+    cand, valid = near_candidates(positions, env, robot, 0.35)
+    for r in range(env.size):
+        d = np.linalg.norm(positions[env[r]] - positions[env[r], robot[r]], axis=-1)
+        found = set(cand[r][valid[r]].tolist())
+        assert found == set(np.flatnonzero(d <= 0.35).tolist()) - {robot[r]}
+        assert len(found) == valid[r].sum()  # each robot once
+
+
+@pytest.mark.parametrize("name", ["right_hand", "roundabout", "detour"])
+@pytest.mark.parametrize("radius", [None, 0.3])
+def test_a_large_swarm_s_rule_on_the_grid_is_the_dense_rule(name, radius, monkeypatch):
+    """Above DENSE_MAX robots the rule looks only at the grid's candidates; the neighbours it
+    leaves out weigh 0, so the reference is the dense one (to the order of the sums)."""
+    from cbf_marl import liveness
+    from cbf_marl.engine import Sensed
+
+    rng = np.random.default_rng(7)
+    side = 20
+    grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2) * 0.1
+    p = (grid + rng.uniform(-0.03, 0.03, grid.shape))[None]
+    sensed = Sensed(p, rng.normal(0, 0.03, p.shape), None, None, p + rng.normal(0, 3, p.shape))
+    params = CBFParams(gamma=1.0, t_c=0.025, r_s=0.08)
+    u = rng.normal(0, 1, p.shape)
+    monkeypatch.setattr(liveness, "DENSE_MAX", 100)
+    on_grid = liveness.reference(name, sensed, u, params, radius)
+    monkeypatch.setattr(liveness, "DENSE_MAX", 10**9)
+    dense = liveness.reference(name, sensed, u, params, radius)
+    np.testing.assert_allclose(on_grid, dense, rtol=0, atol=1e-12)
+    assert np.abs(dense - u).max() > 0.1  # the rule acts on these robots
