@@ -504,7 +504,26 @@ def circle_toward(n_agents: int, radius: float, speed: float, centre, first: flo
 
 
 @dataclass(frozen=True)
-class Robot2D(Scenario):
+class SectionSixRobots:
+    """What the 2D scenarios of Section 6's robots share: their CBF parameters, 10 Hz, the rail
+    experiment's start speed and the LiDAR's noise, and the checks of ``gap`` and ``speed``."""
+
+    dt: float = 0.1
+    cbf: CBFParams = field(default_factory=lambda: CBFParams(**ROBOT_PARAMS))
+    position_perturbation: float = 0.01
+    position_noise: float = 0.01
+    velocity_noise: float = 0.02
+    speed: float = 0.3
+
+    def __post_init__(self) -> None:
+        # the scenario's own checks first (the class this mixes into), then the layout's
+        super().__post_init__()  # type: ignore[misc]
+        check_positive("gap", self.gap)  # type: ignore[attr-defined]
+        check_number("speed", self.speed, minimum=0.0)
+
+
+@dataclass(frozen=True)
+class Robot2D(SectionSixRobots, Scenario):
     """Section 6's robots in 2D, without the guide rails (the paper's stated future work):
     omni-wheel robots at 10 Hz, r_s = 0.4 m, T_c = 0.1, gamma = 0.3, the rail experiment's
     speeds, push and LiDAR noise. Robot 0 stands at the centre; the others start evenly on a
@@ -526,23 +545,12 @@ class Robot2D(Scenario):
     name = "robot_2d"
 
     n_agents: int = 4
-    dt: float = 0.1
     max_cycles: int = 200
-    cbf: CBFParams = field(default_factory=lambda: CBFParams(**ROBOT_PARAMS))
     k: float = 0.0
     c: float = 0.0
     push: float = 0.05
     push_deadband: float = 0.2
-    position_perturbation: float = 0.01
-    position_noise: float = 0.01
-    velocity_noise: float = 0.02
     gap: float = 1.5
-    speed: float = 0.3
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        check_positive("gap", self.gap)
-        check_number("speed", self.speed, minimum=0.0)
 
     def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
         outer_p, outer_v = circle_toward(self.n_agents - 1, self.gap, self.speed, self.goal)
@@ -652,7 +660,7 @@ class AntipodalSwap(GoalScenario):
 
 
 @dataclass(frozen=True)
-class Robot2DCrossing(GoalScenario):
+class Robot2DCrossing(SectionSixRobots, GoalScenario):
     """Section 6's robots in 2D crossing: N robots evenly on a circle of radius ``gap``, each
     starting at ``speed`` toward the opposite point, its goal, with a gentle critically damped
     PD input toward it (k = 0.1, c = 0.6; the paper's robots had a constant push, which never
@@ -669,21 +677,10 @@ class Robot2DCrossing(GoalScenario):
     name = "robot_2d_crossing"
 
     n_agents: int = 4
-    dt: float = 0.1
     max_cycles: int = 600
-    cbf: CBFParams = field(default_factory=lambda: CBFParams(**ROBOT_PARAMS))
     k: float = 0.1
     c: float = 0.6
-    position_perturbation: float = 0.01
-    position_noise: float = 0.01
-    velocity_noise: float = 0.02
     gap: float = 3.0
-    speed: float = 0.3
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        check_positive("gap", self.gap)
-        check_number("speed", self.speed, minimum=0.0)
 
     def nominal_state(self) -> tuple[np.ndarray, np.ndarray]:
         return circle_toward(self.n_agents, self.gap, self.speed, self.goal)
