@@ -196,6 +196,14 @@ class CBFShield:
             measured pair condition can exceed the true one along its frame (docs/guarantees.md,
             "Noise"). A measured envelope, not a theorem: the two robots of a pair measure
             different frames. None (default): rows on the measurement as it is.
+        field_of_view: degrees in (0, 360] (None: every direction): robot i senses robot j only
+            within the sector of that angle about its direction of motion (a robot at rest
+            senses every direction). Responsibility rule: where i senses j and j cannot sense i
+            (i judges it from j's sensed velocity), i takes the whole pair condition, assuming j
+            brakes: its row becomes ``a_ij . u <= b_ij + b_ji - a_ji . u_j^brake``. Every QP keeps
+            a solution in the safe set (the brake input satisfies the new row); the pair
+            condition holds where the unseeing robot pushes toward i no more than its brake input
+            would (docs/guarantees.md, "Field of view"). Rows and QP on the composed path.
         compute: ``"auto"`` (compiled kernels when numba is installed), ``"numpy"`` (the
             reference: no compiled code at all) or ``"numba"``. With ``"numba"``, solver
             ``"exact"``, a scheme other than ``"none"`` and ``neighbors`` None or a radius, rows
@@ -225,6 +233,7 @@ class CBFShield:
         speed_limit: bool = True,
         predict_delay: bool = False,
         noise_bound: tuple[float, float] | None = None,
+        field_of_view: float | None = None,
     ):
         self.scheme = check_choice("scheme", scheme, filter_schemes())
         self.measure_scheme = schemes.get(measure_scheme).name
@@ -275,9 +284,18 @@ class CBFShield:
         self.liveness = liveness_module.get(liveness).name
         if self.scheme == "none" and self.liveness != "none":
             raise InvalidArgumentError(f"liveness {liveness!r} needs a filter: scheme 'none' passes actions unchanged")
+        self.field_of_view = None
+        if field_of_view is not None:
+            self.field_of_view = check_number("field_of_view", field_of_view, minimum=0.0, strict=True)
+            if self.field_of_view > 360.0 or self.scheme == CENTRALIZED:
+                raise InvalidArgumentError(
+                    f"field_of_view must be in (0, 360] degrees, for a decentralized scheme; got {field_of_view!r}"
+                    f" with scheme {self.scheme!r}"
+                )
         self.fused = (  # rows and QP in one pass of the back end, where it has one
             solver == "exact" and self.scheme not in ("none", CENTRALIZED) and not isinstance(neighbors, np.ndarray)
-        )
+            and self.field_of_view is None
+        )  # fmt: skip
 
     @property
     def row_scheme(self) -> str:
@@ -402,6 +420,8 @@ class CBFShield:
             p_rel, v_rel, v_self, mask, scheme=self.row_scheme, params=self.params, on_coincident="fixed",
             self_index=self_index, compute=self.backend,
         )  # fmt: skip
+        if self.field_of_view is not None:
+            rows = self._field_of_view(rows, p_rel, v_rel, v_self, mask)
         if self._has_own:
             if own is None:
                 own = sources_module.own_rows(
@@ -414,6 +434,31 @@ class CBFShield:
         if self._shared is not None:
             rows = rows.append(*self._shared)
         return rows
+
+    def _field_of_view(self, rows: Constraints, p_rel, v_rel, v_self, mask) -> Constraints:
+        """The pair rows under :attr:`field_of_view` (``(..., M)`` candidates of each row robot):
+        only the neighbours the robot senses, and the whole condition of the pairs whose other
+        robot cannot sense it (its row as this robot estimates it, mirrored, at its brake input)."""
+        half = np.cos(np.radians(self.field_of_view) / 2.0)
+        d = norm(p_rel)
+        n = p_rel / np.where(d > 0.0, d, 1.0)[..., None]
+        v_own = np.broadcast_to(v_self[..., None, :], p_rel.shape)
+        v_other = v_own + v_rel  # each neighbour's velocity as the robot senses it
+        own_sees = _sees(v_own, n, half)
+        one_sided = mask & own_sees & ~_sees(v_other, -n, half)
+        flat = (-1, 1, 2)
+        mirror = cbf.rows(
+            (-p_rel).reshape(flat), (-v_rel).reshape(flat), v_other.reshape(-1, 2), one_sided.reshape(-1, 1),
+            scheme=self.row_scheme, params=self.params, on_coincident="fixed", compute=self.backend,
+        )  # fmt: skip
+        a_other = mirror.a.reshape(p_rel.shape)
+        brake_other = cbf.brake_input(v_other, self.params)
+        whole = rows.b + mirror.b.reshape(mask.shape) - np.einsum("...k,...k->...", a_other, brake_other)
+        kept = mask & own_sees
+        return Constraints(
+            a=np.where(kept[..., None], rows.a, 0.0), b=np.where(one_sided, whole, np.where(kept, rows.b, 0.0)),
+            mask=kept, brake=rows.brake, row_norm=rows.row_norm,
+        )  # fmt: skip
 
     def _solve(self, u_nominal: np.ndarray, rows: Constraints) -> qp.QPResult:
         return qp.solve(
@@ -529,6 +574,17 @@ class CBFShield:
             brake_violation = _brake_violation(out.constraints, self._brake(sensed))
         out.certified = brake_violation <= self.tol
         return out
+
+
+STILL = 1e-9
+"""A robot slower than this (m/s) has no direction of motion: it senses every direction."""
+
+
+def _sees(velocity: np.ndarray, toward: np.ndarray, half: float) -> np.ndarray:
+    """``(...)`` a robot moving at ``velocity (..., 2)`` senses the unit direction ``toward``:
+    within ``acos(half)`` of its direction of motion, or it is at rest."""
+    speed = norm(velocity)
+    return (speed <= STILL) | (np.einsum("...k,...k->...", velocity, toward) >= half * speed)
 
 
 def _brake_violation(rows: Constraints, brake: np.ndarray) -> np.ndarray:
