@@ -11,9 +11,9 @@ reset refuses it). Seeds ``seed .. seed + seeds - 1`` (never the benchmarks'). A
 
 from __future__ import annotations
 
-import argparse
 import time
 
+import _seeds
 import numpy as np
 
 from cbf_marl.engine import RendezvousEngine
@@ -48,12 +48,7 @@ def cell(name: str, n: int | None, gamma: float, u_max: float, scheme: str, spee
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=1000)
-    parser.add_argument("--quick", action="store_true", help="paper_2d only")
-    args = parser.parse_args()
-    seeds = list(range(args.seed, args.seed + args.seeds))
+    args, seeds = _seeds.parse(__doc__, quick="paper_2d only")
     grid = [("paper_2d", None, g, u) for g in (0.5, 1.0, 5.0) for u in (5.0, 2.0, 1.0, 0.5)]
     if not args.quick:
         grid += [(s, n, 5.0, u) for s in ("antipodal_swap", "random_goals", "crossing_flows") for n in (8, 20, 100)

@@ -11,9 +11,9 @@ success and the median time to goal. Seeds ``seed .. seed + seeds - 1``. Asserts
 
 from __future__ import annotations
 
-import argparse
 import time
 
+import _seeds
 import numpy as np
 
 from cbf_marl.engine import RendezvousEngine
@@ -52,11 +52,7 @@ def cell(n: int, scheme: str, liveness: str, seeds: list[int], u_max: float | No
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=1000)
-    args = parser.parse_args()
-    seeds = list(range(args.seed, args.seed + args.seeds))
+    _, seeds = _seeds.parse(__doc__)
     print(f"diff_drive_swap, seeds {seeds[0]}..{seeds[-1]}")
     print("| N | scheme | liveness | u_max | no-solution | collisions | closest axles (m) | body_distance | "
           "max drive a | max drive alpha | success | median time (s) |")  # fmt: skip

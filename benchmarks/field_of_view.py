@@ -11,9 +11,9 @@ no-solution step, episodes with a collision (exact between samples), the closest
 
 from __future__ import annotations
 
-import argparse
 import time
 
+import _seeds
 import numpy as np
 
 from cbf_marl.cbf import Constraints
@@ -54,11 +54,7 @@ def cell(name: str, changes: dict, fov: float | None, rule: type, seeds: list[in
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=1000)
-    args = parser.parse_args()
-    seeds = list(range(args.seed, args.seed + args.seeds))
+    _, seeds = _seeds.parse(__doc__)
     print(f"seeds {seeds[0]}..{seeds[-1]}")
     print("| scenario | field of view | rule | no-solution | collisions | closest / r_s | success |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

@@ -12,9 +12,9 @@ Seeds ``seed .. seed + seeds - 1`` (never the benchmarks'). Asserts nothing.
 
 from __future__ import annotations
 
-import argparse
 import time
 
+import _seeds
 import numpy as np
 
 from cbf_marl.engine import RendezvousEngine
@@ -86,12 +86,7 @@ def grid(quick: bool) -> list[tuple[str, str, dict, dict]]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=1000)
-    parser.add_argument("--quick", action="store_true", help="paper_2d only")
-    args = parser.parse_args()
-    seeds = list(range(args.seed, args.seed + args.seeds))
+    args, seeds = _seeds.parse(__doc__, quick="paper_2d only")
     print(f"seeds {seeds[0]}..{seeds[-1]}; cells: no-solution episodes / collision episodes / closest pair (r_s) / "
           "certified robot-steps / success")  # fmt: skip
     print("| where | setting | no-solution | collisions | closest / r_s | certified | success |")
