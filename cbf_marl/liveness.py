@@ -49,6 +49,12 @@ sensing noise) only at the robots of the 3 x 3 cells of a grid about each slow o
 (:func:`near_candidates`): the neighbours beyond ``reach r_s`` (and the sensing radius) weigh 0."""
 
 
+def on_grid(sensed: Sensed) -> bool:
+    """The right-hand rule looks only at the grid's candidates (:func:`near_candidates`): above
+    :data:`DENSE_MAX` robots and without sensing noise."""
+    return sensed.positions.shape[1] > DENSE_MAX and sensed.p_noise is None
+
+
 def near_candidates(positions: np.ndarray, env: np.ndarray, robot: np.ndarray, cutoff: float):
     """``(cand (R, K), valid (R, K))``: for each robot ``(env[r], robot[r])`` the other robots of
     its env within ``cutoff`` of it (``valid``; padded to the most any robot has), found through a
@@ -188,9 +194,8 @@ class RightHandRule:
         active = np.flatnonzero((slow * size).reshape(-1) > 0.0)  # only slow robots away from their goal
         turn = np.zeros(u_nominal.shape)
         flat = turn.reshape(-1, 2)
-        dense = u_nominal.shape[1] <= DENSE_MAX or sensed.p_noise is not None
         # (robots, N) pairs at a time, or (robots, about 100 candidates) on the grid: bounded memory
-        block = max(1, _PAIRS_PER_BLOCK // (u_nominal.shape[1] if dense else 128))
+        block = max(1, _PAIRS_PER_BLOCK // (128 if on_grid(sensed) else u_nominal.shape[1]))
         for start in range(0, active.size, block):
             rows = active[start : start + block]
             flat[rows] = self._turn(sensed, heading, params.r_s, radius, rows)
@@ -212,7 +217,7 @@ class RightHandRule:
         n_agents = sensed.positions.shape[1]
         env, robot = np.divmod(active, n_agents)
         cand = valid = None
-        if n_agents > DENSE_MAX and sensed.p_noise is None:
+        if on_grid(sensed):
             cutoff = self.reach * r_s if radius is None else min(radius, self.reach * r_s)
             cand, valid = near_candidates(sensed.positions, env, robot, cutoff)
             p_rel = sensed.positions[env[:, None], cand] - sensed.positions[env, robot][:, None, :]  # (R, K, 2)
@@ -223,8 +228,8 @@ class RightHandRule:
         d = norm(p_rel)
         if cand is None:
             d[np.arange(active.size), robot] = np.inf  # not itself
-        else:
-            d = np.where(valid & (cand != robot[:, None]), d, np.inf)
+        else:  # (near_candidates leaves the robot itself out)
+            d = np.where(valid, d, np.inf)
         if radius is not None:
             d = np.where(d <= radius, d, np.inf)
         near = np.clip((self.reach * r_s - d) / ((self.reach - 1.0) * r_s), 0.0, 1.0)

@@ -104,11 +104,6 @@ class ShieldOutput:
     clipped: np.ndarray | None = None
     """``(B, N)`` robots whose fallback input left ``u_max``'s limit and was scaled onto it
     (None: none this step)."""
-    certified: np.ndarray | None = None
-    """``(B, N)`` bool: Theorem 2's certificate held for the robot this step, on what it sensed:
-    its brake input ``-brake_gain v_i`` satisfied every one of its rows (within ``tol``), so the
-    state was where the theorem guarantees a solution (False: a condition was left, e.g. a pair
-    outside its safe set, a speed outside the speed set, or a scheme the brake does not certify)."""
     centralized_margin: np.ndarray | None = None
     """``(B,)`` each env's lowest (10) over its pairs (within the sensing radius) with ``u`` on
     the true state, when the compiled shield computed it with the inputs (at most 64 robots);
@@ -126,6 +121,18 @@ class ShieldOutput:
     @functools.cached_property
     def correction(self) -> np.ndarray:
         return norm(self.u - self.u_nominal)
+
+    _certify = None  # how :attr:`certified` is computed, set by the shield (None: not known)
+
+    @functools.cached_property
+    def certified(self) -> np.ndarray | None:
+        """``(B, N)`` bool: Theorem 2's certificate held for the robot this step, on what it
+        sensed: its brake input ``-brake_gain v_i`` satisfied every one of its rows (within
+        ``tol``), so the state was where the theorem guarantees a solution (False: a condition
+        was left, e.g. a pair outside its safe set, a speed outside the speed set, or a scheme
+        the brake does not certify). Computed on first use (from the rows where the back end
+        did not give it with the step)."""
+        return None if self._certify is None else self._certify()
 
     @property
     def constraints(self) -> Constraints:
@@ -514,12 +521,8 @@ class CBFShield:
         u = u_nominal if self.scheme == "none" else result.u
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
         out = ShieldOutput(u, u_nominal, result, _margin(rows, u), fallback_used, constraints=rows)
-        out.certified = _brake_violation(rows, self._brake(sensed)) <= self.tol
+        out._certify = lambda: _brake_violation(rows) <= self.tol
         return out
-
-    def _brake(self, sensed: Sensed) -> np.ndarray:
-        """``(B, N, 2)`` the certificate of Theorem 2 (2-D, 2-O, 2-U): every robot's brake input."""
-        return -self.policy.brake_gain * sensed.v_self
 
     def _call_centralized(self, sensed: Sensed, u_nominal: np.ndarray, warm: WarmStart | None) -> ShieldOutput:
         """One QP per env; every robot of an env shares its feasibility and status. The margin
@@ -534,7 +537,7 @@ class CBFShield:
         out = ShieldOutput(ref.u, u_nominal, result, ref.margin, ~feasible, build=lambda: self.constraints(sensed))
         out.reference = ref
         # every pair's (10-D) holds at the brake inputs where both robots' shares do (measure_scheme's rows)
-        out.certified = _brake_violation(out.constraints, self._brake(sensed)) <= self.tol
+        out._certify = lambda: _brake_violation(out.constraints) <= self.tol
         return out
 
     def _call_fused(self, sensed: Sensed, u_nominal: np.ndarray) -> ShieldOutput | None:
@@ -571,8 +574,9 @@ class CBFShield:
         out = ShieldOutput(u, u_nominal, result, margin, ~feasible, build=lambda: self.constraints(sensed))
         out.centralized_margin = env_margin
         if brake_violation is None:  # a back end without the certificate: from the rows
-            brake_violation = _brake_violation(out.constraints, self._brake(sensed))
-        out.certified = brake_violation <= self.tol
+            out._certify = lambda: _brake_violation(out.constraints) <= self.tol
+        else:
+            out._certify = lambda: brake_violation <= self.tol
         return out
 
 
@@ -587,10 +591,11 @@ def _sees(velocity: np.ndarray, toward: np.ndarray, half: float) -> np.ndarray:
     return (speed <= STILL) | (np.einsum("...k,...k->...", velocity, toward) >= half * speed)
 
 
-def _brake_violation(rows: Constraints, brake: np.ndarray) -> np.ndarray:
+def _brake_violation(rows: Constraints) -> np.ndarray:
     """``(..., N)`` the worst violation of each robot's rows, each scaled to a unit normal, by
-    its brake input ``brake (..., N, 2)`` (``-inf`` with no rows): the composed path's
-    counterpart of the compiled kernel's ``brake_violation``."""
+    its brake input (:attr:`Constraints.brake`, :func:`cbf_marl.cbf.brake_input`; ``-inf`` with
+    no rows): the composed path's counterpart of the compiled kernel's ``brake_violation``."""
+    brake = rows.brake
     size = norm(rows.a)
     excess = violation(rows.a[..., 0], rows.a[..., 1], rows.b, brake[..., None, 0], brake[..., None, 1])
     return np.where(rows.mask, excess / np.where(size > 0.0, size, 1.0), -np.inf).max(axis=-1, initial=-np.inf)
