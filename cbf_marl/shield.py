@@ -31,7 +31,7 @@ from cbf_marl.report import ShieldReport, fallback_codes
 from cbf_marl.sources import Source
 from cbf_marl.stats import ShieldStats
 
-__all__ = ["CENTRALIZED", "CBFShield", "ShieldOutput", "ShieldedEngine", "filter_schemes"]
+__all__ = ["CENTRALIZED", "CBFShield", "ShieldOutput", "ShieldedEngine", "filter_schemes", "step_report"]
 
 CENTRALIZED = "centralized"
 """The scheme name of the centralized QP (:mod:`cbf_marl.centralized`): not decentralized."""
@@ -327,7 +327,7 @@ class CBFShield:
             return np.full(n_agents, np.inf)
         if isinstance(bound, sources_module.RobotInputLimits):
             bound.offsets(n_agents)  # one value per robot, or an error naming u_max
-            return bound.u_max.copy()
+            return bound.largest_each()
         return np.full(n_agents, bound.largest)
 
     def _check_radius(self) -> None:
@@ -607,6 +607,38 @@ def _margin(rows: Constraints, u: np.ndarray) -> np.ndarray:
     return np.where(rows.mask, slack, np.inf).min(axis=-1, initial=np.inf)
 
 
+def step_report(
+    out: ShieldOutput,
+    shield: CBFShield,
+    stats: ShieldStats,
+    centralized_margin: np.ndarray,
+    cost_ratio: np.ndarray | None,
+    dt: float,
+    start_h: np.ndarray,
+) -> ShieldReport:
+    """The :class:`~cbf_marl.report.ShieldReport` of one shielded step ``out`` of every robot:
+    the episode's totals so far (``stats``), each env's lowest (10) ``centralized_margin (B,)``,
+    its cost ratio ``(B,)`` (None: not measured), the step ``dt`` (s) and each robot's smallest
+    ECBF at the episode's start ``start_h (B, N)``. Every filtered env reports through it."""
+    res = out.result
+    shape = res.feasible.shape
+    centralized = np.repeat(centralized_margin[:, None], shape[1], axis=1)
+    ratio = np.full(shape[0], np.nan) if cost_ratio is None else cost_ratio
+    first = stats.first_no_solution_step
+    times = np.where(first < 0, np.nan, first * dt) if (first >= 0).any() else np.full(shape, np.nan)
+    return ShieldReport(
+        feasible=res.feasible, max_violation=res.max_violation, n_rows=res.n_rows, n_active=res.n_active,
+        correction=out.correction, margin=out.margin, fallback=fallback_codes(out.fallback_used, res.fallback),
+        status=res.status, centralized_margin=centralized, pair_condition_broken=centralized < -shield.tol,
+        no_solution_steps=stats.no_solution_steps,
+        first_no_solution_time=times,
+        cost_ratio=np.repeat(ratio[:, None], shape[1], axis=1), min_h=start_h, in_safe_set=start_h >= 0.0,
+        u_limit=np.broadcast_to(shield.input_bound(shape[1]), shape).copy(),
+        clipped=np.zeros(shape, dtype=bool) if out.clipped is None else out.clipped,
+        certified=out.certified,
+    )  # fmt: skip
+
+
 class ShieldedEngine:
     """A :class:`RendezvousEngine` whose every step goes through a :class:`CBFShield` (or, with
     ``shield=None``, applies the inputs as given). The one place a shielded step happens.
@@ -682,28 +714,10 @@ class ShieldedEngine:
     def report(self, start_h: np.ndarray) -> ShieldReport:
         """The last step's :class:`~cbf_marl.report.ShieldReport` of every robot, with each
         robot's smallest ECBF at the episode's start ``start_h (B, N)``."""
-        out, shield = self.last, self.shield
-        assert out is not None and shield is not None and self.last_centralized is not None, "no shielded step yet"
-        res, stats = out.result, self.stats
-        shape = res.feasible.shape
-        centralized = np.repeat(self.last_centralized[:, None], shape[1], axis=1)
-        ratio = np.full(shape[0], np.nan) if self.last_cost_ratio is None else self.last_cost_ratio
-        first = stats.first_no_solution_step
-        times = (
-            np.where(first < 0, np.nan, first * self.engine.scenario.dt)
-            if (first >= 0).any()
-            else np.full(shape, np.nan)
-        )
-        return ShieldReport(
-            feasible=res.feasible, max_violation=res.max_violation, n_rows=res.n_rows, n_active=res.n_active,
-            correction=out.correction, margin=out.margin, fallback=fallback_codes(out.fallback_used, res.fallback),
-            status=res.status, centralized_margin=centralized, pair_condition_broken=centralized < -shield.tol,
-            no_solution_steps=stats.no_solution_steps,
-            first_no_solution_time=times,
-            cost_ratio=np.repeat(ratio[:, None], shape[1], axis=1), min_h=start_h, in_safe_set=start_h >= 0.0,
-            u_limit=np.broadcast_to(shield.input_bound(shape[1]), shape).copy(),
-            clipped=np.zeros(shape, dtype=bool) if out.clipped is None else out.clipped,
-            certified=out.certified,
+        assert self.last is not None and self.shield is not None and self.last_centralized is not None, "no step yet"
+        return step_report(
+            self.last, self.shield, self.stats, self.last_centralized, self.last_cost_ratio,
+            self.engine.scenario.dt, start_h,
         )  # fmt: skip
 
     def _measure_cost(self, sensed: Sensed, u_nominal: np.ndarray, out: ShieldOutput) -> None:

@@ -174,7 +174,8 @@ class InputLimit(_LimitPolygon, SharedSource):
 
 class RobotInputLimits(_LimitPolygon, StateSource):
     """Each robot's own input limit, ``|u_i| <= u_max[i]`` (a team of different robots):
-    :class:`InputLimit`'s 16-gon scaled for each robot, as rows of that robot only.
+    :class:`InputLimit`'s 16-gon scaled for each robot, as rows of that robot only; with
+    ``box=True`` the box ``|u_x|, |u_y| <= u_max[i]`` (an env's per-axis action bounds).
 
     ``CBFShield(u_max=[...])`` (one value per robot) makes one; :class:`SpeedLimit` takes it as
     it takes an ``InputLimit`` (Theorem 2-U holds robot by robot), and so do the fallbacks' scaling.
@@ -182,8 +183,9 @@ class RobotInputLimits(_LimitPolygon, StateSource):
 
     name = "robot_input_limits"
     trusted = True
+    box = False  # a limit pickled before boxes existed is a disc
 
-    def __init__(self, u_max, sides: int = 16):
+    def __init__(self, u_max, sides: int = 16, *, box: bool = False):
         values = np.asarray(u_max, dtype=np.float64)
         if values.ndim != 1 or values.size < 1:
             raise InvalidArgumentError(f"u_max must be a number or one value per robot (N,), got shape {values.shape}")
@@ -191,15 +193,23 @@ class RobotInputLimits(_LimitPolygon, StateSource):
         if bad.any():
             k = int(np.argmax(bad))
             raise InvalidArgumentError(f"u_max[{k}] must be a finite number > 0, got {float(values[k])!r}")
+        if not isinstance(box, (bool, np.bool_)):
+            raise InvalidArgumentError(f"box must be True or False, got {box!r}")
         self.u_max = values
-        self.unit = InputLimit(1.0, sides)
+        self.box = bool(box)
+        self.unit = InputLimit(box=(1.0, 1.0)) if self.box else InputLimit(1.0, sides)
         self.sides = self.n_rows = self.unit.sides
-        self.label = f"u_max = {values.min():g}-{values.max():g} (one per robot)"
+        shape = "|u_x|, |u_y|" if self.box else "u_max"
+        self.label = f"{shape} <= {values.min():g}-{values.max():g} (one per robot)"
 
     @property
     def largest(self) -> float:
         """The largest ``|u|`` any robot's limit admits, m/s^2."""
-        return float(self.u_max.max())
+        return float(self.u_max.max() * self.unit.largest)
+
+    def largest_each(self) -> np.ndarray:
+        """``(N,)`` the largest ``|u|`` each robot's limit admits, m/s^2."""
+        return self.u_max * self.unit.largest
 
     def offsets(self, n_agents: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(a (K, 2), c (N, K))``: the rows' normals and each robot's offsets."""
@@ -218,10 +228,10 @@ class RobotInputLimits(_LimitPolygon, StateSource):
     def __eq__(self, other) -> bool:
         if not isinstance(other, RobotInputLimits):
             return NotImplemented
-        return self.sides == other.sides and np.array_equal(self.u_max, other.u_max)
+        return (self.sides, self.box) == (other.sides, other.box) and np.array_equal(self.u_max, other.u_max)
 
     def __hash__(self) -> int:
-        return hash((self.sides, self.u_max.tobytes()))
+        return hash((self.sides, self.box, self.u_max.tobytes()))
 
 
 class SpeedLimit(StateSource):
@@ -232,7 +242,9 @@ class SpeedLimit(StateSource):
     is inside it exactly when ``n_k . v <= c_k / K`` for every k. These rows keep that speed set
     invariant, ``n_k . u <= g (c_k / K - n_k . v)`` (:func:`~cbf_marl._formulas.speed_row_bound`;
     ``g = K`` in continuous time, ``m / dt`` under a hold of ``dt``, where they are exact at the
-    next sample), and the brake input satisfies them in the set. So in the set of Theorem 2 with
+    next sample; with damping the velocity is the damped ``(1 - damping) v``), and the brake input
+    satisfies them in the set (with damping too: ``|1 - damping - K dt / m| <= 1`` follows from
+    ``dt <= T_c`` and ``gamma dt <= 1``, docs/guarantees.md). So in the set of Theorem 2 with
     this speed set, the brake input satisfies every pair row (of a brake-certified split),
     every obstacle row, these rows and the limit: every QP has a solution inside the limit
     (docs/guarantees.md, "Bounded acceleration"). The price is the top speed ``c / K``.
@@ -264,7 +276,8 @@ class SpeedLimit(StateSource):
     def rows(self, positions, velocities, params):
         a, c = self.limit.offsets(positions.shape[-2])  # c: (K,) or each robot's (N, K)
         gain = params.brake_gain if params.dt is None else params.mass / params.dt
-        b = speed_row_bound(a[:, 0], a[:, 1], c, velocities[..., 0, None], velocities[..., 1, None],
+        keep = params.keep  # the step's damping acts before the input: v+ = keep v + (dt / m) u
+        b = speed_row_bound(a[:, 0], a[:, 1], c, keep * velocities[..., 0, None], keep * velocities[..., 1, None],
                             params.brake_gain, gain)  # fmt: skip
         return np.broadcast_to(a, (*b.shape, 2)), b, None
 

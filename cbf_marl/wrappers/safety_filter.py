@@ -9,10 +9,15 @@ import numpy as np
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from cbf_marl import adapters
+from cbf_marl._validation import check_choice
+from cbf_marl.adapters import DynamicsAdapter
 from cbf_marl.envs.rendezvous import RendezvousEnv
 from cbf_marl.errors import GuaranteeWarning, InvalidArgumentError
 from cbf_marl.params import CBFParams
+from cbf_marl.report import ShieldReport
 from cbf_marl.shield import CBFShield, sampled_params
+from cbf_marl.wrappers.adapted import AdaptedShield
 
 
 class SafetyFilter(BaseParallelWrapper):
@@ -87,6 +92,8 @@ class SafetyFilter(BaseParallelWrapper):
     :class:`~cbf_marl.stats.ShieldStats`).
     """
 
+    _adapted: AdaptedShield | None = None  # the state of the filter on an adapted env (None: rendezvous_v0)
+
     def __init__(
         self,
         env,
@@ -95,6 +102,7 @@ class SafetyFilter(BaseParallelWrapper):
         *,
         infos: str = "nested",
         discrete_time: bool = True,
+        adapter: DynamicsAdapter | None = None,
         **shield_options: Any,
     ):
         if not isinstance(env, ParallelEnv):
@@ -103,8 +111,9 @@ class SafetyFilter(BaseParallelWrapper):
                 "for the AEC API, filter the parallel env and convert it with pettingzoo.utils.parallel_to_aec"
             )
         base = env.unwrapped
-        if not isinstance(base, RendezvousEnv):
-            raise InvalidArgumentError(f"env must wrap a rendezvous_v0 parallel env, got {type(base).__name__}")
+        if not isinstance(base, RendezvousEnv) or adapter is not None:
+            self._init_adapted(env, adapter, scheme, params, infos, discrete_time, shield_options)
+            return
         params = sampled_params(base.scenario.cbf if params is None else params, base.scenario.dt, discrete_time)
         n_agents = base.scenario.n_agents
         neighbors = shield_options.get("neighbors")
@@ -125,9 +134,62 @@ class SafetyFilter(BaseParallelWrapper):
         super().__init__(env)
         base.install_shield(shield, infos=infos)
 
+    def _init_adapted(self, env, adapter, scheme, params, infos, discrete_time, shield_options) -> None:
+        base = env.unwrapped
+        if isinstance(base, RendezvousEnv):
+            raise InvalidArgumentError("adapter: rendezvous_v0 needs none (the filter installs its shield in the engine)")
+        if discrete_time is not True:
+            raise InvalidArgumentError(
+                f"discrete_time: an adapted env steps in discrete time, its rows are (10-D); got {discrete_time!r}"
+            )
+        self._info_format = check_choice("infos", infos, ("nested", "flat"))
+        self._adapted = AdaptedShield(adapters.find(base) if adapter is None else adapter, base, scheme, params, shield_options)
+        self._report = None
+        super().__init__(env)
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if self._adapted is None:
+            return super().reset(seed=seed, options=options)
+        observations, infos = self.env.reset(seed=seed, options=options)
+        base = self.env.unwrapped
+        self._add_infos(infos, list(base.agents), self._adapted.reset(base))
+        return observations, infos
+
+    def step(self, actions: dict):
+        if self._adapted is None:
+            return super().step(actions)
+        base = self.env.unwrapped
+        agents = list(base.agents)
+        filtered, step = self._adapted.filter(base, actions)
+        observations, rewards, terminations, truncations, infos = self.env.step(filtered)
+        report, nearest = self._adapted.record(base, agents, step)
+        collided = self._adapted.collided(nearest)
+        for k, agent in enumerate(agents):
+            record = infos.setdefault(agent, {})
+            record["nearest_distance"] = float(nearest[k])
+            record["collision"] = bool(collided[k])
+        self._add_infos(infos, agents, report)
+        return observations, rewards, terminations, truncations, infos
+
+    def _add_infos(self, infos: dict, agents: list[str], report: ShieldReport) -> None:
+        views = report.flat(0) if self._info_format == "flat" else report.nested(0)
+        for agent, view in zip(agents, views, strict=True):
+            record = infos.setdefault(agent, {})
+            if self._info_format == "flat":
+                record.update(view)
+            else:
+                record["cbf"] = view
+
+    @property
+    def adapter(self) -> DynamicsAdapter | None:
+        """The dynamics adapter of the env this filter guards (None: ``rendezvous_v0``'s own engine)."""
+        return None if self._adapted is None else self._adapted.adapter
+
     @property
     def shield(self) -> CBFShield:
         """The :class:`~cbf_marl.shield.CBFShield` this filter installed."""
+        if self._adapted is not None:
+            return self._adapted.shield
         shield = self.unwrapped.shield
         assert shield is not None
         return shield
@@ -139,4 +201,4 @@ class SafetyFilter(BaseParallelWrapper):
     @property
     def stats(self):
         """Episode totals (:class:`cbf_marl.stats.ShieldStats`, batch of one)."""
-        return self.unwrapped.stats
+        return self.unwrapped.stats if self._adapted is None else self._adapted.stats
