@@ -85,7 +85,7 @@ class CBFParams:
         if self.dt is not None:
             dt = check_positive("CBFParams.dt", self.dt)
             object.__setattr__(self, "dt", dt)
-            check_sampling(dt, self.t_c, self.gamma)
+            check_sampling(dt, self.t_c, self.gamma, self._carry)
             if self.drift <= 0.0:
                 raise InvalidArgumentError(
                     f"t_c: with damping {self.damping:g} per step of {dt:g} s ({self.integrator}) the rows need "
@@ -175,13 +175,16 @@ class CBFParams:
         return (self.t_c, self.t_gain, self.sampled, self.gamma_rows, self.r_s, self.mass)
 
 
-def check_sampling(dt: float, t_c: float, gamma: float) -> None:
+def check_sampling(dt: float, t_c: float, gamma: float, carry: float = 1.0) -> None:
     """Raise :class:`~cbf_marl.errors.InvalidArgumentError` unless the sampled-data condition's
-    proof covers ``dt``: ``dt <= T_c`` (the pair cannot dip below ``r_s`` between samples) and
-    ``gamma dt <= 1`` (``h`` cannot be driven past 0 in one step)."""
-    if dt > t_c * (1.0 + 1e-12):
+    proof covers ``dt``: ``carry dt <= T_c`` (the pair cannot dip below ``r_s`` between samples;
+    ``carry`` the weight of the step's first velocity in the position's update, 1 but for the
+    semi-implicit integrator's ``1 - damping``) and ``gamma dt <= 1`` (``h`` cannot be driven past
+    0 in one step)."""
+    if carry * dt > t_c * (1.0 + 1e-12):
+        least = "dt" if carry == 1.0 else f"(1 - damping) dt = {carry * dt:.4g}"
         raise InvalidArgumentError(
-            f"dt: the sampled-data CBF condition needs dt <= T_c (t_c); got dt={dt!r} > t_c={t_c!r}"
+            f"dt: the sampled-data CBF condition needs {least} <= T_c (t_c); got dt={dt!r}, t_c={t_c!r}"
         )
     if gamma * dt > 1.0 + 1e-12:
         raise InvalidArgumentError(

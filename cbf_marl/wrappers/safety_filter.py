@@ -142,6 +142,11 @@ class SafetyFilter(BaseParallelWrapper):
             raise InvalidArgumentError(
                 f"discrete_time: an adapted env steps in discrete time, its rows are (10-D); got {discrete_time!r}"
             )
+        layer = env
+        while layer is not base:
+            if isinstance(layer, SafetyFilter):
+                raise InvalidArgumentError("env: already filtered by a SafetyFilter; wrap the env once")
+            layer = getattr(layer, "env", base)
         self._info_format = check_choice("infos", infos, ("nested", "flat"))
         self._adapted = AdaptedShield(adapters.find(base) if adapter is None else adapter, base, scheme, params, shield_options)
         self._report = None
