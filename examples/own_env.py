@@ -3,8 +3,6 @@
 Run it: ``python examples/own_env.py`` (it passes PettingZoo's API test behind the filter and
 prints the closest two robots came, against the safe distance)."""
 
-import functools
-
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -21,14 +19,13 @@ class Discs(ParallelEnv):
     def __init__(self, n=4, dt=0.1, damping=0.1, size=0.1, max_steps=100):
         self.possible_agents = [f"disc_{k}" for k in range(n)]
         self.dt, self.damping, self.size, self.max_steps = dt, damping, size, max_steps
+        self.spaces = spaces.Box(-np.inf, np.inf, (4,), np.float64), spaces.Box(-1.0, 1.0, (2,), np.float64)
 
-    @functools.cache
     def observation_space(self, agent):
-        return spaces.Box(-np.inf, np.inf, (4,), np.float64)
+        return self.spaces[0]  # position and velocity
 
-    @functools.cache
     def action_space(self, agent):
-        return spaces.Box(-1.0, 1.0, (2,), np.float64)  # an acceleration, m/s^2
+        return self.spaces[1]  # an acceleration, m/s^2
 
     def reset(self, seed=None, options=None):
         rng = np.random.default_rng(seed)

@@ -99,7 +99,7 @@ def test_theorem_2_with_damping(seed, n, gamma, dt, t_c_fraction, damping, which
     which=model,
     scheme=st.sampled_from(["asymmetric", "need_share", "symmetric"]),
 )
-def test_one_damped_step_keeps_every_pair_apart_and_in_the_set(seed, n, gamma, dt, t_c_fraction, damping, which, scheme):
+def test_one_damped_step_keeps_pairs_apart_and_in_the_set(seed, n, gamma, dt, t_c_fraction, damping, which, scheme):
     """The lemma on the env's own step: inputs that satisfy every robot's rows keep every pair
     >= r_s at every substep and on the straight path between, and end in the set again."""
     params = draw_params(gamma, dt, t_c_fraction, damping, *which)

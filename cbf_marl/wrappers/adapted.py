@@ -71,7 +71,9 @@ class AdaptedShield:
 
     def __init__(self, adapter: DynamicsAdapter, env, scheme: str, params: CBFParams | None, shield_options: dict):
         if not isinstance(adapter, DynamicsAdapter):
-            raise InvalidArgumentError(f"adapter must be a cbf_marl.adapters.DynamicsAdapter, got {type(adapter).__name__}")
+            raise InvalidArgumentError(
+                f"adapter must be a cbf_marl.adapters.DynamicsAdapter, got {type(adapter).__name__}"
+            )
         adapter.check(env)
         given = sorted(set(shield_options) & set(_UNSUPPORTED))
         if given:

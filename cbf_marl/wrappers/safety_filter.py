@@ -137,7 +137,9 @@ class SafetyFilter(BaseParallelWrapper):
     def _init_adapted(self, env, adapter, scheme, params, infos, discrete_time, shield_options) -> None:
         base = env.unwrapped
         if isinstance(base, RendezvousEnv):
-            raise InvalidArgumentError("adapter: rendezvous_v0 needs none (the filter installs its shield in the engine)")
+            raise InvalidArgumentError(
+                "adapter: rendezvous_v0 needs none (the filter installs its shield in the engine)"
+            )
         if discrete_time is not True:
             raise InvalidArgumentError(
                 f"discrete_time: an adapted env steps in discrete time, its rows are (10-D); got {discrete_time!r}"
@@ -148,7 +150,8 @@ class SafetyFilter(BaseParallelWrapper):
                 raise InvalidArgumentError("env: already filtered by a SafetyFilter; wrap the env once")
             layer = getattr(layer, "env", base)
         self._info_format = check_choice("infos", infos, ("nested", "flat"))
-        self._adapted = AdaptedShield(adapters.find(base) if adapter is None else adapter, base, scheme, params, shield_options)
+        adapter = adapters.find(base) if adapter is None else adapter
+        self._adapted = AdaptedShield(adapter, base, scheme, params, shield_options)
         self._report = None
         super().__init__(env)
 
