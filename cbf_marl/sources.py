@@ -75,7 +75,9 @@ class StateSource(Source):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """``a (B, N, K, 2)``, ``b (B, N, K)`` and ``mask (B, N, K)`` bool (None: every row
         applies) of every robot from the true state ``(B, N, 2)`` (a robot knows its own
-        state); the normals need not be unit."""
+        state); the normals need not be unit. Build them with the constants as the rows take
+        them (``params.t_gain``, ``params.gamma_rows``, or ``params.terms()``): then they are right
+        on every integrator (docs/guarantees.md, "Damped robots")."""
         raise NotImplementedError(f"{type(self).__name__}.rows")
 
     def check_start(self, positions: np.ndarray, params: CBFParams, velocities: np.ndarray | None = None) -> None:

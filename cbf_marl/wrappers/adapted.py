@@ -27,7 +27,7 @@ from cbf_marl.shield import CBFShield, step_report
 from cbf_marl.sources import SpeedLimit
 from cbf_marl.stats import ShieldStats
 
-__all__ = ["DEFAULT_GAMMA", "AdaptedShield", "obstacle_h", "segment_nearest"]
+__all__ = ["DEFAULT_GAMMA", "AdaptedShield", "obstacle_gap", "segment_nearest"]
 
 DEFAULT_GAMMA = 2.0
 """The class-K gain of an adapted env's filter when no ``params`` are given, 1/s."""
@@ -47,14 +47,11 @@ def segment_nearest(before: np.ndarray, after: np.ndarray) -> np.ndarray:
     return gaps.min(axis=-1)
 
 
-def obstacle_h(obstacles, positions: np.ndarray, velocities: np.ndarray, params: CBFParams) -> np.ndarray:
-    """``(N,)`` each robot's smallest ECBF (8) toward the obstacles, ``|o| - r_o + T_c v . n``
-    with ``o`` its offset to an obstacle's nearest point and ``n = -o / |o|``: negative where a
-    robot starts inside the clearance (or closing on it too fast for the set)."""
-    offsets = obstacles.nearest_points(positions)
-    gap = distance(offsets[..., 0], offsets[..., 1])
-    closing = np.einsum("nk,nok->no", velocities, offsets) / np.maximum(gap, 1e-300)
-    return (gap - obstacles.clearance(params) - params.t_c * closing).min(axis=-1)
+def obstacle_gap(obstacles, positions: np.ndarray, params: CBFParams) -> np.ndarray:
+    """``(N,)`` each robot's smallest distance to an obstacle minus the clearance
+    (:meth:`~cbf_marl.sources.Obstacles.distances`: negative inside a disc), m: where the start
+    check of the library's own env refuses a start, it is negative."""
+    return (obstacles.distances(positions) - obstacles.clearance(params)).min(axis=-1)
 
 
 class AdaptedShield:
@@ -136,7 +133,7 @@ class AdaptedShield:
         positions, velocities = self.adapter.state(env, agents)
         start_h = cbf.lowest_h(positions, velocities, self.params) if len(agents) > 1 else np.full(1, np.inf)
         if obstacles is not None:
-            start_h = np.minimum(start_h, obstacle_h(obstacles, positions, velocities, self.params))
+            start_h = np.minimum(start_h, obstacle_gap(obstacles, positions, self.params))
         self.start_h = start_h[None]
         return ShieldReport.at_reset(self.start_h, self.shield.input_bound(len(agents)))
 
