@@ -94,18 +94,23 @@ def main() -> None:
     envs = {
         "simple_spread_v4 N=3": lambda: simple_spread_v4.parallel_env(continuous_actions=True, N=3, max_cycles=100),
         "simple_spread_v4 N=6": lambda: simple_spread_v4.parallel_env(continuous_actions=True, N=6, max_cycles=100),
-        "simple_tag_v4 (3 + 1, 2 obstacles)": lambda: simple_tag_v4.parallel_env(continuous_actions=True, max_cycles=100),
+        "simple_tag_v4 (3 + 1, 2 obstacles)": lambda: simple_tag_v4.parallel_env(
+            continuous_actions=True, max_cycles=100
+        ),
     }
     print(f"first {wanted} safe-start seeds from {args.seed}; 100 steps each\n")
-    print("| env | nominal | seeds passed over | no-solution robot-steps | episodes below r_s "
-          "| closest - r_s (m) | alone: episodes with bodies touching | filtered step (ms) | bare step (ms) |")
+    print(
+        "| env | nominal | seeds passed over | no-solution robot-steps | episodes below r_s "
+        "| closest - r_s (m) | alone: episodes with bodies touching | filtered step (ms) | bare step (ms) |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, make in envs.items():
         for label, policy in (("centre", centre), ("random", random_actions)):
             r = run(make, policy, wanted, args.seed)
-            print(f"| {name} | {label} | {r['skipped']} | {r['no_solution']} | {r['below_r_s']} of {wanted} "
-                  f"| {r['closest']:.2e} | {r['touch_alone']} of {wanted} | {r['filtered_ms']:.2f} | {r['bare_ms']:.2f} |",
-                  flush=True)  # fmt: skip
+            cells = (name, label, r["skipped"], r["no_solution"], f"{r['below_r_s']} of {wanted}",
+                     f"{r['closest']:.2e}", f"{r['touch_alone']} of {wanted}", f"{r['filtered_ms']:.2f}",
+                     f"{r['bare_ms']:.2f}")  # fmt: skip
+            print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -120,7 +120,7 @@ def need_split(need_i, need_j, total):
     proportion to the needs (equally when neither needs any). The two parts add up to ``total``
     and are continuous in the needs; both are >= 0 when ``total`` is."""
     surplus = total - need_i - need_j
-    enough = surplus >= 0.0
+    enough = (surplus >= 0.0) * 1.0  # a number, not a bool: 1 - enough on every array library
     return enough * (need_i + 0.5 * surplus) + (1.0 - enough) * total * share(need_i, need_i + need_j)
 
 

@@ -7,8 +7,9 @@ own, or a test's), which is used as it is.
 
 Built in: ``"numpy"`` (:class:`~cbf_marl.backends.numpy.NumpyBackend`, the reference, no
 compiled code), ``"numba"`` (:class:`~cbf_marl.backends.numba.NumbaBackend`, the ``fast``
-extra) and ``"auto"`` (numba when installed). A new back end is one module and one entry in
-:data:`BACKENDS` (docs/architecture.md, "A new compute back end").
+extra), ``"torch"`` (:class:`~cbf_marl.backends.torch.TorchBackend`: rows and projection on
+torch, the ``train`` extra; never chosen by ``"auto"``) and ``"auto"`` (numba when installed).
+A new back end is one module and one entry in :data:`BACKENDS` (docs/architecture.md, "A new compute back end").
 """
 
 from __future__ import annotations
@@ -58,15 +59,29 @@ class Entry:
     extra: str = ""
 
 
+def _torch() -> Backend:
+    from cbf_marl.backends.torch import TorchBackend
+
+    return TorchBackend()
+
+
+def _have_torch() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("torch") is not None
+
+
 BACKENDS: dict[str, Entry] = {
     "numpy": Entry(_numpy, lambda: True),
     "numba": Entry(_numba, lambda: _compiled.HAVE_NUMBA, compiles=True, preference=1, extra="fast"),
+    "torch": Entry(_torch, _have_torch, preference=-1, extra="train"),
 }
 """Each back end's name and entry; a new back end is one more entry."""
 
 COMPUTES: tuple[str, ...] = ("auto", *BACKENDS)
 """Values of every ``compute=`` option: ``"numpy"`` (the reference, no compiled code at all),
-``"numba"`` (compiled kernels; needs the ``fast`` extra) or ``"auto"`` (the best available)."""
+``"numba"`` (compiled kernels; needs the ``fast`` extra), ``"torch"`` (rows and projection on
+torch; the ``train`` extra) or ``"auto"`` (the best available)."""
 
 _made: dict[str, Backend] = {}
 

@@ -1,0 +1,404 @@
+"""The shield on torch tensors (CPU or CUDA), and a differentiable safety layer.
+
+The formulas are the library's own: every function of :mod:`cbf_marl._formulas` and every
+scheme's right-hand side (:mod:`cbf_marl.schemes`) runs here as it stands, its code object
+re-bound to globals in which the four numpy functions it calls (``maximum``, ``minimum``,
+``sqrt``, ``any``) are torch's (:data:`F`). So the rows on tensors are the same definition as
+the numpy and numba ones, not a copy; the glue around them (relative states, masks, the exact
+projection's enumeration) is written once here, batched over envs and robots with no Python
+loop over either.
+
+* :func:`pair_rows`, :func:`limit_rows`, :func:`project`, :func:`filter_inputs`: the shield's
+  pipeline on ``(B, N, 2)`` tensors, on their device, float64 by default (float32 allowed:
+  agreement with the float64 reference to about 1e-4 relative, stated in docs/adapters.md).
+* :class:`SafetyLayer`: the filter as an ``nn.Module`` with gradients of the filtered input with
+  respect to the nominal input and the state, by implicit differentiation of the projection's
+  KKT conditions on its active set (docs/adapters.md, "A differentiable safety layer").
+* ``compute="torch"`` (:class:`cbf_marl.backends.torch.TorchBackend`) runs the shield's rows and
+  exact projection through these functions.
+"""
+
+from __future__ import annotations
+
+import types
+from typing import NamedTuple
+
+from cbf_marl import _formulas, schemes
+from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
+from cbf_marl.params import CBFParams
+
+try:
+    import torch
+    from torch import nn
+except ImportError as error:  # pragma: no cover - torch is in the train extra
+    raise MissingDependencyError("cbf_marl.torch needs torch", extra="train") from error
+
+__all__ = ["F", "SafetyLayer", "SafetyOutput", "filter_inputs", "limit_rows", "pair_rows", "project", "rhs"]
+
+
+def _tensor(x):
+    return x if isinstance(x, torch.Tensor) else torch.as_tensor(x, dtype=torch.float64)
+
+
+class _TorchUfuncs:
+    """The numpy functions the formulas call, on tensors (a python float becomes a 0-d tensor,
+    which torch takes beside a tensor on any device)."""
+
+    @staticmethod
+    def maximum(a, b):
+        return torch.maximum(_tensor(a), _tensor(b))
+
+    @staticmethod
+    def minimum(a, b):
+        return torch.minimum(_tensor(a), _tensor(b))
+
+    @staticmethod
+    def sqrt(a):
+        """The square root (of squared lengths, never negative), with gradient 0 at 0 where
+        torch's is infinite (the formulas use a length that may be 0 only where a factor 0
+        discards it, and 0 times infinity would be NaN)."""
+        a = _tensor(a)
+        positive = a > 0
+        return torch.where(positive, torch.sqrt(torch.where(positive, a, torch.ones_like(a))), torch.zeros_like(a))
+
+    @staticmethod
+    def any(a):
+        return bool(torch.any(_tensor(a)))
+
+
+def _rebind(functions: dict, extra_globals: dict) -> dict:
+    """Each function of ``functions`` with its code run against ``extra_globals`` (which the
+    re-bound functions themselves join, so they call one another)."""
+    space = dict(extra_globals)
+    for name, function in functions.items():
+        space[name] = types.FunctionType(function.__code__, space, name, function.__defaults__, function.__closure__)
+    return space
+
+
+def _formula_functions(module) -> dict:
+    return {
+        name: value
+        for name, value in vars(module).items()
+        if isinstance(value, types.FunctionType) and value.__module__ == module.__name__
+    }
+
+
+_SPACE = _rebind(_formula_functions(_formulas), {**vars(_formulas), "np": _TorchUfuncs})
+F = types.SimpleNamespace(**{name: _SPACE[name] for name in _formula_functions(_formulas)})
+"""Every function of :mod:`cbf_marl._formulas`, running on tensors (the same code objects)."""
+
+_RHS = _rebind(
+    {spec.name: spec.rhs for spec in schemes.all_schemes()},
+    {**vars(schemes), **{name: _SPACE[name] for name in _formula_functions(_formulas)}, "np": _TorchUfuncs},
+)
+
+
+def rhs(scheme: str):
+    """The right-hand side of ``scheme``'s rows (:mod:`cbf_marl.schemes`), running on tensors."""
+    return _RHS[schemes.get(scheme).name]
+
+
+def _stack(x, y):
+    return torch.stack([_tensor(x), _tensor(y)], dim=-1)
+
+
+def _check_state(**tensors) -> tuple[torch.device, torch.dtype]:
+    """One device and one floating dtype for every tensor, shapes ``(..., N, 2)``: else one clear error."""
+    devices = {name: t.device for name, t in tensors.items()}
+    dtypes = {name: t.dtype for name, t in tensors.items()}
+    for name, t in tensors.items():
+        if not isinstance(t, torch.Tensor):
+            raise InvalidArgumentError(f"{name} must be a torch tensor, got {type(t).__name__}")
+        if t.ndim < 2 or t.shape[-1] != 2:
+            raise InvalidArgumentError(f"{name} must have shape (..., N, 2), got {tuple(t.shape)}")
+        if not t.is_floating_point():
+            raise InvalidArgumentError(f"{name} must be a floating tensor, got {t.dtype}")
+    if len(set(devices.values())) > 1 or len(set(dtypes.values())) > 1:
+        got = ", ".join(f"{name} {t.dtype} on {t.device}" for name, t in tensors.items())
+        raise InvalidArgumentError(f"tensors must share one device and dtype, got {got}")
+    shapes = {name: tuple(t.shape) for name, t in tensors.items()}
+    if len(set(shapes.values())) > 1:
+        raise InvalidArgumentError(f"tensors must have one shape (..., N, 2), got {shapes}")
+    first = next(iter(tensors.values()))
+    return first.device, first.dtype
+
+
+def sensed_rows(p_rel, v_rel, v_self, mask, scheme: str, params: CBFParams):
+    """``(a (..., N, M, 2), b (..., N, M))`` of ``scheme`` from relative states ``(..., N, M, 2)``
+    (the tensors' twin of :func:`cbf_marl.backends.numpy.scheme_rows`, on the same formulas;
+    ``b`` zero where masked; no coincident pair where ``mask``)."""
+    t_c, t_gain, sampled, gamma, r_s, mass = params.terms()
+    zero = torch.zeros((), dtype=p_rel.dtype, device=p_rel.device)
+    # masked pairs get a harmless stand-in, p = (1, 0) and v = 0 (finite values and gradients
+    # everywhere: a square root at 0 has none), and their rows are zeroed after
+    px, py = torch.where(mask, p_rel[..., 0], zero + 1.0), torch.where(mask, p_rel[..., 1], zero)
+    vx, vy = torch.where(mask, v_rel[..., 0], zero), torch.where(mask, v_rel[..., 1], zero)
+    d = F.distance(px, py)
+    nx, ny = F.unit(px, py, d)
+    d, nx, ny, bend = F.frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
+    b = rhs(scheme)(d, nx, ny, vx, vy, v_self[..., :, None, 0], v_self[..., :, None, 1], bend, t_c, gamma, r_s)
+    a = (2.0 * t_gain / mass) * _stack(nx, ny)
+    return torch.where(mask[..., None], a, zero), torch.where(mask, b, zero)
+
+
+def pair_rows(positions, velocities, params: CBFParams, scheme: str = "asymmetric", radius: float | None = None):
+    """Every robot's pair rows from the true state ``(B, N, 2)`` (every other robot, or those
+    within ``radius``): ``(a (B, N, N, 2), b (B, N, N), mask (B, N, N))``. Coincident robots
+    (closer than :data:`~cbf_marl._formulas.COINCIDENT`) get no row (no direction exists)."""
+    p_rel = positions[..., None, :, :] - positions[..., :, None, :]
+    v_rel = velocities[..., None, :, :] - velocities[..., :, None, :]
+    n = positions.shape[-2]
+    with torch.no_grad():  # which pairs have rows: no gradient
+        d = F.distance(p_rel[..., 0], p_rel[..., 1])
+        mask = ~torch.eye(n, dtype=torch.bool, device=positions.device) & (d >= _formulas.COINCIDENT)
+        if radius is not None:
+            mask = mask & (d <= radius)
+    a, b = sensed_rows(p_rel, v_rel, velocities, mask, scheme, params)
+    return a, b, mask
+
+
+def limit_rows(limit, velocities, params: CBFParams, speed_limit: bool = True):
+    """The rows of an input limit (:class:`~cbf_marl.sources.InputLimit` or
+    :class:`~cbf_marl.sources.RobotInputLimits`) and, with ``speed_limit``, its speed rows
+    (:class:`~cbf_marl.sources.SpeedLimit`, on the damped velocity): ``(a (B, N, K, 2), b (B, N, K))``."""
+    normals, offsets = limit.offsets(velocities.shape[-2])
+    a = torch.as_tensor(normals, dtype=velocities.dtype, device=velocities.device)
+    c = torch.as_tensor(offsets, dtype=velocities.dtype, device=velocities.device)
+    batch = velocities.shape[:-1]
+    a_rows = a.expand(*batch, *a.shape)
+    b_rows = c.expand(*batch, a.shape[0])
+    if not speed_limit:
+        return a_rows, b_rows
+    gain = params.brake_gain if params.dt is None else params.mass / params.dt
+    keep = params.keep * velocities
+    b_speed = F.speed_row_bound(a[:, 0], a[:, 1], c, keep[..., 0, None], keep[..., 1, None], params.brake_gain, gain)
+    return torch.cat([a_rows, a_rows], dim=-2), torch.cat([b_speed, b_rows], dim=-1)
+
+
+def project(u0, a, b, mask):
+    """Each robot's exact projection of ``u0 (R, 2)`` onto its polygon ``{a . u <= b}`` of unit
+    rows ``a (R, K, 2)``, ``b (R, K)`` where ``mask (R, K)``: ``(u (R, 2), found (R,))``, the
+    reference enumeration of :func:`cbf_marl.backends.numpy.project_enumerate` (every violated
+    row's line, clipped to the interval the other rows leave there; the nearest point wins);
+    ``found`` False where the polygon is empty (``u`` is then ``u0``)."""
+    inf = torch.tensor(float("inf"), dtype=u0.dtype, device=u0.device)
+    largest_b = torch.where(mask, b.abs(), torch.zeros_like(b)).amax(dim=-1) if b.shape[-1] else u0[:, 0] * 0
+    # the geometry's round-off allowance, scaled to the dtype's precision (float32: 2^29 times float64's)
+    slack = F.round_off(u0[:, 0], u0[:, 1], largest_b) * (torch.finfo(u0.dtype).eps / torch.finfo(torch.float64).eps)
+    excess = F.violation(a[..., 0], a[..., 1], b, u0[:, None, 0], u0[:, None, 1])
+    lines = mask & (excess > 0)
+    fx, fy = F.foot(a[..., 0], a[..., 1], b, u0[:, None, 0], u0[:, None, 1])  # (R, K)
+    tx, ty = -a[..., 1], a[..., 0]
+    alpha, beta = F.line_cut(  # (R, K, L): row l on the line of row k
+        a[:, None, :, 0], a[:, None, :, 1], b[:, None, :], fx[..., None], fy[..., None], tx[..., None], ty[..., None]
+    )
+    rows_l = mask[:, None, :]
+    parallel = alpha.abs() <= _formulas.PARALLEL
+    ratio = torch.where(parallel, torch.zeros_like(beta), beta / torch.where(parallel, torch.ones_like(alpha), alpha))
+    t_hi = torch.where(rows_l & (alpha > _formulas.PARALLEL), ratio, inf).amin(dim=-1)
+    t_lo = torch.where(rows_l & (alpha < -_formulas.PARALLEL), ratio, -inf).amax(dim=-1)
+    blocked = (rows_l & parallel & (beta < -slack[:, None, None])).any(dim=-1)
+    ok = lines & ~blocked & (t_lo <= t_hi + slack[:, None])
+    t = torch.where(ok, F.clip_to_interval(t_lo, t_hi), torch.zeros_like(t_lo))
+    cx, cy = fx + t * tx, fy + t * ty
+    dist = torch.where(ok, (cx - u0[:, None, 0]) ** 2 + (cy - u0[:, None, 1]) ** 2, inf)
+    best = dist.argmin(dim=-1, keepdim=True)
+    u = torch.stack([cx.gather(-1, best)[:, 0], cy.gather(-1, best)[:, 0]], dim=-1)
+    inside = ~lines.any(dim=-1)
+    found = inside | torch.isfinite(dist.amin(dim=-1))
+    u = torch.where(inside[:, None] | ~found[:, None], u0, u)
+    return u, found
+
+
+def unit_rows(a, b, mask):
+    """Rows scaled to unit normals (rows with a zero normal are masked out): ``(a_hat, b_hat, mask)``."""
+    with torch.no_grad():
+        usable = mask & (F.distance(a[..., 0], a[..., 1]) > 0)
+    one = torch.ones((), dtype=a.dtype, device=a.device)
+    scale = F.distance(torch.where(usable, a[..., 0], one), torch.where(usable, a[..., 1], 0 * one))
+    return a / scale[..., None], b / scale, usable
+
+
+class SafetyOutput(NamedTuple):
+    """What :func:`filter_inputs` returns: ``u (B, N, 2)`` the filtered inputs, ``feasible (B, N)``
+    (the robot's polygon was not empty), and the unit rows ``a (B, N, K, 2)``, ``b (B, N, K)``,
+    ``mask (B, N, K)`` they came from."""
+
+    u: torch.Tensor
+    feasible: torch.Tensor
+    a: torch.Tensor
+    b: torch.Tensor
+    mask: torch.Tensor
+
+
+def filter_inputs(
+    positions,
+    velocities,
+    u_nominal,
+    params: CBFParams,
+    *,
+    scheme: str = "asymmetric",
+    limit=None,
+    speed_limit: bool = True,
+    radius: float | None = None,
+    on_infeasible: str = "brake",
+    tol: float = 1e-6,
+) -> SafetyOutput:
+    """Every robot's decentralized CBF QP on tensors ``(B, N, 2)``, on their device: the pair
+    rows of ``scheme``, then (with ``limit``) the speed rows and the limit's rows, then the exact
+    projection of ``u_nominal``. A robot whose polygon is empty gets ``on_infeasible``'s input:
+    ``"brake"`` (Theorem 2's ``-brake_gain v``, scaled onto the limit) or ``"nominal"``; the
+    least-violation ``"relax"`` of the numpy path runs on the CPU for those robots only. A
+    polygon that is empty but not by more than ``tol`` (unit rows) counts as a solution, as in
+    :func:`cbf_marl.qp.solve`, and its robot gets the projection onto the rows relaxed by
+    ``tol`` (the numpy path relaxes them by just what they need: the two differ by at most
+    ``tol``)."""
+    _check_state(positions=positions, velocities=velocities, u_nominal=u_nominal)
+    if on_infeasible not in ("brake", "nominal", "relax"):
+        raise InvalidArgumentError(f"on_infeasible must be 'brake', 'nominal' or 'relax', got {on_infeasible!r}")
+    a, b, mask = pair_rows(positions, velocities, params, scheme, radius)
+    if limit is not None:
+        a_l, b_l = limit_rows(limit, velocities, params, speed_limit)
+        a = torch.cat([a, a_l], dim=-2)
+        b = torch.cat([b, b_l], dim=-1)
+        mask = torch.cat([mask, torch.ones(b_l.shape, dtype=torch.bool, device=b.device)], dim=-1)
+    a, b, mask = unit_rows(a, b, mask)
+    shape = u_nominal.shape
+    k = b.shape[-1]
+    u, found = project(u_nominal.reshape(-1, 2), a.reshape(-1, k, 2), b.reshape(-1, k), mask.reshape(-1, k))
+    if tol > 0 and not bool(found.all()):  # empty by at most tol: the polygon relaxed by tol
+        retry = torch.nonzero(~found)[:, 0]
+        flat_a, flat_b, flat_m = a.reshape(-1, k, 2)[retry], b.reshape(-1, k)[retry] + tol, mask.reshape(-1, k)[retry]
+        u_r, found_r = project(u_nominal.reshape(-1, 2)[retry], flat_a, flat_b, flat_m)
+        u, found = u.clone(), found.clone()
+        u[retry] = torch.where(found_r[:, None], u_r, u[retry])
+        found[retry] = found_r
+    if not bool(found.all()):
+        u = _fallback(u, found, u_nominal.reshape(-1, 2), velocities.reshape(-1, 2), a.reshape(-1, k, 2),
+                      b.reshape(-1, k), mask.reshape(-1, k), params, limit, on_infeasible)  # fmt: skip
+    return SafetyOutput(u.reshape(shape), found.reshape(shape[:-1]), a, b, mask)
+
+
+def _fallback(u, found, u0, velocities, a, b, mask, params, limit, on_infeasible):
+    """``u`` with the robots that have no solution given their fallback's input."""
+    if on_infeasible == "nominal":
+        return torch.where(found[:, None], u, u0)
+    if on_infeasible == "relax":
+        from cbf_marl.backends.numpy import NumpyBackend
+        from cbf_marl.qp import RELAX_WEIGHT
+
+        failed = torch.nonzero(~found)[:, 0]
+        parts = (x[failed].detach().cpu().double().numpy() for x in (u0, a, b))
+        u0_f, a_f, b_f = parts
+        relaxed = NumpyBackend().relax(u0_f, a_f, b_f, mask[failed].cpu().numpy(), RELAX_WEIGHT)
+        u = u.clone()
+        u[failed] = torch.as_tensor(relaxed, dtype=u.dtype, device=u.device)
+        return u
+    brake = -params.brake_gain * velocities
+    if limit is not None:
+        sx, sy = F.scale_into(brake[:, 0], brake[:, 1], _worst(limit, brake))
+        brake = torch.stack([sx, sy], dim=-1)
+    return torch.where(found[:, None], u, brake)
+
+
+def _worst(limit, u):
+    """``max_k n_k . u / c_k`` of ``u (R, 2)`` (robot-major over the limit's robots)."""
+    normals, offsets = limit.offsets()
+    a = torch.as_tensor(normals, dtype=u.dtype, device=u.device)
+    c = torch.as_tensor(offsets, dtype=u.dtype, device=u.device)
+    ratio = (u @ a.T) / c if c.ndim == 1 else (u.reshape(-1, c.shape[0], 2) @ a.T / c).reshape(-1, a.shape[0])
+    return ratio.amax(dim=-1)
+
+
+class SafetyLayer(nn.Module):
+    """The decentralized CBF filter as a differentiable layer: ``u = layer(positions,
+    velocities, u_nominal)`` on ``(B, N, 2)`` tensors, with gradients of ``u`` with respect to
+    all three.
+
+    The forward pass solves every robot's QP exactly (:func:`filter_inputs`, no gradient), reads
+    its active rows at the solution (within :data:`~cbf_marl._formulas.ACTIVE`), and recomputes
+    the solution from them with autograd on: ``u = u0`` with none; ``u0`` projected onto the
+    row's line with one; the two lines' crossing with two (the KKT conditions on the active
+    set, solved in closed form). So the gradient is the implicit derivative of the projection
+    (zero with respect to ``u_nominal`` at a vertex; the tangent projector on an edge). Where a
+    robot has no solution its input is the fallback's: ``"brake"`` (default, gradient that of
+    ``-brake_gain v`` with respect to ``v``, none with respect to ``u_nominal``) or
+    ``"nominal"``. At a degenerate point (a row active with a zero multiplier, or three rows
+    through one vertex) the gradient is one of the one-sided derivatives.
+
+    Args:
+        params: the CBF parameters (a sampling ``dt`` for the discrete-time rows).
+        scheme: a registered scheme (default ``"asymmetric"``).
+        limit: an input limit (:class:`~cbf_marl.sources.InputLimit`), or None.
+        speed_limit: with ``limit``, keep the speed rows (Theorem 2-U).
+        radius: a sensing radius (m), or None (every robot).
+        on_infeasible: ``"brake"`` or ``"nominal"``.
+    """
+
+    def __init__(self, params: CBFParams, scheme: str = "asymmetric", *, limit=None, speed_limit: bool = True,
+                 radius: float | None = None, on_infeasible: str = "brake"):  # fmt: skip
+        super().__init__()
+        if not isinstance(params, CBFParams):
+            raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
+        if on_infeasible not in ("brake", "nominal"):
+            raise InvalidArgumentError(
+                f"on_infeasible must be 'brake' or 'nominal' in the layer, got {on_infeasible!r}"
+            )
+        self.params, self.scheme = params, schemes.get(scheme).name
+        self.limit, self.speed_limit, self.radius, self.on_infeasible = limit, speed_limit, radius, on_infeasible
+
+    def solve(self, positions, velocities, u_nominal) -> SafetyOutput:
+        """The filtered inputs with gradients, and the rows and feasibility they came from."""
+        with torch.no_grad():
+            exact = filter_inputs(
+                positions, velocities, u_nominal, self.params, scheme=self.scheme, limit=self.limit,
+                speed_limit=self.speed_limit, radius=self.radius, on_infeasible=self.on_infeasible,
+            )  # fmt: skip
+        a, b, mask = pair_rows(positions, velocities, self.params, self.scheme, self.radius)
+        if self.limit is not None:
+            a_l, b_l = limit_rows(self.limit, velocities, self.params, self.speed_limit)
+            a, b = torch.cat([a, a_l], dim=-2), torch.cat([b, b_l], dim=-1)
+            mask = torch.cat([mask, torch.ones(b_l.shape, dtype=torch.bool, device=b.device)], dim=-1)
+        a, b, mask = unit_rows(a, b, mask)
+        u = _active_set_solution(exact.u, u_nominal, a, b, mask)
+        if not bool(exact.feasible.all()):
+            fallback = u_nominal if self.on_infeasible == "nominal" else _scaled_brake(velocities, self)
+            u = torch.where(exact.feasible[..., None], u, fallback)
+        return SafetyOutput(u, exact.feasible, a, b, mask)
+
+    def forward(self, positions, velocities, u_nominal):
+        return self.solve(positions, velocities, u_nominal).u
+
+
+def _scaled_brake(velocities, layer: SafetyLayer):
+    brake = -layer.params.brake_gain * velocities
+    if layer.limit is None:
+        return brake
+    shape = brake.shape
+    flat = brake.reshape(-1, 2)
+    worst = torch.clamp(_worst(layer.limit, flat), min=1.0)  # with its gradient: the scale moves with v
+    return (flat / worst[:, None]).reshape(shape)
+
+
+def _active_set_solution(u_star, u0, a, b, mask):
+    """``u`` recomputed with autograd from the active rows at the exact solution ``u_star``:
+    none (``u0``), one (``u0`` projected onto its line) or two (the lines' crossing; with more,
+    the two most violated at ``u0``, if their normals are not parallel)."""
+    with torch.no_grad():
+        gap = F.violation(a[..., 0], a[..., 1], b, u_star[..., None, 0], u_star[..., None, 1])
+        active = mask & (gap.abs() <= _formulas.ACTIVE * (1.0 + b.abs()))
+        excess = F.violation(a[..., 0], a[..., 1], b, u0[..., None, 0], u0[..., None, 1])
+        order = torch.where(active, excess, torch.full_like(excess, -float("inf"))).argsort(dim=-1, descending=True)
+        first, second = order[..., :1], order[..., 1:2] if a.shape[-2] > 1 else order[..., :1]
+        count = active.sum(dim=-1)
+    a1, b1 = a.gather(-2, first[..., None].expand(*first.shape, 2))[..., 0, :], b.gather(-1, first)[..., 0]
+    a2, b2 = a.gather(-2, second[..., None].expand(*second.shape, 2))[..., 0, :], b.gather(-1, second)[..., 0]
+    det = F.cross2(a1[..., 0], a1[..., 1], a2[..., 0], a2[..., 1])
+    vertex = (count >= 2) & (det.detach().abs() > 1e-9)
+    edge = (count >= 1) & ~vertex
+    fx, fy = F.foot(a1[..., 0], a1[..., 1], b1, u0[..., 0], u0[..., 1])
+    det = torch.where(vertex, det, torch.ones_like(det))
+    cx = (b1 * a2[..., 1] - b2 * a1[..., 1]) / det
+    cy = (a1[..., 0] * b2 - a2[..., 0] * b1) / det
+    crossing, on_edge = torch.stack([cx, cy], dim=-1), torch.stack([fx, fy], dim=-1)
+    return torch.where(vertex[..., None], crossing, torch.where(edge[..., None], on_edge, u0))
