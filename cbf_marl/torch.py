@@ -175,39 +175,59 @@ def limit_rows(limit, velocities, params: CBFParams, speed_limit: bool = True):
     return torch.cat([a_rows, a_rows], dim=-2), torch.cat([b_speed, b_rows], dim=-1)
 
 
+def _line_interval(fx, fy, tx, ty, a, b, rows, slack):
+    """The interval ``[t_lo, t_hi]`` of the line ``f + t (tx, ty)`` (``(R,)`` each) that the rows
+    ``a (R, K, 2)``, ``b (R, K)`` where ``rows (R, K)`` leave, and whether it is non-empty
+    (:func:`cbf_marl.backends.numpy._line_interval` on tensors)."""
+    inf = torch.tensor(float("inf"), dtype=a.dtype, device=a.device)
+    alpha, beta = F.line_cut(a[..., 0], a[..., 1], b, fx[:, None], fy[:, None], tx[:, None], ty[:, None])
+    parallel = alpha.abs() <= _formulas.PARALLEL
+    ratio = beta / torch.where(parallel, torch.ones_like(alpha), alpha)
+    t_hi = torch.where(rows & (alpha > _formulas.PARALLEL), ratio, inf).amin(dim=-1)
+    t_lo = torch.where(rows & (alpha < -_formulas.PARALLEL), ratio, -inf).amax(dim=-1)
+    blocked = (rows & parallel & (beta < -slack[:, None])).any(dim=-1)
+    return t_lo, t_hi, ~blocked & (t_lo <= t_hi + slack)
+
+
 def project(u0, a, b, mask):
     """Each robot's exact projection of ``u0 (R, 2)`` onto its polygon ``{a . u <= b}`` of unit
-    rows ``a (R, K, 2)``, ``b (R, K)`` where ``mask (R, K)``: ``(u (R, 2), found (R,))``, the
-    reference enumeration of :func:`cbf_marl.backends.numpy.project_enumerate` (every violated
-    row's line, clipped to the interval the other rows leave there; the nearest point wins);
-    ``found`` False where the polygon is empty (``u`` is then ``u0``)."""
-    inf = torch.tensor(float("inf"), dtype=u0.dtype, device=u0.device)
-    largest_b = torch.where(mask, b.abs(), torch.zeros_like(b)).amax(dim=-1) if b.shape[-1] else u0[:, 0] * 0
+    rows ``a (R, K, 2)``, ``b (R, K)`` where ``mask (R, K)``: ``(u (R, 2), found (R,))``, with
+    ``found`` False where the polygon is empty (``u`` then the last point tried).
+
+    Seidel's incremental method as :func:`cbf_marl.backends.numpy.project_incremental` runs it:
+    while a row is violated at ``u``, take the most violated, project ``u0`` onto its line and
+    clip to the interval the rows taken so far leave there (an empty interval: an empty
+    polygon). Each pass works on the robots still going, all at once (usually one to three
+    passes); the test compares it with the numpy path's brute-force enumeration."""
+    n_robots, n_rows = b.shape
+    largest_b = torch.where(mask, b.abs(), torch.zeros_like(b)).amax(dim=-1) if n_rows else u0[:, 0] * 0
     # the geometry's round-off allowance, scaled to the dtype's precision (float32: 2^29 times float64's)
     slack = F.round_off(u0[:, 0], u0[:, 1], largest_b) * (torch.finfo(u0.dtype).eps / torch.finfo(torch.float64).eps)
-    excess = F.violation(a[..., 0], a[..., 1], b, u0[:, None, 0], u0[:, None, 1])
-    lines = mask & (excess > 0)
-    fx, fy = F.foot(a[..., 0], a[..., 1], b, u0[:, None, 0], u0[:, None, 1])  # (R, K)
-    tx, ty = -a[..., 1], a[..., 0]
-    alpha, beta = F.line_cut(  # (R, K, L): row l on the line of row k
-        a[:, None, :, 0], a[:, None, :, 1], b[:, None, :], fx[..., None], fy[..., None], tx[..., None], ty[..., None]
-    )
-    rows_l = mask[:, None, :]
-    parallel = alpha.abs() <= _formulas.PARALLEL
-    ratio = torch.where(parallel, torch.zeros_like(beta), beta / torch.where(parallel, torch.ones_like(alpha), alpha))
-    t_hi = torch.where(rows_l & (alpha > _formulas.PARALLEL), ratio, inf).amin(dim=-1)
-    t_lo = torch.where(rows_l & (alpha < -_formulas.PARALLEL), ratio, -inf).amax(dim=-1)
-    blocked = (rows_l & parallel & (beta < -slack[:, None, None])).any(dim=-1)
-    ok = lines & ~blocked & (t_lo <= t_hi + slack[:, None])
-    t = torch.where(ok, F.clip_to_interval(t_lo, t_hi), torch.zeros_like(t_lo))
-    cx, cy = fx + t * tx, fy + t * ty
-    dist = torch.where(ok, (cx - u0[:, None, 0]) ** 2 + (cy - u0[:, None, 1]) ** 2, inf)
-    best = dist.argmin(dim=-1, keepdim=True)
-    u = torch.stack([cx.gather(-1, best)[:, 0], cy.gather(-1, best)[:, 0]], dim=-1)
-    inside = ~lines.any(dim=-1)
-    found = inside | torch.isfinite(dist.amin(dim=-1))
-    u = torch.where(inside[:, None] | ~found[:, None], u0, u)
-    return u, found
+    u = u0.clone()
+    found = torch.ones(n_robots, dtype=torch.bool, device=u0.device)
+    taken = torch.zeros_like(mask)
+    todo = torch.arange(n_robots, device=u0.device)
+    for _ in range(n_rows):
+        a_t, b_t, m_t, u_t = a[todo], b[todo], mask[todo], u[todo]
+        excess = torch.where(m_t, F.violation(a_t[..., 0], a_t[..., 1], b_t, u_t[:, None, 0], u_t[:, None, 1]),
+                             torch.full_like(b_t, -float("inf")))  # fmt: skip
+        worst, k = excess.max(dim=-1)
+        going = worst > slack[todo]
+        if not bool(going.any()):
+            break
+        todo, k = todo[going], k[going]
+        a_k = a[todo, k]
+        fx, fy = F.foot(a_k[:, 0], a_k[:, 1], b[todo, k], u0[todo, 0], u0[todo, 1])
+        tx, ty = -a_k[:, 1], a_k[:, 0]
+        t_lo, t_hi, ok = _line_interval(fx, fy, tx, ty, a[todo], b[todo], taken[todo], slack[todo])
+        t = F.clip_to_interval(t_lo, t_hi)
+        u[todo] = torch.stack([fx + t * tx, fy + t * ty], dim=-1)
+        taken[todo, k] = True
+        found[todo[~ok]] = False
+        todo = todo[ok]
+        if todo.numel() == 0:
+            break
+    return torch.where(found[:, None], u, u0), found
 
 
 def unit_rows(a, b, mask):
@@ -247,15 +267,15 @@ def filter_inputs(
     """Every robot's decentralized CBF QP on tensors ``(B, N, 2)``, on their device: the pair
     rows of ``scheme``, then (with ``limit``) the speed rows and the limit's rows, then the exact
     projection of ``u_nominal``. A robot whose polygon is empty gets ``on_infeasible``'s input:
-    ``"brake"`` (Theorem 2's ``-brake_gain v``, scaled onto the limit) or ``"nominal"``; the
-    least-violation ``"relax"`` of the numpy path runs on the CPU for those robots only. A
+    ``"brake"`` (Theorem 2's ``-brake_gain v``, scaled onto the limit) or ``"nominal"`` (the
+    least-violation ``"relax"`` is the numpy path's: ``compute="torch"`` runs it there). A
     polygon that is empty but not by more than ``tol`` (unit rows) counts as a solution, as in
     :func:`cbf_marl.qp.solve`, and its robot gets the projection onto the rows relaxed by
     ``tol`` (the numpy path relaxes them by just what they need: the two differ by at most
     ``tol``)."""
     _check_state(positions=positions, velocities=velocities, u_nominal=u_nominal)
-    if on_infeasible not in ("brake", "nominal", "relax"):
-        raise InvalidArgumentError(f"on_infeasible must be 'brake', 'nominal' or 'relax', got {on_infeasible!r}")
+    if on_infeasible not in ("brake", "nominal"):
+        raise InvalidArgumentError(f"on_infeasible must be 'brake' or 'nominal' on tensors, got {on_infeasible!r}")
     a, b, mask = pair_rows(positions, velocities, params, scheme, radius)
     if limit is not None:
         a_l, b_l = limit_rows(limit, velocities, params, speed_limit)
@@ -283,17 +303,6 @@ def _fallback(u, found, u0, velocities, a, b, mask, params, limit, on_infeasible
     """``u`` with the robots that have no solution given their fallback's input."""
     if on_infeasible == "nominal":
         return torch.where(found[:, None], u, u0)
-    if on_infeasible == "relax":
-        from cbf_marl.backends.numpy import NumpyBackend
-        from cbf_marl.qp import RELAX_WEIGHT
-
-        failed = torch.nonzero(~found)[:, 0]
-        parts = (x[failed].detach().cpu().double().numpy() for x in (u0, a, b))
-        u0_f, a_f, b_f = parts
-        relaxed = NumpyBackend().relax(u0_f, a_f, b_f, mask[failed].cpu().numpy(), RELAX_WEIGHT)
-        u = u.clone()
-        u[failed] = torch.as_tensor(relaxed, dtype=u.dtype, device=u.device)
-        return u
     brake = -params.brake_gain * velocities
     if limit is not None:
         sx, sy = F.scale_into(brake[:, 0], brake[:, 1], _worst(limit, brake))

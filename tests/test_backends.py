@@ -72,8 +72,8 @@ def test_resolve_names_and_objects():
     assert backends.resolve("numpy") is backends.resolve("numpy")  # made once
     mine = CountingBackend()
     assert backends.resolve(mine) is mine
-    with pytest.raises(UnknownNameError, match="compute must be one of 'auto', 'numpy', 'numba'; got 'torch'"):
-        backends.resolve("torch")
+    with pytest.raises(UnknownNameError, match="compute must be one of 'auto', 'numpy', 'numba', 'torch'; got 'jax'"):
+        backends.resolve("jax")
     with pytest.raises(InvalidArgumentError, match="compute must be one of .* or a Backend, got int"):
         backends.resolve(3)
 

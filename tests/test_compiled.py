@@ -156,7 +156,7 @@ def test_compute_numba_without_numba_names_the_extra(monkeypatch):
         CBFShield("asymmetric", params, compute="numba")
     assert isinstance(MissingDependencyError("x", extra="fast"), ImportError)
     assert CBFShield("asymmetric", params, compute="auto").compute == "numpy"  # auto falls back, and says so
-    with pytest.raises(UnknownNameError, match="compute must be one of 'auto', 'numpy', 'numba'; got 'gpu'"):
+    with pytest.raises(UnknownNameError, match="compute must be one of 'auto', 'numpy', 'numba', 'torch'; got 'gpu'"):
         CBFShield("asymmetric", params, compute="gpu")
 
 

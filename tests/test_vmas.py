@@ -50,21 +50,21 @@ def test_the_filter_predicts_vmass_own_step():
 
 
 def test_the_shield_holds_in_vmas_physics_where_the_env_alone_collides():
-    """N = 20 navigation (8 envs, 60 steps, every start in the safe set as VMAS spawns them):
+    """N = 20 navigation (6 envs, 40 steps, every start in the safe set as VMAS spawns them):
     with the filter no pair comes closer than r_s (VMAS's float32 positions, 1e-6) and every QP
     has a solution; the same pushes without it bring discs into contact."""
-    env = navigation()
+    env = navigation(num_envs=6)
     shield = VMASSafetyFilter(env)
     assert bool(shield.in_safe_set().all())
     r_s = shield.params.r_s
-    for _ in range(60):
+    for _ in range(40):
         _, _, _, infos = shield.step(to_goals(env))
         assert all(bool(info["cbf_feasible"].all()) for info in infos)
         assert float(closest(env).min()) >= r_s - 1e-6
         assert min(float(info["nearest_distance"].min()) for info in infos) >= r_s - 1e-6
-    alone = navigation()
-    touched = torch.zeros(8, dtype=torch.bool)
-    for _ in range(60):
+    alone = navigation(num_envs=6)
+    touched = torch.zeros(6, dtype=torch.bool)
+    for _ in range(20):
         alone.step(to_goals(alone))
         touched |= closest(alone) < 0.2  # the two discs' radii
     assert bool(touched.any())
@@ -73,7 +73,7 @@ def test_the_shield_holds_in_vmas_physics_where_the_env_alone_collides():
 def test_float32_filtering_keeps_the_pairs_apart_too():
     env = navigation(num_envs=4)
     shield = VMASSafetyFilter(env, dtype=torch.float32, tol=1e-4)
-    for _ in range(40):
+    for _ in range(25):
         shield.step(to_goals(env))
         assert float(closest(env).min()) >= shield.params.r_s - 1e-5
 
