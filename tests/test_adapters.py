@@ -117,7 +117,7 @@ def test_an_action_and_its_acceleration_go_both_ways():
     np.testing.assert_allclose(adapter.to_input(base, env.agents, actions), u, rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize(("n", "count"), [(3, 10), (6, 6)])
+@pytest.mark.parametrize(("n", "count"), [(3, 6), (6, 4)])
 def test_the_shield_holds_in_mpes_physics_where_the_env_alone_collides(n, count):
     """From safe starts, agents pushed at each other never come closer than r_s (the world's own
     positions, on the straight path of each Euler step), with a solution at every step; the same

@@ -11,6 +11,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from cbf_marl import cbf
 from cbf_marl.engine import RendezvousEngine, Sensed
 from cbf_marl.errors import GuaranteeWarning, InfeasibleQPError, UnsafeStateError
 from cbf_marl.experiments.runner import run_episodes
@@ -57,6 +58,10 @@ def test_theorem_2_u_the_brake_input_satisfies_every_row_within_the_limit(
     limit = InputLimit(u_max) if aspect is None else InputLimit(box=(u_max, u_max * aspect))
     top = SpeedLimit(limit).top_speed(params)
     p, v = _state(rng, n, params.r_s, top)
+    if dt is not None:  # Theorem 2-D's set: every pair's segment [p, p + T_c v] misses the disc, not only d >= r_s
+        off = ~np.eye(n, dtype=bool)
+        p_rel, v_rel = p[None, :] - p[:, None], v[None, :] - v[:, None]
+        assume(bool((cbf.h_sampled(p_rel[off], v_rel[off], params) >= 0).all()))
     circles = np.column_stack([rng.uniform(-1, 1, (3, 2)), rng.uniform(0.02, 0.2, 3)])
     far = (np.linalg.norm(p[:, None] - circles[None, :, :2], axis=-1) - circles[:, 2] >= 0.05).all(axis=0)
     obstacles = Obstacles(circles=circles[far]) if far.any() else None

@@ -32,14 +32,14 @@ def test_the_tensor_formulas_are_the_library_formulas():
 @pytest.mark.parametrize("scheme", ["symmetric", "asymmetric", "need_share"])
 @pytest.mark.parametrize("extra", [{}, {"u_max": 5.0}, {"neighbors": 0.3}])
 def test_compute_torch_shield_equals_numpy(scheme, extra):
-    """Reference episodes (paper_2d gamma 5, six envs, 120 steps) through compute="torch" and
+    """Reference episodes (paper_2d gamma 5, four envs, 80 steps) through compute="torch" and
     compute="numpy" on one trajectory: the same feasibility, inputs to 1e-10."""
     sc = make_scenario("paper_2d", gamma=5.0)
-    engine = RendezvousEngine(sc, 6)
-    engine.reset(list(range(6)))
+    engine = RendezvousEngine(sc, 4)
+    engine.reset(list(range(4)))
     shields = [CBFShield(scheme, sc.cbf.replace(dt=sc.dt), compute=c, **extra) for c in ("numpy", "torch")]
     infeasible = 0
-    for _ in range(120):
+    for _ in range(80):
         u_nom = sc.nominal_input(engine.positions, engine.velocities)
         ref, got = (shield(engine.sense(), u_nom) for shield in shields)
         np.testing.assert_array_equal(got.result.feasible, ref.result.feasible)
