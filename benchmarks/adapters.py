@@ -20,18 +20,12 @@ import _seeds
 import numpy as np
 from mpe2 import simple_spread_v4, simple_tag_v4
 
+from cbf_marl.adapters.mpe import pd_actions
 from cbf_marl.wrappers import SafetyFilter
 
 
 def centre(env, rng):
-    bodies = {body.name: body for body in env.unwrapped.world.agents}
-    actions = {}
-    for name in env.agents:
-        body = bodies[name]
-        sensitivity = 5.0 if body.accel is None else body.accel
-        u = np.clip((-3.0 * body.state.p_pos - 1.0 * body.state.p_vel) / sensitivity, -1, 1)
-        actions[name] = np.array([0, max(-u[0], 0), max(u[0], 0), max(-u[1], 0), max(u[1], 0)], np.float32)
-    return actions
+    return pd_actions(env)
 
 
 def random_actions(env, rng):

@@ -16,14 +16,14 @@
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 import torch
 import vmas
+from bench_qp import best_of
 
 from cbf_marl import torch as ct
-from cbf_marl.adapters.vmas import VMASSafetyFilter
+from cbf_marl.adapters.vmas import VMASSafetyFilter, nearest_pair, pd_actions
 from cbf_marl.engine import Sensed
 from cbf_marl.shield import CBFShield
 
@@ -35,14 +35,10 @@ def make(seed, num_envs=50, n_agents=20):
     return env
 
 
-def to_goals(env):
-    return [(2.0 * (a.goal.state.pos - a.state.pos) - a.state.vel).clamp(-1, 1) for a in env.agents]
-
-
-def closest(env):
-    p = torch.stack([a.state.pos for a in env.agents], dim=1).double()
-    gaps = torch.cdist(p, p) + torch.diag(torch.full((p.shape[1],), float("inf"), dtype=torch.float64))
-    return gaps.amin(dim=(-2, -1))
+def on_goals(env) -> float:
+    """The fraction of agents within 5 cm of their goal."""
+    near = [torch.linalg.vector_norm(a.goal.state.pos - a.state.pos, dim=-1) < 0.05 for a in env.agents]
+    return float(torch.stack(near).float().mean())
 
 
 def safety(seed, steps):
@@ -52,38 +48,31 @@ def safety(seed, steps):
     near = torch.full((50,), float("inf"), dtype=torch.float64)
     no_solution = 0
     for _ in range(steps):
-        _, _, _, infos = shield.step(to_goals(env))
+        _, _, _, infos = shield.step(pd_actions(env))
         no_solution += sum(int((~info["cbf_feasible"]).sum()) for info in infos)
-        near = torch.minimum(near, closest(env))
-    on_goal = np.mean([float((torch.linalg.vector_norm(a.goal.state.pos - a.state.pos, dim=-1) < 0.05).float().mean())
-                       for a in env.agents])  # fmt: skip
+        near = torch.minimum(near, nearest_pair(env))
+    on_goal = on_goals(env)
     alone = make(seed)
     touched = torch.zeros(50, dtype=torch.bool)
     for _ in range(steps):
-        alone.step(to_goals(alone))
-        touched |= closest(alone) < 0.2
-    alone_goal = np.mean([float((torch.linalg.vector_norm(a.goal.state.pos - a.state.pos, dim=-1) < 0.05).float().mean())
-                          for a in alone.agents])  # fmt: skip
-    print("| | no-solution robot-steps | envs below r_s | closest - r_s (m) | envs with discs touching | agents on goal |")
+        alone.step(pd_actions(alone))
+        touched |= nearest_pair(alone) < 0.2
+    alone_goal = on_goals(alone)
+    print(
+        "| | no-solution robot-steps | envs below r_s | closest - r_s (m) | envs with discs touching | agents on goal |"
+    )
     print("| --- | --- | --- | --- | --- | --- |")
-    print(f"| filtered | {no_solution} | {int((near < r_s - 1e-6).sum())} of 50 | {float(near.min() - r_s):.2e} | "
-          f"{int((near < 0.2).sum())} of 50 | {on_goal:.2f} |")
+    print(
+        f"| filtered | {no_solution} | {int((near < r_s - 1e-6).sum())} of 50 | {float(near.min() - r_s):.2e} | "
+        f"{int((near < 0.2).sum())} of 50 | {on_goal:.2f} |"
+    )
     print(f"| alone | | | | {int(touched.sum())} of 50 | {alone_goal:.2f} |\n", flush=True)
-
-
-def best_of(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def speed(seed, repeats):
     env = make(seed)
     shield = VMASSafetyFilter(env)
-    actions = to_goals(env)
+    actions = pd_actions(env)
     positions, velocities = shield.state()
     u = torch.stack(actions, dim=1).double()
     numba = CBFShield("asymmetric", shield.params, u_max=shield.limit, compute="numba")
@@ -110,8 +99,9 @@ def speed(seed, repeats):
             torch.cuda.synchronize()
 
         rows.append(("the filter, torch CUDA", best_of(on_cuda, repeats)))
-    print(f"device: {'cuda ' + torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu only (no CUDA device)'}")
-    print("| what | ms per step (best of %d) |" % repeats)
+    device = f"cuda {torch.cuda.get_device_name()}" if torch.cuda.is_available() else "cpu only (no CUDA device)"
+    print(f"device: {device}")
+    print(f"| what | ms per step (best of {repeats}) |")
     print("| --- | --- |")
     for name, seconds in rows:
         print(f"| {name} | {1e3 * seconds:.2f} |")
@@ -127,8 +117,10 @@ def speed(seed, repeats):
     numba(big, u_big)
     torch_s = best_of(lambda: ct.filter_inputs(p_t, v_t, u_t, shield.params, limit=shield.limit), repeats)
     numba_s = best_of(lambda: numba(big, u_big), repeats)
-    print(f"| the filter alone, N = 20, B = 1024 (side {side:.2g} m): torch CPU | {1e3 * torch_s:.1f} ms "
-          f"({n * b / torch_s / 1e6:.2f} M robot-steps/s) |")
+    print(
+        f"| the filter alone, N = 20, B = 1024 (side {side:.2g} m): torch CPU | {1e3 * torch_s:.1f} ms "
+        f"({n * b / torch_s / 1e6:.2f} M robot-steps/s) |"
+    )
     print(f"| the same, numba | {1e3 * numba_s:.1f} ms ({n * b / numba_s / 1e6:.2f} M robot-steps/s) |", flush=True)
 
 

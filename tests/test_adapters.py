@@ -21,6 +21,8 @@ from tests.test_damped import simulate
 mpe2 = pytest.importorskip("mpe2")
 from mpe2 import simple_spread_v4, simple_tag_v4  # noqa: E402
 
+from cbf_marl.adapters.mpe import pd_actions  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("own_env", ROOT / "examples" / "own_env.py")
 own_env = importlib.util.module_from_spec(spec)
@@ -34,18 +36,6 @@ def spread(n=3, **kwargs):
 
 def tag(**kwargs):
     return simple_tag_v4.parallel_env(continuous_actions=True, max_cycles=60, **kwargs)
-
-
-def toward_centre(env):
-    """Every agent's MPE action for a PD push to the origin (they meet there without a filter)."""
-    bodies = {body.name: body for body in env.unwrapped.world.agents}
-    actions = {}
-    for name in env.agents:
-        body = bodies[name]
-        sensitivity = 5.0 if body.accel is None else body.accel
-        u = np.clip((-3.0 * body.state.p_pos - 1.0 * body.state.p_vel) / sensitivity, -1, 1)
-        actions[name] = np.array([0, max(-u[0], 0), max(u[0], 0), max(-u[1], 0), max(u[1], 0)], np.float32)
-    return actions
 
 
 def world_nearest(env):
@@ -81,7 +71,7 @@ def test_seeded_runs_repeat_behind_the_filter():
         env.reset(seed=3)
         trail = [world_nearest(env)]
         while env.agents:
-            env.step(toward_centre(env))
+            env.step(pd_actions(env))
             trail.append(world_nearest(env))
         runs.append(trail)
     assert runs[0] == runs[1]
@@ -129,7 +119,7 @@ def test_the_shield_holds_in_mpes_physics_where_the_env_alone_collides(n, count)
         env.reset(seed=seed)
         r_s = env.shield.params.r_s
         while env.agents:
-            _, _, _, _, infos = env.step(toward_centre(env))
+            _, _, _, _, infos = env.step(pd_actions(env))
             assert world_nearest(env) >= r_s - 1e-6
             assert all(info["cbf"]["feasible"] and info["nearest_distance"] >= r_s - 1e-6 for info in infos.values())
             assert not any(info["collision"] for info in infos.values())
@@ -137,7 +127,7 @@ def test_the_shield_holds_in_mpes_physics_where_the_env_alone_collides(n, count)
         alone.reset(seed=seed)
         closest = np.inf
         while alone.agents:
-            alone.step(toward_centre(alone))
+            alone.step(pd_actions(alone))
             closest = min(closest, world_nearest(alone))
         closest_alone.append(closest)
     assert min(closest_alone) < 2 * 0.15  # the bodies' sizes: without the filter they touch
@@ -153,7 +143,7 @@ def test_simple_tag_keeps_agents_apart_and_off_the_obstacles():
         marks = [m for m in base.world.landmarks if m.collide]
         r_o = env.adapter.obstacles(base, env.agents).r_o
         while env.agents:
-            env.step(toward_centre(env))
+            env.step(pd_actions(env))
             assert world_nearest(env) >= env.shield.params.r_s - 1e-6
             for body in base.world.agents:
                 for mark in marks:
@@ -168,14 +158,14 @@ def test_a_copy_of_a_filtered_mpe_env_filters_as_the_original(how):
     env = SafetyFilter(spread(4))
     env.reset(seed=seed)
     for _ in range(5):
-        env.step(toward_centre(env))
+        env.step(pd_actions(env))
     twin = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
     assert twin.shield.params == env.shield.params and twin.adapter == env.adapter
     env.reset(seed=seed)
     twin.reset(seed=seed)
     while env.agents:
-        env.step(toward_centre(env))
-        twin.step(toward_centre(twin))
+        env.step(pd_actions(env))
+        twin.step(pd_actions(twin))
         assert world_nearest(twin) == world_nearest(env) >= env.shield.params.r_s - 1e-6
     assert twin.stats.min_distance == env.stats.min_distance
     assert env.stats.fallback_count.sum() == 0 and np.isfinite(env.stats.min_distance).all()
@@ -263,11 +253,11 @@ def test_bad_envs_and_options_get_one_clear_error_each():
 def test_bad_actions_are_refused_by_agent():
     env = SafetyFilter(spread())
     env.reset(seed=0)
-    actions = toward_centre(env)
+    actions = pd_actions(env)
     actions["agent_1"] = np.array([0, np.nan, 0, 0, 0], np.float32)
     with pytest.raises(InvalidArgumentError, match="agent_1"):
         env.step(actions)
-    actions = toward_centre(env)
+    actions = pd_actions(env)
     del actions["agent_2"]
     with pytest.raises(InvalidArgumentError, match="agent_2"):
         env.step(actions)

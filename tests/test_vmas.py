@@ -7,7 +7,7 @@ import pytest
 torch = pytest.importorskip("torch")
 vmas = pytest.importorskip("vmas")
 
-from cbf_marl.adapters.vmas import VMASSafetyFilter  # noqa: E402
+from cbf_marl.adapters.vmas import VMASSafetyFilter, nearest_pair, pd_actions  # noqa: E402
 from cbf_marl.errors import InvalidArgumentError  # noqa: E402
 from tests.test_damped import simulate  # noqa: E402
 
@@ -17,17 +17,6 @@ def navigation(n_agents=20, num_envs=8, seed=9000, **kwargs):
                         continuous_actions=True, seed=seed, **kwargs)  # fmt: skip
     env.reset()
     return env
-
-
-def to_goals(env):
-    """A PD push of every agent to its own goal, within VMAS's action range."""
-    return [(2.0 * (a.goal.state.pos - a.state.pos) - a.state.vel).clamp(-1, 1) for a in env.agents]
-
-
-def closest(env):
-    p = torch.stack([a.state.pos for a in env.agents], dim=1).double()
-    gaps = torch.cdist(p, p) + torch.diag(torch.full((p.shape[1],), float("inf"), dtype=torch.float64))
-    return gaps.amin(dim=(-2, -1))
 
 
 def test_the_filter_predicts_vmass_own_step():
@@ -58,15 +47,15 @@ def test_the_shield_holds_in_vmas_physics_where_the_env_alone_collides():
     assert bool(shield.in_safe_set().all())
     r_s = shield.params.r_s
     for _ in range(40):
-        _, _, _, infos = shield.step(to_goals(env))
+        _, _, _, infos = shield.step(pd_actions(env))
         assert all(bool(info["cbf_feasible"].all()) for info in infos)
-        assert float(closest(env).min()) >= r_s - 1e-6
+        assert float(nearest_pair(env).min()) >= r_s - 1e-6
         assert min(float(info["nearest_distance"].min()) for info in infos) >= r_s - 1e-6
     alone = navigation(num_envs=6)
     touched = torch.zeros(6, dtype=torch.bool)
     for _ in range(20):
-        alone.step(to_goals(alone))
-        touched |= closest(alone) < 0.2  # the two discs' radii
+        alone.step(pd_actions(alone))
+        touched |= nearest_pair(alone) < 0.2  # the two discs' radii
     assert bool(touched.any())
 
 
@@ -74,8 +63,8 @@ def test_float32_filtering_keeps_the_pairs_apart_too():
     env = navigation(num_envs=4)
     shield = VMASSafetyFilter(env, dtype=torch.float32, tol=1e-4)
     for _ in range(25):
-        shield.step(to_goals(env))
-        assert float(closest(env).min()) >= shield.params.r_s - 1e-5
+        shield.step(pd_actions(env))
+        assert float(nearest_pair(env).min()) >= shield.params.r_s - 1e-5
 
 
 def test_bad_envs_and_actions_get_one_clear_error_each():

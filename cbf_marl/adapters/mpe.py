@@ -27,7 +27,7 @@ from cbf_marl.adapters import Dynamics, DynamicsAdapter, require
 from cbf_marl.errors import GuaranteeWarning, InvalidArgumentError
 from cbf_marl.sources import Obstacles, RobotInputLimits
 
-__all__ = ["CONTACT_MARGINS", "MPEAdapter"]
+__all__ = ["CONTACT_MARGINS", "MPEAdapter", "pd_actions"]
 
 CONTACT_MARGINS = 20
 """The default safe distance is the two largest agents' sizes plus this many of MPE's
@@ -117,3 +117,16 @@ class MPEAdapter(DynamicsAdapter):
             return None
         circles = [(*np.asarray(mark.state.p_pos, dtype=np.float64), float(mark.size)) for mark in walls]
         return Obstacles(circles=circles, r_o=max(colliding) + CONTACT_MARGINS * env.world.contact_margin)
+
+
+def pd_actions(env, target=(0.0, 0.0), k: float = 3.0, c: float = 1.0) -> dict:
+    """Every live agent's MPE action for the PD push ``k (target - p) - c v`` (m/s^2, clipped to
+    its action box): a nominal policy that drives agents into each other, for examples and
+    benchmarks. ``env``: an mpe2 parallel env (wrapped or not)."""
+    base, adapter = env.unwrapped, MPEAdapter()
+    agents = list(base.agents)
+    positions, velocities = adapter.state(base, agents)
+    bound = adapter.input_limit(base, agents).u_max[:, None]
+    u = np.clip(k * (np.asarray(target, dtype=np.float64) - positions) - c * velocities, -bound, bound)
+    zeros = {name: np.zeros(env.action_space(name).shape, env.action_space(name).dtype) for name in agents}
+    return adapter.to_action(base, agents, u, zeros)

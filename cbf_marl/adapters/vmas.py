@@ -32,7 +32,7 @@ from cbf_marl.params import CBFParams
 from cbf_marl.sources import RobotInputLimits
 from cbf_marl.torch import filter_inputs, pair_rows
 
-__all__ = ["CONTACT_MARGINS", "VMASSafetyFilter"]
+__all__ = ["CONTACT_MARGINS", "VMASSafetyFilter", "nearest_pair", "pd_actions"]
 
 CONTACT_MARGINS = 20
 """The default safe distance is the two largest agents' radii plus this many of VMAS's
@@ -167,3 +167,16 @@ class VMASSafetyFilter:
             info["cbf_correction"] = correction[:, k]
             info["nearest_distance"] = nearest[:, k]
         return obs, rewards, dones, infos
+
+
+def pd_actions(env, k: float = 2.0, c: float = 1.0) -> list[torch.Tensor]:
+    """Every agent's action for the PD push ``k (goal - p) - c v`` to its own ``agent.goal``
+    (VMAS's navigation), clipped to the action range: a nominal policy for examples and benchmarks."""
+    return [(k * (a.goal.state.pos - a.state.pos) - c * a.state.vel).clamp(-a.u_range, a.u_range) for a in env.agents]
+
+
+def nearest_pair(env) -> torch.Tensor:
+    """``(B,)`` each env's closest two agents, from VMAS's own positions (float64), m."""
+    p = torch.stack([a.state.pos for a in env.agents], dim=1).double()
+    gaps = torch.cdist(p, p) + torch.diag(torch.full((p.shape[1],), float("inf"), dtype=torch.float64, device=p.device))
+    return gaps.amin(dim=(-2, -1))
