@@ -198,6 +198,41 @@ def test_supersuit_vector_env_of_filtered_mpe_keeps_the_shield(num_cpus):
     assert checked > 50
 
 
+def test_flat_infos_have_the_same_numeric_keys_at_reset_and_step():
+    """infos="flat" (TorchRL's tensors): every key at reset is there at every step, all numbers."""
+    env = SafetyFilter(spread(), infos="flat")
+    _, at_reset = env.reset(seed=1001)
+    _, _, _, _, at_step = env.step(pd_actions(env))
+    for agent in env.agents:
+        assert set(at_reset[agent]) == set(at_step[agent]) >= {"cbf_feasible", "nearest_distance", "collision"}
+        assert all(isinstance(value, (bool, int, float)) for value in at_step[agent].values())
+
+
+def test_torchrl_pettingzoo_wrapper_on_filtered_mpe():
+    """TorchRL's wrapper as its docs use it (check_env_specs, then a rollout) on a filtered mpe2
+    env: the shield holds on every step of the rollout, from a safe start."""
+    pytest.importorskip("torchrl")
+    import torch
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+    from torchrl.envs.utils import check_env_specs
+
+    env = SafetyFilter(spread(3), infos="flat")
+    wrapped = PettingZooWrapper(env=env, return_state=False, use_mask=False, categorical_actions=False)
+    check_env_specs(wrapped)
+    wrapped.set_seed(1001)  # a start in the safe set (seeds 1000 on: the benchmark's held-out ones)
+
+    def push_to_centre(td):
+        actions = pd_actions(env)
+        td["agent", "action"] = torch.as_tensor(np.stack([actions[a] for a in env.possible_agents]))
+        return td
+
+    rollout = wrapped.rollout(60, policy=push_to_centre, auto_reset=False, tensordict=wrapped.reset())
+    info = rollout["next", "agent", "info"]
+    assert bool(rollout["agent", "info", "cbf_in_safe_set"][0].all())
+    assert float(info["nearest_distance"].min()) >= env.shield.params.r_s - 1e-6
+    assert float(info["cbf_correction"].max()) > 0.1  # the shield acted
+
+
 def test_filtering_an_adapted_env_twice_is_an_error():
     with pytest.raises(InvalidArgumentError, match="already filtered"):
         SafetyFilter(SafetyFilter(spread()))

@@ -124,8 +124,9 @@ class AdaptedShield:
     def params(self) -> CBFParams:
         return self.shield.params
 
-    def reset(self, env) -> ShieldReport:
-        """Start an episode: the obstacles of this episode, the totals, the start's ``min_h``."""
+    def reset(self, env) -> tuple[ShieldReport, np.ndarray]:
+        """Start an episode: the obstacles of this episode, the totals, the start's ``min_h``;
+        returns the report at reset and each robot's distance to its nearest ``(N,)``."""
         agents = list(env.agents)
         obstacles = self.adapter.obstacles(env, agents)
         self._active = self.shield if obstacles is None else self.shield.with_sources([obstacles])
@@ -135,7 +136,8 @@ class AdaptedShield:
         if obstacles is not None:
             start_h = np.minimum(start_h, obstacle_gap(obstacles, positions, self.params))
         self.start_h = start_h[None]
-        return ShieldReport.at_reset(self.start_h, self.shield.input_bound(len(agents)))
+        nearest = segment_nearest(positions, positions) if len(agents) > 1 else np.full(1, math.inf)
+        return ShieldReport.at_reset(self.start_h, self.shield.input_bound(len(agents))), nearest
 
     def filter(self, env, actions: dict) -> tuple[dict, tuple]:
         """The filtered actions of the live agents, and what :meth:`record` needs after the step

@@ -37,8 +37,15 @@ class SafetyFilter(BaseParallelWrapper):
     against it (Theorem 2's brake can be large), and every copy of the stack (``deepcopy``,
     ``pickle``, ``cloudpickle``, SuperSuit's and Ray's workers) filters as the original does.
 
+    On any other PettingZoo parallel env (mpe2's, your own) the filter works through a dynamics
+    adapter (:mod:`cbf_marl.adapters`, docs/adapters.md): it reads each robot's state, filters the
+    accelerations the actions ask for and hands the env the actions that give the filtered ones,
+    in its own ``step``; ``infos`` gain the same report, and ``nearest_distance`` and
+    ``collision`` from the env's own positions (on the straight path of its step).
+
     Args:
-        env: a ``rendezvous_v0`` parallel env, possibly wrapped; not yet filtered.
+        env: a ``rendezvous_v0`` parallel env, possibly wrapped, or another PettingZoo parallel
+            env with an adapter; not yet filtered.
         scheme: a registered scheme (``"asymmetric"``, default; ``"symmetric"``,
             ``"speed_ratio"``, ...) or ``"none"``.
         params: CBF parameters; None takes the scenario's.
@@ -63,6 +70,12 @@ class SafetyFilter(BaseParallelWrapper):
             ``"roundabout"``, ``"detour"``),
             ``intervention_penalty`` (``lam``: each robot's reward loses ``lam |u - u_nom|^2``, the
             shield's squared correction of its action, a shield-aware reward), ``compute``.
+
+        adapter: the :class:`~cbf_marl.adapters.DynamicsAdapter` of an env that is not
+            ``rendezvous_v0`` (None: the env's own ``cbf_adapter()``, or the shipped one for mpe2).
+            Its dynamics (``dt``, damping, integrator) and action bounds (``u_max``) come from the
+            env; ``params`` then sets only ``gamma``, ``t_c`` and ``r_s`` (None: gamma 2,
+            ``t_c = dt``, the adapter's safe distance).
 
     ``infos[agent]["cbf"]`` every step (plain Python types):
 
@@ -152,7 +165,6 @@ class SafetyFilter(BaseParallelWrapper):
         self._info_format = check_choice("infos", infos, ("nested", "flat"))
         adapter = adapters.find(base) if adapter is None else adapter
         self._adapted = AdaptedShield(adapter, base, scheme, params, shield_options)
-        self._report = None
         super().__init__(env)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -160,7 +172,10 @@ class SafetyFilter(BaseParallelWrapper):
             return super().reset(seed=seed, options=options)
         observations, infos = self.env.reset(seed=seed, options=options)
         base = self.env.unwrapped
-        self._add_infos(infos, list(base.agents), self._adapted.reset(base))
+        agents = list(base.agents)
+        report, nearest = self._adapted.reset(base)
+        self._add_distances(infos, agents, nearest)
+        self._add_infos(infos, agents, report)
         return observations, infos
 
     def step(self, actions: dict):
@@ -171,13 +186,16 @@ class SafetyFilter(BaseParallelWrapper):
         filtered, step = self._adapted.filter(base, actions)
         observations, rewards, terminations, truncations, infos = self.env.step(filtered)
         report, nearest = self._adapted.record(base, agents, step)
+        self._add_distances(infos, agents, nearest)
+        self._add_infos(infos, agents, report)
+        return observations, rewards, terminations, truncations, infos
+
+    def _add_distances(self, infos: dict, agents: list[str], nearest) -> None:
         collided = self._adapted.collided(nearest)
         for k, agent in enumerate(agents):
             record = infos.setdefault(agent, {})
             record["nearest_distance"] = float(nearest[k])
             record["collision"] = bool(collided[k])
-        self._add_infos(infos, agents, report)
-        return observations, rewards, terminations, truncations, infos
 
     def _add_infos(self, infos: dict, agents: list[str], report: ShieldReport) -> None:
         views = report.flat(0) if self._info_format == "flat" else report.nested(0)
