@@ -33,7 +33,10 @@ try:
 except ImportError as error:  # pragma: no cover - torch is in the train extra
     raise MissingDependencyError("cbf_marl.torch needs torch", extra="train") from error
 
-__all__ = ["F", "SafetyLayer", "SafetyOutput", "filter_inputs", "limit_rows", "pair_rows", "project", "rhs"]
+__all__ = [
+    "F", "SafetyLayer", "SafetyOutput", "all_rows", "filter_inputs", "limit_rows", "obstacle_rows", "pair_rows", "project",
+    "rhs",
+]  # fmt: skip
 
 
 def _tensor(x):
@@ -189,6 +192,36 @@ def _line_interval(fx, fy, tx, ty, a, b, rows, slack):
     return t_lo, t_hi, ~blocked & (t_lo <= t_hi + slack)
 
 
+def obstacle_rows(positions, velocities, obstacles, params: CBFParams):
+    """Every robot's row for every static obstacle of ``obstacles`` (a
+    :class:`~cbf_marl.sources.Obstacles`: discs, segments, then the box's four walls):
+    ``(a (B, N, K, 2), b (B, N, K))`` with unit normals, the tensors' twin of
+    :func:`cbf_marl.backends.numpy.obstacle_rows` on the same formulas."""
+    t_c, t_gain, sampled, gamma, r_s, mass = params.terms()
+    r_o = obstacles.clearance(params)
+    like = {"dtype": positions.dtype, "device": positions.device}
+    circles, segments = (torch.as_tensor(x, **like) for x in (obstacles.circles, obstacles.segments))
+    px, py = positions[..., 0, None], positions[..., 1, None]
+    vix, viy = velocities[..., 0, None], velocities[..., 1, None]
+    parts = []
+    if len(circles):
+        ex, ey, d, bend = F.circle_frame(circles[:, 0] - px, circles[:, 1] - py, vix, viy, t_c, sampled)
+        parts.append((ex, ey, F.obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o + circles[:, 2], mass)[2]))
+    if len(segments):
+        ax, ay, bx, by = segments[:, 0] - px, segments[:, 1] - py, segments[:, 2] - px, segments[:, 3] - py
+        ex, ey, d, bend = F.segment_frame(ax, ay, bx, by, vix, viy, t_c, sampled)
+        parts.append((ex, ey, F.obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o, mass)[2]))
+    if obstacles.box is not None:  # left, bottom, right, top: the outward normal and the distance to each wall
+        x0, y0, x1, y1 = (float(x) for x in obstacles.box)
+        shape = (*positions.shape[:-1], 4)
+        ex = torch.tensor([-1.0, 0.0, 1.0, 0.0], **like).expand(shape)
+        ey = torch.tensor([0.0, -1.0, 0.0, 1.0], **like).expand(shape)
+        d = torch.cat([px - x0, py - y0, x1 - px, y1 - py], dim=-1)
+        parts.append((ex, ey, F.obstacle_row(ex, ey, d, vix, viy, 0.0, t_c, t_gain, gamma, r_o, mass)[2]))
+    a = torch.stack([torch.cat([part[k] for part in parts], dim=-1) for k in (0, 1)], dim=-1)
+    return a, torch.cat([part[2] for part in parts], dim=-1) / (t_gain / mass)
+
+
 def project(u0, a, b, mask):
     """Each robot's exact projection of ``u0 (R, 2)`` onto its polygon ``{a . u <= b}`` of unit
     rows ``a (R, K, 2)``, ``b (R, K)`` where ``mask (R, K)``: ``(u (R, 2), found (R,))``, with
@@ -239,6 +272,21 @@ def unit_rows(a, b, mask):
     return a / scale[..., None], b / scale, usable
 
 
+def all_rows(positions, velocities, params, scheme, limit=None, speed_limit=True, radius=None, obstacles=None):
+    """Every robot's unit rows in the shield's order: its pair rows, the obstacles' rows, then
+    (with ``limit``) the speed rows and the limit's: ``(a (B, N, K, 2), b (B, N, K), mask)``."""
+    a, b, mask = pair_rows(positions, velocities, params, scheme, radius)
+    extra = []
+    if obstacles is not None:
+        extra.append(obstacle_rows(positions, velocities, obstacles, params))
+    if limit is not None:
+        extra.append(limit_rows(limit, velocities, params, speed_limit))
+    for a_x, b_x in extra:
+        a, b = torch.cat([a, a_x], dim=-2), torch.cat([b, b_x], dim=-1)
+        mask = torch.cat([mask, torch.ones(b_x.shape, dtype=torch.bool, device=b.device)], dim=-1)
+    return unit_rows(a, b, mask)
+
+
 class SafetyOutput(NamedTuple):
     """What :func:`filter_inputs` returns: ``u (B, N, 2)`` the filtered inputs, ``feasible (B, N)``
     (the robot's polygon was not empty), and the unit rows ``a (B, N, K, 2)``, ``b (B, N, K)``,
@@ -261,12 +309,13 @@ def filter_inputs(
     limit=None,
     speed_limit: bool = True,
     radius: float | None = None,
+    obstacles=None,
     on_infeasible: str = "brake",
     tol: float = 1e-6,
 ) -> SafetyOutput:
     """Every robot's decentralized CBF QP on tensors ``(B, N, 2)``, on their device: the pair
-    rows of ``scheme``, then (with ``limit``) the speed rows and the limit's rows, then the exact
-    projection of ``u_nominal``. A robot whose polygon is empty gets ``on_infeasible``'s input:
+    rows of ``scheme``, the rows of ``obstacles`` (a :class:`~cbf_marl.sources.Obstacles`), then
+    (with ``limit``) the speed rows and the limit's rows, then the exact projection of ``u_nominal``. A robot whose polygon is empty gets ``on_infeasible``'s input:
     ``"brake"`` (Theorem 2's ``-brake_gain v``, scaled onto the limit) or ``"nominal"`` (the
     least-violation ``"relax"`` is the numpy path's: ``compute="torch"`` runs it there). A
     polygon that is empty but not by more than ``tol`` (unit rows) counts as a solution, as in
@@ -276,13 +325,7 @@ def filter_inputs(
     _check_state(positions=positions, velocities=velocities, u_nominal=u_nominal)
     if on_infeasible not in ("brake", "nominal"):
         raise InvalidArgumentError(f"on_infeasible must be 'brake' or 'nominal' on tensors, got {on_infeasible!r}")
-    a, b, mask = pair_rows(positions, velocities, params, scheme, radius)
-    if limit is not None:
-        a_l, b_l = limit_rows(limit, velocities, params, speed_limit)
-        a = torch.cat([a, a_l], dim=-2)
-        b = torch.cat([b, b_l], dim=-1)
-        mask = torch.cat([mask, torch.ones(b_l.shape, dtype=torch.bool, device=b.device)], dim=-1)
-    a, b, mask = unit_rows(a, b, mask)
+    a, b, mask = all_rows(positions, velocities, params, scheme, limit, speed_limit, radius, obstacles)
     shape = u_nominal.shape
     k = b.shape[-1]
     u, found = project(u_nominal.reshape(-1, 2), a.reshape(-1, k, 2), b.reshape(-1, k), mask.reshape(-1, k))
@@ -341,11 +384,12 @@ class SafetyLayer(nn.Module):
         limit: an input limit (:class:`~cbf_marl.sources.InputLimit`), or None.
         speed_limit: with ``limit``, keep the speed rows (Theorem 2-U).
         radius: a sensing radius (m), or None (every robot).
+        obstacles: static obstacles (:class:`~cbf_marl.sources.Obstacles`), or None.
         on_infeasible: ``"brake"`` or ``"nominal"``.
     """
 
     def __init__(self, params: CBFParams, scheme: str = "asymmetric", *, limit=None, speed_limit: bool = True,
-                 radius: float | None = None, on_infeasible: str = "brake"):  # fmt: skip
+                 radius: float | None = None, obstacles=None, on_infeasible: str = "brake"):  # fmt: skip
         super().__init__()
         if not isinstance(params, CBFParams):
             raise InvalidArgumentError(f"params must be a CBFParams, got {type(params).__name__}")
@@ -355,20 +399,18 @@ class SafetyLayer(nn.Module):
             )
         self.params, self.scheme = params, schemes.get(scheme).name
         self.limit, self.speed_limit, self.radius, self.on_infeasible = limit, speed_limit, radius, on_infeasible
+        self.obstacles = obstacles
 
     def solve(self, positions, velocities, u_nominal) -> SafetyOutput:
         """The filtered inputs with gradients, and the rows and feasibility they came from."""
         with torch.no_grad():
             exact = filter_inputs(
                 positions, velocities, u_nominal, self.params, scheme=self.scheme, limit=self.limit,
-                speed_limit=self.speed_limit, radius=self.radius, on_infeasible=self.on_infeasible,
+                speed_limit=self.speed_limit, radius=self.radius, obstacles=self.obstacles,
+                on_infeasible=self.on_infeasible,
             )  # fmt: skip
-        a, b, mask = pair_rows(positions, velocities, self.params, self.scheme, self.radius)
-        if self.limit is not None:
-            a_l, b_l = limit_rows(self.limit, velocities, self.params, self.speed_limit)
-            a, b = torch.cat([a, a_l], dim=-2), torch.cat([b, b_l], dim=-1)
-            mask = torch.cat([mask, torch.ones(b_l.shape, dtype=torch.bool, device=b.device)], dim=-1)
-        a, b, mask = unit_rows(a, b, mask)
+        a, b, mask = all_rows(positions, velocities, self.params, self.scheme, self.limit, self.speed_limit,
+                              self.radius, self.obstacles)  # fmt: skip
         u = _active_set_solution(exact.u, u_nominal, a, b, mask)
         if not bool(exact.feasible.all()):
             fallback = u_nominal if self.on_infeasible == "nominal" else _scaled_brake(velocities, self)

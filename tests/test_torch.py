@@ -15,7 +15,7 @@ from cbf_marl.errors import InvalidArgumentError  # noqa: E402
 from cbf_marl.params import CBFParams  # noqa: E402
 from cbf_marl.scenarios import make_scenario  # noqa: E402
 from cbf_marl.shield import CBFShield  # noqa: E402
-from cbf_marl.sources import InputLimit  # noqa: E402
+from cbf_marl.sources import InputLimit, Obstacles  # noqa: E402
 from tests.test_sampled import random_sampled_safe_state  # noqa: E402
 
 PARAMS = CBFParams(2.0, 0.1, 0.3, dt=0.05)
@@ -61,6 +61,35 @@ def test_sensed_rows_on_torch_equal_numpy():
             got = cbf.rows(p_rel, v_rel, v_self, mask, scheme=scheme, params=params, compute="torch")
             np.testing.assert_allclose(got.a, ref.a, rtol=1e-14, atol=1e-14)
             np.testing.assert_allclose(got.b, ref.b, rtol=1e-12, atol=1e-12)
+
+
+OBSTACLES = Obstacles(circles=[(0.5, 0.5, 0.1), (-0.3, 0.2, 0.2)], segments=[(0, -1, 1, -1), (-1, 0, -1, 1)],
+                      box=(-2, -2, 2, 2), r_o=0.05)  # fmt: skip
+
+
+def test_obstacle_rows_on_torch_equal_numpy():
+    """Discs, segments and a box, in continuous time and for the hold: the numpy rows, bit for bit
+    or to round-off."""
+    rng = np.random.default_rng(8)
+    p, v = rng.uniform(-1.5, 1.5, (3, 7, 2)), rng.normal(0, 1, (3, 7, 2))
+    for params in (CBFParams(2.0, 0.1, 0.3), PARAMS):
+        ref = NumpyBackend().obstacle_rows(p, v, OBSTACLES.circles, OBSTACLES.segments, OBSTACLES.box, params, 0.05)
+        got = ct.obstacle_rows(torch.as_tensor(p), torch.as_tensor(v), OBSTACLES, params)
+        for r, g in zip(ref, got, strict=True):
+            np.testing.assert_allclose(g.numpy(), r, rtol=1e-14, atol=1e-14)
+
+
+def test_compute_torch_with_obstacles_equals_numpy():
+    sc = make_scenario("doorway")
+    engine = RendezvousEngine(sc, 3)
+    engine.reset(list(range(3)))
+    shields = [CBFShield("asymmetric", sc.cbf.replace(dt=sc.dt), compute=c, sources=[sc.obstacles])
+               for c in ("numpy", "torch")]  # fmt: skip
+    for _ in range(40):
+        u_nom = sc.nominal_input(engine.positions, engine.velocities)
+        ref, got = (shield(engine.sense(), u_nom) for shield in shields)
+        np.testing.assert_allclose(got.u, ref.u, atol=1e-10, rtol=1e-10)
+        engine.step(ref.u)
 
 
 def test_projection_on_torch_equals_the_reference_enumeration():
@@ -114,6 +143,15 @@ def test_full_gradcheck_on_states_with_two_active_rows_and_fallbacks():
     for _ in range(15):
         p, v, u = states(rng, 1, slow=True)
         assert torch.autograd.gradcheck(layer, (p, v, u), eps=1e-7, atol=1e-5, rtol=1e-4)
+
+
+def test_gradcheck_with_obstacle_rows():
+    layer = ct.SafetyLayer(PARAMS, obstacles=Obstacles(circles=[(0.0, 0.0, 0.05)], box=(-3, -3, 3, 3), r_o=0.1))
+    rng = np.random.default_rng(9)
+    p, v, u = states(rng, 50, slow=True)
+    with torch.no_grad():
+        p += torch.tensor([2.0, 0.0], dtype=torch.float64) * (p[..., :1] >= 0)  # off the disc at the origin
+    assert torch.autograd.gradcheck(layer, (p, v, u), eps=1e-7, atol=1e-5, rtol=1e-4, fast_mode=True)
 
 
 def test_the_gradient_is_the_projection_on_its_active_set():

@@ -1,7 +1,7 @@
 """The torch back end (``compute="torch"``): the shield's rows and exact projection on tensors.
 
 :class:`TorchBackend` runs :meth:`dense_rows`, :meth:`sensed_rows`, :meth:`project`,
-:meth:`nearest_distance` and :meth:`centralized_margin` through :mod:`cbf_marl.torch` (the
+:meth:`obstacle_rows` and :meth:`nearest_distance` through :mod:`cbf_marl.torch` (the
 library's formulas re-bound to torch, on ``device``); the rest of the protocol (the least
 violation and the fallbacks of robots without a solution, the engine's physics and statistics)
 is the numpy back end's, which it extends. Every method takes and returns numpy arrays, as the
@@ -84,3 +84,11 @@ class TorchBackend(NumpyBackend):
         d = ct.F.distance(p_rel[..., 0], p_rel[..., 1])
         d = d + np.inf * __import__("torch").eye(p.shape[-2], dtype=d.dtype, device=d.device)
         return d.amin(dim=-1).cpu().numpy().astype(np.float64)
+
+    def obstacle_rows(self, positions, velocities, circles, segments, box, params, r_o):
+        from cbf_marl import torch as ct
+        from cbf_marl.sources import Obstacles
+
+        p, v = self._float(positions, velocities)
+        obstacles = Obstacles(circles=circles, segments=segments, box=box if len(box) else None, r_o=r_o)
+        return tuple(self._out(*ct.obstacle_rows(p, v, obstacles, params)))
