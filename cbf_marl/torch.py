@@ -34,8 +34,8 @@ except ImportError as error:  # pragma: no cover - torch is in the train extra
     raise MissingDependencyError("cbf_marl.torch needs torch", extra="train") from error
 
 __all__ = [
-    "F", "SafetyLayer", "SafetyOutput", "all_rows", "filter_inputs", "limit_rows", "obstacle_rows", "pair_rows", "project",
-    "rhs",
+    "F", "SafetyLayer", "SafetyOutput", "all_rows", "filter_inputs", "limit_rows", "obstacle_rows", "pair_rows",
+    "project", "rhs",
 ]  # fmt: skip
 
 
@@ -206,7 +206,8 @@ def obstacle_rows(positions, velocities, obstacles, params: CBFParams):
     parts = []
     if len(circles):
         ex, ey, d, bend = F.circle_frame(circles[:, 0] - px, circles[:, 1] - py, vix, viy, t_c, sampled)
-        parts.append((ex, ey, F.obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o + circles[:, 2], mass)[2]))
+        clearance = r_o + circles[:, 2]
+        parts.append((ex, ey, F.obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, clearance, mass)[2]))
     if len(segments):
         ax, ay, bx, by = segments[:, 0] - px, segments[:, 1] - py, segments[:, 2] - px, segments[:, 3] - py
         ex, ey, d, bend = F.segment_frame(ax, ay, bx, by, vix, viy, t_c, sampled)
@@ -315,13 +316,13 @@ def filter_inputs(
 ) -> SafetyOutput:
     """Every robot's decentralized CBF QP on tensors ``(B, N, 2)``, on their device: the pair
     rows of ``scheme``, the rows of ``obstacles`` (a :class:`~cbf_marl.sources.Obstacles`), then
-    (with ``limit``) the speed rows and the limit's rows, then the exact projection of ``u_nominal``. A robot whose polygon is empty gets ``on_infeasible``'s input:
-    ``"brake"`` (Theorem 2's ``-brake_gain v``, scaled onto the limit) or ``"nominal"`` (the
-    least-violation ``"relax"`` is the numpy path's: ``compute="torch"`` runs it there). A
-    polygon that is empty but not by more than ``tol`` (unit rows) counts as a solution, as in
-    :func:`cbf_marl.qp.solve`, and its robot gets the projection onto the rows relaxed by
-    ``tol`` (the numpy path relaxes them by just what they need: the two differ by at most
-    ``tol``)."""
+    (with ``limit``) the speed rows and the limit's rows, then the exact projection of
+    ``u_nominal``. A robot whose polygon is empty gets ``on_infeasible``'s input: ``"brake"``
+    (Theorem 2's ``-brake_gain v``, scaled onto the limit) or ``"nominal"`` (the least-violation
+    ``"relax"`` is the numpy path's: ``compute="torch"`` runs it there). A polygon that is empty
+    but not by more than ``tol`` (unit rows) counts as a solution, as in :func:`cbf_marl.qp.solve`,
+    and its robot gets the projection onto the rows relaxed by ``tol`` (the numpy path relaxes
+    them by just what they need: the two differ by at most ``tol``)."""
     _check_state(positions=positions, velocities=velocities, u_nominal=u_nominal)
     if on_infeasible not in ("brake", "nominal"):
         raise InvalidArgumentError(f"on_infeasible must be 'brake' or 'nominal' on tensors, got {on_infeasible!r}")
