@@ -34,8 +34,8 @@ except ImportError as error:  # pragma: no cover - torch is in the train extra
     raise MissingDependencyError("cbf_marl.torch needs torch", extra="train") from error
 
 __all__ = [
-    "F", "SafetyLayer", "SafetyOutput", "all_rows", "filter_inputs", "limit_rows", "obstacle_rows", "pair_rows",
-    "project", "rhs",
+    "F", "SafetyLayer", "SafetyOutput", "all_rows", "brake_within", "filter_inputs", "limit_rows", "obstacle_rows",
+    "pair_rows", "project", "rhs",
 ]  # fmt: skip
 
 
@@ -345,13 +345,20 @@ def filter_inputs(
 
 def _fallback(u, found, u0, velocities, a, b, mask, params, limit, on_infeasible):
     """``u`` with the robots that have no solution given their fallback's input."""
-    if on_infeasible == "nominal":
-        return torch.where(found[:, None], u, u0)
+    fallback = u0 if on_infeasible == "nominal" else brake_within(velocities, params, limit)
+    return torch.where(found[:, None], u, fallback)
+
+
+def brake_within(velocities, params: CBFParams, limit=None):
+    """Theorem 2's brake input ``-brake_gain v`` of ``velocities (..., N, 2)``, scaled onto the
+    input limit where it leaves it (:func:`~cbf_marl._formulas.scale_into`, with its gradient:
+    the scale moves with ``v``)."""
     brake = -params.brake_gain * velocities
-    if limit is not None:
-        sx, sy = F.scale_into(brake[:, 0], brake[:, 1], _worst(limit, brake))
-        brake = torch.stack([sx, sy], dim=-1)
-    return torch.where(found[:, None], u, brake)
+    if limit is None:
+        return brake
+    flat = brake.reshape(-1, 2)
+    sx, sy = F.scale_into(flat[:, 0], flat[:, 1], _worst(limit, flat))
+    return torch.stack([sx, sy], dim=-1).reshape(brake.shape)
 
 
 def _worst(limit, u):
@@ -414,22 +421,13 @@ class SafetyLayer(nn.Module):
                               self.radius, self.obstacles)  # fmt: skip
         u = _active_set_solution(exact.u, u_nominal, a, b, mask)
         if not bool(exact.feasible.all()):
-            fallback = u_nominal if self.on_infeasible == "nominal" else _scaled_brake(velocities, self)
+            brake = brake_within(velocities, self.params, self.limit)
+            fallback = u_nominal if self.on_infeasible == "nominal" else brake
             u = torch.where(exact.feasible[..., None], u, fallback)
         return SafetyOutput(u, exact.feasible, a, b, mask)
 
     def forward(self, positions, velocities, u_nominal):
         return self.solve(positions, velocities, u_nominal).u
-
-
-def _scaled_brake(velocities, layer: SafetyLayer):
-    brake = -layer.params.brake_gain * velocities
-    if layer.limit is None:
-        return brake
-    shape = brake.shape
-    flat = brake.reshape(-1, 2)
-    worst = torch.clamp(_worst(layer.limit, flat), min=1.0)  # with its gradient: the scale moves with v
-    return (flat / worst[:, None]).reshape(shape)
 
 
 def _active_set_solution(u_star, u0, a, b, mask):
