@@ -23,6 +23,8 @@ from __future__ import annotations
 import types
 from typing import NamedTuple
 
+import numpy as np
+
 from cbf_marl import _formulas, schemes
 from cbf_marl.errors import InvalidArgumentError, MissingDependencyError
 from cbf_marl.params import CBFParams
@@ -192,15 +194,15 @@ def _line_interval(fx, fy, tx, ty, a, b, rows, slack):
     return t_lo, t_hi, ~blocked & (t_lo <= t_hi + slack)
 
 
-def obstacle_rows(positions, velocities, obstacles, params: CBFParams):
-    """Every robot's row for every static obstacle of ``obstacles`` (a
-    :class:`~cbf_marl.sources.Obstacles`: discs, segments, then the box's four walls):
-    ``(a (B, N, K, 2), b (B, N, K))`` with unit normals, the tensors' twin of
-    :func:`cbf_marl.backends.numpy.obstacle_rows` on the same formulas."""
+def obstacle_rows(positions, velocities, circles, segments, box, params: CBFParams, r_o: float):
+    """Every robot's row for every static obstacle: discs ``circles (K, 3)``, segments
+    ``(L, 4)``, then the four walls of ``box`` (4 numbers, or empty), with clearance ``r_o``:
+    ``(a (B, N, rows, 2), b (B, N, rows))`` with unit normals, the tensors' twin of
+    :func:`cbf_marl.backends.numpy.obstacle_rows` on the same formulas
+    (:meth:`cbf_marl.sources.Obstacles.rows`' arithmetic)."""
     t_c, t_gain, sampled, gamma, r_s, mass = params.terms()
-    r_o = obstacles.clearance(params)
     like = {"dtype": positions.dtype, "device": positions.device}
-    circles, segments = (torch.as_tensor(x, **like) for x in (obstacles.circles, obstacles.segments))
+    circles, segments = (torch.as_tensor(np.asarray(x, dtype=np.float64), **like) for x in (circles, segments))
     px, py = positions[..., 0, None], positions[..., 1, None]
     vix, viy = velocities[..., 0, None], velocities[..., 1, None]
     parts = []
@@ -212,8 +214,8 @@ def obstacle_rows(positions, velocities, obstacles, params: CBFParams):
         ax, ay, bx, by = segments[:, 0] - px, segments[:, 1] - py, segments[:, 2] - px, segments[:, 3] - py
         ex, ey, d, bend = F.segment_frame(ax, ay, bx, by, vix, viy, t_c, sampled)
         parts.append((ex, ey, F.obstacle_row(ex, ey, d, vix, viy, bend, t_c, t_gain, gamma, r_o, mass)[2]))
-    if obstacles.box is not None:  # left, bottom, right, top: the outward normal and the distance to each wall
-        x0, y0, x1, y1 = (float(x) for x in obstacles.box)
+    if len(box):  # left, bottom, right, top: the outward normal and the distance to each wall
+        x0, y0, x1, y1 = (float(x) for x in box)
         shape = (*positions.shape[:-1], 4)
         ex = torch.tensor([-1.0, 0.0, 1.0, 0.0], **like).expand(shape)
         ey = torch.tensor([0.0, -1.0, 0.0, 1.0], **like).expand(shape)
@@ -278,8 +280,10 @@ def all_rows(positions, velocities, params, scheme, limit=None, speed_limit=True
     (with ``limit``) the speed rows and the limit's: ``(a (B, N, K, 2), b (B, N, K), mask)``."""
     a, b, mask = pair_rows(positions, velocities, params, scheme, radius)
     extra = []
-    if obstacles is not None:
-        extra.append(obstacle_rows(positions, velocities, obstacles, params))
+    if obstacles is not None:  # a cbf_marl.sources.Obstacles
+        box = () if obstacles.box is None else obstacles.box
+        extra.append(obstacle_rows(positions, velocities, obstacles.circles, obstacles.segments, box, params,
+                                   obstacles.clearance(params)))  # fmt: skip
     if limit is not None:
         extra.append(limit_rows(limit, velocities, params, speed_limit))
     for a_x, b_x in extra:

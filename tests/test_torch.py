@@ -74,7 +74,8 @@ def test_obstacle_rows_on_torch_equal_numpy():
     p, v = rng.uniform(-1.5, 1.5, (3, 7, 2)), rng.normal(0, 1, (3, 7, 2))
     for params in (CBFParams(2.0, 0.1, 0.3), PARAMS):
         ref = NumpyBackend().obstacle_rows(p, v, OBSTACLES.circles, OBSTACLES.segments, OBSTACLES.box, params, 0.05)
-        got = ct.obstacle_rows(torch.as_tensor(p), torch.as_tensor(v), OBSTACLES, params)
+        got = ct.obstacle_rows(torch.as_tensor(p), torch.as_tensor(v), OBSTACLES.circles, OBSTACLES.segments,
+                               OBSTACLES.box, params, 0.05)  # fmt: skip
         for r, g in zip(ref, got, strict=True):
             np.testing.assert_allclose(g.numpy(), r, rtol=1e-14, atol=1e-14)
 

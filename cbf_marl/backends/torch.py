@@ -87,8 +87,6 @@ class TorchBackend(NumpyBackend):
 
     def obstacle_rows(self, positions, velocities, circles, segments, box, params, r_o):
         from cbf_marl import torch as ct
-        from cbf_marl.sources import Obstacles
 
         p, v = self._float(positions, velocities)
-        obstacles = Obstacles(circles=circles, segments=segments, box=box if len(box) else None, r_o=r_o)
-        return tuple(self._out(*ct.obstacle_rows(p, v, obstacles, params)))
+        return tuple(self._out(*ct.obstacle_rows(p, v, circles, segments, box, params, r_o)))
