@@ -211,6 +211,18 @@ class CBFShield:
             a solution in the safe set (the brake input satisfies the new row); the pair
             condition holds where the unseeing robot pushes toward i no more than its brake input
             would (docs/guarantees.md, "Field of view"). Rows and QP on the composed path.
+        frame_velocity: a velocity ``w`` every robot of an env knows, m/s: ``(wx, wy)`` (a
+            formation's commanded velocity), or ``"mean"``, each env's mean velocity this step
+            (one broadcast per env and step, from whoever sees every robot: not decentralized).
+            The rows are built in the frame moving at ``w`` (each robot's own velocity taken as
+            ``v_i - w``, relative velocities unchanged), so a pair's two rows still add up to
+            twice (10-D) and the certificate is the brake toward ``w``, ``-K (v_i - w)``: a
+            brake-certified split (asymmetric, need_share) keeps a solution in the safe set, for
+            any ``w``, changing or not, and its cruise limit holds for speeds relative to ``w``, so
+            a file moving at ``w`` is free (docs/liveness.md, "Beyond the brake certificate").
+            None (default): the paper's frame, ``w = 0``. Not with ``u_max``, obstacles or
+            ``field_of_view`` (their certificates are the brake in the ground frame). Rows and QP
+            on the composed path.
         compute: ``"auto"`` (compiled kernels when numba is installed), ``"numpy"`` (the
             reference: no compiled code at all) or ``"numba"``. With ``"numba"``, solver
             ``"exact"``, a scheme other than ``"none"`` and ``neighbors`` None or a radius, rows
@@ -219,6 +231,7 @@ class CBFShield:
     """
 
     predict_delay = False  # a shield pickled before the option existed predicts nothing
+    frame_velocity = None  # ... and builds its rows in the ground frame
 
     def __init__(
         self,
@@ -241,6 +254,7 @@ class CBFShield:
         predict_delay: bool = False,
         noise_bound: tuple[float, float] | None = None,
         field_of_view: float | None = None,
+        frame_velocity=None,
     ):
         self.scheme = check_choice("scheme", scheme, filter_schemes())
         self.measure_scheme = schemes.get(measure_scheme).name
@@ -299,9 +313,12 @@ class CBFShield:
                     f"field_of_view must be in (0, 360] degrees, for a decentralized scheme; got {field_of_view!r}"
                     f" with scheme {self.scheme!r}"
                 )
+        self.frame_velocity = None
+        if frame_velocity is not None:
+            self.frame_velocity = _check_frame_velocity(frame_velocity, self)
         self.fused = (  # rows and QP in one pass of the back end, where it has one
             solver == "exact" and self.scheme not in ("none", CENTRALIZED) and not isinstance(neighbors, np.ndarray)
-            and self.field_of_view is None
+            and self.field_of_view is None and self.frame_velocity is None
         )  # fmt: skip
 
     @property
@@ -363,6 +380,8 @@ class CBFShield:
         limit = tuple(s for s in self.sources if isinstance(s, kinds))
         own = tuple(s for s in self.sources if not isinstance(s, kinds))
         twin._set_sources(own + sources_module.check_sources(extra) + limit)
+        if twin.frame_velocity is not None:
+            _check_frame_velocity(twin.frame_velocity, twin)
         return twin
 
     def reference(
@@ -423,8 +442,9 @@ class CBFShield:
             self_index = robot_idx
         if self.radius is not None:
             mask = mask & (cbf.norm(p_rel) <= self.radius)
+        v_frame = v_self if self.frame_velocity is None else v_self - self._frame(sensed, env_idx)
         rows = cbf.rows(
-            p_rel, v_rel, v_self, mask, scheme=self.row_scheme, params=self.params, on_coincident="fixed",
+            p_rel, v_rel, v_frame, mask, scheme=self.row_scheme, params=self.params, on_coincident="fixed",
             self_index=self_index, compute=self.backend,
         )  # fmt: skip
         if self.field_of_view is not None:
@@ -441,6 +461,14 @@ class CBFShield:
         if self._shared is not None:
             rows = rows.append(*self._shared)
         return rows
+
+    def _frame(self, sensed: Sensed, env_idx: np.ndarray | None) -> np.ndarray:
+        """The frame's velocity broadcast to the rows' robots: ``(2,)``, or with ``"mean"`` each
+        env's mean velocity, ``(B, 1, 2)`` (``(R, 2)`` for the robots ``env_idx``)."""
+        if not isinstance(self.frame_velocity, str):
+            return self.frame_velocity
+        mean = sensed.velocities.mean(axis=-2, keepdims=True)
+        return mean if env_idx is None else mean[env_idx, 0]
 
     def _field_of_view(self, rows: Constraints, p_rel, v_rel, v_self, mask) -> Constraints:
         """The pair rows under :attr:`field_of_view` (``(..., M)`` candidates of each row robot):
@@ -582,6 +610,36 @@ class CBFShield:
 
 STILL = 1e-9
 """A robot slower than this (m/s) has no direction of motion: it senses every direction."""
+
+
+def _check_frame_velocity(value, shield: CBFShield) -> np.ndarray:
+    """``frame_velocity`` as a finite ``(2,)`` array or ``"mean"``, for a decentralized shield
+    whose every certificate is the pairs' (else a clear error naming what it cannot take)."""
+    if isinstance(value, str) and value == "mean":
+        w = value
+    else:
+        try:
+            w = None if isinstance(value, str) else np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            w = None
+        if w is None or w.shape != (2,) or not np.isfinite(w).all():
+            raise InvalidArgumentError(
+                f"frame_velocity must be (wx, wy), two finite numbers (m/s), or 'mean'; got {value!r}"
+            )
+    clashes = [
+        name for name, present in (
+            ("scheme 'none' or 'centralized'", shield.scheme in ("none", CENTRALIZED)),
+            ("u_max", shield.u_max is not None),
+            ("field_of_view", shield.field_of_view is not None),
+            ("state sources (obstacles)", shield._has_own and shield.u_max is None),
+        ) if present
+    ]  # fmt: skip
+    if clashes:
+        raise InvalidArgumentError(
+            f"frame_velocity: not with {', '.join(clashes)} (their certificate is the brake in the ground frame, "
+            "not toward the frame's velocity)"
+        )
+    return w
 
 
 def _sees(velocity: np.ndarray, toward: np.ndarray, half: float) -> np.ndarray:
