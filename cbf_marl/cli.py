@@ -90,7 +90,8 @@ def _benchmark(args: argparse.Namespace) -> int:
     from cbf_marl.experiments.benchmark import BenchmarkConfig, benchmark
 
     changes = {"scenario": args.scenario, "out": Path(args.out), "seed": args.seed, "run": _run_options(args)}
-    for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles", "liveness", "discrete_time", "gamma"):
+    for name in ("n_agents", "schemes", "trials", "cost_every", "max_cycles", "liveness", "discrete_time", "gamma",
+                 "frame_velocity"):  # fmt: skip
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     if args.neighbors is not None:
@@ -119,6 +120,20 @@ def _render(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(f"wrote {path}")
     return 0
+
+
+def _frame_velocity(text: str):
+    """``--frame-velocity``: ``mean`` or ``WX,WY`` (two numbers, m/s)."""
+    if text == "mean":
+        return text
+    parts = text.split(",")
+    try:
+        values = tuple(float(part) for part in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 2 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected 'mean' or WX,WY (two numbers in m/s), got {text!r}")
+    return values
 
 
 class _Renamed(argparse.Action):
@@ -358,6 +373,11 @@ def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
     be.add_argument(
         "--orca-neighbor-distance", type=float, default=None, help="ORCA's neighbour distance in r_s (default 5)"
     )
+    be.add_argument(
+        "--frame-velocity", type=_frame_velocity, default=None,
+        help="the decentralized filters' rows in a moving frame: 'mean' (each env's mean velocity, one broadcast) "
+        "or 'WX,WY' in m/s (docs/liveness.md, 'Beyond the brake certificate')",
+    )  # fmt: skip
     _add_discrete_time(be)
     be.add_argument("--out", default="results", help="output folder")
     _add_run_options(be, "OUT/chunks_SCENARIO/")

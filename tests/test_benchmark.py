@@ -72,3 +72,27 @@ def test_benchmark_gamma_reaches_every_filter(tmp_path):
     assert json.loads((tmp_path / "benchmark_crossing_flows.json").read_text())["config"]["gamma"] == 5.0
     with pytest.raises(InvalidArgumentError, match="gamma"):
         benchmark(BenchmarkConfig(scenario="crossing_flows", out=tmp_path, gamma=-1.0), progress=False)
+
+
+def test_benchmark_frame_velocity_reaches_the_decentralized_filters(tmp_path, capsys):
+    """``--frame-velocity mean``: the decentralized rows are the episodes run directly in the mean
+    frame (not the ground frame's), the centralized QP runs as it is, and a bad value is one line."""
+    argv = ["benchmark", "--scenario", "crossing_flows", "--n-agents", "8", "--trials", "2", "--max-cycles", "150",
+            "--schemes", "need_share", "centralized", "--cost-every", "0", "--workers", "1",
+            "--frame-velocity", "mean", "--out", str(tmp_path), "--no-progress"]  # fmt: skip
+    assert cli.main(argv) == 0
+    rows = json.loads((tmp_path / "benchmark_crossing_flows.json").read_text())
+    assert rows["config"]["frame_velocity"] == "mean"
+    from cbf_marl.experiments.executors import episode_chunks
+
+    seeds = [s for chunk in episode_chunks(0, 2, RunOptions().chunk_size) for s in chunk]
+    sc = make_scenario("crossing_flows", n_agents=8, max_cycles=150)
+    radius = getattr(sc, "sensing_radius", None)
+    framed = run_episodes(sc, "need_share", seeds=seeds, neighbors=radius, frame_velocity="mean")
+    ground = run_episodes(sc, "need_share", seeds=seeds, neighbors=radius)
+    row = next(r for r in rows["rows"] if r["scheme"] == "need_share")
+    assert row["min_distance"] == framed.min_distance != ground.min_distance
+    assert any(r["scheme"] == "centralized" for r in rows["rows"])
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["benchmark", "--frame-velocity", "fast"])
+    assert stop.value.code == 2 and "expected 'mean' or WX,WY" in capsys.readouterr().err

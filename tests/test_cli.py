@@ -48,6 +48,8 @@ def other_value(action: argparse.Action, tmp_path):
         return ["0.7"]
     if action.dest == "max_cycles":
         return ["travel"]
+    if action.dest == "frame_velocity":
+        return ["mean"]
     if action.choices:
         defaults = action.default if isinstance(action.default, list) else [action.default]
         choice = next(c for c in action.choices if c not in (*defaults, "auto"))

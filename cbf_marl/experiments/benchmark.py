@@ -69,6 +69,9 @@ class BenchmarkConfig:
             checkpoints go to ``out/chunks_<scenario>``.
         orca: ORCA's parameters, for the row ``"orca"`` in ``schemes``
             (:mod:`cbf_marl.experiments.orca`: the RVO2 library, the ``orca`` extra).
+        frame_velocity: the decentralized filters' rows in a moving frame (the shield's
+            ``frame_velocity``: ``"mean"``, each env's mean velocity, or ``(wx, wy)``); None
+            (default): the ground frame. The centralized QP and ORCA run as they are.
     """
 
     scenario: str = "antipodal_swap"
@@ -85,6 +88,7 @@ class BenchmarkConfig:
     gamma: float | None = None
     run: RunOptions = field(default_factory=RunOptions)
     orca: OrcaOptions = field(default_factory=OrcaOptions)
+    frame_velocity: str | tuple[float, float] | None = None
 
     @classmethod
     def quick(cls, **changes) -> BenchmarkConfig:
@@ -142,6 +146,9 @@ def benchmark_chunks(config: BenchmarkConfig) -> list[Chunk]:
             changes["max_cycles"] = episode_steps(config, n)
         for scheme, method in _cells(config):
             run_kwargs = base if method == "none" else {**base, "liveness": method}
+            if config.frame_velocity is not None and scheme not in (CENTRALIZED, ORCA, "none"):
+                frame = config.frame_velocity
+                run_kwargs = {**run_kwargs, "frame_velocity": frame if isinstance(frame, str) else list(frame)}
             if scheme == ORCA:
                 run_kwargs = {"compute": config.run.compute, "orca": asdict(config.orca)}
             chunks += [Chunk(key=f"{_cell_key(config, n, scheme, method)}{c:03d}", scenario=config.scenario,
