@@ -79,6 +79,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         checkpoint_dir=None if args.out is None else Path(args.out).with_suffix(".chunks"),
         liveness=args.liveness,
         discrete_time=args.discrete_time,
+        **({} if args.frame_velocity is None else {"frame_velocity": args.frame_velocity}),
     )
     print(markdown_table(rows, EVAL_MD_COLUMNS))
     if args.out:
@@ -120,6 +121,14 @@ def _render(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(f"wrote {path}")
     return 0
+
+
+def _add_frame_velocity(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--frame-velocity", type=_frame_velocity, default=None,
+        help="the decentralized filters' rows in a moving frame: 'mean' (each env's mean velocity, one broadcast) "
+        "or 'WX,WY' in m/s (docs/liveness.md, 'Beyond the brake certificate')",
+    )  # fmt: skip
 
 
 def _frame_velocity(text: str):
@@ -332,6 +341,7 @@ def _add_evaluate(sub, formatter, schemes: list[str]) -> None:
         help="robots (default: a model's training count, else the scenario's)",
     )
     ev.add_argument("--liveness", nargs="+", choices=liveness_names(), default=["none"], help="liveness methods")
+    _add_frame_velocity(ev)
     _add_discrete_time(ev)
     ev.add_argument("--out", default=None, help="CSV file for the table")
     _add_run_options(ev, "OUT.chunks/ (needs --out)")
@@ -373,11 +383,7 @@ def _add_benchmark(sub, formatter, schemes: list[str]) -> None:
     be.add_argument(
         "--orca-neighbor-distance", type=float, default=None, help="ORCA's neighbour distance in r_s (default 5)"
     )
-    be.add_argument(
-        "--frame-velocity", type=_frame_velocity, default=None,
-        help="the decentralized filters' rows in a moving frame: 'mean' (each env's mean velocity, one broadcast) "
-        "or 'WX,WY' in m/s (docs/liveness.md, 'Beyond the brake certificate')",
-    )  # fmt: skip
+    _add_frame_velocity(be)
     _add_discrete_time(be)
     be.add_argument("--out", default="results", help="output folder")
     _add_run_options(be, "OUT/chunks_SCENARIO/")

@@ -222,7 +222,8 @@ class CBFShield:
             a file moving at ``w`` is free (docs/liveness.md, "Beyond the brake certificate").
             None (default): the paper's frame, ``w = 0``. Not with ``u_max``, obstacles or
             ``field_of_view`` (their certificates are the brake in the ground frame). Rows and QP
-            on the composed path.
+            on the composed path. The centralized QP's rows depend only on relative states, so it
+            is the same in every frame (under ``"none"`` the measured rows take the frame).
         compute: ``"auto"`` (compiled kernels when numba is installed), ``"numpy"`` (the
             reference: no compiled code at all) or ``"numba"``. With ``"numba"``, solver
             ``"exact"``, a scheme other than ``"none"`` and ``neighbors`` None or a radius, rows
@@ -628,7 +629,6 @@ def _check_frame_velocity(value, shield: CBFShield) -> np.ndarray:
             )
     clashes = [
         name for name, present in (
-            ("scheme 'none' or 'centralized'", shield.scheme in ("none", CENTRALIZED)),
             ("u_max", shield.u_max is not None),
             ("field_of_view", shield.field_of_view is not None),
             ("state sources (obstacles)", shield._has_own and shield.u_max is None),

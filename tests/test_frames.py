@@ -101,3 +101,18 @@ def test_bad_frames_get_one_clear_error():
             CBFShield("asymmetric", PARAMS, frame_velocity=(0.5, 0.0), **options)
     with pytest.raises(InvalidArgumentError, match="frame_velocity: not with"):
         CBFShield("asymmetric", PARAMS, frame_velocity="mean").with_sources([Obstacles(circles=[(0, 0, 0.1)])])
+    assert CBFShield("centralized", PARAMS, frame_velocity="mean").frame_velocity == "mean"  # the same QP in any frame
+
+
+def test_evaluate_takes_the_frame_for_the_decentralized_filters():
+    """``evaluate(..., frame_velocity="mean")`` (``cbf-marl evaluate --frame-velocity mean``):
+    need_share's rows change, the centralized QP's (the same in every frame) do not."""
+    from cbf_marl.experiments.evaluation import evaluate
+
+    kwargs = {"episodes": 2, "scenario": "crossing_flows", "n_agents": 8}
+    ground = evaluate(["pd"], ["need_share", "centralized"], **kwargs)
+    framed = evaluate(["pd"], ["need_share", "centralized"], frame_velocity="mean", **kwargs)
+    by = {r["scheme"]: r for r in ground}, {r["scheme"]: r for r in framed}
+    assert by[0]["need_share"]["mean_correction"] != by[1]["need_share"]["mean_correction"]
+    assert by[0]["centralized"]["mean_correction"] == by[1]["centralized"]["mean_correction"]
+    assert by[1]["need_share"]["collision_episodes"] == 0
