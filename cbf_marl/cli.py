@@ -117,7 +117,8 @@ def _render(args: argparse.Namespace) -> int:
         changes["gamma"] = args.gamma
     path = render_schemes(
         args.scenario, args.scheme, args.out, seed=args.seed, steps=args.steps, every=args.every, fps=args.fps,
-        compute=args.compute, liveness=args.liveness, discrete_time=args.discrete_time, **changes,
+        compute=args.compute, liveness=args.liveness, discrete_time=args.discrete_time,
+        frame_velocity=args.frame_velocity, **changes,
     )  # fmt: skip
     print(f"wrote {path}")
     return 0
@@ -411,6 +412,7 @@ def _add_render(sub, formatter, schemes: list[str]) -> None:
     rd.add_argument("--every", type=_count(1), default=4, help="draw every this many steps")
     rd.add_argument("--fps", type=_count(1), default=20, help="frames per second")
     rd.add_argument("--compute", choices=COMPUTES, default="auto", help="numpy or numba kernels")
+    _add_frame_velocity(rd)
     rd.add_argument(
         "--liveness", nargs="+", choices=liveness_names(), default=["none"], help="liveness methods, side by side"
     )

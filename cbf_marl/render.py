@@ -144,6 +144,7 @@ def render_schemes(
     compute: str = "auto",
     liveness: Sequence[str] = ("none",),
     discrete_time: bool = True,
+    frame_velocity=None,
     **changes,
 ) -> Path:
     """Run ``scenario`` under each of ``schemes`` from the same seeded initial state (PD nominal
@@ -161,6 +162,7 @@ def render_schemes(
         compute=compute,
         liveness=liveness,
         discrete_time=discrete_time,
+        frame_velocity=frame_velocity,
         **changes,
     )
     return save_animation(frames, path, fps=fps)
@@ -177,6 +179,7 @@ def scheme_frames(
     compute: str = "auto",
     liveness: Sequence[str] = ("none",),
     discrete_time: bool = True,
+    frame_velocity=None,
     **changes,
 ) -> list[np.ndarray]:
     """Frames ``(size, k (size + 2) - 2, 3)`` of ``scenario`` under each of the ``k`` schemes,
@@ -189,6 +192,7 @@ def scheme_frames(
     each, side by side (the centralized QP only as it is). ``changes`` go to
     :func:`~cbf_marl.scenarios.make_scenario` (``n_agents``, ``gamma``, ...). ``discrete_time``:
     the sampled-data rows for the scenario's ``dt`` (default) or the paper's (False).
+    ``frame_velocity``: every filter's rows in a moving frame (:class:`~cbf_marl.shield.CBFShield`'s).
     """
     from cbf_marl import liveness as liveness_module
     from cbf_marl.engine import RendezvousEngine
@@ -208,7 +212,8 @@ def scheme_frames(
     runs = []
     for scheme, method in liveness_module.cells(schemes, liveness):
         name = scheme if method == "none" else f"{scheme} + {method}"
-        shield = CBFShield(scheme, params, neighbors=radius, compute=compute, liveness=method)
+        shield = CBFShield(scheme, params, neighbors=radius, compute=compute, liveness=method,
+                           frame_velocity=frame_velocity)  # fmt: skip
         engine = RendezvousEngine(sc, 1, compute=compute)
         shielded = ShieldedEngine(engine, shield)
         shielded.reset([seed])
