@@ -63,6 +63,28 @@ def test_pettingzoo_api_test_passes_behind_the_filter(make):
     parallel_api_test(SafetyFilter(make()), num_cycles=100)
 
 
+MPE_ENVS = ["simple_v3", "simple_adversary_v3", "simple_push_v3", "simple_reference_v3", "simple_speaker_listener_v4",
+            "simple_world_comm_v3"]  # fmt: skip
+
+
+@pytest.mark.parametrize("name", MPE_ENVS)
+def test_every_mpe2_env_with_a_moving_agent_passes_the_api_test_behind_the_filter(name):
+    """One agent, agents of different sizes, speakers that do not move (their actions pass
+    unchanged), communication actions kept: PettingZoo's API test behind the filter."""
+    module = importlib.import_module(f"mpe2.{name}")
+    env = SafetyFilter(module.parallel_env(continuous_actions=True))
+    parallel_api_test(env, num_cycles=30)
+    moving = [body.name for body in env.unwrapped.world.agents if body.movable]
+    assert env.adapter.robots(env.unwrapped, env.possible_agents) == [a for a in env.possible_agents if a in moving]
+
+
+def test_an_env_where_no_agent_moves_is_refused():
+    from mpe2 import simple_crypto_v3
+
+    with pytest.raises(InvalidArgumentError, match="none of its agents moves"):
+        SafetyFilter(simple_crypto_v3.parallel_env(continuous_actions=True))
+
+
 def test_seeded_runs_repeat_behind_the_filter():
     parallel_seed_test(lambda: SafetyFilter(spread()))
     runs = []

@@ -71,6 +71,11 @@ class DynamicsAdapter:
     def check(self, env) -> None:
         """Raise :class:`~cbf_marl.errors.InvalidArgumentError` naming what ``env`` lacks (default: nothing)."""
 
+    def robots(self, env, agents: list[str]) -> list[str]:
+        """The agents of ``agents`` the filter guards, in order (default: all of them; an adapter
+        leaves out agents that do not move, whose actions pass unchanged)."""
+        return list(agents)
+
     def dynamics(self, env) -> Dynamics:
         """How ``env`` moves a robot over a step."""
         raise NotImplementedError(f"{type(self).__name__}.dynamics")

@@ -67,6 +67,10 @@ class MPEAdapter(DynamicsAdapter):
             raise InvalidArgumentError(f"agents: {still} cannot move (movable=False); the filter guards moving agents")
         return bodies
 
+    def robots(self, env, agents):
+        movable = {body.name for body in env.world.agents if body.movable}
+        return [name for name in agents if name in movable]
+
     def dynamics(self, env) -> Dynamics:
         return Dynamics(dt=float(env.world.dt), damping=float(env.world.damping), integrator="euler")
 
@@ -102,7 +106,8 @@ class MPEAdapter(DynamicsAdapter):
 
     def safe_distance(self, env, agents):
         sizes = sorted(body.size for body in self._bodies(env, agents))
-        return float(sizes[-1] + sizes[-2] + CONTACT_MARGINS * env.world.contact_margin)
+        largest_two = sizes[-1] + (sizes[-2] if len(sizes) > 1 else sizes[-1])
+        return float(largest_two + CONTACT_MARGINS * env.world.contact_margin)
 
     def max_speed(self, env, agents):
         bodies = self._bodies(env, agents)

@@ -78,7 +78,9 @@ class AdaptedShield:
                 f"{', '.join(given)}: not available on an adapted env ({adapter.name}); the input limit comes "
                 "from the env's action space"
             )
-        agents = list(env.possible_agents)
+        agents = adapter.robots(env, list(env.possible_agents))
+        if not agents:
+            raise InvalidArgumentError(f"env: none of its agents moves ({adapter.name}): there is nothing to filter")
         dynamics = adapter.dynamics(env)
         safe = adapter.safe_distance(env, agents)
         if params is None:
@@ -124,10 +126,14 @@ class AdaptedShield:
     def params(self) -> CBFParams:
         return self.shield.params
 
+    def robots(self, env) -> list[str]:
+        """The live agents the filter guards, in order (the adapter's choice among ``env.agents``)."""
+        return self.adapter.robots(env, list(env.agents))
+
     def reset(self, env) -> tuple[ShieldReport, np.ndarray]:
         """Start an episode: the obstacles of this episode, the totals, the start's ``min_h``;
         returns the report at reset and each robot's distance to its nearest ``(N,)``."""
-        agents = list(env.agents)
+        agents = self.robots(env)
         obstacles = self.adapter.obstacles(env, agents)
         self._active = self.shield if obstacles is None else self.shield.with_sources([obstacles])
         self.stats = ShieldStats(1, len(agents))
@@ -142,10 +148,10 @@ class AdaptedShield:
     def filter(self, env, actions: dict) -> tuple[dict, tuple]:
         """The filtered actions of the live agents, and what :meth:`record` needs after the step
         (the shield's output, the positions before it, each env's lowest (10))."""
-        agents = list(env.agents)
-        missing = [name for name in agents if name not in actions]
+        missing = [name for name in env.agents if name not in actions]
         if missing:
             raise InvalidArgumentError(f"actions: no action for agents {missing}")
+        agents = self.robots(env)
         for name in agents:
             value = np.asarray(actions[name])
             if value.dtype.kind not in "fiub" or not np.isfinite(value.astype(np.float64)).all():

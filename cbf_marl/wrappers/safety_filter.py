@@ -172,7 +172,7 @@ class SafetyFilter(BaseParallelWrapper):
             return super().reset(seed=seed, options=options)
         observations, infos = self.env.reset(seed=seed, options=options)
         base = self.env.unwrapped
-        agents = list(base.agents)
+        agents = self._adapted.robots(base)
         report, nearest = self._adapted.reset(base)
         self._add_distances(infos, agents, nearest)
         self._add_infos(infos, agents, report)
@@ -182,7 +182,7 @@ class SafetyFilter(BaseParallelWrapper):
         if self._adapted is None:
             return super().step(actions)
         base = self.env.unwrapped
-        agents = list(base.agents)
+        agents = self._adapted.robots(base)
         filtered, step = self._adapted.filter(base, actions)
         observations, rewards, terminations, truncations, infos = self.env.step(filtered)
         report, nearest = self._adapted.record(base, agents, step)
