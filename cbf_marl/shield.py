@@ -243,7 +243,7 @@ class CBFShield:
         tol: float = 1e-6,
         on_infeasible: str = "relax",
         neighbors: float | np.ndarray | None = None,
-        u_max: float | None = None,
+        u_max: float | Sequence[float] | sources_module.InputLimit | sources_module.RobotInputLimits | None = None,
         measure_scheme: str = "asymmetric",
         cost_every: int = 0,
         liveness: str = "none",

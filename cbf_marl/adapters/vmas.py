@@ -59,10 +59,10 @@ class VMASSafetyFilter:
 
     def __init__(self, env, scheme: str = "asymmetric", params: CBFParams | None = None, *,
                  dtype: torch.dtype = torch.float64, on_infeasible: str = "brake", tol: float = 1e-6):  # fmt: skip
-        world = getattr(env, "world", None)
-        for name in ("agents", "world"):
+        for name in ("agents", "world", "continuous_actions"):
             if not hasattr(env, name):
                 raise InvalidArgumentError(f"env: the VMAS filter needs the attribute {name!r} of a vmas Environment")
+        world = env.world
         if not env.continuous_actions:
             raise InvalidArgumentError(
                 "env: the filter needs continuous actions; make_env(..., continuous_actions=True)"

@@ -177,7 +177,9 @@ class AdaptedShield:
         after, _ = self.adapter.state(env, agents)
         nearest = segment_nearest(before, after) if len(agents) > 1 else np.full(1, math.inf)
         self.stats.update(out.result.feasible, out.fallback_used, margin, nearest[None], self.shield.tol, out.clipped)
-        report = step_report(out, self.shield, self.stats, margin, None, self.params.dt, self.start_h)
+        dt = self.params.dt
+        assert dt is not None  # an adapted env's rows are always for its step
+        report = step_report(out, self.shield, self.stats, margin, None, dt, self.start_h)
         return report, nearest
 
     def collided(self, nearest: np.ndarray) -> np.ndarray:

@@ -191,6 +191,7 @@ class SafetyFilter(BaseParallelWrapper):
         return observations, rewards, terminations, truncations, infos
 
     def _add_distances(self, infos: dict, agents: list[str], nearest) -> None:
+        assert self._adapted is not None
         collided = self._adapted.collided(nearest)
         for k, agent in enumerate(agents):
             record = infos.setdefault(agent, {})
