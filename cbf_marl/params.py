@@ -124,6 +124,12 @@ class CBFParams:
         return self.keep if self.integrator == "semi_implicit" else 1.0
 
     @property
+    def speed_gain(self) -> float:
+        """The gain ``g`` of the speed rows (Theorem 2-U), ``n . u <= g (c / K - n . keep v)``:
+        :attr:`brake_gain` in continuous time, ``m / dt`` on a step (exact at the next sample)."""
+        return self.brake_gain if self.dt is None else self.mass / self.dt
+
+    @property
     def drift(self) -> float:
         """``A``: the weight of the relative velocity ``e . v`` in the pair condition (10-D) on the
         integrator's step, ``carry - damping T_c / dt`` (1 for the hold; docs/guarantees.md,

@@ -631,7 +631,11 @@ def _check_frame_velocity(value, shield: CBFShield) -> np.ndarray:
         name for name, present in (
             ("u_max", shield.u_max is not None),
             ("field_of_view", shield.field_of_view is not None),
-            ("state sources (obstacles)", shield._has_own and shield.u_max is None),
+            ("state sources (obstacles)", any(
+                isinstance(x, sources_module.StateSource)
+                and not isinstance(x, (sources_module.SpeedLimit, sources_module.RobotInputLimits))
+                for x in shield.sources
+            )),
         ) if present
     ]  # fmt: skip
     if clashes:

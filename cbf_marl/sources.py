@@ -277,10 +277,9 @@ class SpeedLimit(StateSource):
 
     def rows(self, positions, velocities, params):
         a, c = self.limit.offsets(positions.shape[-2])  # c: (K,) or each robot's (N, K)
-        gain = params.brake_gain if params.dt is None else params.mass / params.dt
         keep = params.keep  # the step's damping acts before the input: v+ = keep v + (dt / m) u
         b = speed_row_bound(a[:, 0], a[:, 1], c, keep * velocities[..., 0, None], keep * velocities[..., 1, None],
-                            params.brake_gain, gain)  # fmt: skip
+                            params.brake_gain, params.speed_gain)  # fmt: skip
         return np.broadcast_to(a, (*b.shape, 2)), b, None
 
     def check_start(self, positions, params, velocities=None) -> None:

@@ -36,8 +36,8 @@ except ImportError as error:  # pragma: no cover - torch is in the train extra
     raise MissingDependencyError("cbf_marl.torch needs torch", extra="train") from error
 
 __all__ = [
-    "F", "SafetyLayer", "SafetyOutput", "all_rows", "brake_within", "filter_inputs", "limit_rows", "obstacle_rows",
-    "pair_rows", "project", "rhs",
+    "F", "SafetyLayer", "SafetyOutput", "all_rows", "brake_within", "filter_inputs", "limit_rows", "lowest_h",
+    "obstacle_rows", "pair_rows", "project", "rhs", "solve_rows",
 ]  # fmt: skip
 
 
@@ -174,9 +174,9 @@ def limit_rows(limit, velocities, params: CBFParams, speed_limit: bool = True):
     b_rows = c.expand(*batch, a.shape[0])
     if not speed_limit:
         return a_rows, b_rows
-    gain = params.brake_gain if params.dt is None else params.mass / params.dt
     keep = params.keep * velocities
-    b_speed = F.speed_row_bound(a[:, 0], a[:, 1], c, keep[..., 0, None], keep[..., 1, None], params.brake_gain, gain)
+    b_speed = F.speed_row_bound(a[:, 0], a[:, 1], c, keep[..., 0, None], keep[..., 1, None], params.brake_gain,
+                                params.speed_gain)  # fmt: skip
     return torch.cat([a_rows, a_rows], dim=-2), torch.cat([b_speed, b_rows], dim=-1)
 
 
@@ -192,6 +192,20 @@ def _line_interval(fx, fy, tx, ty, a, b, rows, slack):
     t_lo = torch.where(rows & (alpha < -_formulas.PARALLEL), ratio, -inf).amax(dim=-1)
     blocked = (rows & parallel & (beta < -slack[:, None])).any(dim=-1)
     return t_lo, t_hi, ~blocked & (t_lo <= t_hi + slack)
+
+
+def lowest_h(positions, velocities, params: CBFParams):
+    """``(B, N)`` each robot's smallest ECBF (8), ``d + T_c v_ij . n - r_s``, over its pairs
+    (``inf`` alone): :func:`cbf_marl.cbf.lowest_h` on tensors, through the same formula."""
+    p_rel = positions[..., None, :, :] - positions[..., :, None, :]
+    v_rel = velocities[..., None, :, :] - velocities[..., :, None, :]
+    eye = torch.eye(positions.shape[-2], dtype=torch.bool, device=positions.device)
+    px = torch.where(eye, torch.ones_like(p_rel[..., 0]), p_rel[..., 0])  # self-pairs: any direction, left out
+    py = torch.where(eye, torch.zeros_like(p_rel[..., 1]), p_rel[..., 1])
+    d = F.distance(px, py)
+    nx, ny = F.unit(px, py, d)
+    _, barrier = F.drift_and_barrier(d, nx, ny, v_rel[..., 0], v_rel[..., 1], 0.0, params.t_c, params.r_s)
+    return torch.where(eye, torch.full_like(barrier, float("inf")), barrier).amin(dim=-1)
 
 
 def obstacle_rows(positions, velocities, circles, segments, box, params: CBFParams, r_o: float):
@@ -268,10 +282,9 @@ def project(u0, a, b, mask):
 
 def unit_rows(a, b, mask):
     """Rows scaled to unit normals (rows with a zero normal are masked out): ``(a_hat, b_hat, mask)``."""
-    with torch.no_grad():
-        usable = mask & (F.distance(a[..., 0], a[..., 1]) > 0)
-    one = torch.ones((), dtype=a.dtype, device=a.device)
-    scale = F.distance(torch.where(usable, a[..., 0], one), torch.where(usable, a[..., 1], 0 * one))
+    size = F.distance(a[..., 0], a[..., 1])  # (the shim's square root has gradient 0 at 0)
+    usable = mask & (size.detach() > 0)
+    scale = torch.where(usable, size, torch.ones_like(size))
     return a / scale[..., None], b / scale, usable
 
 
@@ -331,26 +344,27 @@ def filter_inputs(
     if on_infeasible not in ("brake", "nominal"):
         raise InvalidArgumentError(f"on_infeasible must be 'brake' or 'nominal' on tensors, got {on_infeasible!r}")
     a, b, mask = all_rows(positions, velocities, params, scheme, limit, speed_limit, radius, obstacles)
-    shape = u_nominal.shape
-    k = b.shape[-1]
-    u, found = project(u_nominal.reshape(-1, 2), a.reshape(-1, k, 2), b.reshape(-1, k), mask.reshape(-1, k))
+    u, found = solve_rows(u_nominal, velocities, a, b, mask, params, limit, on_infeasible, tol)
+    return SafetyOutput(u, found, a, b, mask)
+
+
+def solve_rows(u_nominal, velocities, a, b, mask, params: CBFParams, limit=None, on_infeasible="brake", tol=1e-6):
+    """``(u (B, N, 2), found (B, N))``: every robot's exact projection of ``u_nominal`` onto its
+    unit rows ``a (B, N, K, 2)``, ``b``, ``mask`` (:func:`all_rows`), a polygon empty by at most
+    ``tol`` relaxed by ``tol``, and ``on_infeasible``'s input for the robots left without one."""
+    shape, k = u_nominal.shape, b.shape[-1]
+    u0, a, b, mask = u_nominal.reshape(-1, 2), a.reshape(-1, k, 2), b.reshape(-1, k), mask.reshape(-1, k)
+    u, found = project(u0, a, b, mask)
     if tol > 0 and not bool(found.all()):  # empty by at most tol: the polygon relaxed by tol
         retry = torch.nonzero(~found)[:, 0]
-        flat_a, flat_b, flat_m = a.reshape(-1, k, 2)[retry], b.reshape(-1, k)[retry] + tol, mask.reshape(-1, k)[retry]
-        u_r, found_r = project(u_nominal.reshape(-1, 2)[retry], flat_a, flat_b, flat_m)
+        u_r, found_r = project(u0[retry], a[retry], b[retry] + tol, mask[retry])
         u, found = u.clone(), found.clone()
         u[retry] = torch.where(found_r[:, None], u_r, u[retry])
         found[retry] = found_r
     if not bool(found.all()):
-        u = _fallback(u, found, u_nominal.reshape(-1, 2), velocities.reshape(-1, 2), a.reshape(-1, k, 2),
-                      b.reshape(-1, k), mask.reshape(-1, k), params, limit, on_infeasible)  # fmt: skip
-    return SafetyOutput(u.reshape(shape), found.reshape(shape[:-1]), a, b, mask)
-
-
-def _fallback(u, found, u0, velocities, a, b, mask, params, limit, on_infeasible):
-    """``u`` with the robots that have no solution given their fallback's input."""
-    fallback = u0 if on_infeasible == "nominal" else brake_within(velocities, params, limit)
-    return torch.where(found[:, None], u, fallback)
+        fallback = u0 if on_infeasible == "nominal" else brake_within(velocities.reshape(-1, 2), params, limit)
+        u = torch.where(found[:, None], u, fallback)
+    return u.reshape(shape), found.reshape(shape[:-1])
 
 
 def brake_within(velocities, params: CBFParams, limit=None):
@@ -415,20 +429,19 @@ class SafetyLayer(nn.Module):
 
     def solve(self, positions, velocities, u_nominal) -> SafetyOutput:
         """The filtered inputs with gradients, and the rows and feasibility they came from."""
-        with torch.no_grad():
-            exact = filter_inputs(
-                positions, velocities, u_nominal, self.params, scheme=self.scheme, limit=self.limit,
-                speed_limit=self.speed_limit, radius=self.radius, obstacles=self.obstacles,
-                on_infeasible=self.on_infeasible,
-            )  # fmt: skip
-        a, b, mask = all_rows(positions, velocities, self.params, self.scheme, self.limit, self.speed_limit,
-                              self.radius, self.obstacles)  # fmt: skip
-        u = _active_set_solution(exact.u, u_nominal, a, b, mask)
-        if not bool(exact.feasible.all()):
+        _check_state(positions=positions, velocities=velocities, u_nominal=u_nominal)
+        a, b, mask = all_rows(
+            positions, velocities, self.params, self.scheme, self.limit, self.speed_limit, self.radius, self.obstacles
+        )  # fmt: skip  (once, with their gradients)
+        with torch.no_grad():  # the exact solution, on the same rows
+            u_star, found = solve_rows(u_nominal.detach(), velocities.detach(), a.detach(), b.detach(), mask,
+                                       self.params, self.limit, self.on_infeasible)  # fmt: skip
+        u = _active_set_solution(u_star, u_nominal, a, b, mask)
+        if not bool(found.all()):
             brake = brake_within(velocities, self.params, self.limit)
             fallback = u_nominal if self.on_infeasible == "nominal" else brake
-            u = torch.where(exact.feasible[..., None], u, fallback)
-        return SafetyOutput(u, exact.feasible, a, b, mask)
+            u = torch.where(found[..., None], u, fallback)
+        return SafetyOutput(u, found, a, b, mask)
 
     def forward(self, positions, velocities, u_nominal):
         return self.solve(positions, velocities, u_nominal).u

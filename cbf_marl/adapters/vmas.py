@@ -30,7 +30,7 @@ from cbf_marl.adapters import Dynamics
 from cbf_marl.errors import GuaranteeWarning, InvalidArgumentError
 from cbf_marl.params import CBFParams
 from cbf_marl.sources import RobotInputLimits
-from cbf_marl.torch import filter_inputs, pair_rows
+from cbf_marl.torch import filter_inputs, lowest_h
 
 __all__ = ["CONTACT_MARGINS", "VMASSafetyFilter", "nearest_pair", "pd_actions"]
 
@@ -123,13 +123,13 @@ class VMASSafetyFilter:
         return self.env.reset(*args, **kwargs)
 
     def in_safe_set(self) -> torch.Tensor:
-        """``(B,)`` every pair of the env in the sampled-data safe set (where the guarantee starts)."""
-        positions, velocities = self.state()
-        _, b, mask = pair_rows(positions, velocities, self.params, "asymmetric")
-        return torch.where(mask, b, torch.zeros_like(b)).amin(dim=(-2, -1)) >= 0.0
+        """``(B,)`` every pair of the env in the safe set of Theorem 2, ``h >= 0`` (8), where the
+        guarantee starts (the report's ``in_safe_set``)."""
+        return (lowest_h(*self.state(), self.params) >= 0.0).all(dim=-1)
 
     def filter(self, actions: list[torch.Tensor]):
-        """``(filtered actions, the filter's output)`` for VMAS's list of ``(B, 2)`` actions."""
+        """``(filtered actions, the filter's output, the nominal accelerations (B, N, 2))`` for
+        VMAS's list of ``(B, 2)`` actions."""
         if len(actions) != len(self.env.agents):
             raise InvalidArgumentError(
                 f"actions: one (B, 2) tensor per agent ({len(self.env.agents)}), got {len(actions)}"
@@ -145,22 +145,13 @@ class VMASSafetyFilter:
                             on_infeasible=self.on_infeasible, tol=self.tol)  # fmt: skip
         bound = torch.as_tensor(self.limit.u_max, dtype=self.dtype, device=self.env.device)[:, None] / self._gain
         filtered = torch.clamp(out.u / self._gain, -bound, bound).to(stacked.dtype)
-        return [filtered[:, k] for k in range(filtered.shape[1])], out
+        return [filtered[:, k] for k in range(filtered.shape[1])], out, u_nominal
 
     def step(self, actions):
-        filtered, out = self.filter(actions)
+        filtered, out, u_nominal = self.filter(actions)
         obs, rewards, dones, infos = self.env.step(filtered)
-        positions, _ = self.state()
-        gaps = torch.cdist(positions, positions) + torch.diag(
-            torch.full((positions.shape[1],), float("inf"), dtype=positions.dtype, device=positions.device)
-        )
-        nearest = gaps.amin(dim=-1)  # (B, N)
-        correction = torch.linalg.vector_norm(
-            out.u
-            - torch.stack([torch.as_tensor(a, device=self.env.device).to(self.dtype) for a in actions], dim=1)
-            * self._gain,
-            dim=-1,
-        )
+        nearest = _nearest(self.state()[0])  # (B, N)
+        correction = torch.linalg.vector_norm(out.u - u_nominal, dim=-1)
         infos = infos if isinstance(infos, list) else [dict() for _ in self.env.agents]
         for k, info in enumerate(infos):
             info["cbf_feasible"] = out.feasible[:, k]
@@ -175,8 +166,13 @@ def pd_actions(env, k: float = 2.0, c: float = 1.0) -> list[torch.Tensor]:
     return [(k * (a.goal.state.pos - a.state.pos) - c * a.state.vel).clamp(-a.u_range, a.u_range) for a in env.agents]
 
 
+def _nearest(positions: torch.Tensor) -> torch.Tensor:
+    """``(B, N)`` each agent's distance to its nearest other, from ``(B, N, 2)`` positions, m."""
+    gaps = torch.cdist(positions, positions)
+    eye = torch.eye(positions.shape[1], dtype=torch.bool, device=positions.device)
+    return torch.where(eye, torch.full_like(gaps, float("inf")), gaps).amin(dim=-1)
+
+
 def nearest_pair(env) -> torch.Tensor:
     """``(B,)`` each env's closest two agents, from VMAS's own positions (float64), m."""
-    p = torch.stack([a.state.pos for a in env.agents], dim=1).double()
-    gaps = torch.cdist(p, p) + torch.diag(torch.full((p.shape[1],), float("inf"), dtype=torch.float64, device=p.device))
-    return gaps.amin(dim=(-2, -1))
+    return _nearest(torch.stack([a.state.pos for a in env.agents], dim=1).double()).amin(dim=-1)

@@ -77,13 +77,15 @@ class TorchBackend(NumpyBackend):
         return x.detach().cpu().numpy().astype(np.float64), found.cpu().numpy(), None
 
     def nearest_distance(self, positions):
+        import torch
+
         from cbf_marl import torch as ct
 
         (p,) = self._float(positions)
         p_rel = p[..., None, :, :] - p[..., :, None, :]
         d = ct.F.distance(p_rel[..., 0], p_rel[..., 1])
-        d = d + np.inf * __import__("torch").eye(p.shape[-2], dtype=d.dtype, device=d.device)
-        return d.amin(dim=-1).cpu().numpy().astype(np.float64)
+        eye = torch.eye(p.shape[-2], dtype=torch.bool, device=d.device)
+        return torch.where(eye, torch.full_like(d, float("inf")), d).amin(dim=-1).cpu().numpy().astype(np.float64)
 
     def obstacle_rows(self, positions, velocities, circles, segments, box, params, r_o):
         from cbf_marl import torch as ct

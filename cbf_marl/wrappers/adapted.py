@@ -106,12 +106,10 @@ class AdaptedShield:
     def _check_speed(self, env, agents) -> None:
         """Warn when the speed set reaches a robot's speed cap (then the env's clip acts where the rows do not know)."""
         caps = self.adapter.max_speed(env, agents)
-        speed = next((s for s in self.shield.sources if isinstance(s, SpeedLimit)), None)
-        if caps is None or speed is None:
+        if caps is None or not any(isinstance(s, SpeedLimit) for s in self.shield.sources):
             return
-        a, c = speed.limit.offsets(len(agents))
-        reach = np.broadcast_to(c, (len(agents), c.shape[-1])).max(axis=-1) / self.shield.params.brake_gain
-        reach = reach / np.cos(np.pi / a.shape[0])  # the polygon's corner, farthest from the origin
+        # the speed set's corner: where the brake input reaches the limit's largest |u|
+        reach = self.shield.input_bound(len(agents)) / self.shield.params.brake_gain
         over = reach > caps
         if over.any():
             k = int(np.argmax(over))
@@ -142,7 +140,7 @@ class AdaptedShield:
         if obstacles is not None:
             start_h = np.minimum(start_h, obstacle_gap(obstacles, positions, self.params))
         self.start_h = start_h[None]
-        nearest = segment_nearest(positions, positions) if len(agents) > 1 else np.full(1, math.inf)
+        nearest = cbf.nearest_distance(positions[None], compute=self.shield.backend)[0]
         return ShieldReport.at_reset(self.start_h, self.shield.input_bound(len(agents))), nearest
 
     def filter(self, env, actions: dict) -> tuple[dict, tuple]:
