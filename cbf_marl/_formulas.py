@@ -422,6 +422,37 @@ def step_reward(before, after, ux, uy, collided, progress, effort, collision, dt
     return progress * (before - after) - effort * (ux * ux + uy * uy) * dt - collision * collided
 
 
+# ----------------------------------------------------------------------------- liveness
+
+
+def unit_clip(x):
+    """``x`` clipped to ``[0, 1]``."""
+    return np.minimum(np.maximum(x, 0.0), 1.0)
+
+
+def turn_weight(d, reach, r_s):
+    """``w(d)`` of the right-hand rule (:class:`cbf_marl.liveness.RightHandRule`): 1 up to
+    ``r_s``, 0 from ``reach r_s``, linear between."""
+    return unit_clip((reach * r_s - d) / ((reach - 1.0) * r_s))
+
+
+def blocking(vx, vy, nx, ny, move_speed):
+    """How much a neighbour of velocity ``v`` in the sensed direction ``n`` blocks (the
+    roundabout, :class:`cbf_marl.liveness.Roundabout`): standing (``1 - |v| / move_speed``) plus
+    coming toward the robot (``-v . n / move_speed``), each clipped to ``[0, 1]``, capped at 1."""
+    standing = unit_clip(1.0 - distance(vx, vy) / move_speed)
+    coming = unit_clip(-(vx * nx + vy * ny) / move_speed)
+    return np.minimum(1.0, standing + coming)
+
+
+def turn_gain(nx, ny, hx, hy, weight, blocks):
+    """How hard one neighbour pushes a robot to its right in the right-hand rule: ``weight
+    max(0, n . h) blocks``, with ``weight = w(d)`` (:func:`turn_weight`), ``h`` the robot's unit
+    heading and ``blocks`` :func:`blocking` (1 for the plain rule). The push is along ``R n =
+    (n_y, -n_x)``, n turned by -90 degrees."""
+    return weight * np.maximum(0.0, nx * hx + ny * hy) * blocks
+
+
 # ----------------------------------------------------------------------------- QP geometry
 
 

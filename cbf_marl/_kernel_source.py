@@ -814,6 +814,46 @@ def _keep_nearest(positions, e, i, j, best, index):
 
 
 @kernel
+def liveness_turn(
+    positions, velocities, heading, env, robot, cutoff, radius, reach, r_s, move_speed, order, sorted_keys, cells,
+    n_y, out,
+):  # fmt: skip
+    """The right-hand rule's turn ``out (R, 2)`` of robots ``(env[r], robot[r])`` with unit
+    ``heading (R, 2)`` (:meth:`cbf_marl.backends.base.Backend.liveness_turn`): the others in the
+    3 x 3 cells of a grid of cell size ``cutoff`` about each, within ``cutoff`` as
+    :func:`cbf_marl.liveness.near_candidates` keeps them and within ``radius``, in the grid's
+    order; ``move_speed`` 0: every neighbour blocks fully."""
+    within = cutoff * cutoff * (1.0 + 1e-9)
+    for r in prange(env.shape[0]):
+        e = env[r]
+        i = robot[r]
+        hx = heading[r, 0]
+        hy = heading[r, 1]
+        tx = 0.0
+        ty = 0.0
+        for q in range(3):
+            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
+            for s in range(start, stop):
+                j = order[e, s]
+                px = positions[e, j, 0] - positions[e, i, 0]
+                py = positions[e, j, 1] - positions[e, i, 1]
+                if j == i or squared_distance(px, py) > within:
+                    continue
+                d = distance(px, py)
+                if d > radius or d == 0.0:  # beyond the sensing radius, or no direction: no push
+                    continue
+                nx, ny = unit(px, py, d)
+                blocks = 1.0
+                if move_speed > 0.0:
+                    blocks = blocking(velocities[e, j, 0], velocities[e, j, 1], nx, ny, move_speed)
+                push = turn_gain(nx, ny, hx, hy, turn_weight(d, reach, r_s), blocks)
+                tx += push * ny
+                ty += -push * nx
+        out[r, 0] = tx
+        out[r, 1] = ty
+
+
+@kernel
 def advance(
     positions, velocities, inputs, goals, mass, dt, goal_radius, success_speed,
     new_p, new_v, goal_distance, nearest, success, finite,
@@ -945,14 +985,20 @@ def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out, str
 
 
 @kernel
-def nearest_held_near(positions, velocities, inputs, mass, dt, new_p, cell, reach, order, sorted_keys, cells, n_y, out):
-    """:func:`env_nearest_held` through a grid of the step's end positions of cell size ``cell``:
-    exact, since a robot outside the 3 x 3 cells around robot i ends at least ``cell`` away and
-    so comes no closer than ``cell - reach`` during the step (``reach``: at least twice the most
-    any robot moves from its end position within the step); robots whose closest found is
-    farther than that (or none) scan every robot. The nearest end position in the cells comes
-    first (a pass of end distances), so only the robots that end within :func:`held_screen` of it
-    have their closest approach computed."""
+def nearest_held_near(
+    positions, velocities, inputs, mass, dt, new_p, cell, stray, slow, fast, n_fast, order, sorted_keys, cells, n_y,
+    out,
+):  # fmt: skip
+    """:func:`env_nearest_held` through a grid of the step's end positions of cell size ``cell``,
+    exact: ``stray (B, N)`` is how far each robot strays from its end position within the step
+    (:func:`held_stray`), and a pair comes no closer than its end distance less its two strays.
+    The robots that stray more than ``slow`` are each env's *fast* ones (``fast[e, :n_fast[e]]``):
+    every robot checks them, and each of them checks every robot. Any other robot j outside the
+    3 x 3 cells around a slow robot i ends at least ``cell`` away and so comes no closer than
+    ``cell - 2 slow``; a slow robot whose closest found is farther than that (or none) scans every
+    robot. The nearest end position among the candidates comes first, so only the pairs that end
+    within :func:`held_screen_root` of it (with their own strays) have their closest approach
+    computed."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     for r in prange(n_envs * n_agents):
         e = r // n_agents
@@ -964,31 +1010,48 @@ def nearest_held_near(positions, velocities, inputs, mass, dt, new_p, cell, reac
                 j = order[e, s]
                 if j != i:
                     best = min(best, squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1]))
-        far = held_screen(best, reach) if best < np.inf else np.inf
-        for q in range(3):
-            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
-            for s in range(start, stop):
-                j = order[e, s]
-                if j != i:
-                    best, far = held_screened(positions, velocities, inputs, mass, dt, new_p, e, i, j, best, far, reach)
-        if cell <= reach or best > (cell - reach) * (cell - reach):
+        for f in range(n_fast[e]):
+            j = fast[e, f]
+            if j != i:
+                best = min(best, squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1]))
+        root = np.sqrt(best)
+        reach = cell - 2.0 * slow
+        if stray[e, i] > slow or reach <= 0.0 or best > reach * reach:  # the cells may miss a closer robot
             for j in range(n_agents):
                 if j != i:
-                    best, far = held_screened(positions, velocities, inputs, mass, dt, new_p, e, i, j, best, far, reach)
+                    best, root = held_screened(
+                        positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, best, root
+                    )  # fmt: skip
+        else:
+            for q in range(3):
+                start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
+                for s in range(start, stop):
+                    j = order[e, s]
+                    if j != i:
+                        best, root = held_screened(
+                            positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, best, root
+                        )  # fmt: skip
+            for f in range(n_fast[e]):
+                j = fast[e, f]
+                if j != i:
+                    best, root = held_screened(
+                        positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, best, root
+                    )  # fmt: skip
         out[e, i] = np.sqrt(best)
 
 
-def held_screened(positions, velocities, inputs, mass, dt, new_p, e, i, j, known, far, reach):
-    """``(best, far)``: :func:`held_pair` of robots i and j, or ``known`` unchanged without it
-    where j ends farther from i than ``sqrt(far)`` (:func:`held_screen` of ``known``: then the
-    pair stays farther apart than ``sqrt(known)`` during the step, and :func:`held_pair` would
-    return ``known``); ``far`` again when the closest approach falls."""
-    if squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1]) > far:
-        return known, far
+def held_screened(positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, known, root):
+    """``(best, sqrt(best))``: :func:`held_pair` of robots i and j, or ``known`` unchanged without
+    it where j ends farther from i than :func:`held_screen_root` of ``root = sqrt(known)`` with the
+    pair's two strays (then the pair stays farther apart than ``root`` during the step, and
+    :func:`held_pair` would return ``known``)."""
+    gap = squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1])
+    if gap > held_screen_root(root, stray[e, i] + stray[e, j]):
+        return known, root
     best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, known)
     if best < known:
-        far = held_screen(best, reach)
-    return best, far
+        return best, np.sqrt(best)
+    return known, root
 
 
 # ----- the centralized QP: a dual active-set method (Goldfarb and Idnani) per env -----

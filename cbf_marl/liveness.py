@@ -35,7 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_marl._formulas import distance, segment_nearest, squared_distance
+from cbf_marl import backends
+from cbf_marl._formulas import blocking, distance, segment_nearest, squared_distance, turn_gain, turn_weight
 from cbf_marl._validation import check_choice, check_number, check_positive
 from cbf_marl.cbf import norm
 from cbf_marl.engine import Sensed
@@ -185,7 +186,9 @@ class RightHandRule:
         check_number("RightHandRule.reach", self.reach, minimum=1.0, strict=True)
         check_positive("RightHandRule.slow_speed", self.slow_speed)
 
-    def __call__(self, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None) -> np.ndarray:
+    def __call__(
+        self, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None, compute="auto"
+    ) -> np.ndarray:
         size = norm(u_nominal)
         heading = u_nominal / np.maximum(size, 1e-12)[..., None]
         reach = self.reach * params.r_s
@@ -194,12 +197,34 @@ class RightHandRule:
         active = np.flatnonzero((slow * size).reshape(-1) > 0.0)  # only slow robots away from their goal
         turn = np.zeros(u_nominal.shape)
         flat = turn.reshape(-1, 2)
-        # (robots, N) pairs at a time, or (robots, about 100 candidates) on the grid: bounded memory
-        block = max(1, _PAIRS_PER_BLOCK // (128 if on_grid(sensed) else u_nominal.shape[1]))
-        for start in range(0, active.size, block):
-            rows = active[start : start + block]
-            flat[rows] = self._turn(sensed, heading, params.r_s, radius, rows)
+        compiled = self._grid_turn(sensed, heading, params.r_s, radius, active, compute) if on_grid(sensed) else None
+        if compiled is not None:
+            flat[active] = compiled
+        else:  # (robots, N) pairs at a time, or (robots, about 100 candidates) on the grid: bounded memory
+            block = max(1, _PAIRS_PER_BLOCK // (128 if on_grid(sensed) else u_nominal.shape[1]))
+            for start in range(0, active.size, block):
+                rows = active[start : start + block]
+                flat[rows] = self._turn(sensed, heading, params.r_s, radius, rows)
         return u_nominal + (self.gain * size * slow)[..., None] * turn
+
+    def _cutoff(self, r_s: float, radius: float | None) -> float:
+        """How far the rule looks on the grid: ``reach r_s``, or the sensing radius if smaller."""
+        return self.reach * r_s if radius is None else min(radius, self.reach * r_s)
+
+    def _grid_turn(self, sensed: Sensed, heading, r_s: float, radius: float | None, active: np.ndarray, compute):
+        """:meth:`_turn` of every robot ``active`` at once on the back end's compiled kernel
+        (:meth:`~cbf_marl.backends.base.Backend.liveness_turn`: the same formulas in one pass
+        over the grid, no candidate lists); None where the back end has none."""
+        if sensed.v_noise is not None:
+            return None  # (the kernel reads the true velocities)
+        if not active.size:
+            return np.zeros((0, 2))
+        env, robot = np.divmod(active, sensed.positions.shape[1])
+        return backends.resolve(compute).liveness_turn(
+            sensed.positions, sensed.velocities, heading.reshape(-1, 2)[active], env, robot,
+            cutoff=self._cutoff(r_s, radius), radius=np.inf if radius is None else float(radius), reach=self.reach,
+            r_s=r_s, move_speed=self._move_speed(),
+        )  # fmt: skip
 
     def _speed(self, sensed: Sensed, heading: np.ndarray) -> np.ndarray:
         """``(B, N)`` the speed that counts as moving: ``|v_i|``."""
@@ -212,14 +237,13 @@ class RightHandRule:
 
     def _turn(self, sensed: Sensed, heading, r_s: float, radius: float | None, active: np.ndarray) -> np.ndarray:
         """``(R, 2)`` ``sum_j w(d_ij) max(0, n_ij . heading_i) blocks_ij R n_ij`` of the robots
-        ``active`` (flat indices ``e N + i``), from what each senses: O(R N) memory, or above
-        :data:`DENSE_MAX` robots without noise O(R K) over the grid's candidates."""
+        ``active`` (flat indices ``e N + i``), from what each senses, in numpy: O(R N) memory, or
+        above :data:`DENSE_MAX` robots without noise O(R K) over the grid's candidates."""
         n_agents = sensed.positions.shape[1]
         env, robot = np.divmod(active, n_agents)
         cand = valid = None
         if on_grid(sensed):
-            cutoff = self.reach * r_s if radius is None else min(radius, self.reach * r_s)
-            cand, valid = near_candidates(sensed.positions, env, robot, cutoff)
+            cand, valid = near_candidates(sensed.positions, env, robot, self._cutoff(r_s, radius))
             p_rel = sensed.positions[env[:, None], cand] - sensed.positions[env, robot][:, None, :]  # (R, K, 2)
         else:
             p_rel = sensed.positions[env] - sensed.positions[env, robot][:, None, :]  # (R, N, 2)
@@ -232,10 +256,16 @@ class RightHandRule:
             d = np.where(valid, d, np.inf)
         if radius is not None:
             d = np.where(d <= radius, d, np.inf)
-        near = np.clip((self.reach * r_s - d) / ((self.reach - 1.0) * r_s), 0.0, 1.0)
         n = p_rel / np.where(np.isfinite(d) & (d > 0.0), d, 1.0)[..., None]
-        ahead = np.maximum(0.0, np.einsum("rjk,rk->rj", n, heading.reshape(-1, 2)[active]))
-        return np.einsum("rj,rjk->rk", near * ahead * self._blocks(sensed, env, robot, cand, n), right_of(n))
+        h = heading.reshape(-1, 2)[active][:, None, :]
+        blocks = self._blocks(sensed, env, robot, cand, n)
+        push = turn_gain(n[..., 0], n[..., 1], h[..., 0], h[..., 1], turn_weight(d, self.reach, r_s), blocks)
+        return np.einsum("rj,rjk->rk", push, right_of(n))
+
+    def _move_speed(self) -> float:
+        """The speed below which a neighbour blocks fully (:func:`~cbf_marl._formulas.blocking`);
+        0: every neighbour in the way counts fully (the plain rule)."""
+        return 0.0
 
 
 @dataclass(frozen=True)
@@ -282,9 +312,10 @@ class Roundabout(RightHandRule):
         v_nb = sensed.velocities[env] if cand is None else sensed.velocities[env[:, None], cand]
         if sensed.v_noise is not None:  # (the grid only without noise)
             v_nb = v_nb + sensed.v_noise[env, robot]
-        standing = np.clip(1.0 - norm(v_nb) / self.move_speed, 0.0, 1.0)
-        coming = np.clip(-np.einsum("rjk,rjk->rj", v_nb, n) / self.move_speed, 0.0, 1.0)
-        return np.minimum(1.0, standing + coming)
+        return blocking(v_nb[..., 0], v_nb[..., 1], n[..., 0], n[..., 1], self.move_speed)
+
+    def _move_speed(self) -> float:
+        return self.move_speed
 
 
 def point_segment_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -456,7 +487,9 @@ class Detour(Roundabout):
         super().__post_init__()
         check_positive("Detour.margin", self.margin)
 
-    def __call__(self, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None) -> np.ndarray:
+    def __call__(
+        self, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None, compute="auto"
+    ) -> np.ndarray:
         obstacles = sensed.obstacles
         if obstacles is not None and (len(obstacles.circles) or len(obstacles.segments)):
             goal = sensed.goal_offset / np.maximum(norm(sensed.goal_offset), 1e-12)[..., None]
@@ -464,7 +497,7 @@ class Detour(Roundabout):
                 sensed.positions, sensed.goals, obstacles, obstacles.clearance(params), self.margin * params.r_s
             )
             u_nominal = np.where(blocked[..., None], turned_toward(u_nominal, goal, way), u_nominal)
-        return super().__call__(sensed, u_nominal, params, radius)
+        return super().__call__(sensed, u_nominal, params, radius, compute)
 
 
 register(
@@ -494,9 +527,16 @@ def cells(schemes, methods) -> list[tuple[str, str]]:
     return [(scheme, m) for scheme in schemes for m in methods if m == "none" or scheme not in alone]
 
 
-def reference(name: str, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None) -> np.ndarray:
-    """The reference input of every robot under the method ``name``."""
-    return get(name).reference(sensed, u_nominal, params, radius)
+def reference(
+    name: str, sensed: Sensed, u_nominal: np.ndarray, params: CBFParams, radius: float | None, compute="auto"
+) -> np.ndarray:
+    """The reference input of every robot under the method ``name``; ``compute`` (a
+    :data:`~cbf_marl.COMPUTES` name or back end) runs the built-in rules' grid path (a method
+    registered as a plain callable is called without it)."""
+    method = get(name).reference
+    if isinstance(method, RightHandRule):
+        return method(sensed, u_nominal, params, radius, compute)
+    return method(sensed, u_nominal, params, radius)
 
 
 __all__ = [

@@ -506,7 +506,7 @@ class CBFShield:
         liveness method's reference input (the policy's action under ``"none"``); the
         correction is measured from the policy's action. ``warm``: where the centralized QP
         starts (``scheme="centralized"``; speed only)."""
-        u_ref = liveness_module.reference(self.liveness, sensed, u_nominal, self.params, self.radius)
+        u_ref = liveness_module.reference(self.liveness, sensed, u_nominal, self.params, self.radius, self.backend)
         out = self._filter(sensed, u_ref, warm)
         if self._limit is not None and self.scheme not in ("none", CENTRALIZED) and out.fallback_used.any():
             self._bound(out, sensed)

@@ -29,6 +29,7 @@ METHODS = (
     "centralized_qp",
     "relax",
     "k_nearest",
+    "liveness_turn",
     "warm_start",
     "obstacle_rows",
     "obstacle_held",

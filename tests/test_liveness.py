@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbf_marl import cbf, liveness, rendezvous_v0
+from cbf_marl.backends import available
 from cbf_marl.engine import Sensed
 from cbf_marl.errors import InvalidArgumentError, UnknownNameError
 from cbf_marl.experiments.runner import run_episodes
@@ -175,13 +176,18 @@ def test_the_grid_finds_every_robot_within_the_cutoff():
         assert len(found) == valid[r].sum()  # each robot once
 
 
+@pytest.mark.parametrize("compute", ["numpy", "numba"])
 @pytest.mark.parametrize("name", ["right_hand", "roundabout", "detour"])
 @pytest.mark.parametrize("radius", [None, 0.3])
-def test_a_large_swarm_s_rule_on_the_grid_is_the_dense_rule(name, radius, monkeypatch):
-    """Above DENSE_MAX robots the rule looks only at the grid's candidates; the neighbours it
-    leaves out weigh 0, so the reference is the dense one (to the order of the sums)."""
+def test_a_large_swarm_s_rule_on_the_grid_is_the_dense_rule(name, radius, compute, monkeypatch):
+    """Above DENSE_MAX robots the rule looks only at the grid's candidates (numpy's candidate
+    lists, or the compiled back end's kernel over the grid); the neighbours it leaves out weigh
+    0, so the reference is the dense numpy one (to the order of the sums)."""
     from cbf_marl import liveness
     from cbf_marl.engine import Sensed
+
+    if compute not in available():
+        pytest.skip(f"{compute} not installed")
 
     rng = np.random.default_rng(7)
     side = 20
@@ -191,8 +197,8 @@ def test_a_large_swarm_s_rule_on_the_grid_is_the_dense_rule(name, radius, monkey
     params = CBFParams(gamma=1.0, t_c=0.025, r_s=0.08)
     u = rng.normal(0, 1, p.shape)
     monkeypatch.setattr(liveness, "DENSE_MAX", 100)
-    on_grid = liveness.reference(name, sensed, u, params, radius)
+    on_grid = liveness.reference(name, sensed, u, params, radius, compute)
     monkeypatch.setattr(liveness, "DENSE_MAX", 10**9)
-    dense = liveness.reference(name, sensed, u, params, radius)
+    dense = liveness.reference(name, sensed, u, params, radius, "numpy")
     np.testing.assert_allclose(on_grid, dense, rtol=0, atol=1e-12)
     assert np.abs(dense - u).max() > 0.1  # the rule acts on these robots

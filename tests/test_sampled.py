@@ -196,11 +196,12 @@ def test_paper_rows_dip_between_samples_and_sampled_rows_do_not(compute):
     assert sampled.collisions.sum() == 0 and sampled.no_solution_steps.sum() == 0
 
 
-@pytest.mark.parametrize("n_agents, crowd", [(12, 0), (80, 0), (120, 100)])
-def test_back_ends_agree_on_the_closest_approach_between_samples(n_agents, crowd):
+@pytest.mark.parametrize("n_agents, crowd, fast", [(12, 0, 0), (80, 0, 0), (120, 100, 0), (400, 0, 3), (300, 250, 5)])
+def test_back_ends_agree_on_the_closest_approach_between_samples(n_agents, crowd, fast):
     """numpy (dense, pruned by the chord bound) and numba (per env below 64 robots, a grid above,
     its cells sized for the whole swarm: with ``crowd`` robots packed 20x closer than the rest,
-    each of them has the whole crowd in its cells and screens it by end distance)."""
+    each of them has the whole crowd in its cells and screens it by end distance; ``fast``
+    robots per env 100x faster than the rest, which the grid checks apart)."""
     if "numba" not in available():
         pytest.skip("numba not installed")
     rng = np.random.default_rng(n_agents)
@@ -208,6 +209,8 @@ def test_back_ends_agree_on_the_closest_approach_between_samples(n_agents, crowd
     p[:, :crowd] *= 0.05
     v = rng.normal(0, 1.0, (3, n_agents, 2))
     u = rng.normal(0, 30.0, (3, n_agents, 2))
+    v[:, n_agents - fast :] *= 100.0
+    u[:, n_agents - fast :] *= 100.0
     dt, mass = 0.025, 1.3
     q = p + v * dt + u / mass * dt * dt / 2
     numpy_value = resolve("numpy").nearest_held(p, v, u, q, mass=mass, dt=dt)

@@ -347,6 +347,27 @@ class Backend(Protocol):
         first, ties by index; None if this back end leaves it to a sort of the sensed distances."""
         ...
 
+    def liveness_turn(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        heading: np.ndarray,
+        env: np.ndarray,
+        robot: np.ndarray,
+        *,
+        cutoff: float,
+        radius: float,
+        reach: float,
+        r_s: float,
+        move_speed: float,
+    ) -> np.ndarray | None:
+        """``(R, 2)`` the right-hand rule's turn of robots ``(env[r], robot[r])`` with unit
+        ``heading (R, 2)``: ``sum_j turn_gain(n_ij, heading, w(d_ij), blocks_ij) R n_ij`` over the
+        others within ``cutoff`` (and ``radius``) on the true state (:mod:`cbf_marl.liveness`;
+        ``move_speed`` 0: every neighbour blocks fully); None if this back end leaves it to the
+        numpy rule over :func:`cbf_marl.liveness.near_candidates`."""
+        ...
+
     def advance(
         self,
         positions: np.ndarray,

@@ -165,12 +165,20 @@ class NumbaBackend:
         n_envs, n_agents = p.shape[:2]
         out = np.empty((n_envs, n_agents))
         extent = np.ptp(q, axis=1).max(axis=0)
-        cell = 2.0 * max(float(np.sqrt(extent[0] * extent[1] / n_agents)), float(extent.max()) / n_agents, 1e-9)
-        # twice the farthest any robot is from its end position within the step (backward from the end)
-        reach = 2.0 * float(np.max(held_stray(v[..., 0], v[..., 1], u[..., 0], u[..., 1], mass, dt)))
+        spacing = 2.0 * max(float(np.sqrt(extent[0] * extent[1] / n_agents)), float(extent.max()) / n_agents, 1e-9)
+        # how far each robot is from its end position within the step (backward from the end); the
+        # few that stray more than a quarter of the spacing are checked by every robot, and check
+        # every robot, so that one fast robot does not make the cells (or the scans) span the swarm
+        stray = held_stray(v[..., 0], v[..., 1], u[..., 0], u[..., 1], mass, dt)
+        is_fast = stray > 0.25 * spacing
+        slow = float(np.max(stray, where=~is_fast, initial=0.0))
+        n_fast = is_fast.sum(axis=1)
+        fast = np.argsort(~is_fast, axis=1, kind="stable")[:, : max(int(n_fast.max(initial=0)), 1)]
+        cell = spacing + 2.0 * slow
         self._kernel("nearest_held_near", n_envs * n_agents * 40)(
-            p, v, u, mass, dt, q, cell, reach, *grid(q, cell), out
-        )
+            p, v, u, mass, dt, q, cell, np.ascontiguousarray(stray), slow, np.ascontiguousarray(fast), n_fast,
+            *grid(q, cell), out,
+        )  # fmt: skip
         return out.reshape(positions.shape[:-1])
 
     def held_closest(self, positions, velocities, inputs, env_idx, robot_idx, *, limit, mass, dt):
@@ -257,6 +265,17 @@ class NumbaBackend:
         cell = 2.0 * float(np.sqrt(area * (k + 1) / (np.pi * n_agents)))  # about 4 (k + 1) robots in reach
         out = np.empty((n_envs, n_agents, k), dtype=np.int64)
         self._kernel("k_nearest", n_envs * n_agents * 40)(positions, k, cell, *grid(positions, cell), out)
+        return out
+
+    def liveness_turn(self, positions, velocities, heading, env, robot, *, cutoff, radius, reach, r_s, move_speed):
+        out = np.empty((env.size, 2))
+        if env.size:
+            self._kernel("liveness_turn", env.size * 32)(
+                *_flat(positions, velocities), np.ascontiguousarray(heading, dtype=np.float64),
+                np.ascontiguousarray(env, dtype=np.int64),
+                np.ascontiguousarray(robot, dtype=np.int64), float(cutoff), float(radius), float(reach), float(r_s),
+                float(move_speed), *grid(positions, cutoff), out,
+            )  # fmt: skip
         return out
 
     def advance(self, positions, velocities, inputs, goals, *, mass, dt, goal_radius, success_speed):

@@ -666,6 +666,9 @@ class NumpyBackend:
     def k_nearest(self, positions, k):
         return None  # the engine sorts the sensed distances
 
+    def liveness_turn(self, positions, velocities, heading, env, robot, *, cutoff, radius, reach, r_s, move_speed):
+        return None  # the rule's own numpy over the grid's candidate lists
+
     def advance(self, positions, velocities, inputs, goals, *, mass, dt, goal_radius, success_speed):
         new_p, new_v = double_integrator(positions, velocities, inputs, mass, dt)
         finite = np.isfinite(new_p).all(axis=(1, 2)) & np.isfinite(new_v).all(axis=(1, 2))
