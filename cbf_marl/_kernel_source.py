@@ -98,16 +98,16 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
         largest = max(largest, abs(bb[j]))
     slack = round_off(u0x, u0y, largest)
     ux, uy = u0x, u0y
-    n_taken = 0
+    n_taken = np.int64(0)
     for _ in range(m):
-        n_over = 0
+        n_over = np.int64(0)
         for j in range(m):
             excess[j] = violation(ax[j], ay[j], bb[j], ux, uy)
             n_over += excess[j] > slack
         if n_over == 0:
             return ux, uy, True
         worst = slack
-        k = -1
+        k = np.int64(-1)
         for j in range(m):
             if excess[j] > worst:
                 worst = excess[j]
@@ -213,7 +213,7 @@ def shield(
             viy = velocities[e, i, 1]
             pix = positions[e, i, 0]
             piy = positions[e, i, 1]
-            n_c = 0
+            n_c = np.int64(0)
             if use_grid:  # (no noise) the candidates within the radius: the others get no row
                 for q in range(3):
                     start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
@@ -261,7 +261,7 @@ def shield(
                     pairs[4, start + j] = cvx[j]
                     pairs[5, start + j] = cvy[j]
                     pairs[6, start + j] = cbend[j]
-            m = 0
+            m = np.int64(0)
             for c in range(n_c):  # the pair source's unit rows: candidates within the radius, not itself
                 if cj[c] != i and cd[c] <= radius:
                     ax[m] = cnx[c]
@@ -295,7 +295,7 @@ def shield(
             u_out[e, i, 0] = ux
             u_out[e, i, 1] = uy
             empty[e, i] = not found
-            active = 0
+            active = np.int64(0)
             for k in range(m):  # the slack of each row, unscaled: excess is free scratch now
                 active += is_active(ax[k], ay[k], bb[k], ux, uy)
                 excess[k] = -violation(ax[k], ay[k], bb[k], ux, uy) * (norm if k < n_cbf else 1.0)
@@ -372,7 +372,7 @@ def rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess):
     wy = np.empty(m)
     wb = np.empty(m)
     for _ in range(LEAST_GENERATION_ROUNDS):
-        count = 0
+        count = np.int64(0)
         for k in range(m):  # the working rows, in row order
             if working[k]:
                 wx[count] = ax[k]
@@ -408,7 +408,7 @@ def kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, 
     state): the same values, without a second square root and direction per pair."""
     n_agents = inputs.shape[1]
     lowest = np.inf
-    k = 0
+    k = np.int64(0)
     for i in range(n_agents):
         uix = inputs[e, i, 0]
         uiy = inputs[e, i, 1]
@@ -435,7 +435,7 @@ def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
         taken = np.empty(n_cols, dtype=np.int64)
         excess = np.empty(n_cols)
         for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
-            m = 0
+            m = np.int64(0)
             for k in range(n_cols):
                 if mask[r, k]:
                     ax[m] = a[r, k, 0] / scale
@@ -446,7 +446,7 @@ def solve_rows(a, b, mask, scale, u0, u_out, found, n_active):
             u_out[r, 0] = ux
             u_out[r, 1] = uy
             found[r] = ok
-            active = 0
+            active = np.int64(0)
             for k in range(m):
                 if is_active(ax[k], ay[k], bb[k], ux, uy):
                     active += 1
@@ -666,7 +666,7 @@ def rows_least_violation(ax, ay, bb, m):
 def take_rows(a, b, mask, r, ax, ay, bb):
     """Robot r's applying rows of ``(R, M, 2)``, ``(R, M)``, ``mask (R, M)``, in order, into
     ``ax``, ``ay``, ``bb``; returns their count."""
-    m = 0
+    m = np.int64(0)
     for k in range(mask.shape[1]):
         if mask[r, k]:
             ax[m] = a[r, k, 0]
@@ -1150,7 +1150,7 @@ def qp_warm_start(first, second, gx, gy, hb, x0, x, active, lam, chol, r, q):
     on the set gives a multiplier below 0, drop the most negative; ``x`` is the minimizer with the
     rows left held as equalities (multipliers ``lam[:q] >= 0``): the optimum of the QP of those
     rows alone, where the dual method may start. Returns the rows left."""
-    kept = 0
+    kept = np.int64(0)
     for a in range(q):
         active[kept] = active[a]
         if qp_cholesky_row(first, second, gx, gy, active, kept, chol) > QP_INDEPENDENT:
@@ -1161,7 +1161,7 @@ def qp_warm_start(first, second, gx, gy, hb, x0, x, active, lam, chol, r, q):
             k = active[a]
             r[a] = qp_row_dot(first, second, gx, gy, k, x0) - hb[k]
         qp_gram_solve(chol, q, r)
-        l = -1
+        l = np.int64(-1)
         lowest = 0.0
         for a in range(q):
             lam[a] = r[a]
@@ -1204,8 +1204,8 @@ def qp_project(first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, sla
         for c in range(n):
             x[c] = x0[c]
     reach = -1.0
-    n_near = 0
-    steps = 0
+    n_near = np.int64(0)
+    steps = np.int64(0)
     while True:
         moved = 0.0
         for c in range(n):
@@ -1213,12 +1213,12 @@ def qp_project(first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, sla
         moved = np.sqrt(moved)
         if moved > reach:  # every row within twice the distance moved (at least 1) of binding at x0
             reach = max(2.0 * moved, 1.0)
-            n_near = 0
+            n_near = np.int64(0)
             for k in range(m):
                 if slack0[k] <= reach:
                     near[n_near] = k
                     n_near += 1
-        p = -1
+        p = np.int64(-1)
         worst = -QP_ADD
         for s in range(n_near):
             k = near[s]
@@ -1245,7 +1245,7 @@ def qp_project(first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, sla
             for c in range(n):
                 ww += w[c] * w[c]
             t1 = np.inf
-            l = -1
+            l = np.int64(-1)
             for a in range(q):
                 if r[a] > 0.0 and lam[a] / r[a] < t1:
                     t1 = lam[a] / r[a]
@@ -1323,7 +1323,7 @@ def centralized_qp(
         slack0 = np.empty(max(size, 1))
         near = np.empty(max(size, 1), dtype=np.int64)
         for e in range(block, n_envs, n_blocks):
-            m = 0
+            m = np.int64(0)
             for i in range(n_agents):
                 for j in range(i + 1, n_agents):
                     px = positions[e, j, 0] - positions[e, i, 0]
@@ -1365,7 +1365,7 @@ def centralized_qp(
             for i in range(n_agents):
                 x0[2 * i] = u_nom[e, i, 0]
                 x0[2 * i + 1] = u_nom[e, i, 1]
-            q = 0
+            q = np.int64(0)
             if warm:  # the rows of the warm set that exist now, in key order
                 for a in range(warm_count[e]):
                     k = np.searchsorted(key[:m], warm_keys[e, a])

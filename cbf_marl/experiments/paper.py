@@ -304,23 +304,33 @@ def _versions() -> dict[str, str]:
     return versions
 
 
-def _compile_centralized(compute: str) -> None:
-    """Two steps of the centralized QP's column (a process of its own in :func:`_warm_up`)."""
-    run_episodes(make_scenario("paper_2d"), "centralized", seeds=[0], steps=2, compute=compute, cost_every=1)
+def _compile_beside(compute: str, centralized: bool) -> None:
+    """What :func:`_warm_up`'s second process compiles while the first compiles the shield: two
+    steps of the centralized QP's column (which compile the engine's step too), and one step in
+    which two robots pass through each other (the collision count's exact closest approach,
+    which each worker would otherwise compile on its first collision)."""
+    scenario = make_scenario("paper_2d", n_agents=2)
+    if centralized:
+        run_episodes(scenario, "centralized", seeds=[0], steps=2, compute=compute, cost_every=1)
+    crossing = (np.array([[[-0.1, 0.0], [0.1, 0.0]]]), np.array([[[8.0, 0.0], [-8.0, 0.0]]]))
+    run_episodes(scenario, "none", seeds=[0], steps=1, compute=compute, initial_states=crossing)
 
 
 def _warm_up(config: ReproduceConfig) -> None:
     """Compile (or load) the kernels before the workers start, so that they load them from the
     cache instead of each compiling them: the filter's in this process and, when the cache does
-    not hold it yet, the centralized QP's in a second process at the same time (numba compiles
-    in one thread; on an empty cache 14 s and 9 s, one after the other 23 s)."""
+    not hold them yet, the centralized QP's, the engine's and the collision count's in a second
+    process at the same time (numba compiles in one thread; on an empty cache 11 s and 10 s)."""
     import multiprocessing
 
     helper = None
-    centralized = config.cost_every or CENTRALIZED in config.schemes
-    if centralized and backends.compiles(config.run.compute) and not _compiled.compiled_before("centralized_qp"):
+    centralized = bool(config.cost_every or CENTRALIZED in config.schemes)
+    cached = _compiled.compiled_before("held_closest") and (
+        not centralized or _compiled.compiled_before("centralized_qp")
+    )  # fmt: skip
+    if backends.compiles(config.run.compute) and not cached:
         context = multiprocessing.get_context("spawn")
-        helper = context.Process(target=_compile_centralized, args=(config.run.compute,))
+        helper = context.Process(target=_compile_beside, args=(config.run.compute, centralized))
         helper.start()
     run_episodes(make_scenario("paper_2d"), "symmetric", seeds=[0], steps=2, compute=config.run.compute)
     if helper is not None:
@@ -361,7 +371,7 @@ def reproduce(config: ReproduceConfig) -> dict:
     table_chunks = table3_chunks(config)
     sweep_chunks = sensitivity_chunks(config) + perturbation_chunks(config) if config.sweep else []
     chunks = table_chunks + sweep_chunks
-    progress.say("warming up the compute back end (numba compiles its kernels on a first run: about 15 s)")
+    progress.say("warming up the compute back end (numba compiles its kernels on a first run: about 12 s)")
     _warm_up(config)
     executor = config.run.make_executor()
     where = f"{executor.name} executor" + (f", {executor.workers} worker(s)" if hasattr(executor, "workers") else "")
