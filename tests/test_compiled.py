@@ -484,3 +484,41 @@ def test_least_violation_of_a_robot_pushed_from_one_side_first_needs_no_lp(monke
     assert np.array_equal(fast, ref)
     np.testing.assert_allclose(ref, lp, rtol=1e-9, atol=1e-12)
     assert np.all(ref > 0.1)  # squeezed from both sides: no input keeps every row
+
+
+def _int_literal(value) -> bool:
+    """Whether ``value`` (an AST node) is an int constant such as ``0`` or ``-1``."""
+    import ast
+
+    if isinstance(value, ast.UnaryOp):
+        value = value.operand
+    return isinstance(value, ast.Constant) and type(value.value) is int
+
+
+def test_no_helper_is_compiled_twice_for_a_literal_count():
+    """numba types a call with the argument's type as it stands when it first reaches it: a
+    count that starts as ``m = 0`` is ``Literal[int](0)`` then, so each helper it is passed to is
+    compiled once for the literal and again for int64 (measured: 13 of the 16 helpers that take
+    a count, 4-5 s of the first run's compiling). Counts passed to helpers start as
+    ``np.int64(0)``; this scans the kernels' source for one that does not."""
+    import ast
+    import inspect
+
+    from cbf_marl import _kernel_source
+
+    source = inspect.getsource(_kernel_source).split(_compiled._MARKER, 1)[1]
+    helpers = {node.name for node in ast.parse(source).body if isinstance(node, ast.FunctionDef)}
+    found = []
+    for function in (node for node in ast.parse(source).body if isinstance(node, ast.FunctionDef)):
+        literal = {
+            target.id
+            for node in ast.walk(function)
+            if isinstance(node, ast.Assign) and _int_literal(node.value)
+            for target in node.targets
+            if isinstance(target, ast.Name)
+        }
+        for node in ast.walk(function):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in helpers:
+                passed = {arg.id for arg in node.args if isinstance(arg, ast.Name)} & literal
+                found += [f"{function.name}: {node.func.id}(... {name} ...)" for name in sorted(passed)]
+    assert not found, found
