@@ -91,6 +91,31 @@ def test_a_per_pair_gamma_can_leave_a_robot_without_a_solution():
         assert cbf.h_sampled((p[other] - p[0])[None], (v[other] - v[0])[None], params)[0] >= 0
 
 
+def test_a_speed_dependent_horizon_per_pair_can_leave_a_robot_without_a_solution():
+    """The candidate 'a longer horizon T_c while a pair closes' (0.1 s, and dt = 0.025 s, the
+    least the sampled-data proof admits, while it separates) with the (42) rows: in a file at
+    about 1 m/s, a robot between a leader that draws away and a follower that closes on it, both
+    pairs in their sampled sets, gets rows with no common input. The brake certificate's gain
+    ``m (gamma + 1/T_c)`` then differs between its two pairs, as with a per-pair gamma (above);
+    one horizon for both pairs has a solution (Theorem 2-D; docs/liveness.md)."""
+    p = np.array([[0.0, 0.0], [0.2, 0.0], [-0.2, 0.0]])  # i, the leader j ahead, the follower k behind
+    v = np.array([[1.0, 0.0], [1.1, 0.0], [1.05, 0.0]])
+    horizons = ((1, 0.025), (2, 0.1))  # j separates from i, k closes on i
+    rows = []
+    for other, t_c in horizons:
+        params = PARAMS.replace(t_c=t_c)
+        assert cbf.h_sampled((p[other] - p[0])[None], (v[other] - v[0])[None], params)[0] >= 0  # in its set
+        one = cbf.rows((p[other] - p[0])[None, None, None], (v[other] - v[0])[None, None, None], v[:1][None],
+                       np.ones((1, 1, 1), dtype=bool), scheme="asymmetric", params=params)  # fmt: skip
+        rows.append((one.a[0, 0, 0] / one.row_norm, one.b[0, 0, 0] / one.row_norm))
+    (a_j, b_j), (a_k, b_k) = rows
+    assert a_j[0] > 0.99 and a_k[0] < -0.99  # u_x <= b_j and -u_x <= b_k
+    assert b_j + b_k < 0
+    for t_c in (0.025, 0.1):  # one horizon for both pairs: a solution
+        same = cbf.constraints(p, v, scheme="asymmetric", params=PARAMS.replace(t_c=t_c))
+        assert qp.solve(np.zeros((3, 2)), same).feasible[0]
+
+
 def test_bad_frames_get_one_clear_error():
     with pytest.raises(InvalidArgumentError, match="frame_velocity must be"):
         CBFShield("asymmetric", PARAMS, frame_velocity=(1.0, np.nan))
