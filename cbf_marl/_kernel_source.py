@@ -35,6 +35,9 @@ def allocates(function):
 # ----- compiled source starts below this line -----
 
 BLOCK = 64  # robots per block of a parallel loop: each block allocates its scratch rows once
+FUSED_MARGIN_MAX = 256
+"""Up to this many robots an env is one block of the shield kernel (or part of one, up to
+:data:`BLOCK`), so the kernel also gives each env's lowest (10) with the inputs it found."""
 
 
 def cell_range(sorted_keys, cells, n_y, e, i, q):
@@ -168,7 +171,7 @@ def shield(
     ``n_active``, ``margin`` (``min_k (b_k - a_k . u)`` in unscaled units),
     ``brake_violation`` (the worst violation of the unit rows by the brake input, the
     certificate of Theorem 2: ``<= tol`` where it holds), and, when
-    ``env_margin`` has length B (N <= BLOCK: a block holds whole envs), each env's lowest (10)
+    ``env_margin`` has length B (N <= FUSED_MARGIN_MAX: a block holds whole envs), each env's lowest (10)
     on the true state with ``u_out`` (:func:`env_centralized_margin`), in the same parallel
     region (one thread wake-up per step fewer).
     """
@@ -185,7 +188,8 @@ def shield(
     # the rows' pair terms are the true state's without noise, every robot a candidate: (10) can reuse them
     reuse = with_margin and not noisy and not use_grid
     n_pairs = n_agents * (n_agents - 1) // 2 if reuse else 0
-    per_block = (BLOCK // n_agents) * n_agents if n_agents <= BLOCK else BLOCK  # whole envs when they fit
+    # whole envs when they fit, and with the env margin one env a block up to FUSED_MARGIN_MAX robots
+    per_block = (BLOCK // n_agents) * n_agents if n_agents <= BLOCK else (n_agents if with_margin else BLOCK)
     for block in prange((n_robots + per_block - 1) // per_block):
         ax = np.empty(size)
         ay = np.empty(size)

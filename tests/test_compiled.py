@@ -226,17 +226,23 @@ def test_grid_statistics_equal_the_dense_reference(n_agents):
         np.testing.assert_allclose(cbf.centralized_margin(p, v, u, params, compute="numba", radius=radius), ref)
 
 
-@pytest.mark.parametrize("scheme, radius", [("symmetric", None), ("symmetric", 0.3), ("asymmetric", None)])
-def test_shield_kernel_margin_equals_the_reference(scheme, radius):
+@pytest.mark.parametrize(
+    "scheme, radius, n_agents",
+    [("symmetric", None, 20), ("symmetric", 0.3, 20), ("asymmetric", None, 20), ("symmetric", None, 100),
+     ("symmetric", 0.3, 100)],
+)  # fmt: skip
+def test_shield_kernel_margin_equals_the_reference(scheme, radius, n_agents):
     """The fused kernel's (10) per env (computed with the inputs, in the shield's parallel
-    region) equals the numpy reference on the true state, also in envs whose inputs the
-    fallback replaced after the kernel (symmetric: no-solution robots)."""
-    sc = make_scenario("paper_2d", gamma=5.0)
-    engine = RendezvousEngine(sc, 8, compute="numba")
+    region: blocks of whole envs, an env a block above 64 robots) equals the numpy reference on
+    the true state, also in envs whose inputs the fallback replaced after the kernel (symmetric:
+    no-solution robots)."""
+    sc = make_scenario("paper_2d" if n_agents <= 20 else "antipodal_swap", gamma=5.0, n_agents=n_agents)
+    n_envs = 8 if n_agents <= 20 else 3
+    engine = RendezvousEngine(sc, n_envs, compute="numba")
     shielded = ShieldedEngine(engine, CBFShield(scheme, sc.cbf, compute="numba", neighbors=radius))
-    shielded.reset(list(range(8)))
+    shielded.reset(list(range(n_envs)))
     fallback_envs = 0
-    for _ in range(150):
+    for _ in range(150 if n_agents <= 20 else 100):  # antipodal_swap's crowd meets at about step 80
         p, v = engine.positions, engine.velocities
         shielded.step(sc.nominal_input(p, v))
         out = shielded.last

@@ -34,6 +34,14 @@ def _flat(*arrays: np.ndarray) -> list[np.ndarray]:
     return [np.ascontiguousarray(x, dtype=np.float64).reshape(-1, *x.shape[-2:]) for x in arrays]
 
 
+def _fused_margin(n_envs: int, n_agents: int) -> bool:
+    """Whether the shield kernel gives each env's lowest (10) in its own pass: up to
+    :data:`~cbf_marl._compiled.BLOCK` robots (blocks of whole envs), and up to
+    :data:`~cbf_marl._compiled.FUSED_MARGIN_MAX` with more than one env (an env a block; one env
+    alone stays in blocks of ``BLOCK`` robots, parallel, and its (10) is a pass of its own)."""
+    return n_agents <= _compiled.BLOCK or (n_agents <= _compiled.FUSED_MARGIN_MAX and n_envs > 1)
+
+
 class NumbaBackend:
     """Compiled kernels (the ``fast`` extra); see :class:`~cbf_marl.backends.base.Backend`."""
 
@@ -118,8 +126,8 @@ class NumbaBackend:
     ) -> FusedStep:
         """The ``shield`` kernel. With a finite radius, no noise and at least
         :data:`~cbf_marl._compiled.GRID_MIN_AGENTS` robots, each robot looks up its candidates in
-        a uniform grid of cell size ``radius``; the env margin comes with the step up to
-        ``_kernel_source.BLOCK`` robots (a block holds whole envs). Robots without a solution
+        a uniform grid of cell size ``radius``; the env margin comes with the step where
+        :func:`_fused_margin` says (a block holds whole envs). Robots without a solution
         are solved in the kernel as ``policy`` says, except the few whose least violation its
         constraint generation does not settle (HiGHS's), which are left ``empty``."""
         n_envs, n_agents = u_nominal.shape[:2]
@@ -131,7 +139,7 @@ class NumbaBackend:
         n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
         n_active = np.empty((n_envs, n_agents), dtype=np.int64)
         margin = np.empty((n_envs, n_agents))
-        env_margin = np.empty(n_envs if n_agents <= _compiled.BLOCK else 0)
+        env_margin = np.empty(n_envs if _fused_margin(n_envs, n_agents) else 0)
         brake_violation = np.empty((n_envs, n_agents))
         cells, candidates = _NO_GRID, n_agents
         if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
