@@ -145,6 +145,11 @@ def test_compute_numpy_runs_no_compiled_code(monkeypatch):
     qp.solve(np.zeros((4, 5, 2)), rows, compute="numpy")
     cbf.nearest_distance(p, compute="numpy")
     cbf.centralized_margin(p, v, v, scenario.cbf, compute="numpy")
+    from cbf_marl.experiments import paper
+    from cbf_marl.experiments.executors import RunOptions
+    from cbf_marl.experiments.paper_setup import ReproduceConfig
+
+    paper._warm_up(ReproduceConfig.quick(run=RunOptions(compute="numpy")))  # nothing to compile, nor to ask the cache
 
 
 def test_compute_numba_without_numba_names_the_extra(monkeypatch):

@@ -325,10 +325,11 @@ def _warm_up(config: ReproduceConfig) -> None:
 
     helper = None
     centralized = bool(config.cost_every or CENTRALIZED in config.schemes)
-    cached = _compiled.compiled_before("held_closest") and (
+    compiles = backends.compiles(config.run.compute)  # (the kernel cache is numba's: ask it only then)
+    cached = compiles and _compiled.compiled_before("held_closest") and (
         not centralized or _compiled.compiled_before("centralized_qp")
     )  # fmt: skip
-    if backends.compiles(config.run.compute) and not cached:
+    if compiles and not cached:
         context = multiprocessing.get_context("spawn")
         helper = context.Process(target=_compile_beside, args=(config.run.compute, centralized))
         helper.start()
