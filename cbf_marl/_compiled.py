@@ -50,8 +50,8 @@ except ImportError:  # pragma: no cover - exercised where numba is missing
 BLOCK = _kernel_source.BLOCK
 """Robots per block of a parallel kernel loop; the shield kernel's blocks hold whole envs up to it."""
 FUSED_MARGIN_MAX = _kernel_source.FUSED_MARGIN_MAX
-"""Up to this many robots (and more than one env) the shield kernel's blocks are whole envs, and
-it gives each env's lowest (10) in the same pass."""
+"""Up to this many robots (with more than one env and no sensing radius) the shield kernel's
+blocks are whole envs, and it gives each env's lowest (10) in the same pass."""
 
 PARALLEL_MIN_WORK = 100_000
 """Pair evaluations per call from which a kernel runs parallel (when numba has > 1 thread).

@@ -36,8 +36,9 @@ def allocates(function):
 
 BLOCK = 64  # robots per block of a parallel loop: each block allocates its scratch rows once
 FUSED_MARGIN_MAX = 256
-"""Up to this many robots an env is one block of the shield kernel (or part of one, up to
-:data:`BLOCK`), so the kernel also gives each env's lowest (10) with the inputs it found."""
+"""Up to this many robots (with more than one env and no sensing radius) an env is one block of
+the shield kernel (or part of one, up to :data:`BLOCK`), so the kernel also gives each env's
+lowest (10) with the inputs it found."""
 
 
 def cell_range(sorted_keys, cells, n_y, e, i, q):

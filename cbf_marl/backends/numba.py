@@ -34,12 +34,15 @@ def _flat(*arrays: np.ndarray) -> list[np.ndarray]:
     return [np.ascontiguousarray(x, dtype=np.float64).reshape(-1, *x.shape[-2:]) for x in arrays]
 
 
-def _fused_margin(n_envs: int, n_agents: int) -> bool:
+def _fused_margin(n_envs: int, n_agents: int, radius: float) -> bool:
     """Whether the shield kernel gives each env's lowest (10) in its own pass: up to
     :data:`~cbf_marl._compiled.BLOCK` robots (blocks of whole envs), and up to
-    :data:`~cbf_marl._compiled.FUSED_MARGIN_MAX` with more than one env (an env a block; one env
-    alone stays in blocks of ``BLOCK`` robots, parallel, and its (10) is a pass of its own)."""
-    return n_agents <= _compiled.BLOCK or (n_agents <= _compiled.FUSED_MARGIN_MAX and n_envs > 1)
+    :data:`~cbf_marl._compiled.FUSED_MARGIN_MAX` with more than one env and no sensing radius
+    (an env a block, (10) from the rows' pair terms). One env alone stays in blocks of ``BLOCK``
+    robots, parallel; with a radius the grid's pass of its own visits only the near pairs."""
+    return n_agents <= _compiled.BLOCK or (
+        n_agents <= _compiled.FUSED_MARGIN_MAX and n_envs > 1 and not np.isfinite(radius)
+    )  # fmt: skip
 
 
 class NumbaBackend:
@@ -139,7 +142,7 @@ class NumbaBackend:
         n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
         n_active = np.empty((n_envs, n_agents), dtype=np.int64)
         margin = np.empty((n_envs, n_agents))
-        env_margin = np.empty(n_envs if _fused_margin(n_envs, n_agents) else 0)
+        env_margin = np.empty(n_envs if _fused_margin(n_envs, n_agents, radius) else 0)
         brake_violation = np.empty((n_envs, n_agents))
         cells, candidates = _NO_GRID, n_agents
         if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
