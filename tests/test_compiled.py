@@ -233,12 +233,12 @@ def test_grid_statistics_equal_the_dense_reference(n_agents):
 
 @pytest.mark.parametrize(
     "scheme, radius, n_agents",
-    [("symmetric", None, 20), ("symmetric", 0.3, 20), ("asymmetric", None, 20), ("symmetric", None, 100),
-     ("symmetric", 0.3, 100)],
+    [("symmetric", None, 20), ("symmetric", 0.3, 20), ("asymmetric", None, 20), ("symmetric", None, 100)],
 )  # fmt: skip
 def test_shield_kernel_margin_equals_the_reference(scheme, radius, n_agents):
     """The fused kernel's (10) per env (computed with the inputs, in the shield's parallel
-    region: blocks of whole envs, an env a block above 64 robots) equals the numpy reference on
+    region: blocks of whole envs, an env a block above 64 robots without a sensing radius; with
+    one the grid's own pass gives it, test_grid_statistics_equal_the_dense_reference) equals the numpy reference on
     the true state, also in envs whose inputs the fallback replaced after the kernel (symmetric:
     no-solution robots)."""
     sc = make_scenario("paper_2d" if n_agents <= 20 else "antipodal_swap", gamma=5.0, n_agents=n_agents)
