@@ -509,9 +509,9 @@ def _int_literal(value) -> bool:
 def test_no_helper_is_compiled_twice_for_a_literal_count():
     """numba types a call with the argument's type as it stands when it first reaches it: a
     count that starts as ``m = 0`` is ``Literal[int](0)`` then, so each helper it is passed to is
-    compiled once for the literal and again for int64 (measured: 13 of the 16 helpers that take
-    a count, 4-5 s of the first run's compiling). Counts passed to helpers start as
-    ``np.int64(0)``; this scans the kernels' source for one that does not."""
+    compiled once for the literal and again for int64 (measured: 15 helpers, 8 of them the
+    centralized QP's, about 8 s of the first run's compiling CPU). Counts passed to helpers start
+    as ``np.int64(0)``; this scans the kernels' source for one that does not."""
     import ast
     import inspect
 
