@@ -148,7 +148,8 @@ def test_a_resumed_run_writes_every_table_and_figure(tmp_path, capsys):
     from dataclasses import replace
 
     run = RunOptions(chunk_size=1, workers=1)
-    config = ReproduceConfig(out=tmp_path, trials=2, sweep=False, run=run)
+    # one gamma and no cost column: every table and figure is still made, at a third of the work
+    config = ReproduceConfig(out=tmp_path, trials=2, sweep=False, run=run, gammas=(1.0,), cost_every=0)
     reproduce(config)
     err = capsys.readouterr().err
     phases = [line for line in err.splitlines() if line.startswith("cbf-marl reproduce [")]
