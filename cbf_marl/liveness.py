@@ -232,8 +232,16 @@ class RightHandRule:
 
     def _blocks(self, sensed: Sensed, env: np.ndarray, robot: np.ndarray, cand, n: np.ndarray) -> np.ndarray | float:
         """``(R, K)`` how much each neighbour ``cand`` (``(R, K)`` indices, or None: every robot) in
-        the way of robot ``(env, robot)`` counts, ``n`` the sensed directions to them (1: every one)."""
-        return 1.0
+        the way of robot ``(env, robot)`` counts, ``n`` the sensed directions to them: 1 for every
+        one, or with a :meth:`_move_speed` :func:`~cbf_marl._formulas.blocking` of its sensed velocity."""
+        move_speed = self._move_speed()
+        if move_speed <= 0.0:
+            return 1.0
+        # (R, N, 2) the neighbours' velocities as robot i senses them, or (R, K, 2) the grid's candidates'
+        v_nb = sensed.velocities[env] if cand is None else sensed.velocities[env[:, None], cand]
+        if sensed.v_noise is not None:  # (the grid only without noise)
+            v_nb = v_nb + sensed.v_noise[env, robot]
+        return blocking(v_nb[..., 0], v_nb[..., 1], n[..., 0], n[..., 1], move_speed)
 
     def _turn(self, sensed: Sensed, heading, r_s: float, radius: float | None, active: np.ndarray) -> np.ndarray:
         """``(R, 2)`` ``sum_j w(d_ij) max(0, n_ij . heading_i) blocks_ij R n_ij`` of the robots
@@ -306,13 +314,6 @@ class Roundabout(RightHandRule):
 
     def _speed(self, sensed: Sensed, heading: np.ndarray) -> np.ndarray:
         return np.einsum("...k,...k->...", sensed.v_self, heading)
-
-    def _blocks(self, sensed: Sensed, env: np.ndarray, robot: np.ndarray, cand, n: np.ndarray) -> np.ndarray:
-        # (R, N, 2) the neighbours' velocities as robot i senses them, or (R, K, 2) the grid's candidates'
-        v_nb = sensed.velocities[env] if cand is None else sensed.velocities[env[:, None], cand]
-        if sensed.v_noise is not None:  # (the grid only without noise)
-            v_nb = v_nb + sensed.v_noise[env, robot]
-        return blocking(v_nb[..., 0], v_nb[..., 1], n[..., 0], n[..., 1], self.move_speed)
 
     def _move_speed(self) -> float:
         return self.move_speed

@@ -184,7 +184,9 @@ class NumbaBackend:
         is_fast = stray > 0.25 * spacing
         slow = float(np.max(stray, where=~is_fast, initial=0.0))
         n_fast = is_fast.sum(axis=1)
-        fast = np.argsort(~is_fast, axis=1, kind="stable")[:, : max(int(n_fast.max(initial=0)), 1)]
+        most = int(n_fast.max(initial=0))
+        # each env's fast robots first (a sort only on the steps that have any)
+        fast = np.argsort(~is_fast, axis=1, kind="stable")[:, :most] if most else np.zeros((n_envs, 1), np.int64)
         cell = spacing + 2.0 * slow
         self._kernel("nearest_held_near", n_envs * n_agents * 40)(
             p, v, u, mass, dt, q, cell, np.ascontiguousarray(stray), slow, np.ascontiguousarray(fast), n_fast,
