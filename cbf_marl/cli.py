@@ -33,6 +33,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         changes["trials"] = args.trials
     if args.sweep_trials is not None:
         changes["sweep_trials"] = args.sweep_trials
+    if args.gammas is not None:
+        changes["gammas"] = tuple(args.gammas)
     config = dataclasses.replace(base, **changes)
     summary = reproduce(config)
     print((config.out / "table3.md").read_text())
@@ -263,6 +265,9 @@ def _add_reproduce(sub, formatter, schemes: list[str]) -> None:
     rep.add_argument("--trials", type=_count(1), default=None, help="Table 3 trials per configuration (default 100)")
     rep.add_argument("--sweep-trials", type=_count(1), default=None, help="trials per sensitivity cell (default 20)")
     rep.add_argument("--seed", type=_count(0), default=0, help="seed of the SeedSequence every chunk's seeds come from")
+    rep.add_argument(
+        "--gammas", nargs="+", type=_positive, default=None, help="Table 3's gammas (default the paper's 0.5 1 5)"
+    )
     rep.add_argument("--no-sweep", action="store_true", help="skip the sensitivity sweep")
     rep.add_argument(
         "--cost-every",
@@ -441,6 +446,20 @@ def _radius_or_all(text: str) -> str | float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"expected 'all' or a radius > 0 in m, got {text!r}")
     return value
+
+
+def _positive(text: str) -> float:
+    """An argparse type: a finite number > 0, or a one-line error naming what came."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {value}")
+    return value
+
+
+_positive.__name__ = "number > 0"
 
 
 def _count(minimum: int):

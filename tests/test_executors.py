@@ -184,16 +184,19 @@ def test_ray_results_equal_local(ray_executor, tmp_path):
 @pytest.mark.slow
 def test_reproduce_quick_on_ray_gives_the_same_table3(tmp_path, ray_executor):
     base = [sys.executable, "-m", "cbf_marl.cli", "reproduce", "--quick", "--no-sweep", "--no-progress",
-            "--trials", "3", "--cost-every", "0"]  # fmt: skip
+            "--trials", "3", "--cost-every", "0", "--gammas", "5"]  # fmt: skip
     ray.shutdown()  # the CLI starts its own local instance
     subprocess.run([*base, "--out", str(tmp_path / "local")], check=True, capture_output=True)
     subprocess.run([*base, "--out", str(tmp_path / "ray"), "--executor", "ray"], check=True, capture_output=True)
     local = (tmp_path / "local" / "table3.csv").read_bytes()
     assert local == (tmp_path / "ray" / "table3.csv").read_bytes()
-    from cbf_marl.experiments.paper_setup import GAMMAS, ReproduceConfig
+    from cbf_marl.experiments.paper_setup import ReproduceConfig
 
     quick = ReproduceConfig.quick()
-    assert len(local.splitlines()) == 1 + len(GAMMAS) * (len(quick.schemes) + len(quick.sampled_schemes))
+    rows = local.decode().splitlines()
+    assert len(rows) == 1 + len(quick.schemes) + len(quick.sampled_schemes)  # one gamma: a row per column
+    gamma = rows[0].split(",").index("gamma")
+    assert {float(row.split(",")[gamma]) for row in rows[1:]} == {5.0}
 
 
 def episode_in_a_worker(run, env):
