@@ -182,6 +182,36 @@ def _matrix(rows: PairRows, n_agents: int, limit_rows: tuple[np.ndarray, np.ndar
     return sp.csc_matrix((np.ravel(vals), (index, np.ravel(cols))), shape=shape), h
 
 
+def inputs_exist(
+    positions: np.ndarray, velocities: np.ndarray, params: CBFParams, fixed: dict[int, tuple[float, float]] | None = None
+) -> bool:
+    """Whether some input of every robot of one env (``(N, 2)`` true state) meets every pair's
+    (10) (or (10-D), as ``params`` says), with the robots of ``fixed`` held at the inputs given
+    (``{robot: (ux, uy)}``): a linear program (scipy's HiGHS).
+
+    This is the question behind every decentralized split: if no joint input exists with some
+    robots coasting, no rows that let those robots coast can leave every other robot an input
+    (docs/liveness.md, "One round of messages"). Without ``fixed`` it is true on the whole safe
+    set (the brake, Theorem 2)."""
+    from scipy.optimize import linprog
+
+    n_agents = positions.shape[0]
+    fixed = {} if fixed is None else fixed
+    for robot, u in fixed.items():
+        if not 0 <= robot < n_agents or len(u) != 2 or not np.all(np.isfinite(u)):
+            raise InvalidArgumentError(
+                f"fixed must map robots 0..{n_agents - 1} to finite (ux, uy), got {robot!r}: {u!r}"
+            )
+    G, h = _matrix(pair_rows(positions, velocities, params), n_agents, None)
+    bounds = [(None, None)] * (2 * n_agents)
+    for robot, (ux, uy) in fixed.items():
+        bounds[2 * robot], bounds[2 * robot + 1] = (ux, ux), (uy, uy)
+    result = linprog(np.zeros(2 * n_agents), A_ub=G, b_ub=h, bounds=bounds, method="highs")
+    if result.status not in (0, 2):  # 0: a solution, 2: certified infeasible
+        raise RuntimeError(f"the linear program stopped without an answer: {result.message}")
+    return result.status == 0
+
+
 def _qp(P, q, G, h, solver: str, options: dict):
     """One sparse QP through qpsolvers: ``(x or None, status word, certified infeasible)``;
     ``x`` polished onto its active set (:func:`_polish`)."""

@@ -11,6 +11,7 @@ the SB3 VecEnv and the experiments all step through it.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import warnings
 from collections.abc import Sequence
@@ -31,16 +32,26 @@ from cbf_marl.report import ShieldReport, fallback_codes
 from cbf_marl.sources import Source
 from cbf_marl.stats import ShieldStats
 
-__all__ = ["CENTRALIZED", "CBFShield", "ShieldOutput", "ShieldedEngine", "filter_schemes", "step_report"]
+__all__ = ["BROADCAST_CERTIFICATE", "CENTRALIZED", "SHARED_CERTIFICATE", "CBFShield", "ShieldOutput", "ShieldedEngine", "filter_schemes", "step_report"]
 
 CENTRALIZED = "centralized"
 """The scheme name of the centralized QP (:mod:`cbf_marl.centralized`): not decentralized."""
 
 
+SHARED_CERTIFICATE = "shared_certificate"
+"""The scheme whose rows split every pair's slack evenly around the least-effort joint input, which
+every robot computes from the same sensed swarm (no messages; docs/liveness.md, "A shared certificate")."""
+BROADCAST_CERTIFICATE = "broadcast_certificate"
+"""The same split around the centralized QP's solution for the reference inputs every robot
+broadcasts (one round of messages a step, none lost; docs/liveness.md, "One round of messages")."""
+CERTIFICATE_SCHEMES = (SHARED_CERTIFICATE, BROADCAST_CERTIFICATE)
+
+
 def filter_schemes() -> tuple[str, ...]:
     """Schemes a filter accepts: ``"none"`` (actions pass unchanged, still measured), every
-    registered (decentralized) scheme and ``"centralized"`` (one QP per env, the reference)."""
-    return ("none", *schemes.names(), CENTRALIZED)
+    registered (decentralized) scheme, the two shared-certificate splits and ``"centralized"``
+    (one QP per env, the reference)."""
+    return ("none", *schemes.names(), *CERTIFICATE_SCHEMES, CENTRALIZED)
 
 
 def sampled_params(params: CBFParams, dt: float, discrete_time: bool) -> CBFParams:
@@ -149,7 +160,12 @@ class CBFShield:
 
     Args:
         scheme: a registered scheme (:mod:`cbf_marl.schemes`): ``"asymmetric"`` (42, default),
-            ``"symmetric"`` (17), ``"speed_ratio"`` (44)-(45); or ``"none"`` (actions pass
+            ``"symmetric"`` (17), ``"speed_ratio"`` (44)-(45); ``"shared_certificate"`` (every
+            pair's slack split evenly around the least-effort joint input, which every robot
+            computes from the whole swarm's exact state: always feasible in the safe set, no
+            cruise limit, no messages) or ``"broadcast_certificate"`` (the same around the
+            centralized QP's solution for the reference inputs every robot broadcasts, one round
+            of messages a step); ``"centralized"``; or ``"none"`` (actions pass
             unchanged; rows of ``measure_scheme`` are still built, solved and reported, for baselines).
         params: CBF parameters.
         solver: ``"exact"`` or a qpsolvers back end (see :func:`cbf_marl.qp.solve`).
@@ -317,15 +333,19 @@ class CBFShield:
         self.frame_velocity = None
         if frame_velocity is not None:
             self.frame_velocity = _check_frame_velocity(frame_velocity, self)
+        if self.scheme in CERTIFICATE_SCHEMES:
+            _check_shared_certificate(self)
         self.fused = (  # rows and QP in one pass of the back end, where it has one
-            solver == "exact" and self.scheme not in ("none", CENTRALIZED) and not isinstance(neighbors, np.ndarray)
-            and self.field_of_view is None and self.frame_velocity is None
+            solver == "exact" and self.scheme not in ("none", CENTRALIZED, *CERTIFICATE_SCHEMES)
+            and not isinstance(neighbors, np.ndarray) and self.field_of_view is None and self.frame_velocity is None
         )  # fmt: skip
 
     @property
     def row_scheme(self) -> str:
         """The scheme whose per-robot rows are built (``measure_scheme`` when ``scheme`` is
-        ``"none"`` or ``"centralized"``)."""
+        ``"none"`` or ``"centralized"``; the shared certificates shift the symmetric rows)."""
+        if self.scheme in CERTIFICATE_SCHEMES:
+            return "symmetric"
         return self.measure_scheme if self.scheme in ("none", CENTRALIZED) else self.scheme
 
     @property
@@ -391,10 +411,12 @@ class CBFShield:
         velocities: np.ndarray,
         u_nominal: np.ndarray,
         warm: WarmStart | None = None,
+        on_infeasible: str | None = None,
     ) -> centralized.CentralizedResult:
         """The centralized QP of every env on the true state ``(B, N, 2)`` (what
         ``scheme="centralized"`` applies and ``cost_every`` measures against), started from
-        ``warm`` (the back end's ``warm_start``; speed only) when given."""
+        ``warm`` (the back end's ``warm_start``; speed only) when given; ``on_infeasible``
+        (default the shield's) what an env without a solution gets."""
         if isinstance(self.neighbors, np.ndarray):
             raise InvalidArgumentError("neighbors: the centralized QP takes a sensing radius or None, not a mask")
         solver = self.solver if self.scheme == CENTRALIZED else centralized.DEFAULT_SOLVER
@@ -405,18 +427,46 @@ class CBFShield:
         )
         return centralized.solve(
             u_nominal, positions, velocities, self.params, radius=self.radius,
-            limit_rows=self._shared, solver=solver, tol=self.tol, on_infeasible=self.on_infeasible,
-            compute=self.backend, warm=warm,
+            limit_rows=self._shared, solver=solver, tol=self.tol,
+            on_infeasible=self.on_infeasible if on_infeasible is None else on_infeasible, compute=self.backend, warm=warm,
             own_rows=own,
         )  # fmt: skip
 
-    def constraints(self, sensed: Sensed) -> Constraints:
-        """Every robot's rows from what it senses: its pair rows, then every source's."""
-        return self._rows(sensed)
+    def constraints(self, sensed: Sensed, u_nominal: np.ndarray | None = None) -> Constraints:
+        """Every robot's rows from what it senses: its pair rows, then every source's.
+        ``u_nominal (B, N, 2)``: the reference inputs the robots broadcast, which
+        ``scheme="broadcast_certificate"``'s rows need (no other scheme reads it)."""
+        return self._rows(sensed, certificate=self._certificate(sensed, u_nominal))
 
-    def _rows(self, sensed: Sensed, env_idx: np.ndarray | None = None, robot_idx: np.ndarray | None = None, own=None):
+    def _certificate(self, sensed: Sensed, u_reference: np.ndarray | None) -> np.ndarray | None:
+        """``(B, N, 2)`` the joint input the rows of a shared-certificate scheme are split around
+        (None for every other scheme): the centralized QP of every env for zero inputs (the least
+        effort: coasting where it is safe) or, ``"broadcast_certificate"``, for the broadcast
+        reference inputs. Where the QP has no solution (outside the safe set) its least violation."""
+        if self.scheme not in CERTIFICATE_SCHEMES:
+            return None
+        if sensed.p_noise is not None:
+            raise InvalidArgumentError(
+                f"scheme {self.scheme!r} needs every robot to sense the same exact state, and the env's sensing has "
+                "noise (each robot would compute its own certificate)"
+            )
+        if self.scheme == BROADCAST_CERTIFICATE:
+            if u_reference is None:
+                raise InvalidArgumentError(
+                    "scheme 'broadcast_certificate': the rows need the reference inputs the robots broadcast "
+                    "(u_nominal), got None"
+                )
+        else:
+            u_reference = np.zeros_like(sensed.positions)
+        return self.reference(sensed.positions, sensed.velocities, u_reference, on_infeasible="relax").u
+
+    def _rows(
+        self, sensed: Sensed, env_idx: np.ndarray | None = None, robot_idx: np.ndarray | None = None, own=None,
+        certificate: np.ndarray | None = None,
+    ):
         """The rows of every robot (dense layout, ``(B, N, M)``), or of the robots
         ``(env_idx[r], robot_idx[r])`` only (``(R, M)``): the one builder of the composed path.
+        ``certificate``: the shared certificate's joint input (dense layout only).
         Pair rows of :attr:`row_scheme` from what each robot senses, then the state sources' rows
         (``own``, every robot's, when the caller has them; else :func:`cbf_marl.sources.own_rows`),
         then the shared sources' rows."""
@@ -450,6 +500,9 @@ class CBFShield:
         )  # fmt: skip
         if self.field_of_view is not None:
             rows = self._field_of_view(rows, p_rel, v_rel, v_self, mask)
+        if certificate is not None:
+            assert env_idx is None, "a shared certificate's rows come in the dense layout"
+            rows = around_certificate(rows, certificate)
         if self._has_own:
             if own is None:
                 own = sources_module.own_rows(
@@ -545,7 +598,7 @@ class CBFShield:
             fused = self._call_fused(sensed, u_nominal)
             if fused is not None:
                 return fused
-        rows = self._rows(sensed)
+        rows = self._rows(sensed, certificate=self._certificate(sensed, u_nominal))
         result = self._solve(u_nominal, rows)
         u = u_nominal if self.scheme == "none" else result.u
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
@@ -644,6 +697,39 @@ def _check_frame_velocity(value, shield: CBFShield) -> np.ndarray:
             "not toward the frame's velocity)"
         )
     return w
+
+
+def around_certificate(rows: Constraints, certificate: np.ndarray) -> Constraints:
+    """Pair rows ``(..., N, N)`` (robot i's row for robot j in column j) split evenly around a
+    joint input ``certificate (..., N, 2)``: ``b_ij' = (S_ij + a_ij . (c_i + c_j)) / 2`` with
+    ``S_ij = b_ij + b_ji``, so a pair's two rows still add up to ``S_ij`` and each robot's
+    certificate meets its row with half the pair's slack at it, ``(S_ij - a_ij . (c_i - c_j)) / 2``.
+    The rows' certificate (:attr:`Constraints.brake`) becomes ``certificate``
+    (docs/liveness.md, "A shared certificate")."""
+    both = certificate[..., :, None, :] + certificate[..., None, :, :]
+    pair_sum = rows.b + np.swapaxes(rows.b, -1, -2)
+    b = 0.5 * (pair_sum + np.einsum("...k,...k->...", rows.a, both))
+    return dataclasses.replace(rows, b=np.where(rows.mask, b, 0.0), brake=certificate)
+
+
+def _check_shared_certificate(shield: CBFShield) -> None:
+    """A shared-certificate scheme needs every robot to know the whole swarm's state: no sensing
+    radius or mask, no field of view, no frame, no input limit (whose fallbacks are redone per
+    robot) and no noise bound (a clear error naming each)."""
+    clashes = [
+        name for name, present in (
+            ("neighbors (every robot must sense every robot)", shield.neighbors is not None),
+            ("field_of_view", shield.field_of_view is not None),
+            ("frame_velocity", shield.frame_velocity is not None),
+            ("u_max", shield.u_max is not None),
+            ("noise_bound", shield.noise_bound is not None),
+        ) if present
+    ]  # fmt: skip
+    if clashes:
+        raise InvalidArgumentError(
+            f"scheme {shield.scheme!r}: not with {', '.join(clashes)} (every robot computes the same certificate "
+            "from the same exact state of the whole swarm)"
+        )
 
 
 def _sees(velocity: np.ndarray, toward: np.ndarray, half: float) -> np.ndarray:
