@@ -54,7 +54,9 @@ def largest_speed(gap: float, coasting: int, params: CBFParams, depth: int = 8) 
 
 def main() -> None:
     argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
-    print("| gamma | gap d (m) | k | largest coasting speed, LP (m/s) | k gamma (d - r_s) | need_share's cruise limit |")
+    print(
+        "| gamma | gap d (m) | k | largest coasting speed, LP (m/s) | k gamma (d - r_s) | need_share's cruise limit |"
+    )
     print("| --- | --- | --- | --- | --- | --- |")
     for gamma in (1.0, 5.0):
         params = CBFParams(gamma, 0.025, 0.08, dt=0.025)  # the goal benchmarks' parameters

@@ -183,7 +183,10 @@ def _matrix(rows: PairRows, n_agents: int, limit_rows: tuple[np.ndarray, np.ndar
 
 
 def inputs_exist(
-    positions: np.ndarray, velocities: np.ndarray, params: CBFParams, fixed: dict[int, tuple[float, float]] | None = None
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    params: CBFParams,
+    fixed: dict[int, tuple[float, float]] | None = None,
 ) -> bool:
     """Whether some input of every robot of one env (``(N, 2)`` true state) meets every pair's
     (10) (or (10-D), as ``params`` says), with the robots of ``fixed`` held at the inputs given

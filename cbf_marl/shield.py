@@ -32,7 +32,17 @@ from cbf_marl.report import ShieldReport, fallback_codes
 from cbf_marl.sources import Source
 from cbf_marl.stats import ShieldStats
 
-__all__ = ["BROADCAST_CERTIFICATE", "CENTRALIZED", "SHARED_CERTIFICATE", "CBFShield", "ShieldOutput", "ShieldedEngine", "filter_schemes", "step_report"]
+__all__ = [
+    "BROADCAST_CERTIFICATE",
+    "CENTRALIZED",
+    "CERTIFICATE_SCHEMES",
+    "SHARED_CERTIFICATE",
+    "CBFShield",
+    "ShieldOutput",
+    "ShieldedEngine",
+    "filter_schemes",
+    "step_report",
+]
 
 CENTRALIZED = "centralized"
 """The scheme name of the centralized QP (:mod:`cbf_marl.centralized`): not decentralized."""
@@ -428,8 +438,8 @@ class CBFShield:
         return centralized.solve(
             u_nominal, positions, velocities, self.params, radius=self.radius,
             limit_rows=self._shared, solver=solver, tol=self.tol,
-            on_infeasible=self.on_infeasible if on_infeasible is None else on_infeasible, compute=self.backend, warm=warm,
-            own_rows=own,
+            on_infeasible=self.on_infeasible if on_infeasible is None else on_infeasible,
+            compute=self.backend, warm=warm, own_rows=own,
         )  # fmt: skip
 
     def constraints(self, sensed: Sensed, u_nominal: np.ndarray | None = None) -> Constraints:
@@ -461,7 +471,11 @@ class CBFShield:
         return self.reference(sensed.positions, sensed.velocities, u_reference, on_infeasible="relax").u
 
     def _rows(
-        self, sensed: Sensed, env_idx: np.ndarray | None = None, robot_idx: np.ndarray | None = None, own=None,
+        self,
+        sensed: Sensed,
+        env_idx: np.ndarray | None = None,
+        robot_idx: np.ndarray | None = None,
+        own=None,
         certificate: np.ndarray | None = None,
     ):
         """The rows of every robot (dense layout, ``(B, N, M)``), or of the robots
@@ -714,13 +728,13 @@ def around_certificate(rows: Constraints, certificate: np.ndarray) -> Constraint
 
 def _check_shared_certificate(shield: CBFShield) -> None:
     """A shared-certificate scheme needs every robot to know the whole swarm's state: no sensing
-    radius or mask, no field of view, no frame, no input limit (whose fallbacks are redone per
-    robot) and no noise bound (a clear error naming each)."""
+    radius or mask, no field of view, no input limit (whose fallbacks are redone per robot) and no
+    noise bound (a clear error naming each). A frame changes nothing: the symmetric rows and the
+    joint QP depend on relative states only, as the centralized QP's."""
     clashes = [
         name for name, present in (
             ("neighbors (every robot must sense every robot)", shield.neighbors is not None),
             ("field_of_view", shield.field_of_view is not None),
-            ("frame_velocity", shield.frame_velocity is not None),
             ("u_max", shield.u_max is not None),
             ("noise_bound", shield.noise_bound is not None),
         ) if present

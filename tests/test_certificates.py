@@ -95,7 +95,7 @@ def test_obstacles_keep_their_rows_and_the_certificate_meets_them():
 
 
 def test_shared_certificates_refuse_what_breaks_a_common_view():
-    for options in ({"neighbors": 1.0}, {"field_of_view": 240.0}, {"frame_velocity": "mean"}, {"u_max": 5.0},
+    for options in ({"neighbors": 1.0}, {"field_of_view": 240.0}, {"u_max": 5.0},
                     {"noise_bound": (0.001, 0.001)}):  # fmt: skip
         name = next(iter(options))
         with pytest.raises(InvalidArgumentError, match=f"shared_certificate': not with {name}"):

@@ -56,7 +56,7 @@ def other_value(action: argparse.Action, tmp_path):
         return [choice] if action.nargs == "+" else [str(choice)]
     if action.type is int or getattr(action.type, "__name__", "").startswith("integer"):
         return [str((action.default or 2) + 3)]
-    if action.type is float:
+    if action.type is float or getattr(action.type, "__name__", "") == "number > 0":
         return ["0.7"]
     return ["elsewhere"] if action.dest != "policy" else ["random"]
 

@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 
 from cbf_marl import liveness
+from cbf_marl import schemes as schemes_module
 from cbf_marl._validation import check_choice
 from cbf_marl.experiments.executors import Chunk, RunOptions, concatenate, episode_chunks
 from cbf_marl.experiments.orca import ORCA, OrcaOptions, require
 from cbf_marl.experiments.runner import lone_robot
 from cbf_marl.experiments.tables import config_record, markdown_table, wilson_interval, write_csv
 from cbf_marl.scenarios import GOAL_SCENARIOS, make_scenario
-from cbf_marl.shield import CENTRALIZED, filter_schemes
+from cbf_marl.shield import CENTRALIZED, CERTIFICATE_SCHEMES, filter_schemes
 
 BENCHMARK_COLUMNS = ["scenario", "n_agents", "scheme", "liveness", "trials", "steps", "no_solution_episodes",
                      "collisions", "collision_episodes", "min_distance", "success_rate", "success_low",
@@ -50,7 +51,8 @@ class BenchmarkConfig:
         scenario: one of :data:`~cbf_marl.scenarios.GOAL_SCENARIOS` (or any scenario name).
         out: output folder (``benchmark_<scenario>.csv``, ``.md``, ``.png``, ``.json``).
         n_agents: robot counts.
-        schemes: filter schemes (default every registered one and ``"centralized"``).
+        schemes: filter schemes (default every registered one and ``"centralized"``; the shared
+            certificates, which solve a centralized QP a step, only when named).
         trials: episodes per (N, scheme), the same seeds for every scheme.
         max_cycles: steps per episode: None (the scenario's, 600), a number, or ``"travel"``
             (:data:`TRAVEL_FACTOR` times what the slowest lone robot needs, per scenario and N).
@@ -77,7 +79,7 @@ class BenchmarkConfig:
     scenario: str = "antipodal_swap"
     out: Path = Path("results")
     n_agents: Sequence[int] = (8, 20, 100)
-    schemes: Sequence[str] = field(default_factory=lambda: (*filter_schemes()[1:],))
+    schemes: Sequence[str] = field(default_factory=lambda: (*schemes_module.names(), CENTRALIZED))
     trials: int = 100
     max_cycles: int | str | None = None
     seed: int = 0
@@ -146,7 +148,7 @@ def benchmark_chunks(config: BenchmarkConfig) -> list[Chunk]:
             changes["max_cycles"] = episode_steps(config, n)
         for scheme, method in _cells(config):
             run_kwargs = base if method == "none" else {**base, "liveness": method}
-            if config.frame_velocity is not None and scheme not in (CENTRALIZED, ORCA, "none"):
+            if config.frame_velocity is not None and scheme not in (CENTRALIZED, ORCA, "none", *CERTIFICATE_SCHEMES):
                 frame = config.frame_velocity
                 run_kwargs = {**run_kwargs, "frame_velocity": frame if isinstance(frame, str) else list(frame)}
             if scheme == ORCA:
