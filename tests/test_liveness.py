@@ -202,3 +202,33 @@ def test_a_large_swarm_s_rule_on_the_grid_is_the_dense_rule(name, radius, comput
     dense = liveness.reference(name, sensed, u, params, radius, "numpy")
     np.testing.assert_allclose(on_grid, dense, rtol=0, atol=1e-12)
     assert np.abs(dense - u).max() > 0.1  # the rule acts on these robots
+
+
+def test_the_turn_and_the_qp_correction_are_recorded_apart():
+    """``mean_turn`` (the liveness method's ``|u_ref - u_nom|``) and ``mean_qp_correction`` (the
+    QP's ``|u - u_ref|``) against a hand loop over the same episodes; without a method the turn is
+    0 and the QP's part is the whole correction; with one the whole is at most the two parts."""
+    from cbf_marl.engine import RendezvousEngine
+    from cbf_marl.shield import ShieldedEngine, sampled_params
+
+    scenario = make_scenario("crossing_flows", n_agents=8, max_cycles=120)
+    seeds = [3, 4]
+    batch = run_episodes(scenario, "need_share", seeds=seeds, liveness="roundabout")
+    params = sampled_params(scenario.cbf, scenario.dt, True)
+    shielded = ShieldedEngine(RendezvousEngine(scenario, 2), CBFShield("need_share", params, liveness="roundabout"))
+    shielded.reset(seeds)
+    turn, qp_part = np.zeros(2), np.zeros(2)
+    for _ in range(scenario.max_cycles):
+        engine = shielded.engine
+        u_nom = scenario.nominal_input(engine.positions, engine.velocities, engine.goals)
+        _, out = shielded.step(u_nom)
+        u_ref = u_nom if out.u_reference is None else out.u_reference
+        turn += np.linalg.norm(u_ref - u_nom, axis=-1).mean(axis=-1)
+        qp_part += np.linalg.norm(out.u - u_ref, axis=-1).mean(axis=-1)
+    np.testing.assert_allclose(batch.mean_turn, turn / scenario.max_cycles, rtol=1e-12)
+    np.testing.assert_allclose(batch.mean_qp_correction, qp_part / scenario.max_cycles, rtol=1e-12)
+    assert np.all(batch.mean_turn > 0)
+    assert np.all(batch.mean_correction <= batch.mean_turn + batch.mean_qp_correction + 1e-12)
+    plain = run_episodes(scenario, "need_share", seeds=seeds)
+    np.testing.assert_array_equal(plain.mean_turn, 0.0)
+    np.testing.assert_allclose(plain.mean_qp_correction, plain.mean_correction, rtol=1e-12)

@@ -29,7 +29,11 @@ from cbf_marl.shield import CENTRALIZED, CERTIFICATE_SCHEMES, filter_schemes
 BENCHMARK_COLUMNS = ["scenario", "n_agents", "scheme", "liveness", "trials", "steps", "no_solution_episodes",
                      "collisions", "collision_episodes", "min_distance", "success_rate", "success_low",
                      "success_high", "time_to_goal", "time_to_goal_median", "deadlocked", "pair_violation_fraction",
-                     "cost_ratio_median", "cost_ratio_p90", "needless_fraction", "mean_correction"]  # fmt: skip
+                     "cost_ratio_median", "cost_ratio_p90", "needless_fraction", "mean_correction", "mean_turn",
+                     "mean_qp_correction"]  # fmt: skip
+"""``mean_correction``: mean ``|u - u_nom|`` over robots and steps (the policy's input to the applied
+one); ``mean_turn``: the liveness method's part, ``|u_ref - u_nom|``; ``mean_qp_correction``: the
+QP's, ``|u - u_ref|`` (NaN for ORCA, whose inputs no shield chose)."""
 OBSTACLE_COLUMNS = ["obstacle_collisions", "obstacle_collision_episodes", "min_obstacle_distance"]
 """The columns a benchmark of a scenario with obstacles adds (robot-obstacle pairs closer than the
 clearance at any time, the episodes with one, the closest approach to any obstacle)."""
@@ -176,8 +180,13 @@ def _row(config: BenchmarkConfig, n_agents: int, scheme: str, method: str, batch
         "pair_violation_fraction": batch.pair_violation_fraction,
         "cost_ratio_median": batch.cost_quantile(0.5), "cost_ratio_p90": batch.cost_quantile(0.9),
         "needless_fraction": batch.needless_fraction, "mean_correction": float(batch.mean_correction.mean()),
+        "mean_turn": _mean(batch.mean_turn), "mean_qp_correction": _mean(batch.mean_qp_correction),
         **_obstacle_cells(batch),
     }  # fmt: skip
+
+
+def _mean(values: np.ndarray | None) -> float:
+    return float("nan") if values is None else float(values.mean())
 
 
 def _obstacle_cells(batch) -> dict:

@@ -52,6 +52,10 @@ class EpisodeBatch:
             clearance at any time (0 without obstacles).
         min_obstacle_distance: ``(B,)`` each episode's closest approach of any robot to any
             obstacle, between the samples too (``inf`` without obstacles), m.
+        mean_turn: ``(B,)`` mean ``|u_ref - u_nom|`` over robots and steps: the liveness
+            method's turn of the policy's input (0 without one; None where no shield chose the
+            inputs). mean_qp_correction: ``(B,)`` mean ``|u - u_ref|``: the QP's own correction
+            of the reference it was asked for (``mean_correction`` without a liveness method).
     """
 
     scheme: str
@@ -78,6 +82,8 @@ class EpisodeBatch:
     r_s: float
     obstacle_collisions: np.ndarray | None = None
     min_obstacle_distance: np.ndarray | None = None
+    mean_turn: np.ndarray | None = None
+    mean_qp_correction: np.ndarray | None = None
 
     @property
     def episodes(self) -> int:
@@ -214,6 +220,8 @@ class _Record:
         self.collided: set[tuple[int, int, int]] = set()  # (env, i, j), i < j: pairs closer than the limit
         self.returns = np.zeros((n_envs, n_agents))
         self.correction = np.zeros(n_envs)
+        self.turn = np.zeros(n_envs)
+        self.qp_correction = np.zeros(n_envs)
         self.reached = np.full(n_envs, -1, dtype=np.int64)
         self.hit_obstacles: set[tuple[int, int, int]] = set()  # (env, robot, obstacle) closer than the clearance
         self.obstacle_closest = np.full(n_envs, np.inf)
@@ -223,6 +231,11 @@ class _Record:
         self.centralized[:, t] = shielded.last_centralized
         self.decentralized[:, t] = out.margin.min(axis=-1)
         self.correction += out.correction.mean(axis=-1)
+        if out.u_reference is not None:  # the liveness method turned the policy's input
+            self.turn += norm(out.u_reference - out.u_nominal).mean(axis=-1)
+            self.qp_correction += norm(out.u - out.u_reference).mean(axis=-1)
+        else:
+            self.qp_correction += out.correction.mean(axis=-1)
         self.moved(t, result, shielded.engine, before, result.applied)
 
     def moved(self, t: int, result, engine: RendezvousEngine, before: tuple[np.ndarray, np.ndarray], inputs) -> None:
@@ -254,6 +267,8 @@ class _Record:
             cost_ratio=_columns(stats.cost_ratio, -(-steps // every) if every else 0),
             cost_steps=stats.cost_steps.copy(),
             needless_steps=stats.needless_steps.copy(),
+            mean_turn=self.turn / steps,
+            mean_qp_correction=self.qp_correction / steps,
         )  # fmt: skip
 
     def episodes(self, scheme, scenario, seeds, success, deadlocked, **solver_fields) -> EpisodeBatch:
