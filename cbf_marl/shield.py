@@ -448,11 +448,14 @@ class CBFShield:
         ``scheme="broadcast_certificate"``'s rows need (no other scheme reads it)."""
         return self._rows(sensed, certificate=self._certificate(sensed, u_nominal))
 
-    def _certificate(self, sensed: Sensed, u_reference: np.ndarray | None) -> np.ndarray | None:
+    def _certificate(
+        self, sensed: Sensed, u_reference: np.ndarray | None, warm: WarmStart | None = None
+    ) -> np.ndarray | None:
         """``(B, N, 2)`` the joint input the rows of a shared-certificate scheme are split around
         (None for every other scheme): the centralized QP of every env for zero inputs (the least
         effort: coasting where it is safe) or, ``"broadcast_certificate"``, for the broadcast
-        reference inputs. Where the QP has no solution (outside the safe set) its least violation."""
+        reference inputs. Where the QP has no solution (outside the safe set) its least violation.
+        ``warm``: where the joint QP starts (speed only)."""
         if self.scheme not in CERTIFICATE_SCHEMES:
             return None
         if sensed.p_noise is not None:
@@ -468,7 +471,7 @@ class CBFShield:
                 )
         else:
             u_reference = np.zeros_like(sensed.positions)
-        return self.reference(sensed.positions, sensed.velocities, u_reference, on_infeasible="relax").u
+        return self.reference(sensed.positions, sensed.velocities, u_reference, warm, on_infeasible="relax").u
 
     def _rows(
         self,
@@ -572,7 +575,7 @@ class CBFShield:
         """Filter ``u_nominal (B, N, 2)`` given ``sensed``: every robot's QP is asked for the
         liveness method's reference input (the policy's action under ``"none"``); the
         correction is measured from the policy's action. ``warm``: where the centralized QP
-        starts (``scheme="centralized"``; speed only)."""
+        starts (``scheme="centralized"``, or a shared certificate's joint QP; speed only)."""
         u_ref = liveness_module.reference(self.liveness, sensed, u_nominal, self.params, self.radius, self.backend)
         out = self._filter(sensed, u_ref, warm)
         if self._limit is not None and self.scheme not in ("none", CENTRALIZED) and out.fallback_used.any():
@@ -612,7 +615,7 @@ class CBFShield:
             fused = self._call_fused(sensed, u_nominal)
             if fused is not None:
                 return fused
-        rows = self._rows(sensed, certificate=self._certificate(sensed, u_nominal))
+        rows = self._rows(sensed, certificate=self._certificate(sensed, u_nominal, warm))
         result = self._solve(u_nominal, rows)
         u = u_nominal if self.scheme == "none" else result.u
         fallback_used = np.zeros(result.feasible.shape, dtype=bool) if self.scheme == "none" else ~result.feasible
@@ -837,6 +840,9 @@ class ShieldedEngine:
         uses_qp = shield is not None and (shield.scheme == CENTRALIZED or shield.cost_every > 0)
         self.warm = shield.backend.warm_start(engine.n_envs, engine.n_agents) if uses_qp else None
         """Where each env's centralized QP starts (its last active rows), forgotten on reset."""
+        shares = shield is not None and shield.scheme in CERTIFICATE_SCHEMES
+        self.certificate_warm = shield.backend.warm_start(engine.n_envs, engine.n_agents) if shares else None
+        """Where a shared certificate's joint QP starts (apart from the cost measurement's QP, another problem)."""
 
     def reset(self, seeds=None, env_ids=None, **state) -> None:
         self.engine.reset(seeds, env_ids, **state)
@@ -846,8 +852,9 @@ class ShieldedEngine:
                 if isinstance(source, sources_module.StateSource):
                     source.check_start(self.engine.positions[envs], self.shield.params, self.engine.velocities[envs])
         self.stats.reset(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
-        if self.warm is not None:
-            self.warm.forget(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
+        for warm in (self.warm, getattr(self, "certificate_warm", None)):
+            if warm is not None:
+                warm.forget(None if env_ids is None else np.asarray(env_ids, dtype=np.intp))
 
     def step(self, u_nominal: np.ndarray) -> tuple[StepResult, ShieldOutput | None]:
         """One step of every env with the policy's actions ``u_nominal (B, N, 2)``."""
@@ -857,7 +864,8 @@ class ShieldedEngine:
         engine, shield = self.engine, self._active
         # the state the rows are for: the present one, or with predict_delay the one the command meets
         sensed = engine.sense_ahead() if shield.predict_delay else engine.sense()
-        out = shield(sensed, u_nominal, self.warm if shield.scheme == CENTRALIZED else None)
+        warm = self.warm if shield.scheme == CENTRALIZED else getattr(self, "certificate_warm", None)
+        out = shield(sensed, u_nominal, warm)
         if shield.cost_every:
             self._measure_cost(sensed, u_nominal, out)
         margin = out.centralized_margin
