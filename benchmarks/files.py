@@ -9,8 +9,9 @@ scenarios' parameters (gamma 1, T_c = dt = 0.025 s, r_s = 0.08 m, the PD input o
 ``random_goals``), starts jittered by up to 1 cm (seeded). Per cell: success (every robot on its
 goal and slow), the median time to goal over the successful episodes, no-solution robot-steps,
 episodes with a collision (the exact closest approach), the closest pair over r_s. Cells: the
-centralized QP, the asymmetric split (42), need_share, and both splits in the frame of each
-env's mean velocity (``frame_velocity="mean"``: one broadcast per env and step).
+centralized QP, the asymmetric split (42), need_share, both splits in the frame of each env's
+mean velocity (``frame_velocity="mean"``: one broadcast per env and step), and the split around
+the shared certificate (``scheme="shared_certificate"``: no message, every robot sees the swarm).
 
 Then the goal benchmarks' cells of issue 38 (``antipodal_swap``, ``random_goals``,
 ``crossing_flows``, N = 20, gamma 1, the roundabout, the scenario's own episode length) with the
@@ -79,6 +80,7 @@ def main() -> None:
         ("need_share", "need_share", {}),
         ("asymmetric, the mean frame", "asymmetric", {"frame_velocity": "mean"}),
         ("need_share, the mean frame", "need_share", {"frame_velocity": "mean"}),
+        ("shared certificate", "shared_certificate", {}),
     ]
     print(f"seeds {seeds[0]}-{seeds[-1]}; {LENGTH:g} m to go, {STEPS} steps (20 s); gamma 1\n")
     print(
@@ -107,6 +109,8 @@ def goal_cells(seeds: list[int], n_agents: int) -> None:
             ("need_share + roundabout", "need_share", {"liveness": "roundabout"}),
             ("asymmetric + roundabout, mean frame", "asymmetric", {"liveness": "roundabout", "frame_velocity": "mean"}),
             ("need_share + roundabout, mean frame", "need_share", {"liveness": "roundabout", "frame_velocity": "mean"}),
+            ("shared certificate", "shared_certificate", {}),
+            ("shared certificate + roundabout", "shared_certificate", {"liveness": "roundabout"}),
         ):
             batch = run_episodes(scenario, scheme, seeds=seeds, **options)
             time_ok = batch.time_to_rendezvous[np.isfinite(batch.time_to_rendezvous)]

@@ -31,7 +31,8 @@ def test_theorem_2_around_a_shared_certificate(seed, n, scheme):
     solution (the brake is one, Theorem 2-D); the certificate meets every row of every robot, so every
     robot's QP has a solution for any reference; each pair's two rows add up to the same twice (10-D)
     as (42)'s, so any inputs that meet each robot's rows meet every pair's (10-D); the certificate is
-    the centralized QP's solution for zero inputs (shared) or for the broadcast references."""
+    the centralized QP's solution for zero inputs (shared) or for the broadcast references, and with
+    the broadcast references every robot's QP returns its part of the centralized QP's solution."""
     rng = np.random.default_rng(seed)
     p, v = random_sampled_safe_state(rng, n, PARAMS.r_s, PARAMS.t_c)
     reference = rng.normal(0.0, 10.0, (1, n, 2))
@@ -51,6 +52,8 @@ def test_theorem_2_around_a_shared_certificate(seed, n, scheme):
     out = shield(sensed(p, v), reference)
     pairs = centralized.pair_rows(p, v, PARAMS).value(out.u[0])
     assert pairs.min() >= -1e-9 * (1 + np.abs(pairs).max())
+    if scheme == BROADCAST_CERTIFICATE:  # each robot's optimum is its part of the centralized QP's (KKT)
+        np.testing.assert_allclose(out.u, joint.u, atol=1e-7 * (1 + np.abs(joint.u).max()))
 
 
 @pytest.mark.parametrize("scheme", SCHEMES)

@@ -237,3 +237,19 @@ def _farthest_from_goal(state: np.ndarray, n: int) -> float:
     """The largest distance of a robot from its goal in an env state (positions, velocities, goals, step)."""
     positions, goals = state[: 2 * n].reshape(n, 2), state[4 * n : 6 * n].reshape(n, 2)
     return float(np.linalg.norm(positions - goals, axis=-1).max())
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_shared_certificate_filter_still_filters(how):
+    """The split around the shared certificate (its joint QP warm-started from the engine's state)
+    on a copy: the same trajectory, every pair >= r_s - 1e-6, no step without a solution."""
+    env = SafetyFilter(rendezvous_v0.parallel_env(scenario="paper_2d", gamma=5.0), scheme="shared_certificate")
+    env.reset(seed=3)
+    env.step({a: np.zeros(2) for a in env.agents})
+    copied = COPIES[how](env)
+    assert copied.shield.scheme == "shared_certificate"
+    reference, closest_reference = pd_episode(env)
+    states, closest = pd_episode(copied)
+    np.testing.assert_array_equal(states, reference)
+    assert closest == closest_reference >= R_S - DIP
+    assert copied.stats.no_solution_steps.sum() == 0
