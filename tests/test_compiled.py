@@ -411,10 +411,10 @@ def test_kernel_generates_the_least_violation_of_many_rows_as_numpy():
     left: list[int] = []
     original = CBFShield._rows
 
-    def counted(self, sensed, env_idx=None, robot_idx=None):
+    def counted(self, sensed, env_idx=None, robot_idx=None, *args, **kwargs):
         if env_idx is not None:
             left.append(env_idx.size)
-        return original(self, sensed, env_idx, robot_idx)
+        return original(self, sensed, env_idx, robot_idx, *args, **kwargs)
 
     CBFShield._rows = counted  # type: ignore[method-assign]
     many = 0
