@@ -137,6 +137,13 @@ def pair_condition(d, nx, ny, vx, vy, ux, uy, bend, t_c, t_gain, gamma, r_s, mas
     ``(d, n, bend)`` come from :func:`frame`; ``t_gain`` is the input's time constant, ``T_c``
     in continuous time (12) and ``T_c + dt/2`` for the sampled-data condition (10-D)."""
     drift, barrier = drift_and_barrier(d, nx, ny, vx, vy, bend, t_c, r_s)  # Lf_h (13), h (8)
+    return pair_condition_of(drift, barrier, nx, ny, ux, uy, t_gain, gamma, mass)
+
+
+def pair_condition_of(drift, barrier, nx, ny, ux, uy, t_gain, gamma, mass):
+    """:func:`pair_condition` from the pair's drift and ECBF (:func:`drift_and_barrier`) and its
+    direction, for ``u_j - u_i = (ux, uy)``: what a pair's terms kept from building its rows need
+    to give its (10) for any inputs."""
     gx, gy = input_gain(nx, ny, t_gain, mass)
     return drift + (gx * ux + gy * uy) + gamma * barrier
 

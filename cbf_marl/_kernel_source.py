@@ -145,7 +145,7 @@ def project(ax, ay, bb, m, u0x, u0y, taken, excess):
 def shield(
     positions, velocities, p_noise, v_noise, u_nom, scheme, t_c, t_gain, sampled, gamma, r_s, mass, radius,
     own_a, own_b, own_mask, lim_a, lim_b, order, sorted_keys, cells, n_y, tol, fallback, weight, brake_gain,
-    u_out, empty, feasible, least, n_rows, n_active, margin, env_margin, brake_violation,
+    u_out, empty, feasible, least, n_rows, n_active, margin, env_margin, brake_violation, near_terms, near_j, near_n,
 ):  # fmt: skip
     """Rows and QP of every robot of every env, fused (no ``(B, N, N)`` temporaries).
 
@@ -174,7 +174,12 @@ def shield(
     certificate of Theorem 2: ``<= tol`` where it holds), and, when
     ``env_margin`` has length B (N <= FUSED_MARGIN_MAX: a block holds whole envs), each env's lowest (10)
     on the true state with ``u_out`` (:func:`env_centralized_margin`), in the same parallel
-    region (one thread wake-up per step fewer).
+    region (one thread wake-up per step fewer). On the grid (``near_j`` of shape ``(B N, S)``),
+    each robot keeps the terms of its pairs ``j > i`` within the radius (drift, ECBF, direction:
+    ``near_terms (B N, S, 4)``, ``near_n`` of them, up to S) and a second parallel pass gives
+    ``env_margin`` from them once every input is known: the values of
+    :func:`centralized_margin_near`, bit for bit, without a second grid or frame per pair (a
+    robot with more than S such pairs is done as that kernel does it).
     """
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     n_lim = lim_b.shape[0]
@@ -189,8 +194,10 @@ def shield(
     # the rows' pair terms are the true state's without noise, every robot a candidate: (10) can reuse them
     reuse = with_margin and not noisy and not use_grid
     n_pairs = n_agents * (n_agents - 1) // 2 if reuse else 0
+    near = with_margin and use_grid  # (10) from the pair terms each robot keeps, in a pass of its own
+    n_slots = near_j.shape[1]
     # whole envs when they fit, and with the env margin one env a block up to FUSED_MARGIN_MAX robots
-    per_block = (BLOCK // n_agents) * n_agents if n_agents <= BLOCK else (n_agents if with_margin else BLOCK)
+    per_block = (BLOCK // n_agents) * n_agents if n_agents <= BLOCK else (n_agents if reuse else BLOCK)
     for block in prange((n_robots + per_block - 1) // per_block):
         ax = np.empty(size)
         ay = np.empty(size)
@@ -256,6 +263,21 @@ def shield(
                 ny = 0.0 if tiny else ny
                 cdd[c], cnx[c], cny[c], cbend[c] = frame(cpx[c], cpy[c], cvx[c], cvy[c], dd, nx, ny, t_c, sampled)
             scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, cbend, t_c, gamma, r_s, cb)
+            if near:  # the pairs j > i within the radius: their drift, ECBF and direction
+                k = np.int64(0)
+                for c in range(n_c):
+                    if cj[c] > i and cd[c] <= radius:
+                        if k < n_slots:
+                            drift, barrier = drift_and_barrier(
+                                cdd[c], cnx[c], cny[c], cvx[c], cvy[c], cbend[c], t_c, r_s
+                            )  # fmt: skip
+                            near_terms[r, k, 0] = -np.inf if cd[c] < COINCIDENT else drift
+                            near_terms[r, k, 1] = barrier
+                            near_terms[r, k, 2] = cnx[c]
+                            near_terms[r, k, 3] = cny[c]
+                            near_j[r, k] = cj[c]
+                        k += 1
+                near_n[r] = k
             if reuse:
                 start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
                 for j in range(i + 1, n_agents):
@@ -307,7 +329,7 @@ def shield(
             n_rows[e, i] = m
             n_active[e, i] = active
             margin[e, i] = smallest(excess, m)
-            if with_margin and i == n_agents - 1:  # env e is done
+            if with_margin and not near and i == n_agents - 1:  # env e is done
                 if reuse:
                     lowest = kept_pairs_margin(pairs, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius)
                 else:
@@ -315,6 +337,54 @@ def shield(
                         positions, velocities, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius
                     )
                 env_margin[e] = lowest
+    if near:  # every input is known now: each robot's lowest (10) over its kept pairs, then each env's
+        per_robot = np.empty(n_robots)
+        for r in prange(n_robots):
+            e = r // n_agents
+            i = r - e * n_agents
+            if near_n[r] > n_slots:  # more pairs than slots: as the grid's own pass
+                per_robot[r] = robot_near_margin(
+                    positions, velocities, u_out, e, i, t_c, t_gain, sampled, gamma, r_s, mass, radius,
+                    order, sorted_keys, cells, n_y,
+                )  # fmt: skip
+            else:
+                per_robot[r] = kept_near_margin(near_terms, near_j, near_n, u_out, r, e, i, t_gain, gamma, mass)
+        for e in range(n_envs):
+            env_margin[e] = smallest(per_robot[e * n_agents :], n_agents)
+
+
+def kept_near_margin(near_terms, near_j, near_n, inputs, r, e, i, t_gain, gamma, mass):
+    """Robot i's lowest (10) over the pairs ``j > i`` whose terms the shield kernel kept
+    (:func:`pair_condition_of`; ``-inf`` for coincident robots, whose drift was kept as ``-inf``)."""
+    uix = inputs[e, i, 0]
+    uiy = inputs[e, i, 1]
+    lowest = np.inf
+    for k in range(near_n[r]):
+        j = near_j[r, k]
+        value = pair_condition_of(
+            near_terms[r, k, 0], near_terms[r, k, 1], near_terms[r, k, 2], near_terms[r, k, 3],
+            inputs[e, j, 0] - uix, inputs[e, j, 1] - uiy, t_gain, gamma, mass,
+        )  # fmt: skip
+        lowest = min(lowest, value)
+    return lowest
+
+
+def robot_near_margin(
+    positions, velocities, inputs, e, i, t_c, t_gain, sampled, gamma, r_s, mass, radius, order, sorted_keys, cells, n_y
+):  # fmt: skip
+    """Robot i's lowest (10) over its pairs with the robots ``j > i`` closer than ``radius``,
+    found in a grid of cell size >= radius (:func:`cbf_marl._compiled.grid`)."""
+    outside = radius * radius * (1.0 + 1e-9)  # surely beyond the radius: no frame to compute
+    lowest = np.inf
+    for q in range(3):
+        start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
+        for s in range(start, stop):
+            j = order[e, s]
+            if j > i and gap_squared(positions, e, i, j) <= outside:
+                d, value = pair_value(positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gamma, r_s, mass)
+                if d <= radius:
+                    lowest = min(lowest, value)
+    return lowest
 
 
 def solve_empty(ax, ay, bb, m, u0x, u0y, brake_x, brake_y, tol, fallback, weight, lifted, taken, excess):
@@ -713,22 +783,13 @@ def centralized_margin_near(
     order: negating ``p``, ``v`` and ``u`` negates every term exactly), and the least over an
     env's robots is the env's lowest (10)."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
-    outside = radius * radius * (1.0 + 1e-9)  # surely beyond the radius: no frame to compute
     for r in prange(n_envs * n_agents):
         e = r // n_agents
         i = r - e * n_agents
-        lowest = np.inf
-        for q in range(3):
-            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
-            for s in range(start, stop):
-                j = order[e, s]
-                if j > i and gap_squared(positions, e, i, j) <= outside:
-                    d, value = pair_value(
-                        positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gamma, r_s, mass
-                    )
-                    if d <= radius:
-                        lowest = min(lowest, value)
-        per_robot[e, i] = lowest
+        per_robot[e, i] = robot_near_margin(
+            positions, velocities, inputs, e, i, t_c, t_gain, sampled, gamma, r_s, mass, radius,
+            order, sorted_keys, cells, n_y,
+        )  # fmt: skip
 
 
 @kernel

@@ -232,15 +232,21 @@ def test_grid_statistics_equal_the_dense_reference(n_agents):
 
 
 @pytest.mark.parametrize(
-    "scheme, radius, n_agents",
-    [("symmetric", None, 20), ("symmetric", 0.3, 20), ("asymmetric", None, 20), ("symmetric", None, 100)],
+    "scheme, radius, n_agents, slots",
+    [("symmetric", None, 20, None), ("symmetric", 0.3, 20, None), ("asymmetric", None, 20, None),
+     ("symmetric", None, 100, None), ("symmetric", 0.3, 100, None), ("asymmetric", 0.3, 100, 2)],
 )  # fmt: skip
-def test_shield_kernel_margin_equals_the_reference(scheme, radius, n_agents):
+def test_shield_kernel_margin_equals_the_reference(scheme, radius, n_agents, slots, monkeypatch):
     """The fused kernel's (10) per env (computed with the inputs, in the shield's parallel
-    region: blocks of whole envs, an env a block above 64 robots without a sensing radius; with
-    one the grid's own pass gives it, test_grid_statistics_equal_the_dense_reference) equals the numpy reference on
-    the true state, also in envs whose inputs the fallback replaced after the kernel (symmetric:
-    no-solution robots)."""
+    region: blocks of whole envs, an env a block above 64 robots without a sensing radius; on the
+    grid, 64 robots and more with a radius, a second pass over the pair terms each robot kept, and
+    from scratch for robots with more pairs than slots: ``slots=2`` makes most of them so) equals
+    the numpy reference on the true state, also in envs whose inputs the fallback replaced after
+    the kernel (symmetric: no-solution robots)."""
+    from cbf_marl.backends import numba as numba_backend
+
+    if slots is not None:
+        monkeypatch.setattr(numba_backend, "NEAR_SLOTS", slots)
     sc = make_scenario("paper_2d" if n_agents <= 20 else "antipodal_swap", gamma=5.0, n_agents=n_agents)
     n_envs = 8 if n_agents <= 20 else 3
     engine = RendezvousEngine(sc, n_envs, compute="numba")

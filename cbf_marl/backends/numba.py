@@ -24,6 +24,10 @@ _NO_GRID = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0), dtype=np.int64), 
 _NO_LIMITS = (np.zeros((0, 2)), np.zeros(0))
 _NO_OWN = (np.zeros((0, 0, 0, 2)), np.zeros((0, 0, 0)), np.zeros((0, 0, 0), dtype=np.bool_))
 _NO_WARM, _NO_COUNT = np.zeros((0, 0), dtype=np.int64), np.zeros(0, dtype=np.int64)
+_NO_NEAR = (np.zeros((0, 0, 4)), np.zeros((0, 0), dtype=np.int64), np.zeros(0, dtype=np.int64))
+NEAR_SLOTS = 16
+"""Pairs ``j > i`` within the radius whose terms each robot keeps for the env margin on the grid
+(about half its neighbours); a robot with more is done from scratch in the margin pass."""
 QP_MAX_STEPS_PER_INPUT = 10
 """The centralized kernel gives up (leaving the env to the qpsolvers path) after this many
 active-set steps per input dimension, plus 100."""
@@ -129,8 +133,9 @@ class NumbaBackend:
     ) -> FusedStep:
         """The ``shield`` kernel. With a finite radius, no noise and at least
         :data:`~cbf_marl._compiled.GRID_MIN_AGENTS` robots, each robot looks up its candidates in
-        a uniform grid of cell size ``radius``; the env margin comes with the step where
-        :func:`_fused_margin` says (a block holds whole envs). Robots without a solution
+        a uniform grid of cell size ``radius``, and the env margin comes from a second pass over
+        the pair terms each robot kept (:data:`NEAR_SLOTS`); without the grid it comes with the
+        step where :func:`_fused_margin` says (a block holds whole envs). Robots without a solution
         are solved in the kernel as ``policy`` says, except the few whose least violation its
         constraint generation does not settle (HiGHS's), which are left ``empty``."""
         n_envs, n_agents = u_nominal.shape[:2]
@@ -142,11 +147,18 @@ class NumbaBackend:
         n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
         n_active = np.empty((n_envs, n_agents), dtype=np.int64)
         margin = np.empty((n_envs, n_agents))
-        env_margin = np.empty(n_envs if _fused_margin(n_envs, n_agents, radius) else 0)
         brake_violation = np.empty((n_envs, n_agents))
-        cells, candidates = _NO_GRID, n_agents
+        cells, candidates, near = _NO_GRID, n_agents, _NO_NEAR
         if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
             cells, candidates = grid(positions, radius), min(n_agents, 32)  # about the neighbours in 3 x 3 cells
+            # the env margin from the pair terms the rows were built from, in a pass of its own
+            n_robots = n_envs * n_agents
+            near = (
+                np.empty((n_robots, NEAR_SLOTS, 4)),
+                np.empty((n_robots, NEAR_SLOTS), np.int64),
+                np.empty(n_robots, np.int64),
+            )
+        env_margin = np.empty(n_envs if near is not _NO_NEAR or _fused_margin(n_envs, n_agents, radius) else 0)
         self._kernel("shield", n_envs * n_agents * candidates)(
             np.ascontiguousarray(positions), np.ascontiguousarray(velocities),
             _NO_NOISE if p_noise is None else p_noise, _NO_NOISE if v_noise is None else v_noise,
@@ -154,7 +166,7 @@ class NumbaBackend:
             float(radius), *(_NO_OWN if own_rows is None else map(np.ascontiguousarray, own_rows)),
             *(shared_rows or _NO_LIMITS), *cells,
             float(policy.tol), policy.code, float(policy.weight), float(policy.brake_gain),
-            u, empty, feasible, least, n_rows, n_active, margin, env_margin, brake_violation,
+            u, empty, feasible, least, n_rows, n_active, margin, env_margin, brake_violation, *near,
         )  # fmt: skip
         env_margin_out = env_margin if env_margin.size else None
         return FusedStep(u, empty, feasible, least, n_rows, n_active, margin, env_margin_out, brake_violation)
