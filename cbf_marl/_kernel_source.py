@@ -1062,48 +1062,54 @@ def nearest_held_near(
     every robot checks them, and each of them checks every robot. Any other robot j outside the
     3 x 3 cells around a slow robot i ends at least ``cell`` away and so comes no closer than
     ``cell - 2 slow``; a slow robot whose closest found is farther than that (or none) scans every
-    robot. The nearest end position among the candidates comes first, so only the pairs that end
-    within :func:`held_screen_root` of it (with their own strays) have their closest approach
-    computed."""
+    robot. The nearest end position among the candidates comes first (each candidate's end
+    distance kept, so the cells are searched once), so only the pairs that end within
+    :func:`held_screen_root` of it (with their own strays) have their closest approach computed."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
-    for r in prange(n_envs * n_agents):
-        e = r // n_agents
-        i = r - e * n_agents
-        best = np.inf
-        for q in range(3):  # the nearest end position among the candidates: what is known before any minimum
-            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
-            for s in range(start, stop):
-                j = order[e, s]
-                if j != i:
-                    best = min(best, squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1]))
-        for f in range(n_fast[e]):
-            j = fast[e, f]
-            if j != i:
-                best = min(best, squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1]))
-        root = np.sqrt(best)
-        reach = cell - 2.0 * slow
-        if stray[e, i] > slow or reach <= 0.0 or best > reach * reach:  # the cells may miss a closer robot
-            for j in range(n_agents):
-                if j != i:
-                    best, root = held_screened(
-                        positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, best, root
-                    )  # fmt: skip
-        else:
-            for q in range(3):
+    n_robots = n_envs * n_agents
+    for block in prange((n_robots + BLOCK - 1) // BLOCK):
+        cand = np.empty(n_agents, dtype=np.int64)  # robot i's candidates and their squared end distances
+        gaps = np.empty(n_agents)
+        for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+            e = r // n_agents
+            i = r - e * n_agents
+            n_c = np.int64(0)
+            for q in range(3):  # the nearest end position among the candidates: what is known before any minimum
                 start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
                 for s in range(start, stop):
                     j = order[e, s]
                     if j != i:
-                        best, root = held_screened(
-                            positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, best, root
-                        )  # fmt: skip
+                        cand[n_c] = j
+                        gaps[n_c] = squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1])
+                        n_c += 1
+            best = smallest(gaps, n_c)
             for f in range(n_fast[e]):
                 j = fast[e, f]
                 if j != i:
-                    best, root = held_screened(
-                        positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, best, root
-                    )  # fmt: skip
-        out[e, i] = np.sqrt(best)
+                    best = min(best, squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1]))
+            root = np.sqrt(best)
+            reach = cell - 2.0 * slow
+            if stray[e, i] > slow or reach <= 0.0 or best > reach * reach:  # the cells may miss a closer robot
+                for j in range(n_agents):
+                    if j != i:
+                        best, root = held_screened(
+                            positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, best, root
+                        )  # fmt: skip
+            else:
+                for c in range(n_c):
+                    j = cand[c]
+                    if gaps[c] <= held_screen_root(root, stray[e, i] + stray[e, j]):  # else as held_screened
+                        known = best
+                        best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, known)
+                        if best < known:
+                            root = np.sqrt(best)
+                for f in range(n_fast[e]):
+                    j = fast[e, f]
+                    if j != i:
+                        best, root = held_screened(
+                            positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, best, root
+                        )  # fmt: skip
+            out[e, i] = np.sqrt(best)
 
 
 def held_screened(positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, known, root):
