@@ -274,12 +274,19 @@ def grid(positions: np.ndarray, cell: float):
     ``n_y`` = the largest ``c_y`` + 3, so the three cells ``c_y - 1 .. c_y + 1`` of a column
     are one key range, and robots sorted by key give each range by binary search.
     """
-    low = positions.min(axis=1, keepdims=True)
+    low = np.stack([positions[..., 0].min(axis=1), positions[..., 1].min(axis=1)], axis=-1)[:, None]
     cells = np.floor((positions - low) / cell).astype(np.int64)
     n_y = int(cells[..., 1].max()) + 3
     keys = cells[..., 0] * n_y + cells[..., 1]
     order = np.argsort(keys, axis=1, kind="stable")
     return order, np.take_along_axis(keys, order, axis=1), cells, n_y
+
+
+def extent(positions: np.ndarray) -> np.ndarray:
+    """``(2,)`` the largest spread of any env's robots along x and along y (``positions (B, N, 2)``).
+    Each coordinate is reduced apart: numpy reduces an axis with a last axis of 2 over ten times
+    slower (0.3 ms for 10,000 robots)."""
+    return np.array([float(np.ptp(positions[..., k], axis=1).max()) for k in range(2)])
 
 
 GRID_MIN_AGENTS = 64

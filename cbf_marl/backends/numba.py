@@ -13,6 +13,7 @@ import numpy as np
 
 from cbf_marl import _compiled
 from cbf_marl._compiled import GRID_MIN_AGENTS, grid
+from cbf_marl._compiled import extent as extent_of
 from cbf_marl._formulas import ENUMERATE_MAX_ROWS, held_stray
 from cbf_marl.backends.base import Advanced, CentralizedStep, FallbackPolicy, FusedStep, OwnRows, WarmStart
 from cbf_marl.backends.numpy import least_violation_lp
@@ -178,7 +179,7 @@ class NumbaBackend:
         if n_agents < GRID_MIN_AGENTS:
             self._kernel("nearest", n_envs * n_agents**2)(flat, out)
         else:  # a grid with about four robots per cell: exact (see the kernel), O(N) for a swarm
-            extent = np.ptp(flat, axis=1).max(axis=0)
+            extent = extent_of(flat)
             cell = 2.0 * max(float(np.sqrt(extent[0] * extent[1] / n_agents)), float(extent.max()) / n_agents, 1e-9)
             self._kernel("nearest_near", n_envs * n_agents * 40)(flat, cell, *grid(flat, cell), out)
         return out.reshape(positions.shape[:-1])
@@ -187,7 +188,7 @@ class NumbaBackend:
         p, v, u, q = _flat(positions, velocities, inputs, new_positions)
         n_envs, n_agents = p.shape[:2]
         out = np.empty((n_envs, n_agents))
-        extent = np.ptp(q, axis=1).max(axis=0)
+        extent = extent_of(q)
         spacing = 2.0 * max(float(np.sqrt(extent[0] * extent[1] / n_agents)), float(extent.max()) / n_agents, 1e-9)
         # how far each robot is from its end position within the step (backward from the end); the
         # few that stray more than a quarter of the spacing are checked by every robot, and check
@@ -285,7 +286,7 @@ class NumbaBackend:
         n_envs, n_agents = positions.shape[:2]
         if n_agents < GRID_MIN_AGENTS:
             return None  # a sort of the (B, N, N) distances is as fast here
-        extent = np.ptp(positions, axis=1).max(axis=0)
+        extent = extent_of(positions)
         area = max(float(extent[0] * extent[1]), float(extent.max()) ** 2 / n_agents, 1e-18)
         cell = 2.0 * float(np.sqrt(area * (k + 1) / (np.pi * n_agents)))  # about 4 (k + 1) robots in reach
         out = np.empty((n_envs, n_agents, k), dtype=np.int64)
