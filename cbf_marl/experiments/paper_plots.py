@@ -83,6 +83,7 @@ def plot_margins(margins: dict, path: Path, dt: float, kind: str = "centralized"
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullLocator
 
     schemes = sorted({s for s, _ in margins}, key=SCHEMES.index)
     gammas = sorted({g for _, g in margins})
@@ -96,7 +97,8 @@ def plot_margins(margins: dict, path: Path, dt: float, kind: str = "centralized"
             ax.plot(t, values.T, lw=0.6, alpha=0.5)
             ax.axhline(0.0, color="black", lw=0.8)
             ax.set_yscale("symlog", linthresh=1e-3)
-            ax.set_title(f"{scheme}, gamma = {gamma:g}", fontsize=9)
+            ax.yaxis.set_minor_locator(NullLocator())  # symlog's 8 minor ticks a decade: most of the drawing time
+            ax.set_title(f"{scheme}, gamma = {gamma:g}", fontsize=9, y=1.0)  # y given: no search for a place
             ax.grid(alpha=0.3)
             if c == 0:
                 ax.set_ylabel(MARGIN_LABELS[kind][0], fontsize=8)
