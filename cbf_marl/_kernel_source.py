@@ -197,7 +197,9 @@ def shield(
     near = with_margin and use_grid  # (10) from the pair terms each robot keeps, in a pass of its own
     n_slots = near_j.shape[1]
     # whole envs when they fit, and with the env margin one env a block up to FUSED_MARGIN_MAX robots
-    per_block = (BLOCK // n_agents) * n_agents if n_agents <= BLOCK else (n_agents if reuse else BLOCK)
+    per_block = (
+        (BLOCK // n_agents) * n_agents if n_agents <= BLOCK else (n_agents if with_margin and not near else BLOCK)
+    )
     for block in prange((n_robots + per_block - 1) // per_block):
         ax = np.empty(size)
         ay = np.empty(size)
@@ -1097,12 +1099,9 @@ def nearest_held_near(
                         )  # fmt: skip
             else:
                 for c in range(n_c):
-                    j = cand[c]
-                    if gaps[c] <= held_screen_root(root, stray[e, i] + stray[e, j]):  # else as held_screened
-                        known = best
-                        best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, known)
-                        if best < known:
-                            root = np.sqrt(best)
+                    best, root = held_screened_at(
+                        positions, velocities, inputs, mass, dt, new_p, stray, e, i, cand[c], gaps[c], best, root
+                    )  # fmt: skip
                 for f in range(n_fast[e]):
                     j = fast[e, f]
                     if j != i:
@@ -1118,6 +1117,11 @@ def held_screened(positions, velocities, inputs, mass, dt, new_p, stray, e, i, j
     pair's two strays (then the pair stays farther apart than ``root`` during the step, and
     :func:`held_pair` would return ``known``)."""
     gap = squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1])
+    return held_screened_at(positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, gap, known, root)
+
+
+def held_screened_at(positions, velocities, inputs, mass, dt, new_p, stray, e, i, j, gap, known, root):
+    """:func:`held_screened` with the pair's squared end distance ``gap`` already known."""
     if gap > held_screen_root(root, stray[e, i] + stray[e, j]):
         return known, root
     best = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, known)

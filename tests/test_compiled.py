@@ -232,28 +232,32 @@ def test_grid_statistics_equal_the_dense_reference(n_agents):
 
 
 @pytest.mark.parametrize(
-    "scheme, radius, n_agents, slots",
-    [("symmetric", None, 20, None), ("symmetric", 0.3, 20, None), ("asymmetric", None, 20, None),
-     ("symmetric", None, 100, None), ("symmetric", 0.3, 100, None), ("asymmetric", 0.3, 100, 2)],
+    "scheme, radius, n_agents, slots, noise",
+    [("symmetric", None, 20, None, 0.0), ("symmetric", 0.3, 20, None, 0.0), ("asymmetric", None, 20, None, 0.0),
+     ("symmetric", None, 100, None, 0.0), ("symmetric", 0.3, 100, None, 0.0), ("asymmetric", 0.3, 100, 2, 0.0),
+     ("asymmetric", None, 100, None, 0.002)],
 )  # fmt: skip
-def test_shield_kernel_margin_equals_the_reference(scheme, radius, n_agents, slots, monkeypatch):
+def test_shield_kernel_margin_equals_the_reference(scheme, radius, n_agents, slots, noise, monkeypatch):
     """The fused kernel's (10) per env (computed with the inputs, in the shield's parallel
     region: blocks of whole envs, an env a block above 64 robots without a sensing radius; on the
     grid, 64 robots and more with a radius, a second pass over the pair terms each robot kept, and
     from scratch for robots with more pairs than slots: ``slots=2`` makes most of them so) equals
     the numpy reference on the true state, also in envs whose inputs the fallback replaced after
-    the kernel (symmetric: no-solution robots)."""
+    the kernel (symmetric: no-solution robots), and with sensing noise at N = 100 (an env a block:
+    the noisy rows' terms are not the true state's, so (10) is computed apart, once the env is done)."""
     from cbf_marl.backends import numba as numba_backend
 
     if slots is not None:
         monkeypatch.setattr(numba_backend, "NEAR_SLOTS", slots)
-    sc = make_scenario("paper_2d" if n_agents <= 20 else "antipodal_swap", gamma=5.0, n_agents=n_agents)
-    n_envs = 8 if n_agents <= 20 else 3
+    sc = make_scenario(
+        "paper_2d" if n_agents <= 20 else "antipodal_swap", gamma=5.0, n_agents=n_agents, position_noise=noise
+    )
+    n_envs = 8 if n_agents <= 20 else 12 if noise else 3  # 12: enough work for the kernel's parallel loop
     engine = RendezvousEngine(sc, n_envs, compute="numba")
     shielded = ShieldedEngine(engine, CBFShield(scheme, sc.cbf, compute="numba", neighbors=radius))
     shielded.reset(list(range(n_envs)))
     fallback_envs = 0
-    for _ in range(150 if n_agents <= 20 else 100):  # antipodal_swap's crowd meets at about step 80
+    for _ in range(150 if n_agents <= 20 else 40 if noise else 100):  # antipodal_swap's crowd meets at about step 80
         p, v = engine.positions, engine.velocities
         shielded.step(sc.nominal_input(p, v))
         out = shielded.last

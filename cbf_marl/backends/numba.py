@@ -44,7 +44,8 @@ def _fused_margin(n_envs: int, n_agents: int, radius: float) -> bool:
     :data:`~cbf_marl._compiled.BLOCK` robots (blocks of whole envs), and up to
     :data:`~cbf_marl._compiled.FUSED_MARGIN_MAX` with more than one env and no sensing radius
     (an env a block, (10) from the rows' pair terms). One env alone stays in blocks of ``BLOCK``
-    robots, parallel; with a radius the grid's pass of its own visits only the near pairs."""
+    robots, parallel. On the grid (a radius, :data:`~cbf_marl._compiled.GRID_MIN_AGENTS` robots
+    and more, no noise) the kernel always gives it, from the pair terms each robot kept."""
     return n_agents <= _compiled.BLOCK or (
         n_agents <= _compiled.FUSED_MARGIN_MAX and n_envs > 1 and not np.isfinite(radius)
     )  # fmt: skip
@@ -150,7 +151,8 @@ class NumbaBackend:
         margin = np.empty((n_envs, n_agents))
         brake_violation = np.empty((n_envs, n_agents))
         cells, candidates, near = _NO_GRID, n_agents, _NO_NEAR
-        if np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS:
+        on_grid = np.isfinite(radius) and p_noise is None and n_agents >= GRID_MIN_AGENTS
+        if on_grid:
             cells, candidates = grid(positions, radius), min(n_agents, 32)  # about the neighbours in 3 x 3 cells
             # the env margin from the pair terms the rows were built from, in a pass of its own
             n_robots = n_envs * n_agents
@@ -159,7 +161,7 @@ class NumbaBackend:
                 np.empty((n_robots, NEAR_SLOTS), np.int64),
                 np.empty(n_robots, np.int64),
             )
-        env_margin = np.empty(n_envs if near is not _NO_NEAR or _fused_margin(n_envs, n_agents, radius) else 0)
+        env_margin = np.empty(n_envs if on_grid or _fused_margin(n_envs, n_agents, radius) else 0)
         self._kernel("shield", n_envs * n_agents * candidates)(
             np.ascontiguousarray(positions), np.ascontiguousarray(velocities),
             _NO_NOISE if p_noise is None else p_noise, _NO_NOISE if v_noise is None else v_noise,
