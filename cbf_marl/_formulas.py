@@ -410,6 +410,38 @@ def held_squared_minimum(px, py, vx, vy, ax, ay, dt):
     return np.minimum(best, squared_distance(qx, qy))
 
 
+HOLD_MONOTONE = 1e-9
+"""The relative margin of :func:`held_monotone_minimum`'s sign test, against the round-off of
+the slope's coefficients (about 1e-16 of the sum of their terms' sizes)."""
+
+
+def held_monotone_minimum(px, py, vx, vy, ax, ay, dt):
+    """``(value, settled)``: where the distance of a pair over a held step is monotone, its
+    minimum is the nearer end, ``value = min(|p|^2, |p(dt)|^2)``, and ``settled`` is true; elsewhere
+    ``settled`` is false and only :func:`held_squared_minimum` gives the minimum.
+
+    The slope :func:`held_slope` is the cubic ``c0 + c1 t + c2 t^2 + c3 t^3`` with ``c0 = p . v``,
+    ``c1 = |v|^2 + p . a``, ``c2 = 1.5 v . a`` and ``c3 = |a|^2 / 2 >= 0``. On ``[0, dt]`` it is at
+    least ``c0 + min(c1, 0) dt + min(c2, 0) dt^2`` and at most ``c0 + max(c1, 0) dt +
+    max(c2, 0) dt^2 + c3 dt^3``: a lower bound above 0 (the distance only grows) or an upper
+    bound below 0 (it only falls), each by :data:`HOLD_MONOTONE` of the terms' sizes, settles it.
+    Within one step most pairs are one or the other (a turn of the relative motion within 25 ms
+    is rare), and the test costs no root, square root or division."""
+    c0 = px * vx + py * vy
+    c1 = squared_distance(vx, vy) + px * ax + py * ay
+    c2 = 1.5 * (vx * ax + vy * ay)
+    c3 = 0.5 * squared_distance(ax, ay)
+    size = (
+        abs(px * vx) + abs(py * vy) + (squared_distance(vx, vy) + abs(px * ax) + abs(py * ay)) * dt
+        + 1.5 * (abs(vx * ax) + abs(vy * ay)) * dt * dt + c3 * dt * dt * dt
+    )  # fmt: skip
+    slack = HOLD_MONOTONE * size
+    low = c0 + np.minimum(c1, 0.0) * dt + np.minimum(c2, 0.0) * (dt * dt)
+    high = c0 + np.maximum(c1, 0.0) * dt + np.maximum(c2, 0.0) * (dt * dt) + c3 * (dt * dt * dt)
+    qx, qy = held_offset(px, py, vx, vy, ax, ay, dt)
+    return np.minimum(squared_distance(px, py), squared_distance(qx, qy)), (low > slack) | (high < -slack)
+
+
 def held_lower_bound(px, py, qx, qy, ax, ay, dt):
     """A cheap lower bound on the closest approach within a held step from ``p`` (start) to ``q``
     (end): the distance from the origin to the chord ``[p, q]`` less ``|a| dt^2 / 8``, the most the

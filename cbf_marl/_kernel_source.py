@@ -48,6 +48,20 @@ def cell_range(sorted_keys, cells, n_y, e, i, q):
     return np.searchsorted(sorted_keys[e], low, side="left"), np.searchsorted(sorted_keys[e], low + 2, side="right")
 
 
+def column_ranges(sorted_keys, cells, n_y, e, i, last, ranges):
+    """:func:`cell_range` of the 3 columns around robot i's cell into ``ranges`` (start, stop of
+    each), unless ``last = (env, c_x, c_y)`` is that cell, whose ranges ``ranges`` already holds:
+    a kernel that visits robots in the grid's order (``order``) searches once per cell, not once
+    per robot. Returns the cell, the next call's ``last``."""
+    cx = cells[e, i, 0]
+    cy = cells[e, i, 1]
+    if last[0] == e and last[1] == cx and last[2] == cy:
+        return last
+    for q in range(3):
+        ranges[2 * q], ranges[2 * q + 1] = cell_range(sorted_keys, cells, n_y, e, i, q)
+    return (np.int64(e), cx, cy)
+
+
 def smallest(values, n):
     """``min(values[:n])`` (``inf`` for n = 0) with two running minima: half the dependency
     chain of one (a float minimum does not vectorize without fast-math)."""
@@ -220,27 +234,33 @@ def shield(
         cbend = np.empty(n_agents)
         cb = np.empty(n_agents)
         pairs = np.empty((7, n_pairs))  # pair (i, j > i) of the env at hand: d, d used, n, v_ij, bend
-        for r in range(block * per_block, min(n_robots, (block + 1) * per_block)):
-            e = r // n_agents
-            i = r - e * n_agents
+        last = (np.int64(-1), np.int64(0), np.int64(0))  # the cell whose column ranges are at hand
+        ranges = np.empty(6, dtype=np.int64)
+        for slot in range(block * per_block, min(n_robots, (block + 1) * per_block)):
+            e = slot // n_agents
+            i = slot - e * n_agents
+            if use_grid:  # robots in the grid's order: the robots of a cell share its column ranges
+                i = order[e, i]
+            r = e * n_agents + i
             vix = velocities[e, i, 0]
             viy = velocities[e, i, 1]
             pix = positions[e, i, 0]
             piy = positions[e, i, 1]
             n_c = np.int64(0)
             if use_grid:  # (no noise) the candidates within the radius: the others get no row
+                last = column_ranges(sorted_keys, cells, n_y, e, i, last, ranges)
                 for q in range(3):
-                    start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
-                    for s in range(start, stop):
+                    start, stop = ranges[2 * q], ranges[2 * q + 1]
+                    for s in range(start, stop):  # without a branch: each one written, kept if within
                         j = order[e, s]
-                        if gap_squared(positions, e, i, j) > outside:
-                            continue
+                        px = positions[e, j, 0] - pix
+                        py = positions[e, j, 1] - piy
                         cj[n_c] = j
-                        cpx[n_c] = positions[e, j, 0] - pix
-                        cpy[n_c] = positions[e, j, 1] - piy
+                        cpx[n_c] = px
+                        cpy[n_c] = py
                         cvx[n_c] = velocities[e, j, 0] - vix
                         cvy[n_c] = velocities[e, j, 1] - viy
-                        n_c += 1
+                        n_c += squared_distance(px, py) <= outside
             else:  # every robot a candidate, in order: a loop the compiler vectorizes
                 for j in range(n_agents):
                     cj[j] = j
@@ -937,6 +957,8 @@ def advance(
     for e in prange(n_envs):
         stray = np.empty(n_agents)  # env_nearest_held's scratch
         root = np.empty(n_agents)
+        ends = np.empty(n_agents * (n_agents - 1) // 2 if with_pairs else 0)
+        cand = np.empty(n_agents, dtype=np.int64)
         done = True
         ok = True
         for i in range(n_agents):
@@ -953,7 +975,7 @@ def advance(
         success[e] = done
         finite[e] = ok
         if with_pairs:
-            env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, nearest, stray, root)
+            env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, nearest, stray, root, ends, cand)
 
 
 def env_nearest(positions, e, out):
@@ -980,19 +1002,24 @@ def nearest(positions, out):
 
 
 def held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, known):
-    """The squared closest approach of robots i and j of env e over the held step, or ``known``
-    when :func:`held_lower_bound` shows they stay at least ``sqrt(known)`` apart."""
+    """``min(known, ...)`` of the squared closest approach of robots i and j of env e over the held
+    step: the nearer end where :func:`held_monotone_minimum` settles it, else ``known`` where
+    :func:`held_lower_bound` shows they stay at least ``sqrt(known)`` apart, else
+    :func:`held_squared_minimum`."""
     px = positions[e, j, 0] - positions[e, i, 0]
     py = positions[e, j, 1] - positions[e, i, 1]
+    vx = velocities[e, j, 0] - velocities[e, i, 0]
+    vy = velocities[e, j, 1] - velocities[e, i, 1]
     ax = (inputs[e, j, 0] - inputs[e, i, 0]) / mass
     ay = (inputs[e, j, 1] - inputs[e, i, 1]) / mass
     qx = new_p[e, j, 0] - new_p[e, i, 0]
     qy = new_p[e, j, 1] - new_p[e, i, 1]
-    if held_lower_bound(px, py, qx, qy, ax, ay, dt) >= np.sqrt(known):
-        return known
-    vx = velocities[e, j, 0] - velocities[e, i, 0]
-    vy = velocities[e, j, 1] - velocities[e, i, 1]
-    return min(known, squared_distance(qx, qy), held_squared_minimum(px, py, vx, vy, ax, ay, dt))
+    value, settled = held_monotone_minimum(px, py, vx, vy, ax, ay, dt)
+    if not settled:
+        if held_lower_bound(px, py, qx, qy, ax, ay, dt) >= np.sqrt(known):
+            return known
+        value = held_squared_minimum(px, py, vx, vy, ax, ay, dt)
+    return min(known, squared_distance(qx, qy), value)
 
 
 @kernel
@@ -1019,32 +1046,39 @@ def held_closest(positions, velocities, inputs, mass, dt, limit, env_idx, robot_
                 out[k, j] = np.sqrt(held_squared_minimum(px, py, vx, vy, ax, ay, dt))
 
 
-def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out, stray, root):
+def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out, stray, root, ends, cand):
     """``out[e, i]``: robot i's closest approach to any other robot of env e over the held step:
-    the squared distances at the step's end (each pair once), then the exact minimum between the
-    samples for the pairs that may come closer (:func:`held_pair`), one square root per robot.
-    A pair goes to :func:`held_pair` only where its end distance is within each robot's nearest
-    end distance (``root``) plus how far the two stray during the step (``stray``,
-    :func:`held_stray`), :func:`held_screen_root`: past it, :func:`held_pair` would return what is
-    known, so the result is the same; ``stray``, ``root``: ``(N,)`` scratch."""
+    the squared distances at the step's end (each pair once, kept in ``ends``), then the exact
+    minimum between the samples for the pairs that may come closer (:func:`held_pair`), one square
+    root per robot. A pair goes to :func:`held_pair` only where its end distance is within each
+    robot's nearest end distance (``root``) plus how far the two stray during the step
+    (``stray``, :func:`held_stray`), :func:`held_screen_root`: past it, :func:`held_pair` would
+    return what is known, so the result is the same. Each robot's pairs are screened in a loop
+    without branches (``cand`` collects them). Scratch: ``stray``, ``root``, ``cand`` ``(N,)``,
+    ``ends`` ``(N (N - 1) / 2,)``."""
     n_agents = new_p.shape[1]
     for i in range(n_agents):
         out[e, i] = np.inf
         stray[i] = held_stray(velocities[e, i, 0], velocities[e, i, 1], inputs[e, i, 0], inputs[e, i, 1], mass, dt)
     for i in range(n_agents):
+        start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
         best = out[e, i]
         for j in range(i + 1, n_agents):
             d2 = squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1])
+            ends[start + j] = d2
             best = min(best, d2)
             out[e, j] = min(out[e, j], d2)
         out[e, i] = best
     for i in range(n_agents):
         root[i] = np.sqrt(out[e, i])
     for i in range(n_agents):
-        for j in range(i + 1, n_agents):
-            d2 = squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1])
-            if d2 > held_screen_root(max(root[i], root[j]), stray[i] + stray[j]):
-                continue  # no closer than either robot's nearest end distance during the step
+        start = i * (2 * n_agents - i - 1) // 2 - i - 1
+        n_c = np.int64(0)
+        for j in range(i + 1, n_agents):  # no closer than either robot's nearest end distance past it
+            cand[n_c] = j
+            n_c += ends[start + j] <= held_screen_root(max(root[i], root[j]), stray[i] + stray[j])
+        for c in range(n_c):
+            j = cand[c]
             held = held_pair(positions, velocities, inputs, mass, dt, new_p, e, i, j, max(out[e, i], out[e, j]))
             out[e, i] = min(out[e, i], held)
             out[e, j] = min(out[e, j], held)
@@ -1072,12 +1106,15 @@ def nearest_held_near(
     for block in prange((n_robots + BLOCK - 1) // BLOCK):
         cand = np.empty(n_agents, dtype=np.int64)  # robot i's candidates and their squared end distances
         gaps = np.empty(n_agents)
-        for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
-            e = r // n_agents
-            i = r - e * n_agents
+        last = (np.int64(-1), np.int64(0), np.int64(0))
+        ranges = np.empty(6, dtype=np.int64)
+        for slot in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+            e = slot // n_agents
+            i = order[e, slot - e * n_agents]  # in the grid's order: a cell's robots share its ranges
             n_c = np.int64(0)
+            last = column_ranges(sorted_keys, cells, n_y, e, i, last, ranges)
             for q in range(3):  # the nearest end position among the candidates: what is known before any minimum
-                start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
+                start, stop = ranges[2 * q], ranges[2 * q + 1]
                 for s in range(start, stop):
                     j = order[e, s]
                     if j != i:

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbf_marl import cbf, centralized, qp, rendezvous_v0
-from cbf_marl._formulas import frame, held_offset, held_squared_minimum, witness
+from cbf_marl._formulas import frame, held_monotone_minimum, held_offset, held_squared_minimum, witness
 from cbf_marl.backends import available, resolve
 from cbf_marl.errors import InvalidArgumentError
 from cbf_marl.experiments.runner import run_episodes
@@ -38,6 +38,30 @@ def test_held_minimum_is_the_exact_closest_approach():
             p, v, a = rng.normal(size=2) * 0.2, rng.normal(size=2) * 3.0, rng.normal(size=2) * scale
             exact = closest_by_roots(p, v, a, 0.025)
             assert float(held_squared_minimum(*p, *v, *a, 0.025)) == pytest.approx(exact, rel=1e-12, abs=1e-300)
+
+
+def test_a_settled_monotone_pair_has_its_minimum_at_the_nearer_end():
+    """held_monotone_minimum settles a pair only where the distance is monotone over the step (its
+    slope keeps one sign on a fine grid of times), and then its value is the exact minimum that
+    the cubic's roots give; it settles most random pairs, and not a pass within the step."""
+    rng = np.random.default_rng(3)
+    dt = 0.025
+    times = np.linspace(0.0, dt, 2001)
+    settled_count = 0
+    for scale in (0.0, 5.0, 50.0, 500.0):
+        for _ in range(300):
+            p, v, a = rng.normal(size=2) * 0.2, rng.normal(size=2) * 3.0, rng.normal(size=2) * scale
+            value, settled = held_monotone_minimum(*p, *v, *a, dt)
+            if not settled:
+                continue
+            settled_count += 1
+            qx, qy = held_offset(*p, *v, *a, times)
+            slope = qx * (v[0] + times * a[0]) + qy * (v[1] + times * a[1])
+            assert (slope >= 0).all() or (slope <= 0).all()
+            assert float(value) == pytest.approx(closest_by_roots(p, v, a, dt), rel=1e-12, abs=1e-300)
+    assert settled_count > 600  # of 1200: the cheap test is the common case
+    pass_by = np.array([-0.05, 0.001]), np.array([4.0, 0.0]), np.zeros(2)
+    assert not held_monotone_minimum(*pass_by[0], *pass_by[1], *pass_by[2], dt)[1]
 
 
 def test_held_minimum_sees_a_pass_between_samples():

@@ -31,6 +31,7 @@ from cbf_marl._formulas import (
     foot,
     frame,
     held_lower_bound,
+    held_monotone_minimum,
     held_offset,
     held_segment_minimum,
     held_squared_minimum,
@@ -140,8 +141,9 @@ def nearest_held(
 ) -> np.ndarray:
     """``(B, N)`` each robot's closest approach over a held step (see
     :meth:`~cbf_marl.backends.base.Backend.nearest_held`): the distances at the step's end, then
-    :func:`held_squared_minimum` for the pairs whose :func:`held_lower_bound` says they may come
-    closer than either robot's nearest at the end."""
+    for the pairs whose :func:`held_lower_bound` says they may come closer than either robot's
+    nearest at the end, the nearer end where :func:`held_monotone_minimum` settles it, else
+    :func:`held_squared_minimum`."""
     end = pairwise_distance(new_positions)
     nearest_end = end.min(axis=-1)
     p_rel, v_rel = relative_states(positions, velocities)
@@ -154,8 +156,11 @@ def nearest_held(
     closer = (bound < known) & np.isfinite(end)
     if closer.any():
         p, v, a = p_rel[closer], v_rel[closer], a_rel[closer]
-        held = np.sqrt(held_squared_minimum(p[:, 0], p[:, 1], v[:, 0], v[:, 1], a[:, 0], a[:, 1], dt))
-        end[closer] = np.minimum(end[closer], held)
+        held, settled = held_monotone_minimum(p[:, 0], p[:, 1], v[:, 0], v[:, 1], a[:, 0], a[:, 1], dt)
+        if not settled.all():
+            p, v, a = p[~settled], v[~settled], a[~settled]
+            held[~settled] = held_squared_minimum(p[:, 0], p[:, 1], v[:, 0], v[:, 1], a[:, 0], a[:, 1], dt)
+        end[closer] = np.minimum(end[closer], np.sqrt(held))
     return end.min(axis=-1)
 
 
