@@ -912,33 +912,38 @@ def liveness_turn(
     :func:`cbf_marl.liveness.near_candidates` keeps them and within ``radius``, in the grid's
     order; ``move_speed`` 0: every neighbour blocks fully."""
     within = cutoff * cutoff * (1.0 + 1e-9)
-    for r in prange(env.shape[0]):
-        e = env[r]
-        i = robot[r]
-        hx = heading[r, 0]
-        hy = heading[r, 1]
-        tx = 0.0
-        ty = 0.0
-        for q in range(3):
-            start, stop = cell_range(sorted_keys, cells, n_y, e, i, q)
-            for s in range(start, stop):
-                j = order[e, s]
-                px = positions[e, j, 0] - positions[e, i, 0]
-                py = positions[e, j, 1] - positions[e, i, 1]
-                if j == i or squared_distance(px, py) > within:
-                    continue
-                d = distance(px, py)
-                if d > radius or d == 0.0:  # beyond the sensing radius, or no direction: no push
-                    continue
-                nx, ny = unit(px, py, d)
-                blocks = 1.0
-                if move_speed > 0.0:
-                    blocks = blocking(velocities[e, j, 0], velocities[e, j, 1], nx, ny, move_speed)
-                push = turn_gain(nx, ny, hx, hy, turn_weight(d, reach, r_s), blocks)
-                tx += push * ny
-                ty += -push * nx
-        out[r, 0] = tx
-        out[r, 1] = ty
+    n_robots = env.shape[0]
+    for block in prange((n_robots + BLOCK - 1) // BLOCK):
+        last = (np.int64(-1), np.int64(0), np.int64(0))  # robots of one cell in a row: its ranges searched once
+        ranges = np.empty(6, dtype=np.int64)
+        for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+            e = env[r]
+            i = robot[r]
+            hx = heading[r, 0]
+            hy = heading[r, 1]
+            tx = 0.0
+            ty = 0.0
+            last = column_ranges(sorted_keys, cells, n_y, e, i, last, ranges)
+            for q in range(3):
+                start, stop = ranges[2 * q], ranges[2 * q + 1]
+                for s in range(start, stop):
+                    j = order[e, s]
+                    px = positions[e, j, 0] - positions[e, i, 0]
+                    py = positions[e, j, 1] - positions[e, i, 1]
+                    if j == i or squared_distance(px, py) > within:
+                        continue
+                    d = distance(px, py)
+                    if d > radius or d == 0.0:  # beyond the sensing radius, or no direction: no push
+                        continue
+                    nx, ny = unit(px, py, d)
+                    blocks = 1.0
+                    if move_speed > 0.0:
+                        blocks = blocking(velocities[e, j, 0], velocities[e, j, 1], nx, ny, move_speed)
+                    push = turn_gain(nx, ny, hx, hy, turn_weight(d, reach, r_s), blocks)
+                    tx += push * ny
+                    ty += -push * nx
+            out[r, 0] = tx
+            out[r, 1] = ty
 
 
 @kernel

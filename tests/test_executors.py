@@ -186,7 +186,8 @@ def test_reproduce_quick_on_ray_gives_the_same_table3(tmp_path, ray_executor):
     base = [sys.executable, "-m", "cbf_marl.cli", "reproduce", "--quick", "--no-sweep", "--no-progress",
             "--trials", "3", "--cost-every", "0", "--gammas", "5"]  # fmt: skip
     ray.shutdown()  # the CLI starts its own local instance
-    subprocess.run([*base, "--out", str(tmp_path / "local")], check=True, capture_output=True)
+    # the local run in one process (no pool to start): the same chunks, seeds and table
+    subprocess.run([*base, "--out", str(tmp_path / "local"), "--workers", "1"], check=True, capture_output=True)
     subprocess.run([*base, "--out", str(tmp_path / "ray"), "--executor", "ray"], check=True, capture_output=True)
     local = (tmp_path / "local" / "table3.csv").read_bytes()
     assert local == (tmp_path / "ray" / "table3.csv").read_bytes()
