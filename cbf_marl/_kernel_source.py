@@ -187,7 +187,7 @@ def shield(
     ``brake_violation`` (the worst violation of the unit rows by the brake input, the
     certificate of Theorem 2: ``<= tol`` where it holds), and, when
     ``env_margin`` has length B (N <= FUSED_MARGIN_MAX: a block holds whole envs), each env's lowest (10)
-    on the true state with ``u_out`` (:func:`env_centralized_margin`), in the same parallel
+    on the true state with ``u_out`` (:func:`kept_pairs_margin`), in the same parallel
     region (one thread wake-up per step fewer). On the grid (``near_j`` of shape ``(B N, S)``),
     each robot keeps the terms of its pairs ``j > i`` within the radius (drift, ECBF, direction:
     ``near_terms (B N, S, 4)``, ``near_n`` of them, up to S) and a second parallel pass gives
@@ -207,7 +207,7 @@ def shield(
     with_margin = env_margin.shape[0] > 0
     # the rows' pair terms are the true state's without noise, every robot a candidate: (10) can reuse them
     reuse = with_margin and not noisy and not use_grid
-    n_pairs = n_agents * (n_agents - 1) // 2 if reuse else 0
+    n_pairs = n_agents * (n_agents - 1) // 2 if with_margin and not use_grid else 0
     near = with_margin and use_grid  # (10) from the pair terms each robot keeps, in a pass of its own
     n_slots = near_j.shape[1]
     # whole envs when they fit, and with the env margin one env a block up to FUSED_MARGIN_MAX robots
@@ -352,13 +352,9 @@ def shield(
             n_active[e, i] = active
             margin[e, i] = smallest(excess, m)
             if with_margin and not near and i == n_agents - 1:  # env e is done
-                if reuse:
-                    lowest = kept_pairs_margin(pairs, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius)
-                else:
-                    lowest = env_centralized_margin(
-                        positions, velocities, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius
-                    )
-                env_margin[e] = lowest
+                if not reuse:  # (with noise) the true state's frames
+                    env_pair_terms(positions, velocities, e, t_c, sampled, pairs)
+                env_margin[e] = kept_pairs_margin(pairs, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius)
     if near:  # every input is known now: each robot's lowest (10) over its kept pairs, then each env's
         per_robot = np.empty(n_robots)
         for r in prange(n_robots):
@@ -499,10 +495,47 @@ def rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess):
     return np.nan
 
 
+def env_pair_terms(positions, velocities, e, t_c, sampled, pairs):
+    """The frame of every pair ``(i, j > i)`` of env e, in order, into ``pairs (7, >= P)``: its
+    distance, the distance used, the direction and the relative velocity (:func:`frame`) and the
+    curvature term, the layout :func:`kept_pairs_margin` reads; a coincident pair (``d <
+    COINCIDENT``) is taken at ``COINCIDENT`` along ``+x``, as the rows do. First each pair's relative
+    position and velocity, row by row, then the frames in one loop over the pairs' contiguous
+    arrays, which the compiler vectorizes (row by row, or through the ``(B, N, 2)`` layout, it did
+    not: measured 3.3x slower at N = 100)."""
+    n_agents = positions.shape[1]
+    n_pairs = n_agents * (n_agents - 1) // 2
+    for i in range(n_agents):
+        start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
+        for j in range(i + 1, n_agents):
+            pairs[0, start + j] = positions[e, j, 0] - positions[e, i, 0]
+            pairs[1, start + j] = positions[e, j, 1] - positions[e, i, 1]
+            pairs[4, start + j] = velocities[e, j, 0] - velocities[e, i, 0]
+            pairs[5, start + j] = velocities[e, j, 1] - velocities[e, i, 1]
+    d_all, used, ex, ey, vx_all, vy_all, bend = (
+        pairs[0], pairs[1], pairs[2], pairs[3], pairs[4], pairs[5], pairs[6]
+    )  # fmt: skip
+    for k in range(n_pairs):
+        px = d_all[k]
+        py = used[k]
+        vx = vx_all[k]
+        vy = vy_all[k]
+        d = distance(px, py)
+        tiny = d < COINCIDENT
+        dd = COINCIDENT if tiny else d
+        nx, ny = unit(px, py, dd)
+        nx = 1.0 if tiny else nx
+        ny = 0.0 if tiny else ny
+        d_all[k] = d
+        used[k], ex[k], ey[k], bend[k] = frame(px, py, vx, vy, dd, nx, ny, t_c, sampled)
+
+
 def kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, radius):
-    """:func:`env_centralized_margin` of env e from the pair terms the rows were built from
-    (``pairs``: distance, distance used, n and v_ij of each pair ``i < j`` in order, on the true
-    state): the same values, without a second square root and direction per pair."""
+    """Min of (10) over the pairs of env e closer than ``radius`` (``inf``: every pair), each pair
+    once, with the applied inputs (``-inf`` for coincident robots), from the pairs' frames
+    (``pairs``: distance, distance used, direction and v_ij, curvature term of each pair ``i < j``
+    in order, on the true state): those the shield's rows were built from, or
+    :func:`env_pair_terms`'."""
     n_agents = inputs.shape[1]
     lowest = np.inf
     k = np.int64(0)
@@ -834,27 +867,15 @@ def nearest_near(positions, cell, order, sorted_keys, cells, n_y, out):
         out[e, i] = best
 
 
-def env_centralized_margin(positions, velocities, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, radius):
-    """Min of (10) over the pairs of env e closer than ``radius`` (``inf``: every pair), each
-    pair once, with the applied inputs (``-inf`` for coincident robots)."""
-    n_agents = positions.shape[1]
-    lowest = np.inf
-    for i in range(n_agents):
-        for j in range(i + 1, n_agents):
-            d, value = pair_value(positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gamma, r_s, mass)
-            if d <= radius:
-                lowest = min(lowest, value)
-    return lowest
-
-
 @kernel
 def centralized_margin(positions, velocities, inputs, t_c, t_gain, sampled, gamma, r_s, mass, out):
     """Min over pairs of (10) with the applied inputs, per env, as
     :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots). Parallel over envs."""
+    n_agents = positions.shape[1]
     for e in prange(positions.shape[0]):
-        out[e] = env_centralized_margin(
-            positions, velocities, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, np.inf
-        )
+        pairs = np.empty((7, n_agents * (n_agents - 1) // 2))  # the frames first (env_pair_terms), then (10)
+        env_pair_terms(positions, velocities, e, t_c, sampled, pairs)
+        out[e] = kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, np.inf)
 
 
 @kernel
@@ -1421,7 +1442,8 @@ def centralized_qp(
     warm = warm_keys.shape[0] > 0
     n_lim = lim_b.shape[0]
     n = 2 * n_agents
-    size = n_agents * (n_agents - 1) // 2 + n_agents * n_lim
+    n_all = n_agents * (n_agents - 1) // 2
+    size = n_all + n_agents * n_lim
     n_blocks = min(n_envs, QP_BLOCKS)
     for block in prange(n_blocks):  # scratch once per block of envs, not per env
         first = np.empty(size, dtype=np.int64)
@@ -1440,33 +1462,33 @@ def centralized_qp(
         w = np.empty(n)
         slack0 = np.empty(max(size, 1))
         near = np.empty(max(size, 1), dtype=np.int64)
+        pairs = np.empty((7, n_all))  # each pair's frame (env_pair_terms)
         for e in range(block, n_envs, n_blocks):
+            env_pair_terms(positions, velocities, e, t_c, sampled, pairs)
+            for k in range(n_all):  # every pair's scaled row, in one loop the compiler vectorizes
+                ax, ay = input_gain(pairs[2, k], pairs[3, k], t_gain, mass)
+                s = np.sqrt(2.0) * distance(ax, ay)
+                bound = pair_condition(
+                    pairs[1, k], pairs[2, k], pairs[3, k], pairs[4, k], pairs[5, k], 0.0, 0.0, pairs[6, k],
+                    t_c, t_gain, gamma, r_s, mass,
+                )  # fmt: skip
+                gx[k] = ax / s
+                gy[k] = ay / s
+                hb[k] = bound / s
+                scale[k] = s
             m = np.int64(0)
-            for i in range(n_agents):
+            for i in range(n_agents):  # the pairs within the radius, in order (every pair: in place)
+                start = i * (2 * n_agents - i - 1) // 2 - i - 1
                 for j in range(i + 1, n_agents):
-                    px = positions[e, j, 0] - positions[e, i, 0]
-                    py = positions[e, j, 1] - positions[e, i, 1]
-                    d = distance(px, py)
-                    if d > radius:
+                    k = start + j
+                    if pairs[0, k] > radius:
                         continue
-                    if d < COINCIDENT:
-                        d = COINCIDENT
-                        nx = 1.0
-                        ny = 0.0
-                    else:
-                        nx, ny = unit(px, py, d)
-                    vx = velocities[e, j, 0] - velocities[e, i, 0]
-                    vy = velocities[e, j, 1] - velocities[e, i, 1]
-                    du, nx, ny, bend = frame(px, py, vx, vy, d, nx, ny, t_c, sampled)
-                    bound = pair_condition(du, nx, ny, vx, vy, 0.0, 0.0, bend, t_c, t_gain, gamma, r_s, mass)
-                    ax, ay = input_gain(nx, ny, t_gain, mass)
-                    s = np.sqrt(2.0) * distance(ax, ay)
                     first[m] = i
                     second[m] = j
-                    gx[m] = ax / s
-                    gy[m] = ay / s
-                    hb[m] = bound / s
-                    scale[m] = s
+                    gx[m] = gx[k]
+                    gy[m] = gy[k]
+                    hb[m] = hb[k]
+                    scale[m] = scale[k]
                     key[m] = i * n_agents + j
                     m += 1
             n_pair_rows = m
