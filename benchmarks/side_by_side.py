@@ -6,6 +6,7 @@ step's speed where users wait.
 Cases (each one full filtered step: the shield, the engine's step and its exact statistics):
 
 - ``batch``: N = 20, B = 1024, PD inputs, ``paper_2d`` at gamma 5, sampled-data rows, steps 60-100;
+  ``centralized``: the same under the centralized QP (warm-started from each env's previous step);
 - ``n1000``, ``n10000``: one env of N robots on a jittered lattice of spacing 0.1 m heading to the
   centre at 0.2 m/s, asymmetric, sensing radius 0.3 m (about 28 neighbours), from the state;
   ``n10000:roundabout`` (any liveness method after the colon) with that method.
@@ -39,10 +40,11 @@ from cbf_marl.scenarios import make_scenario
 from cbf_marl.shield import CBFShield, ShieldedEngine, sampled_params
 
 case = os.environ["CASE"]
-if case == "batch":
+if case in ("batch", "centralized"):
     sc = make_scenario("paper_2d", gamma=5.0)
     engine = RendezvousEngine(sc, 1024)
-    shielded = ShieldedEngine(engine, CBFShield("asymmetric", sampled_params(sc.cbf, sc.dt, True)))
+    scheme = "asymmetric" if case == "batch" else "centralized"
+    shielded = ShieldedEngine(engine, CBFShield(scheme, sampled_params(sc.cbf, sc.dt, True)))
     start = lambda: shielded.reset(list(range(1024)))
     warm, steps = 60, 40
 else:
