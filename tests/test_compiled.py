@@ -121,6 +121,43 @@ def test_neighbour_grid_equals_the_dense_reference(scheme):
         assert ref.result.n_rows.min() > 0
 
 
+def test_grid_kernels_keep_each_env_s_cells_apart():
+    """The grid kernels visit robots in the grid's order and reuse a cell's column ranges for the
+    robots after it (``column_ranges``); three envs whose grids have the same cells but other robots
+    in them (each a permutation of one lattice, jittered apart) filter as numpy does, and the
+    closest approach between samples and the liveness rule's turn agree too."""
+    from cbf_marl import liveness
+    from cbf_marl.engine import Sensed
+    from cbf_marl.scenarios import CustomScenario
+
+    rng = np.random.default_rng(11)
+    idx = np.arange(150)
+    lattice = np.stack([(idx % 15) * 0.1, (idx // 15) * 0.1], axis=-1)
+    p = np.stack([lattice[rng.permutation(150)] + rng.uniform(-0.005, 0.005, (150, 2)) for _ in range(3)])
+    v = -0.5 * (p - p.mean(axis=1, keepdims=True)) + rng.normal(0, 0.2, p.shape)
+    cbf = make_scenario("paper_2d", gamma=5.0).cbf
+    scenario = CustomScenario(positions=tuple(map(tuple, p[0])), velocities=tuple(map(tuple, v[0])), cbf=cbf)
+    engine = RendezvousEngine(scenario, 3)
+    engine.reset([0, 1, 2], positions=p, velocities=v)
+    u_nom = rng.normal(0, 1, p.shape)
+    ref, fast = (CBFShield("asymmetric", cbf, compute=b, neighbors=0.25)(engine.sense(), u_nom) for b in ("numpy", "numba"))
+    np.testing.assert_array_equal(fast.result.n_rows, ref.result.n_rows)
+    np.testing.assert_allclose(fast.u, ref.u, atol=1e-9, rtol=1e-9)
+    q = p + v * 0.025 + u_nom * 0.025**2 / 2
+    np.testing.assert_allclose(
+        backends.resolve("numba").nearest_held(p, v, u_nom, q, mass=cbf.mass, dt=0.025),
+        backends.resolve("numpy").nearest_held(p, v, u_nom, q, mass=cbf.mass, dt=0.025), rtol=1e-12,
+    )  # fmt: skip
+    sensed = Sensed(p, rng.normal(0, 0.03, p.shape), None, None, p + rng.normal(0, 3, p.shape))
+    turns = []
+    for compute in ("numba", "numpy"):
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(liveness, "DENSE_MAX", 100 if compute == "numba" else 10**9)
+            turns.append(liveness.reference("roundabout", sensed, u_nom, cbf, 0.3, compute))
+    np.testing.assert_allclose(turns[0], turns[1], rtol=0, atol=1e-12)
+    assert np.abs(turns[1] - u_nom).max() > 0.1
+
+
 def test_compute_numpy_runs_no_compiled_code(monkeypatch):
     """compute="numpy" is the reference: not one kernel, on every path that accepts it."""
     from cbf_marl import qp, rendezvous_v0
