@@ -173,7 +173,8 @@ def shield(
     ``p_noise``/``v_noise``: ``(B, N, N, 2)`` sensing noise or ``(0, 0, 0, 2)`` for none.
     ``scheme``: a registry code (:attr:`cbf_marl.schemes.Scheme.code`). With a sensing radius,
     ``order``/``sorted_keys``/``cells`` are a uniform grid of cell size >= radius: robot i
-    looks only at the 3 x 3 cells around its own; ``(0, 0)`` arrays mean every robot.
+    looks only at the 3 x 3 cells around its own, robots are visited in the grid's order so that the
+    robots of a cell search its ranges once (:func:`column_ranges`); ``(0, 0)`` arrays mean every robot.
     Each robot's rows are its pair rows (the sources' first), then its own-state rows
     ``own_a (B, N, K, 2)``, ``own_b (B, N, K)`` where ``own_mask`` (unit rows of the state
     sources; ``(0, 0, 0, ...)`` for none), then the rows every robot shares ``lim_a (L, 2)``,
@@ -505,7 +506,7 @@ def env_pair_terms(positions, velocities, e, t_c, sampled, pairs):
     not: measured 3.3x slower at N = 100)."""
     n_agents = positions.shape[1]
     n_pairs = n_agents * (n_agents - 1) // 2
-    for i in range(n_agents):
+    for i in range(n_agents):  # p_ij in the rows of d and d used until the frames replace it
         start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
         for j in range(i + 1, n_agents):
             pairs[0, start + j] = positions[e, j, 0] - positions[e, i, 0]

@@ -140,7 +140,8 @@ def test_grid_kernels_keep_each_env_s_cells_apart():
     engine = RendezvousEngine(scenario, 3)
     engine.reset([0, 1, 2], positions=p, velocities=v)
     u_nom = rng.normal(0, 1, p.shape)
-    ref, fast = (CBFShield("asymmetric", cbf, compute=b, neighbors=0.25)(engine.sense(), u_nom) for b in ("numpy", "numba"))
+    shields = [CBFShield("asymmetric", cbf, compute=b, neighbors=0.25) for b in ("numpy", "numba")]
+    ref, fast = (shield(engine.sense(), u_nom) for shield in shields)
     np.testing.assert_array_equal(fast.result.n_rows, ref.result.n_rows)
     np.testing.assert_allclose(fast.u, ref.u, atol=1e-9, rtol=1e-9)
     q = p + v * 0.025 + u_nom * 0.025**2 / 2
