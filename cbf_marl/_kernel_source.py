@@ -259,9 +259,10 @@ def shield(
                         cj[n_c] = j
                         cpx[n_c] = px
                         cpy[n_c] = py
-                        cvx[n_c] = velocities[e, j, 0] - vix
-                        cvy[n_c] = velocities[e, j, 1] - viy
                         n_c += squared_distance(px, py) <= outside
+                for c in range(n_c):  # the velocities of the ones kept only
+                    cvx[c] = velocities[e, cj[c], 0] - vix
+                    cvy[c] = velocities[e, cj[c], 1] - viy
             else:  # every robot a candidate, in order: a loop the compiler vectorizes
                 for j in range(n_agents):
                     cj[j] = j
