@@ -92,6 +92,21 @@ def pair_value(positions, velocities, inputs, e, i, j, t_c, t_gain, sampled, gam
     return d, pair_condition(du, nx, ny, vx, vy, ux, uy, bend, t_c, t_gain, gamma, r_s, mass)
 
 
+def pair_frame(px, py, vx, vy, side, t_c, sampled):
+    """``(d, d_used, ex, ey, bend)`` of a pair at relative position ``p`` and velocity ``v``: its
+    distance, then :func:`frame` from its direction; a coincident pair (``d < COINCIDENT``) is
+    taken at ``COINCIDENT`` along ``side`` times ``+x`` (``side = 1`` for ``j > i``), as
+    ``cbf.rows(on_coincident="fixed")`` does. Without branches, so that a loop over pairs vectorizes."""
+    d = distance(px, py)
+    tiny = d < COINCIDENT
+    dd = COINCIDENT if tiny else d
+    nx, ny = unit(px, py, dd)
+    nx = side if tiny else nx
+    ny = 0.0 if tiny else ny
+    used, ex, ey, bend = frame(px, py, vx, vy, dd, nx, ny, t_c, sampled)
+    return d, used, ex, ey, bend
+
+
 def gap_squared(positions, e, i, j):
     """The squared distance between robots i and j of env e."""
     return squared_distance(positions[e, j, 0] - positions[e, i, 0], positions[e, j, 1] - positions[e, i, 1])
@@ -278,14 +293,9 @@ def shield(
                     cvx[c] += v_noise[e, i, cj[c], 0]
                     cvy[c] += v_noise[e, i, cj[c], 1]
             for c in range(n_c):  # no branches: the compiler vectorizes this loop
-                d = distance(cpx[c], cpy[c])
-                tiny = d < COINCIDENT  # as cbf.rows(on_coincident="fixed"): n = +-x, d = COINCIDENT
-                cd[c] = d
-                dd = COINCIDENT if tiny else d
-                nx, ny = unit(cpx[c], cpy[c], dd)
-                nx = (1.0 if cj[c] > i else -1.0) if tiny else nx
-                ny = 0.0 if tiny else ny
-                cdd[c], cnx[c], cny[c], cbend[c] = frame(cpx[c], cpy[c], cvx[c], cvy[c], dd, nx, ny, t_c, sampled)
+                cd[c], cdd[c], cnx[c], cny[c], cbend[c] = pair_frame(
+                    cpx[c], cpy[c], cvx[c], cvy[c], 1.0 if cj[c] > i else -1.0, t_c, sampled
+                )  # fmt: skip
             scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, cbend, t_c, gamma, r_s, cb)
             if near:  # the pairs j > i within the radius: their drift, ECBF and direction
                 k = np.int64(0)
@@ -500,11 +510,10 @@ def rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess):
 def env_pair_terms(positions, velocities, e, t_c, sampled, pairs):
     """The frame of every pair ``(i, j > i)`` of env e, in order, into ``pairs (7, >= P)``: its
     distance, the distance used, the direction and the relative velocity (:func:`frame`) and the
-    curvature term, the layout :func:`kept_pairs_margin` reads; a coincident pair (``d <
-    COINCIDENT``) is taken at ``COINCIDENT`` along ``+x``, as the rows do. First each pair's relative
-    position and velocity, row by row, then the frames in one loop over the pairs' contiguous
-    arrays, which the compiler vectorizes (row by row, or through the ``(B, N, 2)`` layout, it did
-    not: measured 3.3x slower at N = 100)."""
+    curvature term (:func:`pair_frame`), the layout :func:`kept_pairs_margin` reads. First each
+    pair's relative position and velocity, row by row, then the frames in one loop over the pairs'
+    contiguous arrays, which the compiler vectorizes (row by row, or through the ``(B, N, 2)``
+    layout, it did not: measured 3.3x slower at N = 100)."""
     n_agents = positions.shape[1]
     n_pairs = n_agents * (n_agents - 1) // 2
     for i in range(n_agents):  # p_ij in the rows of d and d used until the frames replace it
@@ -518,18 +527,9 @@ def env_pair_terms(positions, velocities, e, t_c, sampled, pairs):
         pairs[0], pairs[1], pairs[2], pairs[3], pairs[4], pairs[5], pairs[6]
     )  # fmt: skip
     for k in range(n_pairs):
-        px = d_all[k]
-        py = used[k]
-        vx = vx_all[k]
-        vy = vy_all[k]
-        d = distance(px, py)
-        tiny = d < COINCIDENT
-        dd = COINCIDENT if tiny else d
-        nx, ny = unit(px, py, dd)
-        nx = 1.0 if tiny else nx
-        ny = 0.0 if tiny else ny
-        d_all[k] = d
-        used[k], ex[k], ey[k], bend[k] = frame(px, py, vx, vy, dd, nx, ny, t_c, sampled)
+        d_all[k], used[k], ex[k], ey[k], bend[k] = pair_frame(
+            d_all[k], used[k], vx_all[k], vy_all[k], 1.0, t_c, sampled
+        )  # fmt: skip
 
 
 def kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, radius):
@@ -982,28 +982,30 @@ def advance(
     (:func:`env_nearest_held`), in the same parallel region over envs."""
     n_envs, n_agents = positions.shape[0], positions.shape[1]
     with_pairs = nearest.shape[0] > 0
-    for e in prange(n_envs):
-        stray = np.empty(n_agents)  # env_nearest_held's scratch
-        root = np.empty(n_agents)
+    per_block = max(1, BLOCK // n_agents)  # envs a block: its scratch allocated once
+    for block in prange((n_envs + per_block - 1) // per_block):
+        stray = np.empty(n_agents if with_pairs else 0)  # env_nearest_held's scratch
+        root = np.empty(n_agents if with_pairs else 0)
         ends = np.empty(n_agents * (n_agents - 1) // 2 if with_pairs else 0)
-        cand = np.empty(n_agents, dtype=np.int64)
-        done = True
-        ok = True
-        for i in range(n_agents):
-            px, vx = double_integrator(positions[e, i, 0], velocities[e, i, 0], inputs[e, i, 0], mass, dt)
-            py, vy = double_integrator(positions[e, i, 1], velocities[e, i, 1], inputs[e, i, 1], mass, dt)
-            new_p[e, i, 0] = px
-            new_p[e, i, 1] = py
-            new_v[e, i, 0] = vx
-            new_v[e, i, 1] = vy
-            g = distance(goals[e, i, 0] - px, goals[e, i, 1] - py)
-            goal_distance[e, i] = g
-            done = done and g <= goal_radius and distance(vx, vy) <= success_speed
-            ok = ok and np.isfinite(px) and np.isfinite(py) and np.isfinite(vx) and np.isfinite(vy)
-        success[e] = done
-        finite[e] = ok
-        if with_pairs:
-            env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, nearest, stray, root, ends, cand)
+        cand = np.empty(n_agents if with_pairs else 0, dtype=np.int64)
+        for e in range(block * per_block, min(n_envs, (block + 1) * per_block)):
+            done = True
+            ok = True
+            for i in range(n_agents):
+                px, vx = double_integrator(positions[e, i, 0], velocities[e, i, 0], inputs[e, i, 0], mass, dt)
+                py, vy = double_integrator(positions[e, i, 1], velocities[e, i, 1], inputs[e, i, 1], mass, dt)
+                new_p[e, i, 0] = px
+                new_p[e, i, 1] = py
+                new_v[e, i, 0] = vx
+                new_v[e, i, 1] = vy
+                g = distance(goals[e, i, 0] - px, goals[e, i, 1] - py)
+                goal_distance[e, i] = g
+                done = done and g <= goal_radius and distance(vx, vy) <= success_speed
+                ok = ok and np.isfinite(px) and np.isfinite(py) and np.isfinite(vx) and np.isfinite(vy)
+            success[e] = done
+            finite[e] = ok
+            if with_pairs:
+                env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, nearest, stray, root, ends, cand)
 
 
 def env_nearest(positions, e, out):
