@@ -457,6 +457,19 @@ def solve_empty(ax, ay, bb, m, u0x, u0y, brake_x, brake_y, tol, fallback, weight
     return ux, uy, True, worst, True
 
 
+def stable_rank(values, m, rank):
+    """Each ``values[k < m]``'s place in their stable ascending order into ``rank``: the values
+    below it, and the equal ones before it (the inverse of ``np.argsort(kind="stable")``; no
+    NaN). Counted, not sorted: O(m^2) for the few dozen rows this path holds, where numba's
+    merge sort took 3 s to compile on an empty cache (a slow hour's measurement)."""
+    for k in range(m):
+        count = np.int64(0)
+        for q in range(m):
+            if values[q] < values[k] or (values[q] == values[k] and q < k):
+                count += 1
+        rank[k] = count
+
+
 @allocates
 def rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess):
     """:func:`rows_least_violation` of more rows than it should enumerate, by constraint
@@ -469,9 +482,7 @@ def rows_least_violation_generated(ax, ay, bb, m, lifted, taken, excess):
     over :data:`LEAST_WORKING_MAX_ROWS` rows, or no point. ``lifted``, ``taken``, ``excess``:
     scratch of length >= m."""
     rank = np.empty(m, dtype=np.int64)
-    by_bound = np.argsort(bb[:m], kind="mergesort")  # stable: ties by row, as the numpy path
-    for r in range(m):
-        rank[by_bound[r]] = r
+    stable_rank(bb, m, rank)
     working = rank < LEAST_START_ROWS
     wx = np.empty(m)
     wy = np.empty(m)

@@ -545,6 +545,24 @@ def test_least_violation_of_a_robot_pushed_from_one_side_first_needs_no_lp(monke
     assert np.all(ref > 0.1)  # squeezed from both sides: no input keeps every row
 
 
+def test_stable_rank_is_the_inverse_of_a_stable_argsort():
+    """The constraint generation's start (``stable_rank``, counted in the kernel instead of a
+    merge sort): each row's place in the stable order of its ``b``, ties by row, with infinite
+    bounds, as ``np.argsort(kind="stable")`` gives it; only the first ``m`` values count."""
+    from cbf_marl._kernel_source import stable_rank
+
+    rng = np.random.default_rng(5)
+    for m in (1, 2, 41, 97):
+        values = rng.choice([-np.inf, -1.0, 0.0, 0.0, 0.5, 2.0, np.inf], size=m + 3)
+        values[:m] += np.where(rng.random(m) < 0.5, 0.0, rng.normal(size=m))  # ties and distinct values
+        rank = np.full(m + 3, -1, dtype=np.int64)
+        stable_rank(values, m, rank)
+        expected = np.empty(m, dtype=np.int64)
+        expected[np.argsort(values[:m], kind="stable")] = np.arange(m)
+        np.testing.assert_array_equal(rank[:m], expected)
+        assert np.all(rank[m:] == -1)
+
+
 def _int_literal(value) -> bool:
     """Whether ``value`` (an AST node) is an int constant such as ``0`` or ``-1``."""
     import ast

@@ -4,6 +4,7 @@ import sys
 
 import pytest
 
+from cbf_marl import InvalidArgumentError
 from cbf_marl.experiments.executors import RunOptions
 from cbf_marl.experiments.paper import reproduce
 from cbf_marl.experiments.paper_setup import PAPER_TABLE3, SAMPLED_SCHEMES, SCHEMES, ReproduceConfig
@@ -141,10 +142,11 @@ def test_perturbation_and_robot_effect_tables(tiny_run):
 
 
 @pytest.mark.slow
-def test_a_resumed_run_writes_every_table_and_figure(tmp_path, capsys):
+def test_a_resumed_run_writes_every_table_and_figure(tmp_path, capsys, monkeypatch):
     """Every chunk resumed: the figures and tables drawn while the workers would run are made
     after the (empty) run, the same table as the first run's. The first run's progress: a line
-    per phase on stderr, the first at once; the bar counts episodes, not chunks."""
+    per phase on stderr, the first at once; the bar counts episodes, not chunks. A run with
+    neither ``resume`` nor ``overwrite`` on them stops with the error before its warm-up."""
     from dataclasses import replace
 
     run = RunOptions(chunk_size=1, workers=1)
@@ -166,3 +168,11 @@ def test_a_resumed_run_writes_every_table_and_figure(tmp_path, capsys):
     assert (tmp_path / "table3.csv").read_bytes() == first
     assert (tmp_path / "fig5_7_centralized_margin.png").stat().st_size > 0
     assert (tmp_path / "fig2_3_bounds_1d.png").stat().st_size > 0 and (tmp_path / "report.md").exists()
+    import cbf_marl.experiments.paper as paper
+
+    def no_warm_up(config):
+        raise AssertionError("warmed up before the checkpoints were checked")
+
+    monkeypatch.setattr(paper, "_warm_up", no_warm_up)  # neither --resume nor --overwrite: the error first
+    with pytest.raises(InvalidArgumentError, match="finished chunk"):
+        reproduce(replace(config, progress=False))

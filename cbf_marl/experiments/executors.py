@@ -277,6 +277,19 @@ def _finished(directory: Path) -> list[Path]:
     return sorted(p for p in directory.iterdir() if p.suffix in (*_CHECKPOINT_SUFFIXES, ".pkl") and p.stem != "run")
 
 
+def check_checkpoints(checkpoint_dir: Path, resume: bool, overwrite: bool) -> None:
+    """Raise if ``checkpoint_dir`` holds finished chunks of an earlier run and neither ``resume``
+    nor ``overwrite`` says what to do with them: what :func:`run_chunks` raises, for a caller to
+    ask before work of its own (``reproduce``'s warm-up)."""
+    checkpoint_dir = Path(checkpoint_dir)
+    finished = _finished(checkpoint_dir) if checkpoint_dir.is_dir() else []
+    if finished and not (resume or overwrite):
+        raise InvalidArgumentError(
+            f"{checkpoint_dir} holds {len(finished)} finished chunk(s) of an earlier run: --resume keeps "
+            "them, --overwrite discards them"
+        )
+
+
 def run_chunks(
     chunks: Sequence[Chunk],
     executor=None,
@@ -335,10 +348,7 @@ def run_chunks(
                             print(f"cbf-marl: {error}; running that chunk again", file=sys.stderr)
             todo = [c for c in chunks if c.key not in results]
         elif finished and not overwrite:
-            raise InvalidArgumentError(
-                f"{checkpoint_dir} holds {len(finished)} finished chunk(s) of an earlier run: --resume keeps "
-                "them, --overwrite discards them"
-            )
+            check_checkpoints(checkpoint_dir, resume, overwrite)
         elif finished:
             for old in finished:
                 old.unlink()
@@ -401,6 +411,11 @@ class RunOptions:
     def make_executor(self):
         """The executor these options name (:func:`make_executor`)."""
         return make_executor(self.executor, self.ray_address, workers=self.workers)
+
+    def check_checkpoints(self, checkpoint_dir: Path) -> None:
+        """:func:`check_checkpoints` with these options: before a run's own work, the error its
+        :meth:`run` would raise on an earlier run's chunks."""
+        check_checkpoints(checkpoint_dir, self.resume, self.overwrite)
 
     def run(
         self,

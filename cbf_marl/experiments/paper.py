@@ -37,7 +37,8 @@ from cbf_marl.experiments.paper_setup import (
 from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.experiments.tables import config_record, markdown_table, wilson_interval, write_csv
 from cbf_marl.scenarios import PERTURBATIONS, make_scenario
-from cbf_marl.shield import CENTRALIZED
+from cbf_marl.engine import RendezvousEngine
+from cbf_marl.shield import CENTRALIZED, CBFShield, sampled_params
 
 
 @dataclass
@@ -304,23 +305,37 @@ def _versions() -> dict[str, str]:
     return versions
 
 
+def _compile_shield(compute: str) -> None:
+    """What :func:`_warm_up`'s first process compiles: the shield kernel alone (one filtered
+    input of ``paper_2d``, the engine never stepped): the largest kernel, about as long to
+    compile as all the others together (measured on an empty cache)."""
+    scenario = make_scenario("paper_2d")
+    engine = RendezvousEngine(scenario, 1, compute=compute)
+    engine.reset([0])
+    shield = CBFShield("symmetric", sampled_params(scenario.cbf, scenario.dt, True), compute=compute)
+    shield(engine.sense(), scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
+
+
 def _compile_beside(compute: str, centralized: bool) -> None:
     """What :func:`_warm_up`'s second process compiles while the first compiles the shield: two
-    steps of the centralized QP's column (which compile the engine's step too), and one step in
-    which two robots pass through each other (the collision count's exact closest approach,
-    which each worker would otherwise compile on its first collision)."""
+    steps of the centralized QP's column (which compile the engine's step and its statistics
+    too), and one step in which two robots pass through each other (the collision count's exact
+    closest approach, which each worker would otherwise compile on its first collision)."""
     scenario = make_scenario("paper_2d", n_agents=2)
     if centralized:
         run_episodes(scenario, "centralized", seeds=[0], steps=2, compute=compute, cost_every=1)
+    else:
+        run_episodes(scenario, "none", seeds=[0], steps=2, compute=compute)
     crossing = (np.array([[[-0.1, 0.0], [0.1, 0.0]]]), np.array([[[8.0, 0.0], [-8.0, 0.0]]]))
     run_episodes(scenario, "none", seeds=[0], steps=1, compute=compute, initial_states=crossing)
 
 
 def _warm_up(config: ReproduceConfig) -> None:
     """Compile (or load) the kernels before the workers start, so that they load them from the
-    cache instead of each compiling them: the filter's in this process and, when the cache does
-    not hold them yet, the centralized QP's, the engine's and the collision count's in a second
-    process at the same time (numba compiles in one thread; on an empty cache 11 s and 10 s)."""
+    cache instead of each compiling them, in two processes at once when the cache does not hold
+    them yet (numba compiles in one thread): the shield kernel in this one, the engine's step,
+    its statistics, the centralized QP's and the collision count's in a second
+    (:func:`_compile_beside`), no kernel in both."""
     import multiprocessing
 
     helper = None
@@ -333,7 +348,7 @@ def _warm_up(config: ReproduceConfig) -> None:
         context = multiprocessing.get_context("spawn")
         helper = context.Process(target=_compile_beside, args=(config.run.compute, centralized))
         helper.start()
-    run_episodes(make_scenario("paper_2d"), "symmetric", seeds=[0], steps=2, compute=config.run.compute)
+    _compile_shield(config.run.compute)
     if helper is not None:
         helper.join()
 
@@ -372,7 +387,8 @@ def reproduce(config: ReproduceConfig) -> dict:
     table_chunks = table3_chunks(config)
     sweep_chunks = sensitivity_chunks(config) + perturbation_chunks(config) if config.sweep else []
     chunks = table_chunks + sweep_chunks
-    progress.say("warming up the compute back end (numba compiles its kernels on a first run: about 12 s)")
+    config.run.check_checkpoints(out / "chunks")  # an earlier run's chunks: the error now, not after the warm-up
+    progress.say("warming up the compute back end (numba compiles its kernels on a first run: 20-30 s)")
     _warm_up(config)
     executor = config.run.make_executor()
     where = f"{executor.name} executor" + (f", {executor.workers} worker(s)" if hasattr(executor, "workers") else "")
