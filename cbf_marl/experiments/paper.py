@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from cbf_marl import _compiled, backends
+from cbf_marl.engine import RendezvousEngine
 from cbf_marl.experiments.executors import Chunk, chunk_seeds, concatenate, episode_chunks
 from cbf_marl.experiments.paper_line import figures_1d, figures_robot_2d, figures_robot_experiment, robot_effects
 from cbf_marl.experiments.paper_plots import plot_cost, plot_margins
@@ -37,7 +38,6 @@ from cbf_marl.experiments.paper_setup import (
 from cbf_marl.experiments.runner import EpisodeBatch, run_episodes
 from cbf_marl.experiments.tables import config_record, markdown_table, wilson_interval, write_csv
 from cbf_marl.scenarios import PERTURBATIONS, make_scenario
-from cbf_marl.engine import RendezvousEngine
 from cbf_marl.shield import CENTRALIZED, CBFShield, sampled_params
 
 
