@@ -52,13 +52,31 @@ def column_ranges(sorted_keys, cells, n_y, e, i, last, ranges):
     """:func:`cell_range` of the 3 columns around robot i's cell into ``ranges`` (start, stop of
     each), unless ``last = (env, c_x, c_y)`` is that cell, whose ranges ``ranges`` already holds:
     a kernel that visits robots in the grid's order (``order``) searches once per cell, not once
-    per robot. Returns the cell, the next call's ``last``."""
+    per robot. For a cell after ``last`` in that order (same env, larger key) every bound lies at
+    or after the one in ``ranges``, so each is found by stepping on from it: over a kernel's
+    visit of an env each bound crosses the env's robots once, where six binary searches a cell
+    took 140 ns a robot at N = 10,000. Returns the cell, the next call's ``last``."""
     cx = cells[e, i, 0]
     cy = cells[e, i, 1]
     if last[0] == e and last[1] == cx and last[2] == cy:
         return last
-    for q in range(3):
-        ranges[2 * q], ranges[2 * q + 1] = cell_range(sorted_keys, cells, n_y, e, i, q)
+    key = cx * n_y + cy
+    if last[0] == e and key > last[1] * n_y + last[2]:
+        keys = sorted_keys[e]
+        n = keys.shape[0]
+        for q in range(3):
+            low = key + (q - 1) * n_y - 1  # the column's three cells: keys low .. low + 2
+            start = ranges[2 * q]
+            while start < n and keys[start] < low:
+                start += 1
+            stop = ranges[2 * q + 1]
+            while stop < n and keys[stop] <= low + 2:
+                stop += 1
+            ranges[2 * q] = start
+            ranges[2 * q + 1] = stop
+    else:
+        for q in range(3):
+            ranges[2 * q], ranges[2 * q + 1] = cell_range(sorted_keys, cells, n_y, e, i, q)
     return (np.int64(e), cx, cy)
 
 

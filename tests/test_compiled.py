@@ -545,6 +545,27 @@ def test_least_violation_of_a_robot_pushed_from_one_side_first_needs_no_lp(monke
     assert np.all(ref > 0.1)  # squeezed from both sides: no input keeps every row
 
 
+def test_column_ranges_stepped_on_in_the_grid_s_order_equal_the_binary_searches():
+    """``column_ranges`` steps each bound on from the last cell's when robots come in the grid's
+    order, and searches afresh otherwise (a new env, an earlier cell): every robot's three column
+    ranges are ``cell_range``'s binary searches either way, over clustered and empty cells."""
+    from cbf_marl._kernel_source import cell_range, column_ranges
+
+    rng = np.random.default_rng(3)
+    positions = np.concatenate([rng.normal(0.0, 0.3, (2, 150, 2)), rng.uniform(-2.0, 2.0, (2, 50, 2))], axis=1)
+    order, sorted_keys, cells, n_y = _compiled.grid(positions, 0.2)
+    shuffled = rng.permutation(2 * 200)
+    for visit in (np.arange(2 * 200), shuffled):  # the grid's order, then none
+        last = (np.int64(-1), np.int64(0), np.int64(0))
+        ranges = np.empty(6, dtype=np.int64)
+        for slot in visit:
+            e, i = divmod(int(slot), 200)
+            i = int(order[e, i]) if visit is not shuffled else i
+            last = column_ranges(sorted_keys, cells, n_y, e, i, last, ranges)
+            expected = [bound for q in range(3) for bound in cell_range(sorted_keys, cells, n_y, e, i, q)]
+            np.testing.assert_array_equal(ranges, expected)
+
+
 def test_stable_rank_is_the_inverse_of_a_stable_argsort():
     """The constraint generation's start (``stable_rank``, counted in the kernel instead of a
     merge sort): each row's place in the stable order of its ``b``, ties by row, with infinite
