@@ -14,7 +14,8 @@ Cases (each one full filtered step: the shield, the engine's step and its exact 
 ``--against REV`` is checked out into a temporary worktree and imported there in a subprocess
 (with its own kernel cache); the two trees alternate, ``--rounds`` times, each round best of 3
 repeats, first idle, then beside one busy process (a Python loop). Prints ms per step and robot-
-steps per second, the range over the rounds. Asserts nothing.
+steps per second, the range over the rounds. ``--cpu``: one numba thread, each step timed by
+the thread's CPU clock (what another process on a shared host sways least). Asserts nothing.
 """
 
 from __future__ import annotations
@@ -62,23 +63,26 @@ else:
     shielded = ShieldedEngine(engine, shield)
     start = lambda: shielded.reset([0], positions=p, velocities=v)
     warm, steps = 2, 10
+clock = time.thread_time if os.environ.get("CPU") else time.perf_counter
 times = []
 for _ in range(3):
     start()
     for _ in range(warm):
         shielded.step(sc.nominal_input(engine.positions, engine.velocities, engine.goals))
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(steps):
         shielded.step(sc.nominal_input(engine.positions, engine.velocities, engine.goals))
-    times.append((time.perf_counter() - t0) / steps)
+    times.append((clock() - t0) / steps)
 print(json.dumps({"ms": 1e3 * min(times), "robots": engine.n_envs * engine.n_agents}))
 """
 
 BUSY = "while True:\n    pass\n"
 
 
-def measure(tree: Path, case: str, cache: Path) -> dict:
+def measure(tree: Path, case: str, cache: Path, cpu: bool = False) -> dict:
     env = {**os.environ, "TREE": str(tree), "CASE": case, "CBF_MARL_CACHE_DIR": str(cache)}
+    if cpu:  # one thread, timed by its own CPU clock
+        env.update(CPU="1", NUMBA_NUM_THREADS="1")
     command = [sys.executable, "-c", MEASURE]
     done = subprocess.run(command, env=env, capture_output=True, text=True, cwd=tempfile.gettempdir())
     if done.returncode:
@@ -91,6 +95,11 @@ def main() -> None:
     parser.add_argument("--against", default="HEAD")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--cases", nargs="+", default=["batch", "n1000", "n10000"])
+    parser.add_argument(
+        "--cpu", action="store_true",
+        help="one numba thread, each step timed by the thread's CPU clock: far less swayed by other "
+        "processes on a shared host than the wall clock (but not the speed users get on two cores)",
+    )  # fmt: skip
     args = parser.parse_args()
     here = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory() as tmp:
@@ -101,8 +110,9 @@ def main() -> None:
             trees = {args.against: (before, Path(tmp) / "cache_before"), "this tree": (here, Path(tmp) / "cache_here")}
             for case in args.cases:  # compile both trees' kernels first
                 for tree, cache in trees.values():
-                    measure(tree, case, cache)
-            print("| case | load | tree | ms per step (range) | M robot-steps/s (range) |")
+                    measure(tree, case, cache, args.cpu)
+            clock = "CPU ms per step, one thread" if args.cpu else "ms per step"
+            print(f"| case | load | tree | {clock} (range) | M robot-steps/s (range) |")
             print("| --- | --- | --- | --- | --- |")
             for load in ("idle", "one busy process"):
                 busy = subprocess.Popen([sys.executable, "-c", BUSY]) if load != "idle" else None
@@ -111,7 +121,7 @@ def main() -> None:
                         runs: dict[str, list[dict]] = {name: [] for name in trees}
                         for _ in range(args.rounds):
                             for name, (tree, cache) in trees.items():
-                                runs[name].append(measure(tree, case, cache))
+                                runs[name].append(measure(tree, case, cache, args.cpu))
                         for name, results in runs.items():
                             ms = sorted(r["ms"] for r in results)
                             rate = [r["robots"] / r["ms"] / 1e3 for r in results]

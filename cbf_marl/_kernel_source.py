@@ -955,20 +955,23 @@ def _keep_nearest(positions, e, i, j, best, index):
 
 @kernel
 def liveness_turn(
-    positions, velocities, heading, env, robot, cutoff, radius, reach, r_s, move_speed, order, sorted_keys, cells,
-    n_y, out,
+    positions, velocities, heading, env, robot, visit, cutoff, radius, reach, r_s, move_speed, order, sorted_keys,
+    cells, n_y, out,
 ):  # fmt: skip
     """The right-hand rule's turn ``out (R, 2)`` of robots ``(env[r], robot[r])`` with unit
     ``heading (R, 2)`` (:meth:`cbf_marl.backends.base.Backend.liveness_turn`): the others in the
     3 x 3 cells of a grid of cell size ``cutoff`` about each, within ``cutoff`` as
     :func:`cbf_marl.liveness.near_candidates` keeps them and within ``radius``, in the grid's
-    order; ``move_speed`` 0: every neighbour blocks fully."""
+    order; ``move_speed`` 0: every neighbour blocks fully. The robots are visited in the order
+    ``visit`` (each r once): the grid's, so that a cell's robots share its column ranges and the
+    next cell's are stepped on to (:func:`column_ranges`)."""
     within = cutoff * cutoff * (1.0 + 1e-9)
     n_robots = env.shape[0]
     for block in prange((n_robots + BLOCK - 1) // BLOCK):
         last = (np.int64(-1), np.int64(0), np.int64(0))  # robots of one cell in a row: its ranges searched once
         ranges = np.empty(6, dtype=np.int64)
-        for r in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+        for k in range(block * BLOCK, min(n_robots, (block + 1) * BLOCK)):
+            r = visit[k]
             e = env[r]
             i = robot[r]
             hx = heading[r, 0]

@@ -159,6 +159,29 @@ def test_grid_kernels_keep_each_env_s_cells_apart():
     assert np.abs(turns[1] - u_nom).max() > 0.1
 
 
+def test_the_liveness_kernel_turns_some_robots_of_each_env_as_numpy(monkeypatch):
+    """The compiled liveness turn visits the robots it acts on (the slow ones away from their
+    goal, a random half of each of three envs here) in the grid's order, not theirs: each gets
+    its own turn, the dense numpy rule's."""
+    from cbf_marl import liveness
+    from cbf_marl.engine import Sensed
+
+    rng = np.random.default_rng(4)
+    p = rng.uniform(0.0, 1.5, (3, 200, 2))
+    u_nom = rng.normal(0, 1, p.shape)
+    fast = rng.random((3, 200, 1)) < 0.5  # these move where they head: the rule leaves them
+    v = np.where(fast, u_nom / np.linalg.norm(u_nom, axis=-1, keepdims=True), rng.normal(0.0, 0.01, p.shape))
+    sensed = Sensed(p, v, None, None, p + rng.normal(0, 3, p.shape))
+    cbf = make_scenario("paper_2d", gamma=5.0).cbf
+    turns = []
+    for compute, dense_max in (("numba", 100), ("numpy", 10**9)):
+        monkeypatch.setattr(liveness, "DENSE_MAX", dense_max)
+        turns.append(liveness.reference("roundabout", sensed, u_nom, cbf, 0.2, compute))
+    np.testing.assert_allclose(turns[0], turns[1], rtol=0, atol=1e-12)
+    turned = np.abs(turns[1] - u_nom).sum(axis=-1) > 1e-6
+    assert turned.sum() > 100 and not turned[fast[..., 0]].any()  # many robots turned, none of the fast ones
+
+
 def test_compute_numpy_runs_no_compiled_code(monkeypatch):
     """compute="numpy" is the reference: not one kernel, on every path that accepts it."""
     from cbf_marl import qp, rendezvous_v0

@@ -298,11 +298,17 @@ class NumbaBackend:
     def liveness_turn(self, positions, velocities, heading, env, robot, *, cutoff, radius, reach, r_s, move_speed):
         out = np.empty((env.size, 2))
         if env.size:
+            p, v = _flat(positions, velocities)
+            cells = grid(p, cutoff)
+            n_envs, n_agents = p.shape[:2]
+            # the robots in the grid's order (each env's, env by env): the kernel's visit
+            slot = np.full(n_envs * n_agents, -1, dtype=np.int64)
+            slot[env * n_agents + robot] = np.arange(env.size)
+            visit = slot[(np.arange(n_envs)[:, None] * n_agents + cells[0]).reshape(-1)]
             self._kernel("liveness_turn", env.size * 32)(
-                *_flat(positions, velocities), np.ascontiguousarray(heading, dtype=np.float64),
-                np.ascontiguousarray(env, dtype=np.int64),
-                np.ascontiguousarray(robot, dtype=np.int64), float(cutoff), float(radius), float(reach), float(r_s),
-                float(move_speed), *grid(positions, cutoff), out,
+                p, v, np.ascontiguousarray(heading, dtype=np.float64), np.ascontiguousarray(env, dtype=np.int64),
+                np.ascontiguousarray(robot, dtype=np.int64), visit[visit >= 0], float(cutoff), float(radius),
+                float(reach), float(r_s), float(move_speed), *cells, out,
             )  # fmt: skip
         return out
 
