@@ -1463,13 +1463,16 @@ def qp_project(first, second, gx, gy, hb, m, x0, x, active, lam, chol, r, w, sla
 @kernel
 def centralized_qp(
     positions, velocities, u_nom, t_c, t_gain, sampled, gamma, r_s, mass, radius, lim_a, lim_b, max_iter,
-    warm_keys, warm_count, u_out, code, max_violation, margin, n_rows, n_active,
+    warm_keys, warm_count, u_out, code, max_violation, margin, n_rows, n_active, env_margin,
 ):  # fmt: skip
     """The centralized QP of every env (:mod:`cbf_marl.centralized`): the pair rows (10) of the
     pairs within ``radius`` and the limit rows, scaled as :func:`cbf_marl.centralized.pair_rows`
     and its matrix, projected onto by :func:`qp_project`. Outputs per env: ``u_out``, ``code``
     (0 certified optimal, else left to the caller), the largest unit-scaled violation, each
-    robot's lowest (10) over its pairs at ``u_out``, its pair rows and its active pair rows.
+    robot's lowest (10) over its pairs at ``u_out``, its pair rows and its active pair rows;
+    where ``env_margin`` has length B (else ``(0,)``), the env's lowest (10) at ``u_out`` over
+    the pairs within ``radius`` (:func:`kept_pairs_margin`, from the frames the rows were built
+    from: :func:`centralized_margin`'s value without a second frame per pair).
 
     ``warm_keys (B, 2N + 1)``/``warm_count (B,)`` (or ``(0, 0)``/``(0,)``: none): each env's
     active rows to start from, by key (pair (i, j): ``i N + j``; robot i's k-th limit row:
@@ -1481,6 +1484,7 @@ def centralized_qp(
     n_all = n_agents * (n_agents - 1) // 2
     size = n_all + n_agents * n_lim
     n_blocks = min(n_envs, QP_BLOCKS)
+    with_margin = env_margin.shape[0] > 0
     for block in prange(n_blocks):  # scratch once per block of envs, not per env
         first = np.empty(size, dtype=np.int64)
         second = np.empty(size, dtype=np.int64)
@@ -1582,6 +1586,8 @@ def centralized_qp(
             max_violation[e] = worst
             if worst > QP_CERTIFY:  # the rows' half of the certificate (qp_project checked the multipliers)
                 code[e] = 3
+            if with_margin:
+                env_margin[e] = kept_pairs_margin(pairs, u_out, e, t_c, t_gain, sampled, gamma, r_s, mass, radius)
             if warm:
                 warm_count[e] = q if code[e] == 0 else 0
                 for a in range(q):

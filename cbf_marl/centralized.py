@@ -30,7 +30,7 @@ import numpy as np
 
 from cbf_marl._formulas import ACTIVE, COINCIDENT, distance, frame, input_gain, pair_condition, unit
 from cbf_marl.backends.base import Backend, OwnRows, WarmStart
-from cbf_marl.cbf import brake_input
+from cbf_marl.cbf import brake_input, centralized_margin
 from cbf_marl.errors import InfeasibleQPError, InvalidArgumentError, UnknownNameError
 from cbf_marl.params import CBFParams
 from cbf_marl.qp import RELAX_WEIGHT, Status, check_fallback
@@ -133,6 +133,9 @@ class CentralizedResult:
         fallback: name of the fallback used, or None. n_fallback: envs that needed it.
         n_backup: envs ``solver="exact"`` left to :data:`BACKUP_SOLVER` (not certified by the
             compiled method; every env without a solution is among them).
+        env_margin: ``(B,)`` each env's lowest (10) at ``u`` over its pairs (within the radius;
+            ``-inf`` for coincident robots), :func:`cbf_marl.cbf.centralized_margin`'s value;
+            only with ``solve(env_margin=True)``, else None.
     """
 
     u: np.ndarray
@@ -147,6 +150,7 @@ class CentralizedResult:
     fallback: str | None
     n_fallback: int
     n_backup: int = 0
+    env_margin: np.ndarray | None = None
 
 
 def _matrix(rows: PairRows, n_agents: int, limit_rows: tuple[np.ndarray, np.ndarray] | None, own=None):
@@ -421,6 +425,7 @@ def solve(
     compute: str | Backend = "auto",
     warm: WarmStart | None = None,
     own_rows: OwnRows | None = None,
+    env_margin: bool = False,
 ) -> CentralizedResult:
     """Solve the centralized QP of every env. Arguments are ``(B, N, 2)`` (true state).
 
@@ -450,6 +455,8 @@ def solve(
         own_rows: each robot's state-source rows (:class:`~cbf_marl.backends.base.OwnRows`,
             ``(B, N, K)``: obstacles), or None. With them every env goes to the qpsolvers path
             (the compiled method does not take them yet).
+        env_margin: also each env's lowest (10) at its input (``CentralizedResult.env_margin``):
+            from the compiled method's own frames where it certified the env, else computed.
     """
     from cbf_marl import backends
 
@@ -471,7 +478,7 @@ def solve(
     if solver == EXACT and own_rows is None:
         step = backends.resolve(compute).centralized_qp(
             u_nominal, np.asarray(positions, dtype=np.float64), np.asarray(velocities, dtype=np.float64),
-            params, radius, limit_rows, warm,
+            params, radius, limit_rows, warm, env_margin,
         )  # fmt: skip
     if solver == EXACT:
         solver = BACKUP_SOLVER
@@ -493,6 +500,14 @@ def solve(
             [(e,) for e in failed],
         )
     correction = np.einsum("bnk,bnk->b", u - u_nominal, u - u_nominal)
+    lowest = None
+    if env_margin:
+        lowest = np.empty(n_envs) if step is None or step.env_margin is None else step.env_margin
+        redo = np.arange(n_envs) if step is None or step.env_margin is None else np.asarray(todo)
+        if redo.size:  # the envs another solver (or a fallback) gave their inputs
+            lowest[redo] = centralized_margin(
+                positions[redo], velocities[redo], u[redo], params, compute=compute, radius=radius
+            )
     return CentralizedResult(
         u=u,
         feasible=status == Status.OPTIMAL,
@@ -506,4 +521,5 @@ def solve(
         fallback=on_infeasible if failed else None,
         n_fallback=len(failed),
         n_backup=0 if step is None else len(todo),
+        env_margin=lowest,
     )

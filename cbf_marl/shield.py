@@ -422,11 +422,13 @@ class CBFShield:
         u_nominal: np.ndarray,
         warm: WarmStart | None = None,
         on_infeasible: str | None = None,
+        env_margin: bool = False,
     ) -> centralized.CentralizedResult:
         """The centralized QP of every env on the true state ``(B, N, 2)`` (what
         ``scheme="centralized"`` applies and ``cost_every`` measures against), started from
         ``warm`` (the back end's ``warm_start``; speed only) when given; ``on_infeasible``
-        (default the shield's) what an env without a solution gets."""
+        (default the shield's) what an env without a solution gets; ``env_margin``: with each
+        env's lowest (10) at its input (``CentralizedResult.env_margin``)."""
         if isinstance(self.neighbors, np.ndarray):
             raise InvalidArgumentError("neighbors: the centralized QP takes a sensing radius or None, not a mask")
         solver = self.solver if self.scheme == CENTRALIZED else centralized.DEFAULT_SOLVER
@@ -439,7 +441,7 @@ class CBFShield:
             u_nominal, positions, velocities, self.params, radius=self.radius,
             limit_rows=self._shared, solver=solver, tol=self.tol,
             on_infeasible=self.on_infeasible if on_infeasible is None else on_infeasible,
-            compute=self.backend, warm=warm, own_rows=own,
+            compute=self.backend, warm=warm, own_rows=own, env_margin=env_margin,
         )  # fmt: skip
 
     def constraints(self, sensed: Sensed, u_nominal: np.ndarray | None = None) -> Constraints:
@@ -625,8 +627,9 @@ class CBFShield:
 
     def _call_centralized(self, sensed: Sensed, u_nominal: np.ndarray, warm: WarmStart | None) -> ShieldOutput:
         """One QP per env; every robot of an env shares its feasibility and status. The margin
-        is each robot's lowest (10) over its pairs."""
-        ref = self.reference(sensed.positions, sensed.velocities, u_nominal, warm)
+        is each robot's lowest (10) over its pairs; each env's comes with the QP (the frames its
+        rows were built from)."""
+        ref = self.reference(sensed.positions, sensed.velocities, u_nominal, warm, env_margin=True)
         shape = ref.margin.shape
         feasible = np.broadcast_to(ref.feasible[:, None], shape).copy()
         result = qp.QPResult.build(
@@ -635,6 +638,7 @@ class CBFShield:
         )  # fmt: skip
         out = ShieldOutput(ref.u, u_nominal, result, ref.margin, ~feasible, build=lambda: self.constraints(sensed))
         out.reference = ref
+        out.centralized_margin = ref.env_margin
         # every pair's (10-D) holds at the brake inputs where both robots' shares do (measure_scheme's rows)
         out._certify = lambda: _brake_violation(out.constraints) <= self.tol
         return out

@@ -95,6 +95,49 @@ def test_infeasible_envs_get_the_same_verdict_and_fallback():
     np.testing.assert_allclose(exact.u, clarabel.u, rtol=0, atol=1e-8)  # the same relax fallback
 
 
+@pytest.mark.parametrize("radius", [None, 0.3])
+def test_each_env_s_margin_comes_with_the_qp_as_computed_apart(radius):
+    """``env_margin=True``: each env's lowest (10) at its input, from the compiled method's own
+    frames where it certified the env and computed for the envs it left to clarabel (the ones
+    without a solution, which get the relax fallback): ``cbf.centralized_margin`` at the returned
+    inputs, to the bit, on both back ends; the centralized scheme's step reads it from there."""
+    from cbf_marl import cbf
+
+    params, p, v, u_nom = crowded("antipodal_swap", 12, 6, 120, 1.0)
+    v[:3] *= 3.0  # these envs without a solution under |u| <= 0.3, the others certified
+    limits = InputLimit(0.3).rows()
+    for compute in ("numba", "numpy"):
+        result = centralized.solve(
+            u_nom, p, v, params, radius=radius, limit_rows=limits, compute=compute, env_margin=True
+        )  # fmt: skip
+        expected = cbf.centralized_margin(p, v, result.u, params, compute="numpy", radius=radius)
+        assert (~result.feasible).any() and (compute == "numpy" or 0 < result.n_backup < p.shape[0])
+        np.testing.assert_array_equal(result.env_margin, expected)
+    assert centralized.solve(u_nom, p, v, params, compute="numba").env_margin is None  # only when asked
+
+
+def test_the_centralized_scheme_s_step_computes_no_margin_apart(monkeypatch):
+    """The centralized scheme's step takes each env's (10) from the QP: the separate pass over
+    the pairs is never called, and the statistics hold its value at the applied inputs."""
+    from cbf_marl import cbf, shield
+
+    params, p, v, _ = crowded("paper_2d", 20, 4, 100, 1.0)
+    scenario = make_scenario("paper_2d", gamma=2.0)
+    engine = RendezvousEngine(scenario, 4)
+    shielded = ShieldedEngine(engine, CBFShield("centralized", params, compute="numba"))
+    shielded.reset(list(range(4)), positions=p, velocities=v)
+    before = engine.positions.copy(), engine.velocities.copy()
+    apart = cbf.centralized_margin
+
+    def refused(*args, **kwargs):
+        raise AssertionError("the env margin computed apart")
+
+    monkeypatch.setattr(shield.cbf, "centralized_margin", refused)
+    _, out = shielded.step(scenario.nominal_input(engine.positions, engine.velocities, engine.goals))
+    monkeypatch.undo()
+    np.testing.assert_array_equal(shielded.last_centralized, apart(*before, out.u, params, compute="numpy"))
+
+
 def test_a_warm_start_changes_only_round_off():
     """Right keys (the last step's active rows), stale keys, random keys: the same inputs."""
     params, p, v, u_nom = crowded("antipodal_swap", 20, 8, 150, 3.0)

@@ -137,6 +137,8 @@ class CentralizedStep(NamedTuple):
         max_violation: ``(B,)`` largest unit-scaled row violation at ``u`` (0 if none).
         margin: ``(B, N)`` each robot's lowest (10) over its pairs at ``u`` (``+inf`` with none).
         n_rows: ``(B, N)`` pairs each robot is in. n_active: ``(B, N)`` of those, active at ``u``.
+        env_margin: ``(B,)`` each env's lowest (10) at ``u`` over the pairs within the radius
+            (``-inf`` for coincident robots), or None where not asked for.
     """
 
     u: np.ndarray
@@ -145,6 +147,7 @@ class CentralizedStep(NamedTuple):
     margin: np.ndarray
     n_rows: np.ndarray
     n_active: np.ndarray
+    env_margin: np.ndarray | None = None
 
 
 class WarmStart:
@@ -304,11 +307,12 @@ class Backend(Protocol):
         radius: float | None,
         limit_rows: tuple[np.ndarray, np.ndarray] | None,
         warm: WarmStart | None,
+        env_margin: bool = False,
     ) -> CentralizedStep | None:
         """The centralized QP (:mod:`cbf_marl.centralized`) of every env, from ``(B, N, 2)``
         inputs and true state, pair rows within ``radius`` (None: every pair) and unit
-        ``limit_rows``, starting from (and updating) ``warm``; None if this back end leaves it
-        to the qpsolvers path."""
+        ``limit_rows``, starting from (and updating) ``warm``, with each env's lowest (10) at its
+        solution when ``env_margin``; None if this back end leaves it to the qpsolvers path."""
         ...
 
     def warm_start(self, n_envs: int, n_agents: int) -> WarmStart:

@@ -231,7 +231,7 @@ class NumbaBackend:
         self._kernel("centralized_margin", n_envs * n_agents**2 // 2 if n_envs > 1 else 0)(*flat, *terms, out)
         return out.reshape(shape)
 
-    def centralized_qp(self, u_nominal, positions, velocities, params, radius, limit_rows, warm):
+    def centralized_qp(self, u_nominal, positions, velocities, params, radius, limit_rows, warm, env_margin=False):
         u0, p, v = _flat(u_nominal, positions, velocities)
         n_envs, n_agents = p.shape[:2]
         lim_a, lim_b = _NO_LIMITS if limit_rows is None else limit_rows
@@ -241,15 +241,16 @@ class NumbaBackend:
         margin = np.empty((n_envs, n_agents))
         n_rows = np.empty((n_envs, n_agents), dtype=np.int64)
         n_active = np.empty((n_envs, n_agents), dtype=np.int64)
+        lowest = np.empty(n_envs if env_margin else 0)
         work = n_envs * n_agents * n_agents * 8 if n_envs > 1 else 0  # a dense pair set and its QP steps
         self._kernel("centralized_qp", work)(
             p, v, u0, *params.terms(), np.inf if radius is None else float(radius),
             np.ascontiguousarray(lim_a, dtype=np.float64), np.ascontiguousarray(lim_b, dtype=np.float64),
             QP_MAX_STEPS_PER_INPUT * 2 * n_agents + 100,
             *((_NO_WARM, _NO_COUNT) if warm is None else (warm.keys, warm.count)),
-            u, code, worst, margin, n_rows, n_active,
+            u, code, worst, margin, n_rows, n_active, lowest,
         )  # fmt: skip
-        return CentralizedStep(u, code == 0, worst, margin, n_rows, n_active)
+        return CentralizedStep(u, code == 0, worst, margin, n_rows, n_active, lowest if env_margin else None)
 
     def warm_start(self, n_envs, n_agents):
         return WarmStart(n_envs, n_agents)

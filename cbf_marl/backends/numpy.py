@@ -653,7 +653,7 @@ class NumpyBackend:
             condition = np.where(pairwise_distance(positions) <= radius, condition, np.inf)
         return condition.min(axis=(-2, -1))
 
-    def centralized_qp(self, u_nominal, positions, velocities, params, radius, limit_rows, warm):
+    def centralized_qp(self, u_nominal, positions, velocities, params, radius, limit_rows, warm, env_margin=False):
         return None  # the reference: the centralized QP through qpsolvers, one env at a time
 
     def warm_start(self, n_envs, n_agents):
