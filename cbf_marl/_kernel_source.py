@@ -239,7 +239,8 @@ def shield(
     outside = radius * radius * (1.0 + 1e-9)  # surely beyond the radius (inf: every robot)
     n_robots = n_envs * n_agents
     with_margin = env_margin.shape[0] > 0
-    # the rows' pair terms are the true state's without noise, every robot a candidate: (10) can reuse them
+    # without noise and with every robot a candidate, the rows' pair terms are the true state's: every
+    # pair's frame once an env (env_pair_terms, vectorized), which each robot's rows gather and (10) reads
     reuse = with_margin and not noisy and not use_grid
     n_pairs = n_agents * (n_agents - 1) // 2 if with_margin and not use_grid else 0
     near = with_margin and use_grid  # (10) from the pair terms each robot keeps, in a pass of its own
@@ -296,6 +297,25 @@ def shield(
                 for c in range(n_c):  # the velocities of the ones kept only
                     cvx[c] = velocities[e, cj[c], 0] - vix
                     cvy[c] = velocities[e, cj[c], 1] - viy
+            elif reuse:  # every robot a candidate, no noise: each pair's frame once an env, robot i's gathered
+                if i == 0:  # (a block holds whole envs, in order)
+                    env_pair_terms(positions, velocities, e, t_c, sampled, pairs)
+                for j in range(n_agents):  # pair (i, j) is (j, i) turned: d, d used, bend the same, the rest negated
+                    low = min(i, j)
+                    k = max(low * (2 * n_agents - low - 1) // 2 - low - 1 + max(i, j), 0)  # (j = i: any, replaced)
+                    side = 1.0 if j > i else -1.0
+                    cj[j] = j
+                    cd[j] = pairs[0, k]
+                    cdd[j] = pairs[1, k]
+                    cnx[j] = side * pairs[2, k]
+                    cny[j] = side * pairs[3, k]
+                    cvx[j] = side * pairs[4, k]
+                    cvy[j] = side * pairs[5, k]
+                    cbend[j] = pairs[6, k]
+                cvx[i] = 0.0
+                cvy[i] = 0.0
+                cd[i], cdd[i], cnx[i], cny[i], cbend[i] = pair_frame(0.0, 0.0, 0.0, 0.0, -1.0, t_c, sampled)
+                n_c = n_agents
             else:  # every robot a candidate, in order: a loop the compiler vectorizes
                 for j in range(n_agents):
                     cj[j] = j
@@ -310,10 +330,11 @@ def shield(
                     cpy[c] += p_noise[e, i, cj[c], 1]
                     cvx[c] += v_noise[e, i, cj[c], 0]
                     cvy[c] += v_noise[e, i, cj[c], 1]
-            for c in range(n_c):  # no branches: the compiler vectorizes this loop
-                cd[c], cdd[c], cnx[c], cny[c], cbend[c] = pair_frame(
-                    cpx[c], cpy[c], cvx[c], cvy[c], 1.0 if cj[c] > i else -1.0, t_c, sampled
-                )  # fmt: skip
+            if not reuse:
+                for c in range(n_c):  # no branches: the compiler vectorizes this loop
+                    cd[c], cdd[c], cnx[c], cny[c], cbend[c] = pair_frame(
+                        cpx[c], cpy[c], cvx[c], cvy[c], 1.0 if cj[c] > i else -1.0, t_c, sampled
+                    )  # fmt: skip
             scheme_rows(scheme, n_c, cdd, cnx, cny, cvx, cvy, vix, viy, cbend, t_c, gamma, r_s, cb)
             if near:  # the pairs j > i within the radius: their drift, ECBF and direction
                 k = np.int64(0)
@@ -330,16 +351,6 @@ def shield(
                             near_j[r, k] = cj[c]
                         k += 1
                 near_n[r] = k
-            if reuse:
-                start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
-                for j in range(i + 1, n_agents):
-                    pairs[0, start + j] = cd[j]
-                    pairs[1, start + j] = cdd[j]
-                    pairs[2, start + j] = cnx[j]
-                    pairs[3, start + j] = cny[j]
-                    pairs[4, start + j] = cvx[j]
-                    pairs[5, start + j] = cvy[j]
-                    pairs[6, start + j] = cbend[j]
             m = np.int64(0)
             for c in range(n_c):  # the pair source's unit rows: candidates within the radius, not itself
                 if cj[c] != i and cd[c] <= radius:
