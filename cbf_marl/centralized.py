@@ -505,9 +505,8 @@ def solve(
         lowest = np.empty(n_envs) if step is None or step.env_margin is None else step.env_margin
         redo = np.arange(n_envs) if step is None or step.env_margin is None else np.asarray(todo)
         if redo.size:  # the envs another solver (or a fallback) gave their inputs
-            lowest[redo] = centralized_margin(
-                positions[redo], velocities[redo], u[redo], params, compute=compute, radius=radius
-            )
+            p, v = np.asarray(positions, dtype=np.float64), np.asarray(velocities, dtype=np.float64)
+            lowest[redo] = centralized_margin(p[redo], v[redo], u[redo], params, compute=compute, radius=radius)
     return CentralizedResult(
         u=u,
         feasible=status == Status.OPTIMAL,
