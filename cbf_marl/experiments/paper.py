@@ -319,8 +319,9 @@ def _compile_shield(compute: str) -> None:
 def _compile_beside(compute: str, centralized: bool) -> None:
     """What :func:`_warm_up`'s second process compiles while the first compiles the shield: two
     steps of the centralized QP's column (which compile the engine's step and its statistics
-    too), and one step in which two robots pass through each other (the collision count's exact
-    closest approach, which each worker would otherwise compile on its first collision)."""
+    too; without that column, two unfiltered steps), and one step in which two robots pass
+    through each other (the collision count's exact closest approach, which each worker would
+    otherwise compile on its first collision)."""
     scenario = make_scenario("paper_2d", n_agents=2)
     if centralized:
         run_episodes(scenario, "centralized", seeds=[0], steps=2, compute=compute, cost_every=1)
