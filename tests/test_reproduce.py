@@ -176,3 +176,34 @@ def test_a_resumed_run_writes_every_table_and_figure(tmp_path, capsys, monkeypat
     monkeypatch.setattr(paper, "_warm_up", no_warm_up)  # neither --resume nor --overwrite: the error first
     with pytest.raises(InvalidArgumentError, match="finished chunk"):
         reproduce(replace(config, progress=False))
+
+
+def test_a_failed_warm_up_helper_is_reported_and_the_run_goes_on(monkeypatch, capsys):
+    """With the kernel cache empty the warm-up compiles in a second process too; if that process
+    dies, the warm-up says so on stderr (the workers then compile for themselves) and returns."""
+    import multiprocessing
+
+    import cbf_marl.experiments.paper as paper
+    from cbf_marl import _compiled, backends
+
+    class Died:
+        exitcode = 3
+
+        def __init__(self, target, args):
+            self.target = target
+
+        def start(self):
+            pass
+
+        def join(self):
+            pass
+
+    class Context:
+        Process = Died
+
+    monkeypatch.setattr(backends, "compiles", lambda compute: True)
+    monkeypatch.setattr(_compiled, "compiled_before", lambda name: False)
+    monkeypatch.setattr(multiprocessing, "get_context", lambda method: Context())
+    monkeypatch.setattr(paper, "_compile_shield", lambda compute: None)
+    paper._warm_up(ReproduceConfig.quick())
+    assert "the warm-up's second process failed (exit code 3)" in capsys.readouterr().err

@@ -352,6 +352,12 @@ def _warm_up(config: ReproduceConfig) -> None:
     _compile_shield(config.run.compute)
     if helper is not None:
         helper.join()
+        if helper.exitcode != 0:  # the run goes on: each worker compiles what the helper did not
+            print(
+                f"cbf-marl: the warm-up's second process failed (exit code {helper.exitcode}); the workers "
+                "compile the kernels it would have, each on its own",
+                file=sys.stderr,
+            )
 
 
 @dataclass
