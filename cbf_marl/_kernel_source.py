@@ -125,6 +125,12 @@ def pair_frame(px, py, vx, vy, side, t_c, sampled):
     return d, used, ex, ey, bend
 
 
+def pair_start(i, n_agents):
+    """Where the pairs of robot i with the robots after it begin in the list of every pair
+    ``(i, j > i)`` in order, less ``i + 1``: pair ``(i, j)`` sits at ``pair_start(i, N) + j``."""
+    return i * (2 * n_agents - i - 1) // 2 - i - 1
+
+
 def gap_squared(positions, e, i, j):
     """The squared distance between robots i and j of env e."""
     return squared_distance(positions[e, j, 0] - positions[e, i, 0], positions[e, j, 1] - positions[e, i, 1])
@@ -242,6 +248,7 @@ def shield(
     # without noise and with every robot a candidate, the rows' pair terms are the true state's: every
     # pair's frame once an env (env_pair_terms, vectorized), which each robot's rows gather and (10) reads
     reuse = with_margin and not noisy and not use_grid
+    own_frame = pair_frame(0.0, 0.0, 0.0, 0.0, -1.0, t_c, sampled)  # robot i as its own candidate (no row)
     n_pairs = n_agents * (n_agents - 1) // 2 if with_margin and not use_grid else 0
     near = with_margin and use_grid  # (10) from the pair terms each robot keeps, in a pass of its own
     n_slots = near_j.shape[1]
@@ -301,8 +308,7 @@ def shield(
                 if i == 0:  # (a block holds whole envs, in order)
                     env_pair_terms(positions, velocities, e, t_c, sampled, pairs)
                 for j in range(n_agents):  # pair (i, j) is (j, i) turned: d, d used, bend the same, the rest negated
-                    low = min(i, j)
-                    k = max(low * (2 * n_agents - low - 1) // 2 - low - 1 + max(i, j), 0)  # (j = i: any, replaced)
+                    k = max(pair_start(min(i, j), n_agents) + max(i, j), 0)  # (j = i: any, replaced)
                     side = 1.0 if j > i else -1.0
                     cj[j] = j
                     cd[j] = pairs[0, k]
@@ -314,7 +320,7 @@ def shield(
                     cbend[j] = pairs[6, k]
                 cvx[i] = 0.0
                 cvy[i] = 0.0
-                cd[i], cdd[i], cnx[i], cny[i], cbend[i] = pair_frame(0.0, 0.0, 0.0, 0.0, -1.0, t_c, sampled)
+                cd[i], cdd[i], cnx[i], cny[i], cbend[i] = own_frame
                 n_c = n_agents
             else:  # every robot a candidate, in order: a loop the compiler vectorizes
                 for j in range(n_agents):
@@ -557,7 +563,7 @@ def env_pair_terms(positions, velocities, e, t_c, sampled, pairs):
     n_agents = positions.shape[1]
     n_pairs = n_agents * (n_agents - 1) // 2
     for i in range(n_agents):  # p_ij in the rows of d and d used until the frames replace it
-        start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
+        start = pair_start(i, n_agents)
         for j in range(i + 1, n_agents):
             pairs[0, start + j] = positions[e, j, 0] - positions[e, i, 0]
             pairs[1, start + j] = positions[e, j, 1] - positions[e, i, 1]
@@ -913,11 +919,13 @@ def nearest_near(positions, cell, order, sorted_keys, cells, n_y, out):
 def centralized_margin(positions, velocities, inputs, t_c, t_gain, sampled, gamma, r_s, mass, out):
     """Min over pairs of (10) with the applied inputs, per env, as
     :func:`cbf_marl.cbf.centralized_margin` (``-inf`` for coincident robots). Parallel over envs."""
-    n_agents = positions.shape[1]
-    for e in prange(positions.shape[0]):
+    n_envs, n_agents = positions.shape[0], positions.shape[1]
+    n_blocks = min(n_envs, QP_BLOCKS)
+    for block in prange(n_blocks):  # scratch once per block of envs, not per env
         pairs = np.empty((7, n_agents * (n_agents - 1) // 2))  # the frames first (env_pair_terms), then (10)
-        env_pair_terms(positions, velocities, e, t_c, sampled, pairs)
-        out[e] = kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, np.inf)
+        for e in range(block, n_envs, n_blocks):
+            env_pair_terms(positions, velocities, e, t_c, sampled, pairs)
+            out[e] = kept_pairs_margin(pairs, inputs, e, t_c, t_gain, sampled, gamma, r_s, mass, np.inf)
 
 
 @kernel
@@ -1134,7 +1142,7 @@ def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out, str
         out[e, i] = np.inf
         stray[i] = held_stray(velocities[e, i, 0], velocities[e, i, 1], inputs[e, i, 0], inputs[e, i, 1], mass, dt)
     for i in range(n_agents):
-        start = i * (2 * n_agents - i - 1) // 2 - i - 1  # pair (i, j) sits at start + j
+        start = pair_start(i, n_agents)
         best = out[e, i]
         for j in range(i + 1, n_agents):
             d2 = squared_distance(new_p[e, j, 0] - new_p[e, i, 0], new_p[e, j, 1] - new_p[e, i, 1])
@@ -1145,7 +1153,7 @@ def env_nearest_held(positions, velocities, inputs, mass, dt, new_p, e, out, str
     for i in range(n_agents):
         root[i] = np.sqrt(out[e, i])
     for i in range(n_agents):
-        start = i * (2 * n_agents - i - 1) // 2 - i - 1
+        start = pair_start(i, n_agents)
         n_c = np.int64(0)
         for j in range(i + 1, n_agents):  # no closer than either robot's nearest end distance past it
             cand[n_c] = j
@@ -1247,7 +1255,7 @@ QP_ADD = 1e-11
 QP_INDEPENDENT = 1e-14
 """A row whose squared distance from the span of the active rows is below this is dependent."""
 QP_BLOCKS = 64
-"""The centralized kernel's envs in this many blocks (each allocates its scratch once)."""
+"""The centralized kernels' envs (the QP's, the margin's) in this many blocks (each allocates its scratch once)."""
 QP_CERTIFY = 1e-9
 """Certified optimal: no unit-scaled row violated by more, no multiplier below ``-QP_CERTIFY``
 (as :data:`cbf_marl.centralized.POLISH_TOL`, which the qpsolvers path is polished to)."""
@@ -1529,7 +1537,7 @@ def centralized_qp(
                 scale[k] = s
             m = np.int64(0)
             for i in range(n_agents):  # the pairs within the radius, in order (every pair: in place)
-                start = i * (2 * n_agents - i - 1) // 2 - i - 1
+                start = pair_start(i, n_agents)
                 for j in range(i + 1, n_agents):
                     k = start + j
                     if pairs[0, k] > radius:
